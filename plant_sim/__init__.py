@@ -1,0 +1,1 @@
+"""The platoon plant: true states and noisy position measurements."""

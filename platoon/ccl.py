@@ -1,0 +1,190 @@
+"""Block-diagonal observer gain by cone-complementarity linearisation (the paper's LMI).
+
+``Ahat = (I - K D_C)(W kron A_g)`` is Schur stable with decay rate ``alpha``
+(``rho(Ahat) < alpha``) iff some ``X > 0`` satisfies ``alpha^2 X - Ahat^T X Ahat > 0``,
+i.e. with ``Y = X^{-1}``
+
+.. math::  \\begin{pmatrix} \\alpha^2 X & \\hat A^T \\\\ \\hat A & Y \\end{pmatrix} \\succ 0 ,
+           \\qquad \\begin{pmatrix} X & I \\\\ I & Y \\end{pmatrix} \\succeq 0 ,
+           \\qquad \\operatorname{tr}(XY) = N .
+
+The rank condition ``XY = I`` is non-convex; cone-complementarity linearisation
+(El Ghaoui, Oustry and Ait Rami, 1997) minimises its linearisation
+``tr(X_k Y + Y_k X)`` over the LMIs, repeatedly, until ``tr(XY) < N + eps``.
+``Ahat`` is affine in the gain, and each ``K_i = G_i H_i`` only has the columns
+of its in-neighbours' positions, so the variables are ``X``, ``Y`` and the
+reduced ``(N, |N(i)|)`` blocks ``G_i``.
+
+Each iteration builds a new problem with the previous ``X_k, Y_k`` as
+constants: with cvxpy Parameters a trial used 15 times the memory.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from platoon.estimation import RHO_TOLERANCE, ErrorModel, spectral_radius
+
+__all__ = ["CCLResult", "DesignError", "design_ccl", "design_ccl_min_rho"]
+
+#: Margin that stands in for the strict inequalities of the LMIs.
+_STRICT = 1e-7
+
+
+class DesignError(RuntimeError):
+    """The gain design found no gain meeting its target."""
+
+
+@dataclass(frozen=True)
+class CCLResult:
+    """Outcome of a CCL design.
+
+    Attributes
+    ----------
+    reduced_gains : list of (N, |N(i)|) arrays
+        ``G_i`` per vehicle, in the network's vehicle order.
+    rho : float
+        Spectral radius of ``Ahat`` with these gains.
+    alpha : float
+        Decay-rate target the gains were designed for.
+    iterations : int
+        CCL iterations of the final design (linearised problems solved).
+    seconds : float
+        Wall time of the whole design, bisection included.
+    trace_gap : float
+        ``tr(XY) - N`` at the end (0 when ``XY = I`` exactly).
+    """
+
+    reduced_gains: list[np.ndarray]
+    rho: float
+    alpha: float
+    iterations: int
+    seconds: float
+    trace_gap: float
+
+
+def _lmi_problem(
+    error_model: ErrorModel,
+    alpha: float,
+    objective: Callable[[cp.Variable, cp.Variable], cp.Expression],
+) -> tuple[cp.Problem, cp.Variable, cp.Variable, list[cp.Variable]]:
+    """The LMIs of the module docstring with the given objective in ``(X, Y)``."""
+    N, n = error_model.N, error_model.network.n
+    M = error_model.consensus_dynamics
+    size = n * N
+    X = cp.Variable((size, size), symmetric=True)
+    Y = cp.Variable((size, size), symmetric=True)
+    G = [cp.Variable((N, H.shape[0])) for H in error_model.selections()]
+    # Block row i of Ahat: M_i - G_i H_i M_i, affine in G_i.
+    rows = []
+    for i, H in enumerate(error_model.selections()):
+        M_i = M[i * N : (i + 1) * N, :]
+        rows.append(M_i - G[i] @ (H @ M_i))
+    A_hat = cp.vstack(rows)
+    I = np.eye(size)
+    constraints = [
+        cp.bmat([[alpha**2 * X, A_hat.T], [A_hat, Y]]) >> _STRICT * np.eye(2 * size),
+        cp.bmat([[X, I], [I, Y]]) >> 0,
+    ]
+    return cp.Problem(cp.Minimize(objective(X, Y)), constraints), X, Y, G
+
+
+def _solve(problem: cp.Problem, solver: str) -> None:
+    try:
+        problem.solve(solver=solver)
+    except cp.SolverError as error:
+        raise DesignError(f"solver {solver} failed: {error}") from None
+    if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+        raise DesignError(f"the LMIs are {problem.status} at this decay rate")
+
+
+def design_ccl(
+    error_model: ErrorModel,
+    alpha: float = 1.0,
+    solver: str = "SCS",
+    max_iterations: int = 30,
+    eps: float = 1e-3,
+) -> CCLResult:
+    """Block-diagonal gains with ``rho(Ahat) < alpha`` by cone-complementarity linearisation.
+
+    Parameters
+    ----------
+    error_model : ErrorModel
+        Model and network.
+    alpha : float
+        Decay-rate target in (0, 1]; 1 asks only for stability.
+    solver : str
+        cvxpy solver name ("SCS" by default; Clarabel is far slower here).
+    max_iterations : int
+        Cap on linearised problems after the initial feasibility problem.
+    eps : float
+        Stop when ``tr(X Y) < N + eps`` (N the size of ``Ahat``), as in the paper.
+
+    Raises
+    ------
+    DesignError
+        The LMIs are infeasible, or no iterate reached ``rho < alpha``.
+    """
+    start = time.perf_counter()
+    size = error_model.network.n * error_model.N
+    problem, X, Y, G = _lmi_problem(error_model, alpha, lambda X, Y: cp.trace(X + Y))
+    _solve(problem, solver)
+    X_k, Y_k = X.value, Y.value
+    best: tuple[float, list[np.ndarray], float, int] | None = None
+    for iteration in range(1, max_iterations + 1):
+        problem, X, Y, G = _lmi_problem(
+            error_model, alpha, lambda X, Y, X_k=X_k, Y_k=Y_k: cp.trace(X_k @ Y + Y_k @ X)
+        )
+        _solve(problem, solver)
+        X_k, Y_k = X.value, Y.value
+        gains = [g.value for g in G]
+        rho = spectral_radius(error_model.closed_loop(error_model.full_gains(gains)))
+        gap = float(np.trace(X_k @ Y_k)) - size
+        if best is None or rho < best[0]:
+            best = (rho, gains, gap, iteration)
+        if gap < eps:
+            break
+    rho, gains, gap, iteration = best
+    if rho >= alpha - RHO_TOLERANCE:
+        raise DesignError(
+            f"no gain with rho < {alpha} after {max_iterations} iterations (best rho = {rho:.4f})"
+        )
+    return CCLResult(gains, rho, alpha, iteration, time.perf_counter() - start, gap)
+
+
+def design_ccl_min_rho(
+    error_model: ErrorModel,
+    solver: str = "SCS",
+    max_iterations: int = 30,
+    eps: float = 1e-3,
+    bisect_steps: int = 6,
+    alpha: float = 1.0,
+    progress: Callable[[str], None] | None = None,
+) -> CCLResult:
+    """CCL at decay rate ``alpha``, then bisect the decay rate to push ``rho`` down.
+
+    The bisection keeps the smallest ``alpha`` whose design succeeds; each step
+    is a full :func:`design_ccl`. With ``bisect_steps = 0`` this is one design.
+    """
+    start = time.perf_counter()
+    best = design_ccl(error_model, alpha, solver, max_iterations, eps)
+    low, high = 0.0, min(alpha, best.rho)
+    for step in range(bisect_steps):
+        trial = (low + high) / 2
+        try:
+            result = design_ccl(error_model, trial, solver, max_iterations, eps)
+        except DesignError:
+            low = trial
+        else:
+            best = result if result.rho < best.rho else best
+            high = min(trial, result.rho)
+        if progress is not None:
+            progress(f"bisection {step + 1}/{bisect_steps}: alpha in [{low:.3f}, {high:.3f}]")
+    return CCLResult(
+        best.reduced_gains, best.rho, best.alpha, best.iterations, time.perf_counter() - start, best.trace_gap
+    )

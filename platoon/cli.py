@@ -1,0 +1,183 @@
+"""The ``platoon`` command line: design gains, simulate, run the platoon.
+
+Every user mistake (bad config, missing gain book, unknown scenario) ends with
+one ``platoon: error: ...`` line and exit status 2; a design that finds no gain
+exits with 1. Nothing a user can get wrong prints a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from platoon.ccl import DesignError
+from platoon.config import Config, ConfigError, load_config
+from platoon.estimation import ErrorModel, FixedModeError
+from platoon.gainbook import (
+    GainBookError,
+    is_current,
+    load_vehicle_gains,
+    read_design,
+    scenario_network,
+    write_gain_book,
+)
+from platoon.graph import NetworkError
+from platoon.plots import MsePanel, plot_mse
+from platoon.simulation import PAPER_RHO, simulate, summarize
+
+__all__ = ["main"]
+
+#: Scenarios ``platoon simulate --scenario all`` runs: the paper's three experiments.
+PAPER_SCENARIOS = ("nominal", "link-1-3", "node-3")
+
+
+def _say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def default_gains_dir(config: Config) -> Path:
+    """Where a config's gain book lives unless ``--gains`` says otherwise."""
+    return Path("build") / config.name / "gains"
+
+
+def ensure_gain_book(config: Config, directory: Path, workers: int) -> Path:
+    """Design the gain book into ``directory`` unless a current one is there."""
+    if not is_current(config, directory):
+        _say(f"designing gains for every failure scenario into {directory} ...")
+        write_gain_book(config, directory, progress=_say, workers=workers)
+    return directory
+
+
+def _cmd_design(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    out = args.out or default_gains_dir(config)
+    designed = write_gain_book(config, out, progress=_say, workers=args.workers)
+    print(f"{'scenario':<12} {'vehicles':<12} {'rho':>8} {'iter':>5} {'seconds':>8}  connectivity")
+    for done in designed:
+        r = done.record
+        vehicles = ",".join(str(v) for v in r["vehicles"])
+        print(
+            f"{r['id']:<12} {vehicles:<12} {r['rho']:8.4f} {r['iterations']:5d} {r['seconds']:8.1f}  "
+            f"node {r['node_connectivity']}, link {r['link_connectivity']}"
+        )
+    print(f"gain book written to {out}")
+    return 0
+
+
+def _scenario_summary(config: Config, gains: Path, scenario_id: str, steps: int, seed: int, runs: int):
+    records = {record["id"]: record for record in read_design(gains)["scenarios"]}
+    if scenario_id not in records:
+        raise GainBookError(f"scenario {scenario_id!r} is not in the gain book; it has {', '.join(records)}")
+    record = records[scenario_id]
+    network = scenario_network(record)
+    observers = {v: load_vehicle_gains(gains, v, config.model)[scenario_id] for v in network.vehicles}
+    result = simulate(config, observers, steps, seed, runs)
+    error_model = ErrorModel(config.model, network)
+    predicted = error_model.steady_state_mse(
+        [observers[v].K for v in network.vehicles], config.inputs.variance, config.noise_variance
+    )
+    steady_from = min(config.simulation.steady_from, steps // 2)
+    return result, summarize(result, scenario_id, record["rho"], steady_from, predicted)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    gains = ensure_gain_book(config, args.gains or default_gains_dir(config), args.workers)
+    steps = args.steps or config.simulation.steps
+    seed = config.seed if args.seed is None else args.seed
+    scenario_ids = PAPER_SCENARIOS if args.scenario == "all" else (args.scenario,)
+    out = Path(args.out or Path("runs") / config.name / "simulate")
+    entries, panels = [], []
+    for scenario_id in scenario_ids:
+        result, entry = _scenario_summary(config, gains, scenario_id, steps, seed, args.runs)
+        entries.append(entry)
+        panels.append(
+            MsePanel(
+                f"{scenario_id}: rho = {entry['rho']:.3f}",
+                config.platoon.T,
+                result.vehicles,
+                result.mse(),
+                result.kalman_mse(),
+            )
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {"format": "platoon-summary/1", "config": config.name, "seed": seed, "scenarios": entries}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plot_mse(panels, out / "mse.png")
+    print(
+        f"{'scenario':<12} {'rho':>7} {'paper':>7}   {'MSE p':>9} {'KF p':>9} {'ratio p':>8} {'ratio v':>8}"
+    )
+    for entry in entries:
+        worst_p = max(entry["ratio"].values(), key=lambda r: r["p"])
+        mean_p = sum(m["p"] for m in entry["mse"].values()) / len(entry["mse"])
+        paper = PAPER_RHO.get(entry["scenario"])
+        print(
+            f"{entry['scenario']:<12} {entry['rho']:7.3f} {paper if paper else '-':>7}   {mean_p:9.4f} "
+            f"{entry['kalman_mse']['p']:9.4f} {worst_p['p']:8.2f} {worst_p['v']:8.2f}"
+        )
+    print(f"wrote {out / 'summary.json'} and {out / 'mse.png'}")
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="platoon", description="Distributed observer for a platoon of connected vehicles."
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    workers = {
+        "type": _positive_int,
+        "default": min(2, os.cpu_count() or 1),
+        "help": "design processes (default: %(default)s)",
+    }
+
+    design = sub.add_parser("design", help="design the gain book for every failure scenario")
+    design.add_argument("config", help="TOML config file")
+    design.add_argument("--out", type=Path, help="gain book directory (default: build/<name>/gains)")
+    design.add_argument("--workers", **workers)
+    design.set_defaults(run=_cmd_design)
+
+    sim = sub.add_parser("simulate", help="in-process simulation of one scenario or the paper's three")
+    sim.add_argument("config", help="TOML config file")
+    sim.add_argument("--scenario", default="nominal", help="scenario id, or 'all' for the paper's three")
+    sim.add_argument("--steps", type=_positive_int, help="samples to simulate (default: from the config)")
+    sim.add_argument("--seed", type=int, help="plant seed (default: from the config)")
+    sim.add_argument("--runs", type=_positive_int, default=1, help="seeded runs to average the MSE over")
+    sim.add_argument("--gains", type=Path, help="gain book directory (designed if absent or stale)")
+    sim.add_argument("--out", type=Path, help="output directory (default: runs/<name>/simulate)")
+    sim.add_argument("--workers", **workers)
+    sim.set_defaults(run=_cmd_simulate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line with ``argv`` (default: ``sys.argv[1:]``); return the exit status."""
+    args = _parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except (ConfigError, GainBookError, NetworkError, FixedModeError) as error:
+        _say(f"platoon: error: {error}")
+        return 2
+    except DesignError as error:
+        _say(f"platoon: design failed: {error}")
+        return 1
+    except KeyboardInterrupt:
+        _say("platoon: interrupted")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,319 @@
+"""Loading and validating a platoon configuration (TOML).
+
+This module is the only place that reads a config file. Every check a user's
+mistake can fail raises :class:`ConfigError` with one sentence that names the
+file, the key and what is wrong; the command line prints it and exits with
+status 2, never with a traceback.
+
+The file's sections and keys, with their defaults, are in ``configs/paper.toml``
+and the README.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from platoon.graph import Network, NetworkError
+from platoon.model import VehicleModel
+
+__all__ = [
+    "SCHEMA",
+    "Config",
+    "ConfigError",
+    "DesignSettings",
+    "InitialSettings",
+    "InputSettings",
+    "PlatoonSettings",
+    "SimulationSettings",
+    "load_config",
+    "parse_config",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used, with a message meant for the user."""
+
+
+_REQUIRED = object()
+
+
+@dataclass(frozen=True)
+class _Key:
+    """How one key of a section is read: its type, default and extra check."""
+
+    kind: type | tuple[type, ...]
+    default: Any = _REQUIRED
+    check: Callable[[Any], bool] | None = None
+    rule: str = ""
+
+
+def _positive(value: float) -> bool:
+    return value > 0
+
+
+def _non_negative(value: float) -> bool:
+    return value >= 0
+
+
+def _type_name(kind: type | tuple[type, ...]) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    names = {int: "an integer", float: "a number", str: "a string", bool: "true or false", list: "a list"}
+    return " or ".join(names.get(k, k.__name__) for k in kinds)
+
+
+def _read_section(source: str, table: dict[str, Any], section: str, keys: dict[str, _Key]) -> dict[str, Any]:
+    """Check one TOML table against ``keys`` and return its values with defaults filled in."""
+    where = f"{source}: [{section}]" if section else f"{source}:"
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where} must be a table")
+    unknown = sorted(set(table) - set(keys))
+    if unknown:
+        raise ConfigError(f"{where} unknown key(s) {', '.join(unknown)}; known: {', '.join(keys)}")
+    values = {}
+    for name, key in keys.items():
+        if name not in table:
+            if key.default is _REQUIRED:
+                raise ConfigError(f"{where} missing required key '{name}'")
+            values[name] = key.default
+            continue
+        value = table[name]
+        kinds = key.kind if isinstance(key.kind, tuple) else (key.kind,)
+        # TOML integers are fine where a number is asked for; booleans are never numbers.
+        numeric = float in kinds and isinstance(value, int) and not isinstance(value, bool)
+        if (isinstance(value, bool) and bool not in kinds) or not (isinstance(value, kinds) or numeric):
+            raise ConfigError(f"{where} '{name}' must be {_type_name(key.kind)}, got {value!r}")
+        if numeric:
+            value = float(value)
+        if key.check is not None and not key.check(value):
+            raise ConfigError(f"{where} '{name}' {key.rule} (got {value!r})")
+        values[name] = value
+    return values
+
+
+@dataclass(frozen=True)
+class PlatoonSettings:
+    """Platoon size and the paper's model constants."""
+
+    vehicles: int
+    T: float
+    tau: float
+    D: float
+    h: float
+
+
+@dataclass(frozen=True)
+class InputSettings:
+    """Inputs of the vehicles; ``nca`` draws a white input of the given variance."""
+
+    model: str
+    variance: float
+
+
+@dataclass(frozen=True)
+class InitialSettings:
+    """The planned formation every estimate starts from, and the truth's spread around it."""
+
+    leader_position: float
+    speed: float
+    std: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class DesignSettings:
+    """Gain design by cone-complementarity linearisation (the paper's LMI)."""
+
+    method: str
+    solver: str
+    alpha: float
+    bisect_steps: int
+    max_iterations: int
+    eps: float
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """Length of a simulation and the start of its steady-state window."""
+
+    steps: int
+    steady_from: int
+
+
+@dataclass(frozen=True)
+class Config:
+    """A validated configuration. Build it with :func:`load_config` or :func:`parse_config`."""
+
+    name: str
+    seed: int
+    noise_variance: float
+    platoon: PlatoonSettings
+    inputs: InputSettings
+    initial: InitialSettings
+    links: tuple[tuple[int, int], ...]
+    design: DesignSettings
+    simulation: SimulationSettings
+
+    @property
+    def model(self) -> VehicleModel:
+        """The vehicle model of this platoon."""
+        return VehicleModel(T=self.platoon.T, tau=self.platoon.tau)
+
+    @property
+    def network(self) -> Network:
+        """The nominal communication network."""
+        return Network(tuple(range(1, self.platoon.vehicles + 1)), self.links)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (JSON-serialisable), the inverse of :func:`parse_config`."""
+        return {
+            "name": self.name,
+            "seed": self.seed,
+            "platoon": asdict(self.platoon),
+            "sensing": {"noise_variance": self.noise_variance},
+            "inputs": asdict(self.inputs),
+            "initial": {**asdict(self.initial), "std": list(self.initial.std)},
+            "network": {"links": [list(link) for link in self.links]},
+            "design": asdict(self.design),
+            "simulation": asdict(self.simulation),
+        }
+
+    def design_fingerprint(self) -> str:
+        """Hash of everything a gain book depends on; a stale book is redesigned."""
+        data = self.to_dict()
+        relevant = {key: data[key] for key in ("platoon", "sensing", "inputs", "network", "design")}
+        return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
+
+
+SCHEMA: dict[str, dict[str, _Key]] = {
+    "platoon": {
+        "vehicles": _Key(int, check=lambda v: v >= 2, rule="must be at least 2"),
+        "T": _Key(float, check=_positive, rule="must be > 0"),
+        "tau": _Key(float, check=_positive, rule="must be > 0"),
+        "D": _Key(float, 5.0, _non_negative, "must be >= 0"),
+        "h": _Key(float, 1.0, _non_negative, "must be >= 0"),
+    },
+    "sensing": {
+        "noise_variance": _Key(float, check=_positive, rule="must be > 0"),
+    },
+    "inputs": {
+        "model": _Key(str, "nca", lambda v: v == "nca", "must be 'nca'"),
+        "variance": _Key(float, check=_positive, rule="must be > 0"),
+    },
+    "initial": {
+        "leader_position": _Key(float, 0.0),
+        "speed": _Key(float, 20.0, _non_negative, "must be >= 0"),
+        "std": _Key(
+            list,
+            [3.0, 1.0, 1.0],
+            lambda v: len(v) == 3 and all(isinstance(s, int | float) and s >= 0 for s in v),
+            "must be three numbers >= 0 (position, speed, acceleration)",
+        ),
+    },
+    "network": {
+        "links": _Key(list),
+    },
+    "design": {
+        "method": _Key(str, "ccl", lambda v: v == "ccl", "must be 'ccl'"),
+        "solver": _Key(str, "SCS", lambda v: v in ("SCS", "CLARABEL"), "must be 'SCS' or 'CLARABEL'"),
+        "alpha": _Key(float, 1.0, lambda v: 0 < v <= 1, "must be in (0, 1]"),
+        "bisect_steps": _Key(int, 0, _non_negative, "must be >= 0"),
+        "max_iterations": _Key(int, 30, _positive, "must be >= 1"),
+        "eps": _Key(float, 1e-3, _positive, "must be > 0"),
+    },
+    "simulation": {
+        "steps": _Key(int, 300, _positive, "must be >= 1"),
+        "steady_from": _Key(int, 100, _non_negative, "must be >= 0"),
+    },
+}
+
+_TOP_LEVEL = {
+    "name": _Key(str, "platoon"),
+    "seed": _Key(int, 0, _non_negative, "must be >= 0"),
+}
+
+
+def _read_links(source: str, raw: list[Any], vehicles: int) -> tuple[tuple[int, int], ...]:
+    links = []
+    for entry in raw:
+        if not (
+            isinstance(entry, list)
+            and len(entry) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) for v in entry)
+        ):
+            raise ConfigError(f"{source}: [network] each link must be [src, dst] of two ids, got {entry!r}")
+        src, dst = entry
+        for vehicle in entry:
+            if not 1 <= vehicle <= vehicles:
+                raise ConfigError(
+                    f"{source}: [network] link {src} -> {dst}: vehicle id {vehicle} is out of "
+                    f"range 1..{vehicles}"
+                )
+        if src == dst:
+            raise ConfigError(f"{source}: [network] link {src} -> {dst} is a self loop (they are implicit)")
+        if (src, dst) in links:
+            raise ConfigError(f"{source}: [network] duplicate link {src} -> {dst}")
+        links.append((src, dst))
+    return tuple(links)
+
+
+def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
+    """Validate the parsed TOML ``data`` and build a :class:`Config`.
+
+    Raises
+    ------
+    ConfigError
+        Unknown keys, wrong types, values out of range, links naming unknown
+        vehicles, duplicate links, or a network that is not strongly connected.
+    """
+    top = _read_section(source, {k: v for k, v in data.items() if k not in SCHEMA}, "", _TOP_LEVEL)
+    sections = {name: _read_section(source, data.get(name, {}), name, keys) for name, keys in SCHEMA.items()}
+    platoon = PlatoonSettings(**sections["platoon"])
+    links = _read_links(source, sections["network"]["links"], platoon.vehicles)
+    simulation = SimulationSettings(**sections["simulation"])
+    if simulation.steady_from >= simulation.steps:
+        raise ConfigError(
+            f"{source}: [simulation] 'steady_from' ({simulation.steady_from}) must be below "
+            f"'steps' ({simulation.steps})"
+        )
+    initial = sections["initial"]
+    config = Config(
+        name=top["name"],
+        seed=top["seed"],
+        noise_variance=sections["sensing"]["noise_variance"],
+        platoon=platoon,
+        inputs=InputSettings(**sections["inputs"]),
+        initial=InitialSettings(**{**initial, "std": tuple(float(s) for s in initial["std"])}),
+        links=links,
+        design=DesignSettings(**sections["design"]),
+        simulation=simulation,
+    )
+    try:
+        config.network.require_strongly_connected()
+    except NetworkError as error:
+        raise ConfigError(f"{source}: [network] {error}") from None
+    return config
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate the TOML file at ``path``.
+
+    Raises
+    ------
+    ConfigError
+        The file is missing or unreadable, is not valid TOML, or fails validation.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{path}: cannot read the file ({error})") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML ({error})") from None
+    return parse_config(data, str(path))

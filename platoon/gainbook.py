@@ -1,0 +1,241 @@
+"""The gain book: observer gains for every topology, split into one file per vehicle.
+
+``platoon design`` writes a directory holding
+
+- ``design.json``: for each scenario its id, vehicles, links, ``W``, ``rho``,
+  design iterations and seconds, connectivity, and the config fingerprint;
+- ``vehicle-<i>.msgpack``: ONLY vehicle ``i``'s part, what its agent loads::
+
+      {"format": "platoon-gains/1", "vehicle": i, "fingerprint": "...",
+       "scenarios": {ID: {"vehicles": [...state order...],
+                          "in_neighbors": [...self included, summation order...],
+                          "weights": [...], "K": [[...]]}}}
+
+  ``K`` is the ``3n' x 3n'`` block ``K_i`` of the scenario's ``n'`` vehicles.
+  A vehicle's file has no entry for the scenario in which it has failed.
+
+Scenario ids are ``nominal``, ``link-<src>-<dst>`` and ``node-<id>``.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from platoon.ccl import design_ccl_min_rho
+from platoon.config import Config
+from platoon.estimation import ErrorModel
+from platoon.graph import Network, Scenario, failure_scenarios
+from platoon.model import VehicleModel
+from vehicle_agent.observer import LocalObserver
+
+__all__ = [
+    "DESIGN_FILE",
+    "GAINS_FORMAT",
+    "DesignedScenario",
+    "GainBookError",
+    "design_scenario",
+    "gain_file",
+    "is_current",
+    "load_vehicle_gains",
+    "read_design",
+    "scenario_network",
+    "write_gain_book",
+]
+
+GAINS_FORMAT = "platoon-gains/1"
+DESIGN_FORMAT = "platoon-design/1"
+DESIGN_FILE = "design.json"
+
+
+class GainBookError(ValueError):
+    """A gain book that is missing, stale or malformed."""
+
+
+@dataclass(frozen=True)
+class DesignedScenario:
+    """One scenario of the book with its full gain blocks and design record."""
+
+    scenario: Scenario
+    gains: list[np.ndarray]
+    record: dict[str, Any]
+
+
+def gain_file(directory: str | Path, vehicle: int) -> Path:
+    """Path of vehicle ``vehicle``'s gain file in a gain-book directory."""
+    return Path(directory) / f"vehicle-{vehicle}.msgpack"
+
+
+def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
+    """Design the gains of one scenario with the config's method and record the outcome."""
+    network = scenario.network
+    error_model = ErrorModel(config.model, network)
+    error_model.require_no_fixed_modes()
+    settings = config.design
+    result = design_ccl_min_rho(
+        error_model,
+        solver=settings.solver,
+        max_iterations=settings.max_iterations,
+        eps=settings.eps,
+        bisect_steps=settings.bisect_steps,
+        alpha=settings.alpha,
+    )
+    gains = error_model.full_gains(result.reduced_gains)
+    record = {
+        "id": scenario.id,
+        "vehicles": list(network.vehicles),
+        "links": [list(link) for link in network.links],
+        "W": network.W.tolist(),
+        "method": settings.method,
+        "solver": settings.solver,
+        "alpha": result.alpha,
+        "rho": result.rho,
+        "iterations": result.iterations,
+        "seconds": result.seconds,
+        "trace_gap": result.trace_gap,
+        "strongly_connected": network.is_strongly_connected(),
+        "node_connectivity": network.node_connectivity(),
+        "link_connectivity": network.link_connectivity(),
+        "fixed_modes": 0,
+    }
+    return DesignedScenario(scenario, gains, record)
+
+
+def write_gain_book(
+    config: Config,
+    directory: str | Path,
+    progress: Callable[[str], None] | None = None,
+    workers: int = 1,
+) -> list[DesignedScenario]:
+    """Design every failure scenario of ``config`` and write the book to ``directory``.
+
+    Scenarios are independent, so ``workers > 1`` designs them in that many
+    spawned processes (one SDP solver each).
+    """
+    directory = Path(directory)
+    scenarios = failure_scenarios(config.network)
+    designed: dict[str, DesignedScenario] = {}
+
+    def report(done: DesignedScenario) -> None:
+        designed[done.scenario.id] = done
+        if progress is not None:
+            record = done.record
+            progress(
+                f"[{len(designed)}/{len(scenarios)}] {record['id']}: rho = {record['rho']:.4f} "
+                f"({record['iterations']} iterations, {record['seconds']:.1f} s)"
+            )
+
+    if workers > 1:
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+            futures = [pool.submit(design_scenario, config, scenario) for scenario in scenarios]
+            for future in as_completed(futures):
+                report(future.result())
+    else:
+        for scenario in scenarios:
+            report(design_scenario(config, scenario))
+    ordered = [designed[scenario.id] for scenario in scenarios]
+    directory.mkdir(parents=True, exist_ok=True)
+    fingerprint = config.design_fingerprint()
+    for vehicle in config.network.vehicles:
+        entries = {}
+        for done in ordered:
+            network = done.scenario.network
+            if vehicle in network.vehicles:
+                row = network.slot(vehicle)
+                entries[done.scenario.id] = {
+                    "vehicles": list(network.vehicles),
+                    "in_neighbors": list(network.in_neighbors(vehicle)),
+                    "weights": [network.W[row, network.slot(j)] for j in network.in_neighbors(vehicle)],
+                    "K": done.gains[row].tolist(),
+                }
+        payload = {
+            "format": GAINS_FORMAT,
+            "vehicle": vehicle,
+            "fingerprint": fingerprint,
+            "scenarios": entries,
+        }
+        gain_file(directory, vehicle).write_bytes(msgpack.packb(payload))
+    design = {
+        "format": DESIGN_FORMAT,
+        "config": config.name,
+        "fingerprint": fingerprint,
+        "scenarios": [done.record for done in ordered],
+    }
+    (directory / DESIGN_FILE).write_text(json.dumps(design, indent=2) + "\n")
+    return ordered
+
+
+def read_design(directory: str | Path) -> dict[str, Any]:
+    """The parsed ``design.json`` of a gain book."""
+    path = Path(directory) / DESIGN_FILE
+    try:
+        design = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise GainBookError(f"{path}: no gain book here (run 'platoon design')") from None
+    except (OSError, json.JSONDecodeError) as error:
+        raise GainBookError(f"{path}: unreadable design record ({error})") from None
+    if not isinstance(design, dict) or design.get("format") != DESIGN_FORMAT:
+        raise GainBookError(f"{path}: not a {DESIGN_FORMAT} file")
+    return design
+
+
+def is_current(config: Config, directory: str | Path) -> bool:
+    """True when ``directory`` holds a complete book designed for this config."""
+    try:
+        design = read_design(directory)
+    except GainBookError:
+        return False
+    files = all(gain_file(directory, v).is_file() for v in config.network.vehicles)
+    return files and design.get("fingerprint") == config.design_fingerprint()
+
+
+def _local_observer(
+    model: VehicleModel, vehicle: int, scenario_id: str, entry: Any, source: Path
+) -> LocalObserver:
+    try:
+        vehicles = [int(v) for v in entry["vehicles"]]
+        in_neighbors = [int(v) for v in entry["in_neighbors"]]
+        K = np.array(entry["K"], dtype=float)
+        return LocalObserver.build(model, vehicle, vehicles, in_neighbors, entry["weights"], K)
+    except (KeyError, TypeError, ValueError) as error:
+        raise GainBookError(f"{source}: scenario {scenario_id!r} is malformed ({error})") from None
+
+
+def load_vehicle_gains(directory: str | Path, vehicle: int, model: VehicleModel) -> dict[str, LocalObserver]:
+    """Read vehicle ``vehicle``'s gain file: scenario id -> its :class:`LocalObserver`.
+
+    Only ``vehicle-<vehicle>.msgpack`` is opened: an agent never sees another
+    vehicle's gains.
+    """
+    path = gain_file(directory, vehicle)
+    try:
+        payload = msgpack.unpackb(path.read_bytes())
+    except FileNotFoundError:
+        raise GainBookError(f"{path}: no gain file for vehicle {vehicle}") from None
+    except (OSError, ValueError, msgpack.UnpackException) as error:
+        raise GainBookError(f"{path}: unreadable gain file ({error})") from None
+    if not isinstance(payload, dict) or payload.get("format") != GAINS_FORMAT:
+        raise GainBookError(f"{path}: not a {GAINS_FORMAT} file")
+    if payload.get("vehicle") != vehicle:
+        raise GainBookError(f"{path}: holds vehicle {payload.get('vehicle')!r}, not {vehicle}")
+    scenarios = payload.get("scenarios")
+    if not isinstance(scenarios, dict) or "nominal" not in scenarios:
+        raise GainBookError(f"{path}: has no nominal scenario")
+    return {
+        scenario_id: _local_observer(model, vehicle, scenario_id, entry, path)
+        for scenario_id, entry in scenarios.items()
+    }
+
+
+def scenario_network(record: dict[str, Any]) -> Network:
+    """The network of a ``design.json`` scenario record."""
+    return Network(tuple(record["vehicles"]), tuple(tuple(link) for link in record["links"]))

@@ -1,0 +1,173 @@
+"""Communication network of the platoon: links, consensus weights, connectivity.
+
+A network is a set of vehicle ids (1-based, as in the paper) and directed links
+``(src, dst)``: ``src`` sends to ``dst``, so ``src`` is an in-neighbour of
+``dst``. Every vehicle is its own in-neighbour (the self loop of ``W``).
+
+The consensus matrix is the simple average over in-neighbours,
+
+.. math::  w_{ij} = 1 / |N(i)| \\text{ for } j \\in N(i), \\qquad W 1 = 1 .
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import networkx as nx
+import numpy as np
+
+__all__ = ["Network", "NetworkError", "Scenario", "failure_scenarios"]
+
+
+class NetworkError(ValueError):
+    """A network that the observer cannot run on (unknown ids, not strongly connected)."""
+
+
+@dataclass(frozen=True)
+class Network:
+    """Directed communication network over a set of vehicles.
+
+    Parameters
+    ----------
+    vehicles : tuple of int
+        Vehicle ids in state order (the order of the blocks of the platoon state).
+    links : tuple of (int, int)
+        Directed links ``(src, dst)``, ``src != dst``, both in ``vehicles``.
+    """
+
+    vehicles: tuple[int, ...]
+    links: tuple[tuple[int, int], ...]
+
+    def __post_init__(self) -> None:
+        known = set(self.vehicles)
+        if len(known) != len(self.vehicles):
+            raise NetworkError(f"duplicate vehicle ids in {list(self.vehicles)}")
+        for src, dst in self.links:
+            if src not in known or dst not in known:
+                raise NetworkError(f"link {src} -> {dst} names a vehicle not in {sorted(known)}")
+            if src == dst:
+                raise NetworkError(f"link {src} -> {dst} is a self loop (self loops are implicit)")
+        if len(set(self.links)) != len(self.links):
+            raise NetworkError("duplicate links")
+
+    @property
+    def n(self) -> int:
+        """Number of vehicles."""
+        return len(self.vehicles)
+
+    def slot(self, vehicle: int) -> int:
+        """0-based position of ``vehicle`` in state order."""
+        return self.vehicles.index(vehicle)
+
+    def in_neighbors(self, vehicle: int) -> tuple[int, ...]:
+        """In-neighbours of ``vehicle``, itself included, in summation order (state order)."""
+        senders = {src for src, dst in self.links if dst == vehicle} | {vehicle}
+        return tuple(v for v in self.vehicles if v in senders)
+
+    def out_neighbors(self, vehicle: int) -> tuple[int, ...]:
+        """Vehicles that ``vehicle`` sends to, in state order (itself excluded)."""
+        receivers = {dst for src, dst in self.links if src == vehicle}
+        return tuple(v for v in self.vehicles if v in receivers)
+
+    @cached_property
+    def W(self) -> np.ndarray:
+        """(n, n) row-stochastic consensus matrix, simple average over in-neighbours."""
+        W = np.zeros((self.n, self.n))
+        for row, vehicle in enumerate(self.vehicles):
+            senders = self.in_neighbors(vehicle)
+            for sender in senders:
+                W[row, self.slot(sender)] = 1.0 / len(senders)
+        if not np.allclose(W.sum(axis=1), 1.0, rtol=0.0, atol=1e-12):
+            raise AssertionError("consensus matrix is not row-stochastic")
+        return W
+
+    @cached_property
+    def digraph(self) -> nx.DiGraph:
+        """The network as a networkx digraph (no self loops)."""
+        graph = nx.DiGraph()
+        graph.add_nodes_from(self.vehicles)
+        graph.add_edges_from(self.links)
+        return graph
+
+    def is_strongly_connected(self) -> bool:
+        """True when every vehicle's information reaches every other vehicle."""
+        return self.n == 1 or nx.is_strongly_connected(self.digraph)
+
+    def unreachable(self) -> tuple[int, tuple[int, ...]] | None:
+        """The first vehicle (state order) whose information misses some vehicles.
+
+        Returns
+        -------
+        (source, missed) or None
+            ``missed`` are the vehicles ``source`` cannot reach; None when the
+            network is strongly connected.
+        """
+        for source in self.vehicles:
+            reached = nx.descendants(self.digraph, source) | {source}
+            missed = tuple(v for v in self.vehicles if v not in reached)
+            if missed:
+                return source, missed
+        return None
+
+    def require_strongly_connected(self) -> None:
+        """Raise :class:`NetworkError` naming the vehicles that cannot be reached."""
+        gap = self.unreachable()
+        if gap is not None:
+            source, missed = gap
+            names = ", ".join(str(v) for v in missed)
+            raise NetworkError(
+                f"the network is not strongly connected: vehicle(s) {names} cannot be "
+                f"reached from vehicle {source}"
+            )
+
+    def node_connectivity(self) -> int:
+        """Fewest vehicles whose removal breaks strong connectivity (0 if already broken)."""
+        if self.n < 2 or not self.is_strongly_connected():
+            return 0
+        return nx.node_connectivity(self.digraph)
+
+    def link_connectivity(self) -> int:
+        """Fewest links whose removal breaks strong connectivity (0 if already broken)."""
+        if self.n < 2 or not self.is_strongly_connected():
+            return 0
+        return nx.edge_connectivity(self.digraph)
+
+    def without_vehicle(self, vehicle: int) -> Network:
+        """The network after ``vehicle`` fails: its states and links are gone."""
+        return Network(
+            vehicles=tuple(v for v in self.vehicles if v != vehicle),
+            links=tuple(link for link in self.links if vehicle not in link),
+        )
+
+    def without_link(self, src: int, dst: int) -> Network:
+        """The network after the link ``src -> dst`` fails."""
+        if (src, dst) not in self.links:
+            raise NetworkError(f"there is no link {src} -> {dst}")
+        return Network(self.vehicles, tuple(link for link in self.links if link != (src, dst)))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One topology the gain book holds: an id and the network it stands for."""
+
+    id: str
+    network: Network
+
+
+def failure_scenarios(network: Network) -> list[Scenario]:
+    """The nominal network and every single failure that keeps it strongly connected.
+
+    Ids are ``nominal``, ``link-<src>-<dst>`` and ``node-<id>``, in that order.
+    """
+    scenarios = [Scenario("nominal", network)]
+    for src, dst in network.links:
+        candidate = network.without_link(src, dst)
+        if candidate.is_strongly_connected():
+            scenarios.append(Scenario(f"link-{src}-{dst}", candidate))
+    if network.n > 2:
+        for vehicle in network.vehicles:
+            candidate = network.without_vehicle(vehicle)
+            if candidate.is_strongly_connected():
+                scenarios.append(Scenario(f"node-{vehicle}", candidate))
+    return scenarios

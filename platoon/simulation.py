@@ -1,0 +1,153 @@
+"""In-process reference simulation of the whole platoon and its summary.
+
+The plant is :class:`plant_sim.plant.Plant` and every vehicle runs
+:func:`vehicle_agent.observer.observer_step`, the same code the processes of a
+deployment run, so a deployment must reproduce these numbers exactly.
+
+A scenario that has lost a vehicle tracks only the remaining vehicles: the plant
+always simulates the whole configured platoon (the same truth for every
+scenario) and the observers see the states and measurements of their vehicles.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from plant_sim.plant import Plant, planned_formation
+from platoon.config import Config
+from platoon.estimation import CentralizedKalman, mse_by_state
+from vehicle_agent.observer import LocalObserver, observer_step
+
+__all__ = ["PAPER_RHO", "SimulationResult", "simulate", "state_slice", "summarize"]
+
+#: Spectral radii the paper reports for its three experiments.
+PAPER_RHO = {"nominal": 0.76, "link-1-3": 0.81, "node-3": 0.79}
+
+_STATE_KINDS = ("p", "v", "a", "all")
+
+
+def state_slice(vehicles: tuple[int, ...]) -> np.ndarray:
+    """Indices of the states of ``vehicles`` (1-based ids) in the full platoon state."""
+    return np.concatenate([np.arange(3 * (v - 1), 3 * v) for v in vehicles])
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """Trajectories of one scenario, over one or several seeded runs.
+
+    Attributes
+    ----------
+    vehicles : tuple of int
+        Vehicles of the scenario, in state order.
+    truth : (runs, steps + 1, N) array
+        True states of those vehicles, sample 0 included.
+    estimates : (runs, steps + 1, n, N) array
+        Every vehicle's estimate of the whole (scenario) platoon.
+    kalman : (runs, steps + 1, N) array
+        Centralized Kalman filter estimates on the same measurements.
+    """
+
+    vehicles: tuple[int, ...]
+    truth: np.ndarray
+    estimates: np.ndarray
+    kalman: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return len(self.vehicles)
+
+    def mse(self) -> np.ndarray:
+        """(steps + 1, n, 4) squared error per vehicle, averaged over runs: p, v, a, all."""
+        squared = (self.truth[:, :, None, :] - self.estimates) ** 2
+        return mse_by_state(squared.mean(axis=0), self.n)
+
+    def kalman_mse(self) -> np.ndarray:
+        """(steps + 1, 4) squared error of the centralized filter, averaged over runs."""
+        return mse_by_state(((self.truth - self.kalman) ** 2).mean(axis=0), self.n)
+
+
+def simulate(
+    config: Config,
+    observers: Mapping[int, LocalObserver],
+    steps: int,
+    seed: int,
+    runs: int = 1,
+) -> SimulationResult:
+    """Run the distributed observer of one scenario against the plant.
+
+    Parameters
+    ----------
+    config : Config
+        Platoon, noise and inputs.
+    observers : mapping vehicle id -> LocalObserver
+        The scenario's local observers (all with the same ``vehicles``).
+    steps : int
+        Samples to simulate.
+    seed : int
+        Plant seed of the first run; run ``r`` uses ``seed + r``.
+    runs : int
+        Independent runs to average the MSE over.
+    """
+    vehicles = next(iter(observers.values())).vehicles
+    n, N = len(vehicles), 3 * len(vehicles)
+    slots = {v: vehicles.index(v) for v in vehicles}
+    states = state_slice(vehicles)
+    measured = np.array(vehicles) - 1
+    kalman = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
+    prior = planned_formation(config)[states]
+    truth = np.empty((runs, steps + 1, N))
+    estimates = np.empty((runs, steps + 1, n, N))
+    central = np.empty((runs, steps + 1, N))
+    order = [observers[v] for v in vehicles]
+    for run in range(runs):
+        plant = Plant(config, seed + run)
+        truth[run, 0], estimates[run, 0], central[run, 0] = plant.x[states], prior, prior
+        for k in range(1, steps + 1):
+            y = plant.step()[measured]
+            truth[run, k] = plant.x[states]
+            previous = estimates[run, k - 1]
+            for slot, local in enumerate(order):
+                rows = [slots[j] for j in local.in_neighbors]
+                estimates[run, k, slot] = observer_step(local, previous[rows], y[rows])
+            central[run, k] = kalman.step(central[run, k - 1], y)
+    return SimulationResult(vehicles, truth, estimates, central)
+
+
+def _by_kind(values: np.ndarray) -> dict[str, float]:
+    return {kind: float(value) for kind, value in zip(_STATE_KINDS, values, strict=True)}
+
+
+def summarize(
+    result: SimulationResult,
+    scenario_id: str,
+    rho: float,
+    steady_from: int,
+    predicted: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """The ``summary.json`` entry of one scenario.
+
+    Steady-state MSE is the mean over samples ``k >= steady_from`` (and runs);
+    ``ratio`` divides each vehicle's MSE by the centralized filter's.
+    ``predicted`` is the (n, 4) Lyapunov prediction for the same gains, if given.
+    """
+    mse = result.mse()[steady_from:].mean(axis=0)
+    kalman = result.kalman_mse()[steady_from:].mean(axis=0)
+    entry: dict[str, Any] = {
+        "scenario": scenario_id,
+        "vehicles": list(result.vehicles),
+        "rho": rho,
+        "paper_rho": PAPER_RHO.get(scenario_id),
+        "runs": int(result.truth.shape[0]),
+        "steps": int(result.truth.shape[1] - 1),
+        "steady_from": steady_from,
+        "mse": {str(v): _by_kind(mse[slot]) for slot, v in enumerate(result.vehicles)},
+        "kalman_mse": _by_kind(kalman),
+        "ratio": {str(v): _by_kind(mse[slot] / kalman) for slot, v in enumerate(result.vehicles)},
+    }
+    if predicted is not None:
+        entry["predicted_mse"] = {str(v): _by_kind(predicted[slot]) for slot, v in enumerate(result.vehicles)}
+    return entry

@@ -1,0 +1,69 @@
+"""Shared fixtures: a fast variant of the paper config and its gain book, designed once."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from platoon.config import Config, parse_config
+from platoon.gainbook import write_gain_book
+
+REPO = Path(__file__).resolve().parent.parent
+PAPER = REPO / "configs" / "paper.toml"
+
+
+def paper_data(**overrides) -> dict:
+    """The paper config as parsed TOML; a dict override updates a section, anything else sets a key."""
+    data = tomllib.loads(PAPER.read_text())
+    for key, value in overrides.items():
+        if isinstance(value, dict):
+            data.setdefault(key, {}).update(value)
+        else:
+            data[key] = value
+    return data
+
+
+def write_toml(path: Path, data: dict) -> Path:
+    """Write plain nested data (tables, numbers, strings, lists) as TOML."""
+    lines = [f"{key} = {_toml_value(value)}" for key, value in data.items() if not isinstance(value, dict)]
+    for section, table in data.items():
+        if isinstance(table, dict):
+            lines.append(f"\n[{section}]")
+            lines.extend(f"{key} = {_toml_value(value)}" for key, value in table.items())
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+#: The paper setup with a stability-only CCL (alpha = 1): one or two SDPs per scenario.
+FAST_DESIGN = {"alpha": 1.0, "max_iterations": 10}
+
+
+@pytest.fixture(scope="session")
+def fast_config() -> Config:
+    return parse_config(paper_data(design=FAST_DESIGN, name="fast"), "fast.toml")
+
+
+@pytest.fixture(scope="session")
+def fast_config_path(tmp_path_factory) -> Path:
+    return write_toml(
+        tmp_path_factory.mktemp("config") / "fast.toml", paper_data(design=FAST_DESIGN, name="fast")
+    )
+
+
+@pytest.fixture(scope="session")
+def fast_gain_book(fast_config, tmp_path_factory) -> Path:
+    directory = tmp_path_factory.mktemp("gains")
+    write_gain_book(fast_config, directory, workers=2)
+    return directory

@@ -1,0 +1,113 @@
+"""Gain design: the CCL result, the gain book files, fixed modes, random networks."""
+
+import json
+
+import msgpack
+import numpy as np
+import pytest
+import scipy.linalg
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from platoon.ccl import design_ccl
+from platoon.estimation import RHO_TOLERANCE, ErrorModel, FixedModeError
+from platoon.gainbook import GainBookError, gain_file, is_current, load_vehicle_gains, read_design
+from platoon.graph import Network
+from platoon.model import VehicleModel
+
+MODEL = VehicleModel(T=0.1, tau=0.5)
+
+
+def test_every_scenario_of_the_paper_is_stable(fast_gain_book):
+    design = read_design(fast_gain_book)
+    ids = [s["id"] for s in design["scenarios"]]
+    assert ids[0] == "nominal" and "link-1-3" in ids and "node-3" in ids and len(ids) == 14
+    for record in design["scenarios"]:
+        assert record["rho"] < 1.0 - RHO_TOLERANCE, record["id"]
+        assert record["strongly_connected"] and record["fixed_modes"] == 0
+        np.testing.assert_allclose(np.sum(record["W"], axis=1), 1.0)
+
+
+def test_rho_recomputed_from_the_vehicle_files_alone(fast_gain_book):
+    """Ahat = (I - blockdiag(K_i) D_C)(W kron A_g), built here without the package's helpers."""
+    for record in read_design(fast_gain_book)["scenarios"]:
+        vehicles = record["vehicles"]
+        n = len(vehicles)
+        blocks, D_blocks = [], []
+        W = np.zeros((n, n))
+        for row, vehicle in enumerate(vehicles):
+            payload = msgpack.unpackb(gain_file(fast_gain_book, vehicle).read_bytes())
+            entry = payload["scenarios"][record["id"]]
+            assert entry["vehicles"] == vehicles
+            blocks.append(np.array(entry["K"]))
+            D = np.zeros((3 * n, 3 * n))
+            for j, w in zip(entry["in_neighbors"], entry["weights"], strict=True):
+                W[row, vehicles.index(j)] = w
+                D[3 * vehicles.index(j), 3 * vehicles.index(j)] = 1.0
+            D_blocks.append(D)
+        A = np.array([[1, 0.1, 0], [0, 1, 0.1], [0, 0, 0.8]])
+        A_hat = (
+            np.eye(3 * n * n) - scipy.linalg.block_diag(*blocks) @ scipy.linalg.block_diag(*D_blocks)
+        ) @ (np.kron(W, np.kron(np.eye(n), A)))
+        assert max(abs(np.linalg.eigvals(A_hat))) == pytest.approx(record["rho"], abs=1e-9)
+
+
+def test_a_vehicle_file_holds_only_its_own_blocks(fast_gain_book):
+    payload = msgpack.unpackb(gain_file(fast_gain_book, 3).read_bytes())
+    assert payload["vehicle"] == 3
+    assert "node-3" not in payload["scenarios"]  # vehicle 3 is gone in that scenario
+    nominal = payload["scenarios"]["nominal"]
+    assert nominal["in_neighbors"] == [1, 2, 3, 4]
+    assert np.array(nominal["K"]).shape == (12, 12)
+    # K_3 acts only on the positions of its in-neighbours.
+    K = np.array(nominal["K"])
+    assert np.count_nonzero(K[:, [1, 2, 4, 5, 7, 8, 10, 11]]) == 0
+
+
+def test_design_json_is_current_and_stale_books_are_detected(fast_config, fast_gain_book, tmp_path):
+    assert is_current(fast_config, fast_gain_book)
+    assert not is_current(fast_config, tmp_path)
+    design = json.loads((fast_gain_book / "design.json").read_text())
+    assert design["fingerprint"] == fast_config.design_fingerprint()
+
+
+def test_corrupt_gain_files_are_refused(tmp_path):
+    gain_file(tmp_path, 1).write_bytes(b"\xc1 not msgpack")
+    with pytest.raises(GainBookError, match="unreadable gain file"):
+        load_vehicle_gains(tmp_path, 1, MODEL)
+    gain_file(tmp_path, 2).write_bytes(msgpack.packb({"format": "platoon-gains/1", "vehicle": 1}))
+    with pytest.raises(GainBookError, match="holds vehicle 1, not 2"):
+        load_vehicle_gains(tmp_path, 2, MODEL)
+    with pytest.raises(GainBookError, match="no gain file for vehicle 3"):
+        load_vehicle_gains(tmp_path, 3, MODEL)
+
+
+def test_a_directed_path_has_fixed_modes_at_one():
+    """The rank test passes for a directed path, yet vehicle 1 never hears anyone."""
+    path = ErrorModel(MODEL, Network((1, 2, 3), ((1, 2), (2, 3))))
+    modes = path.fixed_modes()
+    assert modes.size > 0 and np.allclose(np.abs(modes), 1.0, atol=1e-6)
+    with pytest.raises(FixedModeError, match="do not move under any block-diagonal gain"):
+        path.require_no_fixed_modes()
+    ring = ErrorModel(MODEL, Network((1, 2, 3), ((1, 2), (2, 3), (3, 1))))
+    assert ring.fixed_modes().size == 0
+
+
+@st.composite
+def strongly_connected_networks(draw):
+    n = draw(st.integers(3, 5))
+    order = draw(st.permutations(range(1, n + 1)))
+    ring = {(order[i], order[(i + 1) % n]) for i in range(n)}  # a Hamiltonian cycle: strongly connected
+    others = [(s, d) for s in range(1, n + 1) for d in range(1, n + 1) if s != d and (s, d) not in ring]
+    extra = draw(st.lists(st.sampled_from(others), unique=True, max_size=3)) if others else []
+    return Network(tuple(range(1, n + 1)), tuple(sorted(ring | set(extra))))
+
+
+@settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(strongly_connected_networks())
+def test_design_stabilises_random_strongly_connected_networks(network):
+    error_model = ErrorModel(MODEL, network)
+    assert error_model.fixed_modes().size == 0
+    result = design_ccl(error_model, alpha=1.0, max_iterations=10)
+    assert result.rho < 1.0 - RHO_TOLERANCE
+    assert error_model.rho(error_model.full_gains(result.reduced_gains)) == pytest.approx(result.rho)

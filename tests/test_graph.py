@@ -1,0 +1,70 @@
+import numpy as np
+import pytest
+
+from platoon.graph import Network, NetworkError, failure_scenarios
+
+PAPER_LINKS = ((1, 2), (2, 1), (2, 3), (3, 2), (3, 4), (4, 3), (4, 1), (1, 4), (1, 3))
+PAPER = Network((1, 2, 3, 4), PAPER_LINKS)
+
+
+def test_weights_average_over_in_neighbours_with_self_loop():
+    W = PAPER.W
+    np.testing.assert_allclose(W.sum(axis=1), 1.0)
+    # Vehicle 3 hears 2, 4, 1 and itself.
+    np.testing.assert_allclose(W[2], [0.25, 0.25, 0.25, 0.25])
+    # Vehicle 1 hears 2, 4 and itself.
+    np.testing.assert_allclose(W[0], [1 / 3, 1 / 3, 0, 1 / 3])
+    assert PAPER.in_neighbors(3) == (1, 2, 3, 4)
+    assert PAPER.out_neighbors(1) == (2, 3, 4)
+
+
+def test_paper_network_survives_every_single_failure():
+    ids = [s.id for s in failure_scenarios(PAPER)]
+    assert ids[0] == "nominal"
+    assert len(ids) == 1 + len(PAPER_LINKS) + 4
+    assert "link-1-3" in ids and "node-3" in ids
+
+
+def test_removing_a_vehicle_drops_its_links_and_renormalises():
+    reduced = PAPER.without_vehicle(3)
+    assert reduced.vehicles == (1, 2, 4)
+    assert all(3 not in link for link in reduced.links)
+    np.testing.assert_allclose(reduced.W.sum(axis=1), 1.0)
+    np.testing.assert_allclose(reduced.W[1], [0.5, 0.5, 0.0])  # vehicle 2 now hears only 1
+
+
+@pytest.mark.parametrize(
+    ("links", "strong", "node", "link"),
+    [
+        (((1, 2), (2, 3), (3, 1)), True, 1, 1),  # directed ring
+        (((1, 2), (2, 1), (2, 3), (3, 2), (3, 1), (1, 3)), True, 2, 2),  # complete
+        (((1, 2), (2, 3)), False, 0, 0),  # directed path
+    ],
+)
+def test_connectivity_of_known_graphs(links, strong, node, link):
+    network = Network((1, 2, 3), links)
+    assert network.is_strongly_connected() is strong
+    assert network.node_connectivity() == node
+    assert network.link_connectivity() == link
+
+
+def test_not_strongly_connected_names_unreachable_vehicles():
+    path = Network((1, 2, 3), ((1, 2), (2, 3)))
+    with pytest.raises(NetworkError, match=r"vehicle\(s\) 1 cannot be reached from vehicle 2"):
+        path.require_strongly_connected()
+    # A failure that disconnects is not a scenario.
+    ring = Network((1, 2, 3), ((1, 2), (2, 3), (3, 1)))
+    assert [s.id for s in failure_scenarios(ring)] == ["nominal"]
+
+
+@pytest.mark.parametrize(
+    ("vehicles", "links", "message"),
+    [
+        ((1, 2), ((1, 3),), "not in"),
+        ((1, 2), ((1, 1),), "self loop"),
+        ((1, 2), ((1, 2), (1, 2)), "duplicate links"),
+    ],
+)
+def test_bad_networks_are_refused(vehicles, links, message):
+    with pytest.raises(NetworkError, match=message):
+        Network(vehicles, links)

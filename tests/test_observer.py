@@ -1,0 +1,58 @@
+"""The observer step against a 2-vehicle case worked out by hand (T = 0.1, tau = 0.5)."""
+
+import numpy as np
+import pytest
+
+from platoon.model import VehicleModel
+from vehicle_agent.observer import LocalObserver, observer_step
+
+MODEL = VehicleModel(T=0.1, tau=0.5)
+XHAT_1 = np.array([0.0, 1.0, 0.0, -5.0, 1.0, 0.0])
+XHAT_2 = np.array([2.0, 1.0, 0.0, -3.0, 1.0, 0.0])
+Y = np.array([1.5, -3.5])
+
+
+def local(K: np.ndarray) -> LocalObserver:
+    return LocalObserver.build(MODEL, 1, (1, 2), (1, 2), [0.5, 0.5], K)
+
+
+def test_hand_worked_two_vehicle_step():
+    # Average of the two estimates: [1, 1, 0, -4, 1, 0]; A moves p by T v: [1.1, 1, 0, -3.9, 1, 0].
+    # Innovations: 1.5 - 1.1 = 0.4 and -3.5 - (-3.9) = 0.4 on the two positions.
+    K = 0.5 * np.eye(6)
+    K[1, 0] = 2.0  # vehicle 1's position innovation also corrects its speed
+    xhat = observer_step(local(K), np.vstack([XHAT_1, XHAT_2]), Y)
+    np.testing.assert_allclose(xhat, [1.3, 1.8, 0.0, -3.7, 1.0, 0.0], atol=1e-12)
+
+
+def test_missing_neighbour_drops_out_and_weights_renormalise():
+    # Only vehicle 1 itself: prediction [0.1, 1, 0, -4.9, 1, 0], innovation 1.4 on p1 only.
+    xhat = observer_step(
+        local(0.5 * np.eye(6)),
+        np.vstack([XHAT_1, np.full(6, np.nan)]),
+        np.array([1.5, np.nan]),
+        arrived=np.array([True, False]),
+    )
+    np.testing.assert_allclose(xhat, [0.8, 1.0, 0.0, -4.9, 1.0, 0.0], atol=1e-12)
+
+
+def test_own_row_is_mandatory():
+    with pytest.raises(ValueError, match="own estimate"):
+        observer_step(local(np.eye(6)), np.vstack([XHAT_1, XHAT_2]), Y, arrived=np.array([False, True]))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"weights": [0.7, 0.7]}, "summing to 1"),
+        ({"in_neighbors": (2,)}, "must include 1"),
+        ({"K": np.eye(5)}, "must be 6x6"),
+    ],
+)
+def test_build_checks_its_inputs(kwargs, message):
+    args = {"vehicle": 1, "vehicles": (1, 2), "in_neighbors": (1, 2), "weights": [0.5, 0.5], "K": np.eye(6)}
+    if "in_neighbors" in kwargs:
+        args["weights"] = [1.0]
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        LocalObserver.build(MODEL, **args)

@@ -1,0 +1,123 @@
+"""The observer step of one vehicle: the only estimation code an agent runs.
+
+Vehicle ``i`` combines its in-neighbours' previous estimates and their fresh
+position measurements (the paper's eqs. (7)-(8)):
+
+.. math::
+
+    \\hat x^i_{k|k-1} &= \\sum_{j \\in N(i)} w_{ij} A_g \\hat x^j_{k-1|k-1} \\\\
+    \\hat x^i_{k|k}   &= \\hat x^i_{k|k-1}
+        + K_i \\sum_{j \\in N(i)} C_j^T (y^j_k - C_j \\hat x^i_{k|k-1})
+
+The in-process reference simulation and every agent process call
+:func:`observer_step`, so both compute the same numbers bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from platoon.model import VehicleModel, selection_rows
+
+__all__ = ["LocalObserver", "observer_step"]
+
+
+@dataclass(frozen=True)
+class LocalObserver:
+    """What one vehicle needs to run its observer on one topology.
+
+    Parameters
+    ----------
+    vehicle : int
+        This vehicle's id.
+    vehicles : tuple of int
+        Ids of the vehicles in the estimate, in state order (``N = 3 len(vehicles)``).
+    in_neighbors : tuple of int
+        In-neighbours, itself included, in summation order.
+    weights : (m,) array
+        Consensus weights ``w_ij`` of the in-neighbours, summing to 1.
+    A_g : (N, N) array
+        Platoon state matrix.
+    K : (N, N) array
+        This vehicle's gain block ``K_i``.
+    """
+
+    vehicle: int
+    vehicles: tuple[int, ...]
+    in_neighbors: tuple[int, ...]
+    weights: np.ndarray
+    A_g: np.ndarray
+    K: np.ndarray
+
+    @classmethod
+    def build(
+        cls,
+        model: VehicleModel,
+        vehicle: int,
+        vehicles: Sequence[int],
+        in_neighbors: Sequence[int],
+        weights: Sequence[float],
+        K: np.ndarray,
+    ) -> LocalObserver:
+        """Assemble a local observer, checking shapes and the weights' sum."""
+        vehicles, in_neighbors = tuple(vehicles), tuple(in_neighbors)
+        N = 3 * len(vehicles)
+        weights = np.asarray(weights, dtype=float)
+        K = np.asarray(K, dtype=float)
+        if vehicle not in in_neighbors or not set(in_neighbors) <= set(vehicles):
+            raise ValueError(f"in-neighbours {in_neighbors} must include {vehicle} and lie in {vehicles}")
+        if weights.shape != (len(in_neighbors),) or not np.isclose(weights.sum(), 1.0):
+            raise ValueError(f"need {len(in_neighbors)} weights summing to 1, got {weights}")
+        if K.shape != (N, N):
+            raise ValueError(f"gain block must be {N}x{N}, got {K.shape}")
+        return cls(vehicle, vehicles, in_neighbors, weights, model.A_g(len(vehicles)), K)
+
+    @cached_property
+    def H(self) -> np.ndarray:
+        """(m, N) output rows ``C_j`` of the in-neighbours, in summation order."""
+        return selection_rows([self.vehicles.index(j) for j in self.in_neighbors], len(self.vehicles))
+
+
+def observer_step(
+    local: LocalObserver,
+    xhat_in: np.ndarray,
+    y_in: np.ndarray,
+    arrived: np.ndarray | None = None,
+) -> np.ndarray:
+    """One sample of vehicle ``i``'s distributed observer.
+
+    Parameters
+    ----------
+    local : LocalObserver
+        The vehicle's weights and gain block.
+    xhat_in : (m, N) array
+        Previous estimates ``xhat^j_{k-1|k-1}`` of the in-neighbours, in
+        ``local.in_neighbors`` order (rows of missing neighbours are ignored).
+    y_in : (m,) array
+        Position measurements ``y^j_k`` of the in-neighbours, same order.
+    arrived : (m,) bool array, optional
+        Which in-neighbours were heard this step (default: all). The vehicle's
+        own row must be present. Missing ones drop out of both sums and the
+        consensus weights are renormalised over those that arrived.
+
+    Returns
+    -------
+    (N,) array
+        The new estimate ``xhat^i_{k|k}``.
+    """
+    weights, H = local.weights, local.H
+    if arrived is not None:
+        if not arrived[local.in_neighbors.index(local.vehicle)]:
+            raise ValueError("a vehicle always has its own estimate and measurement")
+        weights = np.where(arrived, weights, 0.0)
+        weights = weights / weights.sum()
+        H = H * arrived[:, None]
+        xhat_in = np.where(arrived[:, None], xhat_in, 0.0)
+        y_in = np.where(arrived, y_in, 0.0)
+    x_pred = local.A_g @ (weights @ xhat_in)  # sum_j w_ij A_g xhat_j (A_g is linear)
+    innovation = H.T @ (y_in - H @ x_pred)  # sum_j C_j^T (y_j - C_j x_pred)
+    return x_pred + local.K @ innovation
