@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from platoon.ccl import DesignError
+from platoon.compose import render_compose
 from platoon.config import Config, ConfigError, load_config
 from platoon.estimation import ErrorModel, FixedModeError
 from platoon.gainbook import (
@@ -26,8 +27,21 @@ from platoon.gainbook import (
     write_gain_book,
 )
 from platoon.graph import NetworkError
+from platoon.launcher import (
+    LaunchError,
+    RunPlan,
+    free_loopback_port,
+    run_processes,
+    run_summary,
+    traffic_result,
+)
 from platoon.plots import MsePanel, plot_mse
+from platoon.process_args import PACES
 from platoon.simulation import PAPER_RHO, simulate, summarize
+from platoon.wire import Keys, validate_run_name
+from platoon_logger.mcap_log import read_records
+from platoon_logger.rerun_view import write_recording
+from platoon_logger.traffic import RunTraffic
 
 __all__ = ["main"]
 
@@ -123,6 +137,98 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_up(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    gains = ensure_gain_book(config, args.gains or default_gains_dir(config), args.workers)
+    out = Path(args.out or Path("runs") / config.name / "up")
+    out.mkdir(parents=True, exist_ok=True)
+    endpoint = config.zenoh.router
+    head, port = endpoint.rsplit(":", 1)
+    if port == "0":  # pick a free loopback port so parallel runs cannot collide
+        endpoint = f"{head}:{free_loopback_port()}"
+    seed = config.seed if args.seed is None else args.seed
+    plan = RunPlan(
+        config_path=str(args.config),
+        run=args.run or config.name,
+        vehicles=config.network.vehicles,
+        listen=endpoint,
+        connect=endpoint,
+        pace=args.pace,
+        steps=args.steps or config.simulation.steps,
+        seed=seed,
+        gains=str(gains),
+        out=str(out),
+        lease_ms=config.zenoh.lease_ms,
+    )
+    _say(
+        f"starting {len(plan.vehicles) + 3} processes (router on {endpoint}), "
+        f"run {plan.run!r}, pace {plan.pace}"
+    )
+    outcomes = run_processes(plan, out, say=_say)
+    mcap = out / "traffic.mcap"
+    if not mcap.is_file():
+        _say(f"platoon: error: the logger wrote no {mcap}; see {out / 'logs' / 'logger.log'}")
+        return 1
+    records, recovered = read_records(mcap)
+    traffic = RunTraffic.from_records(Keys(plan.run), records)
+    if recovered:
+        _say(f"{mcap} was not finished (logger killed?): recovered {len(records)} messages")
+    rho = next(r["rho"] for r in read_design(gains)["scenarios"] if r["id"] == "nominal")
+    entry = run_summary(config, traffic, rho, plan.pace, recovered)
+    summary = {
+        "format": "platoon-summary/1",
+        "config": config.name,
+        "seed": seed,
+        "scenarios": [entry],
+        "processes": {o.role: {"pid": o.pid, "returncode": o.returncode} for o in outcomes},
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    result = traffic_result(config, traffic)
+    plot_mse(
+        [
+            MsePanel(
+                f"{plan.run} ({plan.pace}): rho = {rho:.3f}",
+                config.platoon.T,
+                result.vehicles,
+                result.mse(),
+                result.kalman_mse(),
+            )
+        ],
+        out / "mse.png",
+    )
+    if not (out / "traffic.rrd").is_file():
+        write_recording(out / "traffic.rrd", plan.run, config, traffic)
+    for vehicle, ratio in entry["ratio"].items():
+        _say(
+            f"vehicle {vehicle}: position MSE {entry['mse'][vehicle]['p']:.4f} "
+            f"= {ratio['p']:.2f} x centralized"
+        )
+    crashed = [o for o in outcomes if o.crashed]
+    for outcome in outcomes:
+        if outcome.returncode not in (0, None):
+            _say(f"{outcome.role} (pid {outcome.pid}) exited with {outcome.returncode}; see {out / 'logs'}")
+    print(f"wrote {out}/summary.json, traffic.mcap, traffic.rrd, mse.png")
+    return 1 if crashed else 0
+
+
+def _cmd_compose(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    text = render_compose(config, str(args.config), args.steps or config.simulation.steps)
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _run_name(text: str) -> str:
+    try:
+        return validate_run_name(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -148,7 +254,7 @@ def _parser() -> argparse.ArgumentParser:
     design.add_argument("config", help="TOML config file")
     design.add_argument("--out", type=Path, help="gain book directory (default: build/<name>/gains)")
     design.add_argument("--workers", **workers)
-    design.set_defaults(run=_cmd_design)
+    design.set_defaults(run_command=_cmd_design)
 
     sim = sub.add_parser("simulate", help="in-process simulation of one scenario or the paper's three")
     sim.add_argument("config", help="TOML config file")
@@ -159,7 +265,30 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--gains", type=Path, help="gain book directory (designed if absent or stale)")
     sim.add_argument("--out", type=Path, help="output directory (default: runs/<name>/simulate)")
     sim.add_argument("--workers", **workers)
-    sim.set_defaults(run=_cmd_simulate)
+    sim.set_defaults(run_command=_cmd_simulate)
+
+    up = sub.add_parser(
+        "up", help="run the platoon as separate processes over Zenoh (router, logger, plant, vehicles)"
+    )
+    up.add_argument("config", help="TOML config file")
+    up.add_argument("--steps", type=_positive_int, help="samples to run (default: from the config)")
+    up.add_argument(
+        "--pace", choices=PACES, default="lockstep", help="lockstep (as fast as possible) or realtime"
+    )
+    up.add_argument("--seed", type=int, help="plant seed (default: from the config)")
+    up.add_argument("--run", type=_run_name, help="run name in every key (default: the config's name)")
+    up.add_argument("--gains", type=Path, help="gain book directory (designed if absent or stale)")
+    up.add_argument("--out", type=Path, help="output directory (default: runs/<name>/up)")
+    up.add_argument("--workers", **workers)
+    up.set_defaults(run_command=_cmd_up)
+
+    compose = sub.add_parser("compose", help="print or write the docker-compose.yml of a config")
+    compose.add_argument("config", help="TOML config file")
+    compose.add_argument(
+        "--steps", type=_positive_int, help="samples the plant runs (default: from the config)"
+    )
+    compose.add_argument("--out", type=Path, help="file to write (default: standard output)")
+    compose.set_defaults(run_command=_cmd_compose)
     return parser
 
 
@@ -167,8 +296,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default: ``sys.argv[1:]``); return the exit status."""
     args = _parser().parse_args(argv)
     try:
-        return args.run(args)
-    except (ConfigError, GainBookError, NetworkError, FixedModeError) as error:
+        return args.run_command(args)
+    except (ConfigError, GainBookError, NetworkError, FixedModeError, LaunchError) as error:
         _say(f"platoon: error: {error}")
         return 2
     except DesignError as error:

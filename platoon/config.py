@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import tomllib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -26,11 +27,13 @@ __all__ = [
     "SCHEMA",
     "Config",
     "ConfigError",
+    "DeploymentSettings",
     "DesignSettings",
     "InitialSettings",
     "InputSettings",
     "PlatoonSettings",
     "SimulationSettings",
+    "ZenohSettings",
     "load_config",
     "parse_config",
 ]
@@ -145,6 +148,29 @@ class SimulationSettings:
 
 
 @dataclass(frozen=True)
+class ZenohSettings:
+    """How processes reach each other: a router endpoint and the session lease.
+
+    Every process is a client of one router (``mode = "client"``) with
+    multicast scouting off. Port 0 in ``router`` lets ``platoon up`` pick a
+    free loopback port, so parallel runs cannot collide.
+    """
+
+    router: str
+    mode: str
+    lease_ms: int
+
+
+@dataclass(frozen=True)
+class DeploymentSettings:
+    """Timing of a multiprocess run."""
+
+    step_timeout: float
+    deadline: float
+    startup_timeout: float
+
+
+@dataclass(frozen=True)
 class Config:
     """A validated configuration. Build it with :func:`load_config` or :func:`parse_config`."""
 
@@ -157,6 +183,8 @@ class Config:
     links: tuple[tuple[int, int], ...]
     design: DesignSettings
     simulation: SimulationSettings
+    zenoh: ZenohSettings
+    deployment: DeploymentSettings
 
     @property
     def model(self) -> VehicleModel:
@@ -180,6 +208,8 @@ class Config:
             "network": {"links": [list(link) for link in self.links]},
             "design": asdict(self.design),
             "simulation": asdict(self.simulation),
+            "zenoh": asdict(self.zenoh),
+            "deployment": asdict(self.deployment),
         }
 
     def design_fingerprint(self) -> str:
@@ -228,6 +258,21 @@ SCHEMA: dict[str, dict[str, _Key]] = {
     "simulation": {
         "steps": _Key(int, 300, _positive, "must be >= 1"),
         "steady_from": _Key(int, 100, _non_negative, "must be >= 0"),
+    },
+    "zenoh": {
+        "router": _Key(
+            str,
+            "tcp/127.0.0.1:0",
+            lambda v: re.fullmatch(r"(tcp|udp|tls|quic)/[^:/]+:\d{1,5}", v) is not None,
+            "must be an endpoint like 'tcp/127.0.0.1:7447'",
+        ),
+        "mode": _Key(str, "client", lambda v: v in ("client", "peer"), "must be 'client' or 'peer'"),
+        "lease_ms": _Key(int, 500, lambda v: v >= 100, "must be >= 100"),
+    },
+    "deployment": {
+        "step_timeout": _Key(float, 2.0, _positive, "must be > 0"),
+        "deadline": _Key(float, 0.05, _positive, "must be > 0"),
+        "startup_timeout": _Key(float, 30.0, _positive, "must be > 0"),
     },
 }
 
@@ -291,6 +336,8 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
         links=links,
         design=DesignSettings(**sections["design"]),
         simulation=simulation,
+        zenoh=ZenohSettings(**sections["zenoh"]),
+        deployment=DeploymentSettings(**sections["deployment"]),
     )
     try:
         config.network.require_strongly_connected()

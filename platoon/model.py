@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["STATE_NAMES", "VehicleModel", "position_index", "selection_rows"]
+__all__ = ["STATE_NAMES", "VehicleModel", "position_index", "selection_rows", "state_indices"]
 
 #: Names of the three states of one vehicle, in state-vector order.
 STATE_NAMES = ("p", "v", "a")
@@ -86,3 +86,8 @@ def selection_rows(slots: list[int] | tuple[int, ...], n: int) -> np.ndarray:
     for row, slot in enumerate(slots):
         H[row, position_index(slot)] = 1.0
     return H
+
+
+def state_indices(vehicles: tuple[int, ...]) -> np.ndarray:
+    """Indices of the states of ``vehicles`` (1-based ids) in the configured platoon's state."""
+    return np.concatenate([np.arange(3 * (v - 1), 3 * v) for v in vehicles])

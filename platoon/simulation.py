@@ -20,19 +20,15 @@ import numpy as np
 from plant_sim.plant import Plant, planned_formation
 from platoon.config import Config
 from platoon.estimation import CentralizedKalman, mse_by_state
+from platoon.model import state_indices
 from vehicle_agent.observer import LocalObserver, observer_step
 
-__all__ = ["PAPER_RHO", "SimulationResult", "simulate", "state_slice", "summarize"]
+__all__ = ["PAPER_RHO", "SimulationResult", "simulate", "summarize"]
 
 #: Spectral radii the paper reports for its three experiments.
 PAPER_RHO = {"nominal": 0.76, "link-1-3": 0.81, "node-3": 0.79}
 
 _STATE_KINDS = ("p", "v", "a", "all")
-
-
-def state_slice(vehicles: tuple[int, ...]) -> np.ndarray:
-    """Indices of the states of ``vehicles`` (1-based ids) in the full platoon state."""
-    return np.concatenate([np.arange(3 * (v - 1), 3 * v) for v in vehicles])
 
 
 @dataclass(frozen=True)
@@ -95,7 +91,7 @@ def simulate(
     vehicles = next(iter(observers.values())).vehicles
     n, N = len(vehicles), 3 * len(vehicles)
     slots = {v: vehicles.index(v) for v in vehicles}
-    states = state_slice(vehicles)
+    states = state_indices(vehicles)
     measured = np.array(vehicles) - 1
     kalman = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
     prior = planned_formation(config)[states]

@@ -1,0 +1,96 @@
+"""The platoon plant as its own process: the clock of a run.
+
+    python -m plant_sim --config C --run RUN [--steps N] [--seed S] [--connect EP] [--pace P]
+
+At each step it advances the truth, publishes every vehicle's noisy position and
+the true state (for evaluation only; no vehicle reads it). ``lockstep`` starts
+step k + 1 once every live vehicle has published its estimate of step k (or
+``step_timeout`` passed); ``realtime`` steps every T seconds.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+
+from plant_sim.plant import Plant
+from platoon.config import Config
+from platoon.process_args import load_process_config, process_parser, setup_logging
+from platoon.transport import Inbox, LivelinessWatch, Node, open_node, stop_on_signals
+from platoon.wire import Estimate, Keys, Measurement, Stop, Truth
+
+__all__ = ["main"]
+
+log = logging.getLogger("platoon")
+
+
+def _wait_for_estimates(
+    node: Node, inbox: Inbox, watch: LivelinessWatch, k: int, timeout: float, stop: threading.Event
+) -> None:
+    """Block until every live vehicle has published its estimate of step ``k``."""
+    heard: set[str] = set()
+    deadline = time.monotonic() + timeout
+    while not stop.is_set():
+        waiting = {role for role in watch.roles() if role.startswith("vehicle-")} - heard
+        if not waiting:
+            return
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            node.counts["late"] += len(waiting)
+            log.warning("step %d: no estimate from %s within %.1f s", k, sorted(waiting), timeout)
+            return
+        item = inbox.get(timeout=min(remaining, 0.05))  # wake up to notice a vanished vehicle
+        if item is not None:
+            message = node.decode(*item)
+            if isinstance(message, Estimate) and message.k == k:
+                heard.add(f"vehicle-{message.vehicle}")
+
+
+def main(config: Config, run: str, connect: str, steps: int, pace: str, seed: int) -> int:
+    """Run the plant for ``steps`` samples; returns the exit status."""
+    keys = Keys(run)
+    vehicles = config.network.vehicles
+    expected = {f"vehicle-{v}" for v in vehicles} | {"logger"}
+    T = config.platoon.T
+    with (
+        stop_on_signals() as stop,
+        open_node(keys, "plant", config.zenoh.mode, config.zenoh.lease_ms, connect) as node,
+    ):
+        inbox = Inbox()
+        node.subscribe(keys.all_estimates, inbox)
+        watch = LivelinessWatch(node.session, keys)
+        node.announce()
+        if not watch.wait_for(expected, config.deployment.startup_timeout):
+            log.warning("starting without %s", sorted(expected - watch.roles()))
+        plant = Plant(config, seed)
+        node.put(keys.truth, Truth(0, 0.0, vehicles, plant.x))
+        start = time.monotonic()
+        for k in range(1, steps + 1):
+            if stop.is_set():
+                break
+            y = plant.step()
+            t = k * T
+            node.put(keys.truth, Truth(k, t, vehicles, plant.x))
+            for slot, vehicle in enumerate(vehicles):
+                node.put(keys.meas(vehicle), Measurement(k, t, float(y[slot])))
+            if pace == "lockstep":
+                _wait_for_estimates(node, inbox, watch, k, config.deployment.step_timeout, stop)
+            else:
+                stop.wait(max(0.0, start + t - time.monotonic()))
+        node.put(keys.stop, Stop(plant.k))
+        watch.undeclare()
+    return 0
+
+
+if __name__ == "__main__":
+    parser = process_parser(__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, help="samples to run (default: [simulation] steps)")
+    parser.add_argument("--seed", type=int, help="plant seed (default: the config's)")
+    args = parser.parse_args()
+    setup_logging("plant")
+    config = load_process_config(args, "plant")
+    steps = args.steps or config.simulation.steps
+    seed = config.seed if args.seed is None else args.seed
+    sys.exit(main(config, args.run, args.connect, steps, args.pace, seed))

@@ -1,0 +1,238 @@
+"""``platoon up``: the whole platoon as separate OS processes on this machine.
+
+The launcher starts a Zenoh router, the logger, one process per vehicle and the
+plant, each as ``python -m ...`` with the arguments :func:`process_commands`
+gives (``docker-compose.yml`` is generated from the same function), writes
+``processes.json`` (role -> pid) so a user can kill one, waits for the plant to
+finish, shuts the rest down and computes the run's summary from its MCAP log.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from plant_sim.plant import planned_formation
+from platoon.config import Config
+from platoon.estimation import CentralizedKalman
+from platoon.model import state_indices
+from platoon.simulation import SimulationResult, summarize
+from platoon_logger.traffic import RunTraffic
+
+__all__ = [
+    "LaunchError",
+    "ProcessOutcome",
+    "RunPlan",
+    "free_loopback_port",
+    "process_commands",
+    "run_processes",
+    "run_summary",
+    "traffic_result",
+]
+
+#: How long the other processes may take to finish after the plant has.
+_SHUTDOWN_GRACE = 15.0
+
+
+class LaunchError(RuntimeError):
+    """The platoon could not be started (the router never came up, say)."""
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """Everything that decides the processes' command lines."""
+
+    config_path: str
+    run: str
+    vehicles: tuple[int, ...]
+    listen: str  # the router's endpoint
+    connect: str  # the endpoint every client dials
+    pace: str
+    steps: int
+    seed: int
+    gains: str
+    out: str
+    lease_ms: int
+
+
+def process_commands(plan: RunPlan) -> dict[str, list[str]]:
+    """Role -> module arguments (after ``python``) of every process of a run, in start order."""
+    common = ["--config", plan.config_path, "--run", plan.run, "--connect", plan.connect, "--pace", plan.pace]
+    commands = {
+        "router": ["-m", "platoon.router", "--listen", plan.listen, "--lease-ms", str(plan.lease_ms)],
+        "logger": [
+            "-m",
+            "platoon_logger",
+            *common,
+            "--mcap",
+            f"{plan.out}/traffic.mcap",
+            "--rrd",
+            f"{plan.out}/traffic.rrd",
+        ],
+    }
+    for vehicle in plan.vehicles:
+        commands[f"vehicle-{vehicle}"] = [
+            "-m",
+            "vehicle_agent",
+            *common,
+            "--id",
+            str(vehicle),
+            "--gains",
+            plan.gains,
+        ]
+    commands["plant"] = ["-m", "plant_sim", *common, "--steps", str(plan.steps), "--seed", str(plan.seed)]
+    return commands
+
+
+@dataclass(frozen=True)
+class ProcessOutcome:
+    """How one process ended: its exit status (negative: killed by that signal)."""
+
+    role: str
+    pid: int
+    returncode: int | None
+
+    @property
+    def crashed(self) -> bool:
+        """Exited with an error of its own (a kill by a signal is a failure, not a crash)."""
+        return self.returncode is not None and self.returncode > 0
+
+
+def _wait_for_port(endpoint: str, router: subprocess.Popen, timeout: float) -> None:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if router.poll() is not None:
+            raise LaunchError(f"the router exited with status {router.returncode} before listening")
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise LaunchError(f"the router did not listen on {endpoint} within {timeout:.0f} s")
+
+
+def _stop(processes: dict[str, subprocess.Popen], roles: Sequence[str], timeout: float) -> None:
+    """SIGTERM the given processes, then SIGKILL whatever is left after ``timeout``."""
+    for role in roles:
+        if processes[role].poll() is None:
+            processes[role].send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    for role in roles:
+        try:
+            processes[role].wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            processes[role].kill()
+            processes[role].wait()
+
+
+def run_processes(plan: RunPlan, out: Path, say=print) -> list[ProcessOutcome]:
+    """Start every process of ``plan``, wait for the plant, shut down; return how each ended.
+
+    SIGINT or SIGTERM to the launcher stops the platoon cleanly (no orphans).
+    Each process's stderr goes to ``out/logs/<role>.log``.
+    """
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    commands = process_commands(plan)
+    processes: dict[str, subprocess.Popen] = {}
+    interrupted = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        interrupted.append(signum)
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        for role, arguments in commands.items():
+            with open(logs / f"{role}.log", "wb") as log_file:
+                processes[role] = subprocess.Popen(
+                    [sys.executable, *arguments], stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file
+                )
+            if role == "router":
+                _wait_for_port(plan.listen, processes[role], timeout=15.0)
+        pids = {role: process.pid for role, process in processes.items()}
+        (out / "processes.json").write_text(json.dumps(pids, indent=2) + "\n")
+        run = {"run": plan.run, "endpoint": plan.connect, "pace": plan.pace, "steps": plan.steps}
+        (out / "run.json").write_text(json.dumps(run, indent=2) + "\n")
+        say("processes: " + ", ".join(f"{role}={pid}" for role, pid in pids.items()))
+        while processes["plant"].poll() is None and not interrupted:
+            time.sleep(0.05)
+        if interrupted:
+            say("interrupted: stopping the platoon")
+            _stop(processes, [r for r in processes if r != "router"], timeout=5.0)
+        deadline = time.monotonic() + _SHUTDOWN_GRACE
+        for role, process in processes.items():
+            if role != "router" and process.poll() is None:
+                try:
+                    process.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    say(f"{role} did not finish: stopping it")
+                    _stop(processes, [role], timeout=5.0)
+    finally:
+        _stop(processes, list(processes), timeout=5.0)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return [ProcessOutcome(role, p.pid, p.returncode) for role, p in processes.items()]
+
+
+def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
+    """The run's trajectories as a one-run :class:`SimulationResult`, centralized KF included.
+
+    Sample 0 of every estimate is the planned formation (what each vehicle
+    starts from); a step a vehicle never published is NaN. The centralized
+    filter runs on the measurements the plant published.
+    """
+    vehicles = config.network.vehicles
+    n, steps = len(vehicles), traffic.steps
+    states = state_indices(vehicles)
+    truth = np.full((1, steps + 1, 3 * n), np.nan)
+    estimates = np.full((1, steps + 1, n, 3 * n), np.nan)
+    kalman = np.full((1, steps + 1, 3 * n), np.nan)
+    for k, x in traffic.truth.items():
+        truth[0, k] = x[states]
+    prior = planned_formation(config)[states]
+    estimates[0, 0, :] = prior
+    for slot, vehicle in enumerate(vehicles):
+        for k, (_, xhat) in traffic.estimates.get(vehicle, {}).items():
+            if k <= steps:
+                estimates[0, k, slot] = xhat
+    filter_ = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
+    kalman[0, 0] = prior
+    for k in range(1, steps + 1):
+        y = np.array([traffic.measurements.get(v, {}).get(k, np.nan) for v in vehicles])
+        kalman[0, k] = filter_.step(kalman[0, k - 1], y)
+    return SimulationResult(vehicles, truth, estimates, kalman)
+
+
+def run_summary(
+    config: Config, traffic: RunTraffic, rho: float, pace: str, recovered: bool
+) -> dict[str, Any]:
+    """The ``summary.json`` of a deployed run (the schema of ``platoon simulate``, plus counters)."""
+    result = traffic_result(config, traffic)
+    steady_from = min(config.simulation.steady_from, traffic.steps // 2)
+    entry = summarize(result, "nominal", rho, steady_from)
+    entry["deployment"] = {
+        "pace": pace,
+        "messages": dict(sorted(traffic.topics.items())),
+        "rejected_in_log": dict(traffic.rejected),
+        "stats": traffic.stats,
+        "recovered_log": recovered,
+    }
+    return entry

@@ -1,0 +1,57 @@
+"""Command-line arguments shared by the platoon's processes (plant, vehicles, logger).
+
+Each process's ``__main__`` parses its arguments with :func:`process_parser`,
+then calls :func:`load_process_config`, which turns a user's mistake into one
+line on stderr and exit status 2 instead of a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from platoon.config import Config, ConfigError, load_config
+from platoon.wire import validate_run_name
+
+__all__ = ["PACES", "load_process_config", "process_parser", "setup_logging"]
+
+#: ``lockstep``: the plant waits for every live vehicle each step; ``realtime``: one step every T.
+PACES = ("lockstep", "realtime")
+
+
+def _run_name(text: str) -> str:
+    try:
+        return validate_run_name(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def process_parser(description: str) -> argparse.ArgumentParser:
+    """A parser with ``--config``, ``--run``, ``--connect`` and ``--pace``."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--config", type=Path, required=True, help="TOML config file")
+    parser.add_argument("--run", type=_run_name, required=True, help="run name (part of every key)")
+    parser.add_argument("--connect", help="router endpoint (default: [zenoh] router of the config)")
+    parser.add_argument("--pace", choices=PACES, default="lockstep")
+    return parser
+
+
+def load_process_config(args: argparse.Namespace, role: str) -> Config:
+    """Load ``args.config`` or exit with status 2 and one line naming the mistake."""
+    try:
+        config = load_config(args.config)
+    except ConfigError as error:
+        print(f"{role}: error: {error}", file=sys.stderr)
+        sys.exit(2)
+    if args.connect is None:
+        args.connect = config.zenoh.router
+    return config
+
+
+def setup_logging(role: str) -> None:
+    """Log lines on stderr, prefixed with the time and the process's role."""
+    logging.basicConfig(
+        level=logging.INFO, format=f"%(asctime)s {role} %(levelname)s %(message)s", stream=sys.stderr
+    )

@@ -1,0 +1,184 @@
+"""Zenoh sessions for the platoon's processes: configuration and small helpers.
+
+Every process opens its session only after it has started (Zenoh's runtime does
+not survive ``fork``), as a client of one router on an explicit endpoint, with
+multicast scouting off and a short lease so a hung process is noticed quickly.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import signal
+import threading
+from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import zenoh
+
+from platoon.wire import ENCODING, Keys, Message, Stats, WireError, decode, encode
+
+__all__ = [
+    "Inbox",
+    "LivelinessWatch",
+    "Node",
+    "open_node",
+    "stop_on_signals",
+    "zenoh_config",
+]
+
+log = logging.getLogger("platoon")
+
+
+def zenoh_config(
+    mode: str, lease_ms: int, listen: list[str] | None = None, connect: list[str] | None = None
+) -> zenoh.Config:
+    """A Zenoh config with explicit endpoints, no multicast scouting and the given lease."""
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("listen/endpoints", json.dumps(listen or []))
+    config.insert_json5("connect/endpoints", json.dumps(connect or []))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("transport/link/tx/lease", str(lease_ms))
+    return config
+
+
+class Inbox:
+    """A thread-safe queue that Zenoh callbacks fill with ``(key, payload)`` pairs.
+
+    Callbacks run on Zenoh's threads; the process loop reads the queue with a
+    timeout, so no Zenoh object is touched from two threads at once.
+    """
+
+    def __init__(self) -> None:
+        self._queue: queue.Queue[tuple[str, bytes]] = queue.Queue()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        self._queue.put((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def get(self, timeout: float) -> tuple[str, bytes] | None:
+        """The next message, or None after ``timeout`` seconds."""
+        try:
+            return self._queue.get(timeout=max(timeout, 0.0))
+        except queue.Empty:
+            return None
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """An event set by SIGINT or SIGTERM, so a loop can end and close its session cleanly."""
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+class LivelinessWatch:
+    """The roles whose liveliness token is present, kept current by a Zenoh callback.
+
+    A killed process's token vanishes when its socket closes (milliseconds); a
+    hung one's when its lease runs out.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self._roles: set[str] = set()
+        self._changed = threading.Condition()
+        self._subscriber = session.liveliness().declare_subscriber(
+            keys.all_alive, self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        role = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._changed:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._roles.add(role)
+            else:
+                self._roles.discard(role)
+            self._changed.notify_all()
+
+    def roles(self) -> frozenset[str]:
+        with self._changed:
+            return frozenset(self._roles)
+
+    def wait_for(self, roles: set[str], timeout: float) -> bool:
+        """Wait until every role in ``roles`` is alive; False after ``timeout`` seconds."""
+        with self._changed:
+            return self._changed.wait_for(lambda: roles <= self._roles, timeout=timeout)
+
+    def undeclare(self) -> None:
+        self._subscriber.undeclare()
+
+
+class Node:
+    """One process's presence on the platoon network: publishers, subscriptions, counters.
+
+    ``counts`` holds ``sent``, ``received``, ``rejected`` and ``rejected:<why>``
+    (and whatever the process adds); it is published on ``stats/<role>`` when
+    the node closes, so the logger records it beside the traffic.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, role: str) -> None:
+        self.session, self.keys, self.role = session, keys, role
+        self.counts: Counter[str] = Counter()
+        self._declared: list = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+
+    def put(self, key: str, message: Message) -> None:
+        """Publish ``message`` on ``key`` (msgpack, blocking rather than dropping under congestion)."""
+        if key not in self._publishers:
+            self._publishers[key] = self.session.declare_publisher(
+                key, encoding=zenoh.Encoding(ENCODING), congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            self._declared.append(self._publishers[key])
+        self._publishers[key].put(encode(message))
+        self.counts["sent"] += 1
+
+    def subscribe(self, key: str, inbox: Inbox) -> None:
+        """Deliver every sample on ``key`` (a key expression) to ``inbox``."""
+        self._declared.append(self.session.declare_subscriber(key, inbox))
+
+    def announce(self) -> None:
+        """Declare this role's liveliness token; call it once the subscriptions are in place."""
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.role)))
+
+    def decode(self, key: str, payload: bytes) -> Message | None:
+        """Decode a received message, or count and log its rejection and return None."""
+        self.counts["received"] += 1
+        try:
+            return decode(self.keys, key, payload)
+        except WireError as error:
+            self.reject(key, "malformed", str(error))
+            return None
+
+    def reject(self, key: str, why: str, detail: str) -> None:
+        """Count (under ``why``) and log a message this node will not use."""
+        self.counts["rejected"] += 1
+        self.counts[f"rejected:{why}"] += 1
+        log.warning("%s rejected a message on %s (%s): %s", self.role, key, why, detail)
+
+    def close(self) -> None:
+        """Publish the counters, then undeclare everything this node declared."""
+        self.put(self.keys.stats(self.role), Stats(self.role, dict(self.counts)))
+        for entity in reversed(self._declared):
+            entity.undeclare()
+        self._declared.clear()
+
+
+@contextmanager
+def open_node(keys: Keys, role: str, mode: str, lease_ms: int, connect: str) -> Iterator[Node]:
+    """Open a session to the router at ``connect`` for ``role``; publish stats and clean up after.
+
+    The session is opened here, inside the running process: Zenoh does not
+    survive ``fork``.
+    """
+    with zenoh.open(zenoh_config(mode, lease_ms, connect=[connect])) as session:
+        node = Node(session, keys, role)
+        try:
+            yield node
+        finally:
+            node.close()

@@ -1,0 +1,289 @@
+"""Key expressions and the wire schema: the one module that knows what travels on Zenoh.
+
+Keys of a run ``RUN``:
+
+==============================  ==============================================================
+``platoon/RUN/plant/meas/<i>``  ``{"v", "k", "t", "y"}``: vehicle i's own position sensor
+``platoon/RUN/plant/truth``     ``{"v", "k", "t", "vehicles", "x"}``: true state (evaluation only)
+``platoon/RUN/link/<s>/<d>``    ``{"v", "k", "src", "y", "xhat", "vehicles"}``: one key per link;
+                                sender's measurement of step k and its estimate of step k - 1
+``platoon/RUN/est/<i>``         ``{"v", "k", "vehicle", "vehicles", "xhat"}``: estimate after step k
+``platoon/RUN/control/stop``    ``{"v", "k"}``: the plant's last step; every process ends
+``platoon/RUN/stats/<role>``    ``{"v", "role", "counts"}``: a process's message counters at its end
+``platoon/RUN/alive/<role>``    liveliness token of a process (``plant``, ``logger``, ``vehicle-<i>``)
+==============================  ==============================================================
+
+Payloads are msgpack maps; arrays are msgpack arrays of float64; ``v`` is the
+format version. :func:`decode` checks everything a hostile or broken sender
+could get wrong and raises :class:`WireError` with the reason; receivers count
+and log those and carry on.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+import msgpack
+import numpy as np
+
+__all__ = [
+    "ENCODING",
+    "FORMAT_VERSION",
+    "Estimate",
+    "Keys",
+    "LinkMessage",
+    "Measurement",
+    "Stats",
+    "Stop",
+    "Truth",
+    "WireError",
+    "decode",
+    "encode",
+    "validate_run_name",
+]
+
+FORMAT_VERSION = 1
+ENCODING = "application/msgpack"
+_RUN_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+#: Largest payload a receiver unpacks (a 32-vehicle estimate is ~900 B).
+MAX_PAYLOAD = 1 << 20
+
+
+class WireError(ValueError):
+    """A message that is rejected: malformed, from the wrong sender, or the wrong shape."""
+
+
+def validate_run_name(run: str) -> str:
+    """Return ``run`` if it is safe inside a key expression (letters, digits, ``_``, ``-``)."""
+    if not _RUN_NAME.match(run):
+        raise ValueError(f"run name {run!r} must be 1-64 letters, digits, '_' or '-'")
+    return run
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one run."""
+
+    run: str
+
+    def __post_init__(self) -> None:
+        validate_run_name(self.run)
+
+    @property
+    def root(self) -> str:
+        return f"platoon/{self.run}"
+
+    @property
+    def everything(self) -> str:
+        """All keys of the run (what the logger subscribes to)."""
+        return f"{self.root}/**"
+
+    def meas(self, vehicle: int) -> str:
+        return f"{self.root}/plant/meas/{vehicle}"
+
+    @property
+    def truth(self) -> str:
+        return f"{self.root}/plant/truth"
+
+    def link(self, src: int, dst: int) -> str:
+        return f"{self.root}/link/{src}/{dst}"
+
+    def links_to(self, dst: int) -> str:
+        """Every link into ``dst`` (a vehicle's one subscription for its in-neighbours)."""
+        return f"{self.root}/link/*/{dst}"
+
+    def est(self, vehicle: int) -> str:
+        return f"{self.root}/est/{vehicle}"
+
+    @property
+    def all_estimates(self) -> str:
+        return f"{self.root}/est/*"
+
+    @property
+    def stop(self) -> str:
+        return f"{self.root}/control/stop"
+
+    def stats(self, role: str) -> str:
+        return f"{self.root}/stats/{role}"
+
+    def alive(self, role: str) -> str:
+        return f"{self.root}/alive/{role}"
+
+    @property
+    def all_alive(self) -> str:
+        return f"{self.root}/alive/*"
+
+
+@dataclass(frozen=True)
+class Measurement:
+    k: int
+    t: float
+    y: float
+
+
+@dataclass(frozen=True)
+class Truth:
+    k: int
+    t: float
+    vehicles: tuple[int, ...]
+    x: np.ndarray
+
+
+@dataclass(frozen=True)
+class LinkMessage:
+    k: int
+    src: int
+    y: float
+    xhat: np.ndarray
+    vehicles: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class Estimate:
+    k: int
+    vehicle: int
+    vehicles: tuple[int, ...]
+    xhat: np.ndarray
+
+
+@dataclass(frozen=True)
+class Stop:
+    k: int
+
+
+@dataclass(frozen=True)
+class Stats:
+    """Counters of one process: ``sent``, ``received``, ``missed``, ``rejected:<reason>``..."""
+
+    role: str
+    counts: dict[str, int]
+
+
+Message = Measurement | Truth | LinkMessage | Estimate | Stop | Stats
+
+
+def _floats(values: np.ndarray) -> list[float]:
+    return [float(v) for v in values]
+
+
+def encode(message: Message) -> bytes:
+    """msgpack bytes of ``message`` (arrays as float64 lists, plus the format version)."""
+    match message:
+        case Measurement(k, t, y):
+            data = {"k": k, "t": t, "y": float(y)}
+        case Truth(k, t, vehicles, x):
+            data = {"k": k, "t": t, "vehicles": list(vehicles), "x": _floats(x)}
+        case LinkMessage(k, src, y, xhat, vehicles):
+            data = {"k": k, "src": src, "y": float(y), "xhat": _floats(xhat), "vehicles": list(vehicles)}
+        case Estimate(k, vehicle, vehicles, xhat):
+            data = {"k": k, "vehicle": vehicle, "vehicles": list(vehicles), "xhat": _floats(xhat)}
+        case Stop(k):
+            data = {"k": k}
+        case Stats(role, counts):
+            data = {"role": role, "counts": dict(counts)}
+    return msgpack.packb({"v": FORMAT_VERSION, **data}, use_single_float=False)
+
+
+def _int(data: dict, name: str, low: int = 0) -> int:
+    value = data.get(name)
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise WireError(f"'{name}' must be an integer >= {low}, got {value!r}")
+    return value
+
+
+def _finite(data: dict, name: str) -> float:
+    value = data.get(name)
+    if not isinstance(value, float | int) or isinstance(value, bool) or not math.isfinite(value):
+        raise WireError(f"'{name}' must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _vehicles(data: dict) -> tuple[int, ...]:
+    value = data.get("vehicles")
+    if (
+        not isinstance(value, list)
+        or not value
+        or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value)
+        or len(set(value)) != len(value)
+    ):
+        raise WireError(f"'vehicles' must be a list of distinct ids >= 1, got {value!r}")
+    return tuple(value)
+
+
+def _state(data: dict, name: str, size: int) -> np.ndarray:
+    value = data.get(name)
+    if not isinstance(value, list) or len(value) != size:
+        raise WireError(f"'{name}' must be a list of {size} numbers")
+    try:
+        array = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise WireError(f"'{name}' must hold numbers only") from None
+    if array.shape != (size,) or not np.all(np.isfinite(array)):
+        raise WireError(f"'{name}' must hold {size} finite numbers")
+    return array
+
+
+def _key_int(part: str, what: str) -> int:
+    if not part.isdigit():
+        raise WireError(f"{what} {part!r} in the key is not a vehicle id")
+    return int(part)
+
+
+def decode(keys: Keys, key: str, payload: bytes) -> Message:
+    """Parse and validate one message received on ``key``.
+
+    Raises
+    ------
+    WireError
+        Unknown key, oversized or non-msgpack payload, wrong format version,
+        missing or mistyped fields, non-finite numbers, array lengths that do
+        not match ``vehicles``, or a sender that does not match the key.
+    """
+    if not key.startswith(keys.root + "/"):
+        raise WireError(f"key {key!r} is not in run {keys.run!r}")
+    parts = key[len(keys.root) + 1 :].split("/")
+    if len(payload) > MAX_PAYLOAD:
+        raise WireError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as error:  # msgpack raises several unrelated types on garbage
+        raise WireError(f"payload is not msgpack ({type(error).__name__})") from None
+    if not isinstance(data, dict):
+        raise WireError("payload is not a msgpack map")
+    if data.get("v") != FORMAT_VERSION:
+        raise WireError(f"format version {data.get('v')!r} is not {FORMAT_VERSION}")
+    match parts:
+        case ["plant", "meas", vehicle]:
+            _key_int(vehicle, "vehicle")
+            return Measurement(_int(data, "k"), _finite(data, "t"), _finite(data, "y"))
+        case ["plant", "truth"]:
+            vehicles = _vehicles(data)
+            return Truth(_int(data, "k"), _finite(data, "t"), vehicles, _state(data, "x", 3 * len(vehicles)))
+        case ["link", src, dst]:
+            src_id, dst_id = _key_int(src, "sender"), _key_int(dst, "receiver")
+            sender = _int(data, "src", 1)
+            if sender != src_id:
+                raise WireError(f"sender {sender} does not match the key's {src_id}")
+            vehicles = _vehicles(data)
+            if src_id not in vehicles or dst_id not in vehicles:
+                raise WireError(f"link {src_id} -> {dst_id} is outside the estimate's vehicles {vehicles}")
+            xhat = _state(data, "xhat", 3 * len(vehicles))
+            return LinkMessage(_int(data, "k", 1), sender, _finite(data, "y"), xhat, vehicles)
+        case ["est", vehicle]:
+            vehicle_id = _key_int(vehicle, "vehicle")
+            if _int(data, "vehicle", 1) != vehicle_id:
+                raise WireError(f"vehicle {data.get('vehicle')!r} does not match the key's {vehicle_id}")
+            vehicles = _vehicles(data)
+            return Estimate(_int(data, "k", 1), vehicle_id, vehicles, _state(data, "xhat", 3 * len(vehicles)))
+        case ["control", "stop"]:
+            return Stop(_int(data, "k"))
+        case ["stats", role]:
+            counts = data.get("counts")
+            if data.get("role") != role or not isinstance(counts, dict):
+                raise WireError(f"stats must name role {role!r} and hold a map of counts")
+            if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts.values()):
+                raise WireError("stats counts must be integers >= 0")
+            return Stats(role, {str(name): count for name, count in counts.items()})
+    raise WireError(f"unknown key {key!r}")

@@ -1,0 +1,75 @@
+"""The logger of a run as its own process.
+
+    python -m platoon_logger --config C --run RUN --mcap FILE [--rrd FILE] [--connect EP]
+
+It records every message under ``platoon/RUN/**`` into MCAP (exact wire bytes,
+receive time, the config as metadata) until the plant's stop message has been
+followed by the other processes' counters (or a short grace period), then writes
+the Rerun recording. SIGINT or SIGTERM end it cleanly too.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from platoon.config import Config
+from platoon.process_args import load_process_config, process_parser, setup_logging
+from platoon.transport import Inbox, LivelinessWatch, open_node, stop_on_signals
+from platoon.wire import Keys
+from platoon_logger.mcap_log import McapLog, Record
+from platoon_logger.rerun_view import write_recording
+from platoon_logger.traffic import RunTraffic
+
+__all__ = ["main"]
+
+#: After the stop message, how long to wait for the last counters of the other processes.
+STOP_GRACE = 2.0
+
+
+def main(config: Config, config_text: str, run: str, connect: str, mcap: Path, rrd: Path | None) -> int:
+    """Record run ``run`` until it stops; returns the exit status."""
+    keys = Keys(run)
+    traffic = RunTraffic()
+    log = McapLog(mcap, {"config": {"toml": config_text, "run": run}})
+    try:
+        with (
+            stop_on_signals() as stop,
+            open_node(keys, "logger", config.zenoh.mode, config.zenoh.lease_ms, connect) as node,
+        ):
+            inbox = Inbox()
+            node.subscribe(keys.everything, inbox)
+            watch = LivelinessWatch(node.session, keys)
+            node.announce()
+            ends_at = None
+            seen: set[str] = set()  # every process that was alive during the run
+            while not stop.is_set():
+                seen |= watch.roles() - {"logger"}
+                if ends_at is not None and (seen <= set(traffic.stats) or time.monotonic() > ends_at):
+                    break
+                item = inbox.get(timeout=0.1)
+                if item is None:
+                    continue
+                record = Record(item[0], time.time_ns(), item[1])
+                log.write(record)
+                traffic.add(keys, record)
+                node.counts["received"] += 1
+                if ends_at is None and traffic.last_step is not None:
+                    ends_at = time.monotonic() + STOP_GRACE
+            watch.undeclare()
+    finally:
+        log.close()
+    if rrd is not None:
+        write_recording(rrd, run, config, traffic)
+    return 0
+
+
+if __name__ == "__main__":
+    parser = process_parser(__doc__.splitlines()[0])
+    parser.add_argument("--mcap", type=Path, required=True, help="MCAP file to write")
+    parser.add_argument("--rrd", type=Path, help="Rerun recording to write at the end")
+    args = parser.parse_args()
+    setup_logging("logger")
+    config = load_process_config(args, "logger")
+    sys.exit(main(config, args.config.read_text(), args.run, args.connect, args.mcap, args.rrd))

@@ -1,0 +1,103 @@
+"""MCAP capture of a run's traffic: one channel per key expression, the exact wire bytes.
+
+Chunks are small and the file is flushed often, so a logger killed before it
+could finish still leaves a file from which :func:`read_records` recovers
+nearly every message (with the non-seeking reader, in file order).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.writer import CompressionType, Writer
+
+__all__ = ["MESSAGE_ENCODING", "McapLog", "Record", "read_metadata", "read_records"]
+
+MESSAGE_ENCODING = "msgpack"
+_CHUNK_SIZE = 32 * 1024
+_FLUSH_EVERY = 100
+
+
+@dataclass(frozen=True)
+class Record:
+    """One captured message: its key, receive time (ns since the epoch) and payload."""
+
+    topic: str
+    log_time: int
+    data: bytes
+
+
+class McapLog:
+    """Writer of a run's MCAP file.
+
+    Parameters
+    ----------
+    path : path
+        File to create.
+    metadata : mapping of str to mapping of str to str
+        Metadata records (the run's config, say), written first.
+    """
+
+    def __init__(self, path: str | Path, metadata: Mapping[str, Mapping[str, str]]) -> None:
+        self._file: BinaryIO = open(path, "wb")  # noqa: SIM115 (closed in close())
+        self._writer = Writer(self._file, chunk_size=_CHUNK_SIZE, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="platoon-logger")
+        for name, data in metadata.items():
+            self._writer.add_metadata(name, dict(data))
+        self._channels: dict[str, int] = {}
+        self._count = 0
+
+    def write(self, record: Record) -> None:
+        """Append one message on the channel of its topic (registered on first use)."""
+        channel = self._channels.get(record.topic)
+        if channel is None:
+            channel = self._writer.register_channel(record.topic, MESSAGE_ENCODING, schema_id=0)
+            self._channels[record.topic] = channel
+        self._writer.add_message(channel, record.log_time, record.data, record.log_time, sequence=self._count)
+        self._count += 1
+        if self._count % _FLUSH_EVERY == 0:
+            self._file.flush()
+
+    def close(self) -> None:
+        """Write the summary section and close the file."""
+        self._writer.finish()
+        self._file.close()
+
+
+def read_records(path: str | Path) -> tuple[list[Record], bool]:
+    """Every message of an MCAP file, in log-time order, and whether it had to be recovered.
+
+    A file whose writer never finished (killed logger) fails the indexed
+    reader; the non-seeking reader then recovers the messages of every
+    complete chunk, in file order (sorted here by log time).
+    """
+    with open(path, "rb") as stream:
+        try:
+            reader = make_reader(stream)
+            records = [Record(c.topic, m.log_time, m.data) for _, c, m in reader.iter_messages()]
+            return records, False
+        except (McapError, EOFError, ValueError, KeyError):
+            pass
+    records = []
+    with open(path, "rb") as stream:
+        try:
+            for _, channel, message in NonSeekingReader(stream).iter_messages(log_time_order=False):
+                records.append(Record(channel.topic, message.log_time, message.data))
+        except (McapError, EOFError, ValueError, KeyError):
+            pass  # the torn tail of a killed writer: keep what came before it
+    records.sort(key=lambda r: r.log_time)
+    return records, True
+
+
+def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """Metadata records of a finished MCAP file (empty for a recovered one)."""
+    with open(path, "rb") as stream:
+        try:
+            return {m.name: dict(m.metadata) for m in make_reader(stream).iter_metadata()}
+        except (McapError, EOFError, ValueError, KeyError):
+            return {}

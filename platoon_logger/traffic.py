@@ -1,0 +1,87 @@
+"""A run's traffic decoded into arrays: truth, measurements, every vehicle's estimates, counters.
+
+Built from :class:`platoon_logger.mcap_log.Record` lists, whether live in the
+logger or read back from an MCAP file, so the Rerun recording and the run's
+summary are computed the same way from the same bytes.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from platoon.wire import Estimate, Keys, LinkMessage, Measurement, Stats, Stop, Truth, WireError, decode
+from platoon_logger.mcap_log import Record
+
+__all__ = ["RunTraffic"]
+
+
+@dataclass
+class RunTraffic:
+    """Decoded messages of one run.
+
+    Attributes
+    ----------
+    truth : dict k -> (3n,) array
+        True platoon state per step (all configured vehicles).
+    measurements : dict vehicle -> dict k -> float
+        Every position measurement the plant published.
+    estimates : dict vehicle -> dict k -> (vehicles, (N,) array)
+        Every estimate each vehicle published.
+    topics : Counter
+        Messages per key expression.
+    rejected : Counter
+        Messages that failed to decode, by key expression.
+    stats : dict role -> counts
+        The counters each process published at its end.
+    last_step : int or None
+        Step of the plant's stop message, if it was recorded.
+    """
+
+    truth: dict[int, np.ndarray] = field(default_factory=dict)
+    measurements: dict[int, dict[int, float]] = field(default_factory=lambda: defaultdict(dict))
+    estimates: dict[int, dict[int, tuple[tuple[int, ...], np.ndarray]]] = field(
+        default_factory=lambda: defaultdict(dict)
+    )
+    topics: Counter = field(default_factory=Counter)
+    rejected: Counter = field(default_factory=Counter)
+    stats: dict[str, dict[str, int]] = field(default_factory=dict)
+    links: Counter = field(default_factory=Counter)
+    last_step: int | None = None
+
+    @classmethod
+    def from_records(cls, keys: Keys, records: Iterable[Record]) -> RunTraffic:
+        traffic = cls()
+        for record in records:
+            traffic.add(keys, record)
+        return traffic
+
+    def add(self, keys: Keys, record: Record) -> None:
+        """Decode one record into the arrays (a record that fails to decode is counted)."""
+        self.topics[record.topic] += 1
+        try:
+            message = decode(keys, record.topic, record.data)
+        except WireError:
+            self.rejected[record.topic] += 1
+            return
+        match message:
+            case Truth(k=k, x=x):
+                self.truth[k] = x
+            case Measurement(k=k, y=y):
+                self.measurements[int(record.topic.rsplit("/", 1)[1])][k] = y
+            case Estimate(k=k, vehicle=vehicle, vehicles=vehicles, xhat=xhat):
+                self.estimates[vehicle][k] = (vehicles, xhat)
+            case LinkMessage():
+                self.links[record.topic] += 1
+            case Stats(role=role, counts=counts):
+                self.stats[role] = counts
+            case Stop(k=k):
+                self.last_step = k
+
+    @property
+    def steps(self) -> int:
+        """Last step with a true state."""
+        return max(self.truth, default=0)

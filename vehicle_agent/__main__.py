@@ -1,0 +1,62 @@
+"""One vehicle of the platoon as its own process.
+
+    python -m vehicle_agent --config C --run RUN --id I --gains DIR [--connect EP] [--pace P]
+
+It loads ONLY ``DIR/vehicle-<I>.msgpack``, talks to its neighbours over Zenoh
+and ends on the plant's stop message, SIGINT or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from plant_sim.plant import planned_formation
+from platoon.config import Config
+from platoon.gainbook import GainBookError, load_vehicle_gains
+from platoon.model import state_indices
+from platoon.process_args import load_process_config, process_parser, setup_logging
+from platoon.transport import Inbox, open_node, stop_on_signals
+from platoon.wire import Keys
+from vehicle_agent.agent import VehicleAgent
+
+__all__ = ["main"]
+
+
+def main(config: Config, run: str, vehicle: int, gains: Path, connect: str, pace: str) -> int:
+    """Run vehicle ``vehicle`` until the plant stops; returns the exit status."""
+    local = load_vehicle_gains(gains, vehicle, config.model)["nominal"]
+    network = config.network
+    prior = planned_formation(config)[state_indices(local.vehicles)]
+    wait = config.deployment.step_timeout if pace == "lockstep" else config.deployment.deadline
+    keys = Keys(run)
+    role = f"vehicle-{vehicle}"
+    with (
+        stop_on_signals() as stop,
+        open_node(keys, role, config.zenoh.mode, config.zenoh.lease_ms, connect) as node,
+    ):
+        agent = VehicleAgent(node, local, prior, network.out_neighbors(vehicle), wait)
+        inbox = Inbox()
+        node.subscribe(keys.meas(vehicle), inbox)
+        node.subscribe(keys.links_to(vehicle), inbox)
+        node.subscribe(keys.stop, inbox)
+        node.announce()
+        agent.run(inbox, stop)
+    return 0
+
+
+if __name__ == "__main__":
+    parser = process_parser(__doc__.splitlines()[0])
+    parser.add_argument("--id", type=int, required=True, help="this vehicle's id (1-based)")
+    parser.add_argument("--gains", type=Path, required=True, help="gain book directory")
+    args = parser.parse_args()
+    setup_logging(f"vehicle-{args.id}")
+    config = load_process_config(args, f"vehicle-{args.id}")
+    if args.id not in config.network.vehicles:
+        print(f"vehicle-{args.id}: error: no vehicle {args.id} in {args.config}", file=sys.stderr)
+        sys.exit(2)
+    try:
+        sys.exit(main(config, args.run, args.id, args.gains, args.connect, args.pace))
+    except GainBookError as error:
+        print(f"vehicle-{args.id}: error: {error}", file=sys.stderr)
+        sys.exit(2)
