@@ -11,13 +11,12 @@ step k + 1 once every live vehicle has published its estimate of step k (or
 from __future__ import annotations
 
 import logging
-import sys
 import threading
 import time
 
 from plant_sim.plant import Plant
 from platoon.config import Config
-from platoon.process_args import load_process_config, process_parser, setup_logging
+from platoon.process_args import exit_with, load_process_config, process_parser, setup_logging
 from platoon.transport import Inbox, LivelinessWatch, Node, open_node, stop_on_signals
 from platoon.wire import Estimate, Keys, Measurement, Stop, Truth
 
@@ -56,14 +55,17 @@ def main(config: Config, run: str, connect: str, steps: int, pace: str, seed: in
     T = config.platoon.T
     with (
         stop_on_signals() as stop,
-        open_node(keys, "plant", config.zenoh.mode, config.zenoh.lease_ms, connect) as node,
+        open_node(keys, "plant", config.zenoh, connect, config.deployment.startup_timeout) as node,
     ):
         inbox = Inbox()
         node.subscribe(keys.all_estimates, inbox)
         watch = LivelinessWatch(node.session, keys)
         node.announce()
-        if not watch.wait_for(expected, config.deployment.startup_timeout):
-            log.warning("starting without %s", sorted(expected - watch.roles()))
+        startup_ends = time.monotonic() + config.deployment.startup_timeout
+        while not (stop.is_set() or watch.wait_for(expected, 0.1)):
+            if time.monotonic() > startup_ends:
+                log.warning("starting without %s", sorted(expected - watch.roles()))
+                break
         plant = Plant(config, seed)
         node.put(keys.truth, Truth(0, 0.0, vehicles, plant.x))
         start = time.monotonic()
@@ -93,4 +95,4 @@ if __name__ == "__main__":
     config = load_process_config(args, "plant")
     steps = args.steps or config.simulation.steps
     seed = config.seed if args.seed is None else args.seed
-    sys.exit(main(config, args.run, args.connect, steps, args.pace, seed))
+    exit_with("plant", lambda: main(config, args.run, args.connect, steps, args.pace, seed))

@@ -173,6 +173,9 @@ def _cmd_up(args: argparse.Namespace) -> int:
     traffic = RunTraffic.from_records(Keys(plan.run), records)
     if recovered:
         _say(f"{mcap} was not finished (logger killed?): recovered {len(records)} messages")
+    if 0 not in traffic.truth:
+        _say(f"platoon: error: {mcap} holds no step of the run; see the logs in {out / 'logs'}")
+        return 1
     rho = next(r["rho"] for r in read_design(gains)["scenarios"] if r["id"] == "nominal")
     entry = run_summary(config, traffic, rho, plan.pace, recovered)
     summary = {

@@ -175,8 +175,10 @@ def run_processes(plan: RunPlan, out: Path, say=print) -> list[ProcessOutcome]:
         while processes["plant"].poll() is None and not interrupted:
             time.sleep(0.05)
         if interrupted:
+            # Stopping the plant first ends the run as a finished one: it publishes the stop
+            # message, the vehicles and the logger finish and the log keeps their counters.
             say("interrupted: stopping the platoon")
-            _stop(processes, [r for r in processes if r != "router"], timeout=5.0)
+            _stop(processes, ["plant"], timeout=5.0)
         deadline = time.monotonic() + _SHUTDOWN_GRACE
         for role, process in processes.items():
             if role != "router" and process.poll() is None:
@@ -200,13 +202,15 @@ def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
     filter runs on the measurements the plant published.
     """
     vehicles = config.network.vehicles
-    n, steps = len(vehicles), traffic.steps
+    n = len(vehicles)
+    # The last step with the truth and every measurement (a stopped plant may leave a partial one).
+    steps = min([traffic.steps] + [max(traffic.measurements.get(v, {0: 0})) for v in vehicles])
     states = state_indices(vehicles)
     truth = np.full((1, steps + 1, 3 * n), np.nan)
     estimates = np.full((1, steps + 1, n, 3 * n), np.nan)
     kalman = np.full((1, steps + 1, 3 * n), np.nan)
-    for k, x in traffic.truth.items():
-        truth[0, k] = x[states]
+    for k in range(steps + 1):
+        truth[0, k] = traffic.truth[k][states]
     prior = planned_formation(config)[states]
     estimates[0, 0, :] = prior
     for slot, vehicle in enumerate(vehicles):
@@ -226,7 +230,7 @@ def run_summary(
 ) -> dict[str, Any]:
     """The ``summary.json`` of a deployed run (the schema of ``platoon simulate``, plus counters)."""
     result = traffic_result(config, traffic)
-    steady_from = min(config.simulation.steady_from, traffic.steps // 2)
+    steady_from = min(config.simulation.steady_from, (result.truth.shape[1] - 1) // 2)
     entry = summarize(result, "nominal", rho, steady_from)
     entry["deployment"] = {
         "pace": pace,

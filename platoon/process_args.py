@@ -10,12 +10,15 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from platoon.config import Config, ConfigError, load_config
+from platoon.gainbook import GainBookError
+from platoon.transport import TransportError
 from platoon.wire import validate_run_name
 
-__all__ = ["PACES", "load_process_config", "process_parser", "setup_logging"]
+__all__ = ["PACES", "exit_with", "load_process_config", "process_parser", "setup_logging"]
 
 #: ``lockstep``: the plant waits for every live vehicle each step; ``realtime``: one step every T.
 PACES = ("lockstep", "realtime")
@@ -55,3 +58,13 @@ def setup_logging(role: str) -> None:
     logging.basicConfig(
         level=logging.INFO, format=f"%(asctime)s {role} %(levelname)s %(message)s", stream=sys.stderr
     )
+
+
+def exit_with(role: str, main: Callable[[], int]) -> None:
+    """Exit with ``main()``'s status; a missing router or gain book is one line and status 1."""
+    try:
+        status = main()
+    except (TransportError, GainBookError) as error:
+        print(f"{role}: error: {error}", file=sys.stderr)
+        status = 1
+    sys.exit(status)

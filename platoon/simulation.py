@@ -57,7 +57,10 @@ class SimulationResult:
         return len(self.vehicles)
 
     def mse(self) -> np.ndarray:
-        """(steps + 1, n, 4) squared error per vehicle, averaged over runs: p, v, a, all."""
+        """(steps + 1, n, 4) squared error per vehicle, averaged over runs: p, v, a, all.
+
+        A step a vehicle has no estimate for (NaN, in a deployed run) stays NaN.
+        """
         squared = (self.truth[:, :, None, :] - self.estimates) ** 2
         return mse_by_state(squared.mean(axis=0), self.n)
 
@@ -126,11 +129,13 @@ def summarize(
 ) -> dict[str, Any]:
     """The ``summary.json`` entry of one scenario.
 
-    Steady-state MSE is the mean over samples ``k >= steady_from`` (and runs);
+    Steady-state MSE is the mean over samples ``k >= steady_from`` (and runs)
+    that have an estimate;
     ``ratio`` divides each vehicle's MSE by the centralized filter's.
     ``predicted`` is the (n, 4) Lyapunov prediction for the same gains, if given.
     """
-    mse = result.mse()[steady_from:].mean(axis=0)
+    with np.errstate(invalid="ignore"):  # a vehicle without any estimate there gets NaN
+        mse = np.nanmean(result.mse()[steady_from:], axis=0)
     kalman = result.kalman_mse()[steady_from:].mean(axis=0)
     entry: dict[str, Any] = {
         "scenario": scenario_id,

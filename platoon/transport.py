@@ -18,12 +18,14 @@ from contextlib import contextmanager
 
 import zenoh
 
+from platoon.config import ZenohSettings
 from platoon.wire import ENCODING, Keys, Message, Stats, WireError, decode, encode
 
 __all__ = [
     "Inbox",
     "LivelinessWatch",
     "Node",
+    "TransportError",
     "open_node",
     "stop_on_signals",
     "zenoh_config",
@@ -33,15 +35,25 @@ log = logging.getLogger("platoon")
 
 
 def zenoh_config(
-    mode: str, lease_ms: int, listen: list[str] | None = None, connect: list[str] | None = None
+    mode: str,
+    lease_ms: int,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    connect_timeout_ms: int = 0,
 ) -> zenoh.Config:
-    """A Zenoh config with explicit endpoints, no multicast scouting and the given lease."""
+    """A Zenoh config with explicit endpoints, no multicast scouting and the given lease.
+
+    ``connect_timeout_ms`` keeps retrying the connect endpoints that long (a
+    container may start before its router listens); 0 tries once.
+    """
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("listen/endpoints", json.dumps(listen or []))
     config.insert_json5("connect/endpoints", json.dumps(connect or []))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("transport/link/tx/lease", str(lease_ms))
+    if connect and connect_timeout_ms:
+        config.insert_json5("connect/timeout_ms", str(connect_timeout_ms))
     return config
 
 
@@ -169,14 +181,30 @@ class Node:
         self._declared.clear()
 
 
+class TransportError(RuntimeError):
+    """The router could not be reached."""
+
+
 @contextmanager
-def open_node(keys: Keys, role: str, mode: str, lease_ms: int, connect: str) -> Iterator[Node]:
+def open_node(keys: Keys, role: str, settings: ZenohSettings, connect: str, timeout: float) -> Iterator[Node]:
     """Open a session to the router at ``connect`` for ``role``; publish stats and clean up after.
 
     The session is opened here, inside the running process: Zenoh does not
-    survive ``fork``.
+    survive ``fork``. Connecting is retried for ``timeout`` seconds.
+
+    Raises
+    ------
+    TransportError
+        No router answered at ``connect`` in time.
     """
-    with zenoh.open(zenoh_config(mode, lease_ms, connect=[connect])) as session:
+    config = zenoh_config(
+        settings.mode, settings.lease_ms, connect=[connect], connect_timeout_ms=int(timeout * 1000)
+    )
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as error:
+        raise TransportError(f"cannot reach the router at {connect}: {str(error).split(' at ')[0]}") from None
+    with session:
         node = Node(session, keys, role)
         try:
             yield node

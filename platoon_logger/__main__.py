@@ -10,12 +10,11 @@ the Rerun recording. SIGINT or SIGTERM end it cleanly too.
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
 from platoon.config import Config
-from platoon.process_args import load_process_config, process_parser, setup_logging
+from platoon.process_args import exit_with, load_process_config, process_parser, setup_logging
 from platoon.transport import Inbox, LivelinessWatch, open_node, stop_on_signals
 from platoon.wire import Keys
 from platoon_logger.mcap_log import McapLog, Record
@@ -36,7 +35,7 @@ def main(config: Config, config_text: str, run: str, connect: str, mcap: Path, r
     try:
         with (
             stop_on_signals() as stop,
-            open_node(keys, "logger", config.zenoh.mode, config.zenoh.lease_ms, connect) as node,
+            open_node(keys, "logger", config.zenoh, connect, config.deployment.startup_timeout) as node,
         ):
             inbox = Inbox()
             node.subscribe(keys.everything, inbox)
@@ -72,4 +71,6 @@ if __name__ == "__main__":
     args = parser.parse_args()
     setup_logging("logger")
     config = load_process_config(args, "logger")
-    sys.exit(main(config, args.config.read_text(), args.run, args.connect, args.mcap, args.rrd))
+    exit_with(
+        "logger", lambda: main(config, args.config.read_text(), args.run, args.connect, args.mcap, args.rrd)
+    )

@@ -44,6 +44,7 @@ class McapLog:
     """
 
     def __init__(self, path: str | Path, metadata: Mapping[str, Mapping[str, str]]) -> None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
         self._file: BinaryIO = open(path, "wb")  # noqa: SIM115 (closed in close())
         self._writer = Writer(self._file, chunk_size=_CHUNK_SIZE, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="platoon-logger")

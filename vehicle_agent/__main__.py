@@ -13,9 +13,9 @@ from pathlib import Path
 
 from plant_sim.plant import planned_formation
 from platoon.config import Config
-from platoon.gainbook import GainBookError, load_vehicle_gains
+from platoon.gainbook import load_vehicle_gains
 from platoon.model import state_indices
-from platoon.process_args import load_process_config, process_parser, setup_logging
+from platoon.process_args import exit_with, load_process_config, process_parser, setup_logging
 from platoon.transport import Inbox, open_node, stop_on_signals
 from platoon.wire import Keys
 from vehicle_agent.agent import VehicleAgent
@@ -33,7 +33,7 @@ def main(config: Config, run: str, vehicle: int, gains: Path, connect: str, pace
     role = f"vehicle-{vehicle}"
     with (
         stop_on_signals() as stop,
-        open_node(keys, role, config.zenoh.mode, config.zenoh.lease_ms, connect) as node,
+        open_node(keys, role, config.zenoh, connect, config.deployment.startup_timeout) as node,
     ):
         agent = VehicleAgent(node, local, prior, network.out_neighbors(vehicle), wait)
         inbox = Inbox()
@@ -55,8 +55,6 @@ if __name__ == "__main__":
     if args.id not in config.network.vehicles:
         print(f"vehicle-{args.id}: error: no vehicle {args.id} in {args.config}", file=sys.stderr)
         sys.exit(2)
-    try:
-        sys.exit(main(config, args.run, args.id, args.gains, args.connect, args.pace))
-    except GainBookError as error:
-        print(f"vehicle-{args.id}: error: {error}", file=sys.stderr)
-        sys.exit(2)
+    exit_with(
+        f"vehicle-{args.id}", lambda: main(config, args.run, args.id, args.gains, args.connect, args.pace)
+    )

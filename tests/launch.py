@@ -1,0 +1,64 @@
+"""Starting ``platoon up`` from a test, and making sure nothing it started outlives the test."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+
+def _ours(pid: int, marker: str) -> bool:
+    """True if ``pid`` is still a process whose command line names ``marker`` (our output dir)."""
+    try:
+        return marker in Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+    except OSError:
+        return False
+
+
+@contextmanager
+def platoon_up(config: Path, out: Path, *arguments: str) -> Iterator[subprocess.Popen]:
+    """Run ``platoon up CONFIG --out OUT ARGUMENTS`` in the background.
+
+    On exit (also when the test failed) the launcher gets SIGTERM, then every
+    process listed in its ``processes.json`` that still runs gets SIGKILL: only
+    processes this test started (their command lines name ``out`` or the run's
+    router endpoint).
+    """
+    command = [sys.executable, "-m", "platoon.cli", "up", str(config), "--out", str(out), *arguments]
+    launcher = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        yield launcher
+    finally:
+        if launcher.poll() is None:
+            launcher.send_signal(signal.SIGTERM)
+            try:
+                launcher.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                launcher.kill()
+        launcher.communicate()
+        pids, run = out / "processes.json", out / "run.json"
+        if pids.is_file():
+            markers = [str(out)] + ([json.loads(run.read_text())["endpoint"]] if run.is_file() else [])
+            for pid in json.loads(pids.read_text()).values():
+                if any(_ours(pid, marker) for marker in markers):
+                    os.kill(pid, signal.SIGKILL)
+
+
+def wait_for_file(path: Path, launcher: subprocess.Popen, timeout: float) -> dict:
+    """Parsed JSON at ``path`` once the launcher has written it."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.is_file():
+            try:
+                return json.loads(path.read_text())
+            except json.JSONDecodeError:
+                pass  # being written
+        assert launcher.poll() is None, f"launcher exited early: {launcher.communicate()}"
+        time.sleep(0.05)
+    raise AssertionError(f"{path} did not appear within {timeout} s")

@@ -1,0 +1,68 @@
+"""docker-compose.yml runs exactly what `platoon up` runs (no Docker engine is needed to check it)."""
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from platoon.compose import compose_plan, render_compose
+from platoon.config import load_config
+from platoon.launcher import RunPlan, process_commands
+from tests.conftest import PAPER, REPO
+
+
+def test_committed_compose_file_is_what_platoon_compose_generates():
+    config = load_config(PAPER)
+    expected = render_compose(config, "configs/paper.toml", config.simulation.steps)
+    assert (REPO / "docker-compose.yml").read_text() == expected, (
+        "regenerate: platoon compose configs/paper.toml"
+    )
+
+
+def _commands(text: str) -> dict[str, list[str]]:
+    services = re.findall(r"^  ([a-z0-9-]+):\n(?:    .*\n)*?    command: (\[.*\])$", text, flags=re.M)
+    return {name: json.loads(command) for name, command in services}
+
+
+def test_services_run_the_launchers_commands():
+    config = load_config(PAPER)
+    compose = _commands((REPO / "docker-compose.yml").read_text())
+    plan = compose_plan(config, "configs/paper.toml", config.simulation.steps)
+    native = RunPlan(**{**plan.__dict__, "listen": "tcp/127.0.0.1:7447", "connect": "tcp/127.0.0.1:7447"})
+    launcher = process_commands(native)
+    assert (
+        list(compose)
+        == list(launcher)
+        == ["router", "logger", "vehicle-1", "vehicle-2", "vehicle-3", "vehicle-4", "plant"]
+    )
+    for role, arguments in launcher.items():
+        native_text = " ".join(arguments).replace("tcp/127.0.0.1:7447", "ENDPOINT")
+        compose_text = " ".join(compose[role][1:]).replace("tcp/0.0.0.0:7447", "ENDPOINT")
+        assert compose[role][0] == "python"
+        assert compose_text.replace("tcp/router:7447", "ENDPOINT") == native_text, role
+
+
+def test_platoon_compose_prints_the_file():
+    done = subprocess.run(
+        [sys.executable, "-m", "platoon.cli", "compose", "configs/paper.toml"],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=REPO,
+    )
+    assert done.stdout == (REPO / "docker-compose.yml").read_text()
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="Debian's docker-compose is not installed")
+def test_docker_compose_validates_the_file():
+    done = subprocess.run(
+        ["docker-compose", "-f", "docker-compose.yml", "config", "-q"],
+        capture_output=True,
+        text=True,
+        check=False,
+        cwd=REPO,
+    )
+    assert done.returncode == 0, done.stderr

@@ -1,0 +1,193 @@
+"""The platoon as real processes over real Zenoh on loopback, read back from real MCAP files."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from platoon.config import load_config
+from platoon.gainbook import load_vehicle_gains
+from platoon.launcher import traffic_result
+from platoon.simulation import simulate
+from platoon.transport import LivelinessWatch, zenoh_config
+from platoon.wire import Keys
+from platoon_logger.mcap_log import read_metadata, read_records
+from platoon_logger.traffic import RunTraffic
+from tests.launch import platoon_up, wait_for_file
+
+
+def _reference(config_path, gains, steps, seed):
+    config = load_config(config_path)
+    observers = {v: load_vehicle_gains(gains, v, config.model)["nominal"] for v in config.network.vehicles}
+    return config, simulate(config, observers, steps, seed)
+
+
+def _traffic(out, run):
+    records, recovered = read_records(out / "traffic.mcap")
+    assert not recovered
+    return records, RunTraffic.from_records(Keys(run), records)
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(fast_config_path, fast_gain_book, tmp_path_factory):
+    out = tmp_path_factory.mktemp("lockstep")
+    with platoon_up(
+        fast_config_path, out, "--steps", "120", "--gains", str(fast_gain_book), "--run", "lock"
+    ) as up:
+        _, stderr = up.communicate(timeout=180)
+    assert up.returncode == 0, stderr
+    return out
+
+
+def test_lockstep_run_equals_the_in_process_simulation(lockstep_run, fast_config_path, fast_gain_book):
+    config, reference = _reference(fast_config_path, fast_gain_book, 120, seed=7)
+    _, traffic = _traffic(lockstep_run, "lock")
+    deployed = traffic_result(config, traffic)
+    assert not np.isnan(deployed.estimates).any()
+    np.testing.assert_allclose(deployed.estimates, reference.estimates, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(deployed.truth, reference.truth)
+
+
+def test_seven_separate_processes_ran_and_are_gone(lockstep_run):
+    pids = json.loads((lockstep_run / "processes.json").read_text())
+    assert sorted(pids) == sorted(
+        ["router", "logger", "plant", "vehicle-1", "vehicle-2", "vehicle-3", "vehicle-4"]
+    )
+    assert len(set(pids.values())) == 7 and os.getpid() not in pids.values()
+    for pid in pids.values():  # the launcher has reaped them all
+        assert not Path(f"/proc/{pid}").exists()
+    summary = json.loads((lockstep_run / "summary.json").read_text())
+    assert all(p["returncode"] == 0 for p in summary["processes"].values())
+
+
+def test_mcap_holds_every_message_and_the_links_are_exactly_the_network(lockstep_run, fast_config):
+    records, traffic = _traffic(lockstep_run, "lock")
+    keys = Keys("lock")
+    link_topics = {t for t in traffic.topics if "/link/" in t}
+    assert link_topics == {keys.link(s, d) for s, d in fast_config.links}
+    for topic in link_topics:
+        assert traffic.topics[topic] == 120
+    for v in fast_config.network.vehicles:
+        assert traffic.topics[keys.meas(v)] == 120 and traffic.topics[keys.est(v)] == 120
+    assert traffic.topics[keys.truth] == 121 and traffic.last_step == 120
+    assert not traffic.rejected
+    # What every process says it sent is what the log holds (the logger's own counters excepted).
+    stats = traffic.stats
+    assert set(stats) == {"plant", "vehicle-1", "vehicle-2", "vehicle-3", "vehicle-4"}
+    sent = sum(counts["sent"] for counts in stats.values())
+    assert sent == len(records) - len(stats)  # stats are sent after their own count
+    assert all(counts.get("rejected", 0) == 0 and counts.get("missed", 0) == 0 for counts in stats.values())
+    assert all(r.topic.startswith("platoon/lock/") for r in records)
+    assert "[network]" in read_metadata(lockstep_run / "traffic.mcap")["config"]["toml"]
+
+
+def test_run_outputs_exist_and_the_recording_verifies(lockstep_run):
+    summary = json.loads((lockstep_run / "summary.json").read_text())
+    entry = summary["scenarios"][0]
+    assert entry["scenario"] == "nominal" and set(entry["mse"]) == {"1", "2", "3", "4"}
+    assert (lockstep_run / "mse.png").read_bytes()[:4] == b"\x89PNG"
+    rerun = Path(sys.executable).with_name("rerun")
+    done = subprocess.run(
+        [str(rerun), "rrd", "verify", str(lockstep_run / "traffic.rrd")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+
+
+def test_realtime_pace_tracks_like_the_simulation(fast_config_path, fast_gain_book, tmp_path):
+    steps = 40
+    with platoon_up(
+        fast_config_path,
+        tmp_path,
+        "--steps",
+        str(steps),
+        "--pace",
+        "realtime",
+        "--gains",
+        str(fast_gain_book),
+        "--run",
+        "rt",
+    ) as up:
+        _, stderr = up.communicate(timeout=120)
+    assert up.returncode == 0, stderr
+    config, reference = _reference(fast_config_path, fast_gain_book, steps, seed=7)
+    _, traffic = _traffic(tmp_path, "rt")
+    deployed = traffic_result(config, traffic)
+    assert not np.isnan(deployed.estimates).any()
+    missed = sum(c.get("missed", 0) for c in traffic.stats.values())
+    if missed == 0:  # every message made its deadline: then the numbers are the simulation's
+        np.testing.assert_allclose(deployed.estimates, reference.estimates, rtol=0, atol=1e-9)
+    deployed_mse = deployed.mse()[10:, :, 0].mean()
+    reference_mse = reference.mse()[10:, :, 0].mean()
+    assert deployed_mse < 1.5 * reference_mse
+
+
+def _hostile_messages(keys: Keys) -> list[tuple[str, bytes]]:
+    good = {"v": 1, "k": 2, "src": 2, "y": 0.0, "xhat": [0.0] * 12, "vehicles": [1, 2, 3, 4]}
+    return [
+        (keys.link(2, 1), b"\xc1 garbage"),
+        (keys.link(2, 1), msgpack.packb({**good, "v": 9})),
+        (keys.link(2, 1), msgpack.packb({**good, "src": 4})),
+        (keys.link(2, 1), msgpack.packb({**good, "xhat": [float("nan")] * 12})),
+        (keys.link(2, 1), msgpack.packb({**good, "xhat": [0.0] * 11})),
+        (keys.link(2, 1), msgpack.packb({**good, "k": 10**9})),
+        (keys.link(2, 1), msgpack.packb({**good, "k": 1})),  # stale once step 1 is done
+        (keys.link(2, 1), msgpack.packb({**good, "vehicles": [1, 2, 3, 4, 5], "xhat": [0.0] * 15})),
+        (keys.link(3, 1), msgpack.packb({**good, "src": 3})),  # 3 is not an in-neighbour of 1
+        (keys.meas(1), msgpack.packb({"v": 1, "k": -4, "t": 0.0, "y": 1.0})),
+        (keys.meas(2), b"\x00" * (2 << 20)),
+        (keys.est(3), msgpack.packb({"v": 1, "k": 2, "vehicle": 1, "vehicles": [1], "xhat": [0.0] * 3})),
+    ]
+
+
+def test_hostile_messages_are_rejected_and_change_nothing(fast_config_path, fast_gain_book, tmp_path):
+    steps = 400
+    with platoon_up(
+        fast_config_path, tmp_path, "--steps", str(steps), "--gains", str(fast_gain_book), "--run", "hostile"
+    ) as up:
+        endpoint = wait_for_file(tmp_path / "run.json", up, timeout=60)["endpoint"]
+        keys = Keys("hostile")
+        with zenoh.open(zenoh_config("client", 500, connect=[endpoint])) as session:
+            watch = LivelinessWatch(session, keys)
+            assert watch.wait_for({"vehicle-1", "vehicle-2", "vehicle-3", "plant"}, timeout=60)
+            # Start once step 2 is done, so the step-1 message is stale. A well-formed message for a
+            # future step with the right sender cannot be told from the real one without
+            # authentication (see the README), so none of these is one.
+            estimates = session.declare_subscriber(keys.est(1))
+            while msgpack.unpackb(estimates.recv().payload.to_bytes())["k"] < 2:
+                pass
+            estimates.undeclare()
+            publishers = {}
+            rounds = 0
+            while up.poll() is None and "plant" in watch.roles() and rounds < 200:
+                for key, payload in _hostile_messages(keys):
+                    if key not in publishers:
+                        publishers[key] = session.declare_publisher(key)
+                    publishers[key].put(payload)
+                rounds += 1
+            watch.undeclare()
+            for publisher in publishers.values():
+                publisher.undeclare()
+        _, stderr = up.communicate(timeout=180)
+    assert up.returncode == 0, stderr
+    config, reference = _reference(fast_config_path, fast_gain_book, steps, seed=7)
+    _, traffic = _traffic(tmp_path, "hostile")
+    np.testing.assert_allclose(
+        traffic_result(config, traffic).estimates, reference.estimates, rtol=0, atol=1e-9
+    )
+    vehicle_1 = traffic.stats["vehicle-1"]
+    for why in ("malformed", "foreign", "ahead", "stale"):
+        assert vehicle_1.get(f"rejected:{why}", 0) > 0, (why, vehicle_1)
+    assert traffic.stats["vehicle-2"].get("rejected:malformed", 0) > 0  # the oversized measurement
+    assert traffic.stats["plant"].get("rejected:malformed", 0) > 0  # the forged estimate of vehicle 3
+    assert traffic.rejected  # the logger keeps even what it cannot decode

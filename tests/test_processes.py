@@ -1,0 +1,125 @@
+"""The processes on their own: user mistakes, a missing router, a killed logger, a stopped launcher."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from platoon.launcher import free_loopback_port
+from platoon_logger.mcap_log import McapLog, Record, read_records
+from tests.launch import platoon_up, wait_for_file
+
+
+def _run(*arguments: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, *arguments], capture_output=True, text=True, timeout=timeout, check=False
+    )
+
+
+@pytest.mark.parametrize("module", ["plant_sim", "vehicle_agent", "platoon_logger"])
+def test_a_bad_config_is_one_line_and_status_2(module, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[platoon]\nvehicles = 'four'\n")
+    extra = {
+        "vehicle_agent": ["--id", "1", "--gains", str(tmp_path)],
+        "platoon_logger": ["--mcap", str(tmp_path / "x")],
+    }
+    done = _run("-m", module, "--config", str(bad), "--run", "r", *extra.get(module, []))
+    assert done.returncode == 2
+    assert "Traceback" not in done.stderr and "'vehicles' must be an integer" in done.stderr
+
+
+def test_a_missing_gain_file_and_an_unreachable_router_are_clear_errors(
+    fast_config_path, fast_gain_book, tmp_path
+):
+    done = _run(
+        "-m",
+        "vehicle_agent",
+        "--config",
+        str(fast_config_path),
+        "--run",
+        "r",
+        "--id",
+        "2",
+        "--gains",
+        str(tmp_path),
+    )
+    assert (
+        done.returncode == 1
+        and "no gain file for vehicle 2" in done.stderr
+        and "Traceback" not in done.stderr
+    )
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    config = tmp_path / "short.toml"
+    config.write_text(
+        fast_config_path.read_text().replace(
+            "[simulation]", "[deployment]\nstartup_timeout = 0.5\n\n[simulation]"
+        )
+    )
+    done = _run(
+        "-m",
+        "vehicle_agent",
+        "--config",
+        str(config),
+        "--run",
+        "r",
+        "--id",
+        "2",
+        "--gains",
+        str(fast_gain_book),
+        "--connect",
+        endpoint,
+    )
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert f"cannot reach the router at {endpoint}" in done.stderr
+
+
+def test_a_killed_writer_leaves_a_recoverable_mcap(tmp_path):
+    path = tmp_path / "killed.mcap"
+    script = (
+        "import os, signal\n"
+        "from platoon_logger.mcap_log import McapLog, Record\n"
+        f"log = McapLog({str(path)!r}, {{'config': {{'toml': 'x'}}}})\n"
+        "for i in range(20000):\n"
+        "    log.write(Record(f'platoon/r/est/{i % 4 + 1}', i, bytes(100 + i % 7)))\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    assert _run("-c", script).returncode == -signal.SIGKILL
+    records, recovered = read_records(path)
+    assert recovered
+    assert 0.97 * 20000 <= len(records) < 20000
+    assert [r.log_time for r in records] == list(range(len(records)))  # a prefix, in order
+
+
+def test_a_finished_mcap_reads_back_unrecovered(tmp_path):
+    log = McapLog(tmp_path / "ok.mcap", {})
+    for i in range(10):
+        log.write(Record("platoon/r/plant/truth", i, b"\x80"))
+    log.close()
+    records, recovered = read_records(tmp_path / "ok.mcap")
+    assert not recovered and len(records) == 10
+
+
+def test_sigterm_to_the_launcher_stops_every_process(fast_config_path, fast_gain_book, tmp_path):
+    with platoon_up(fast_config_path, tmp_path, "--steps", "100000", "--gains", str(fast_gain_book)) as up:
+        pids = wait_for_file(tmp_path / "processes.json", up, timeout=60)
+        wait_for_file(tmp_path / "run.json", up, timeout=60)
+        deadline = time.monotonic() + 60
+        mcap = tmp_path / "traffic.mcap"
+        while not mcap.is_file() or mcap.stat().st_size < 100_000:  # running, and logged
+            assert time.monotonic() < deadline and up.poll() is None
+            time.sleep(0.05)
+        up.send_signal(signal.SIGTERM)
+        _, stderr = up.communicate(timeout=60)
+    assert up.returncode == 0, stderr
+    for pid in pids.values():
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["scenarios"][0]["steps"] > 10  # it ran, and the summary covers what ran

@@ -1,0 +1,98 @@
+"""The wire schema: round trips, and every malformed message rejected with its reason."""
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from platoon.wire import (
+    MAX_PAYLOAD,
+    Estimate,
+    Keys,
+    LinkMessage,
+    Measurement,
+    Stats,
+    Stop,
+    Truth,
+    WireError,
+    decode,
+    encode,
+    validate_run_name,
+)
+
+KEYS = Keys("test")
+XHAT = np.linspace(-3.0, 8.0, 6)
+
+
+@pytest.mark.parametrize(
+    ("key", "message"),
+    [
+        (KEYS.meas(2), Measurement(3, 0.3, -12.5)),
+        (KEYS.truth, Truth(0, 0.0, (1, 2), XHAT)),
+        (KEYS.link(2, 1), LinkMessage(4, 2, 1.25, XHAT, (1, 2))),
+        (KEYS.est(1), Estimate(4, 1, (1, 2), XHAT)),
+        (KEYS.stop, Stop(300)),
+        (KEYS.stats("vehicle-1"), Stats("vehicle-1", {"sent": 3, "rejected:stale": 1})),
+    ],
+)
+def test_round_trip_is_exact(key, message):
+    decoded = decode(KEYS, key, encode(message))
+    assert type(decoded) is type(message)
+    for name, value in vars(message).items():
+        np.testing.assert_array_equal(getattr(decoded, name), value)
+
+
+def test_floats_travel_as_float64():
+    x = np.array([1 / 3, math.pi, 1e-300, -2.5e300, 0.1, 7.0])
+    decoded = decode(KEYS, KEYS.est(1), encode(Estimate(1, 1, (1, 2), x)))
+    assert decoded.xhat.tobytes() == x.tobytes()
+
+
+def _link(**fields):
+    data = {"v": 1, "k": 5, "src": 2, "y": 1.0, "xhat": XHAT.tolist(), "vehicles": [1, 2]}
+    data.update(fields)
+    return msgpack.packb(data)
+
+
+@pytest.mark.parametrize(
+    ("key", "payload", "reason"),
+    [
+        (KEYS.link(2, 1), b"\xc1\xc1 not msgpack", "not msgpack"),
+        (KEYS.link(2, 1), msgpack.packb([1, 2, 3]), "not a msgpack map"),
+        (KEYS.link(2, 1), _link(v=2), "format version 2 is not 1"),
+        (KEYS.link(2, 1), _link(src=3), "sender 3 does not match the key's 2"),
+        (KEYS.link(2, 1), _link(k=-1), "'k' must be an integer >= 1"),
+        (KEYS.link(2, 1), _link(k=True), "'k' must be an integer"),
+        (KEYS.link(2, 1), _link(y=float("nan")), "'y' must be a finite number"),
+        (KEYS.link(2, 1), _link(xhat=[*XHAT.tolist()[:5], float("inf")]), "6 finite numbers"),
+        (KEYS.link(2, 1), _link(xhat=XHAT.tolist()[:5]), "list of 6 numbers"),
+        (KEYS.link(2, 1), _link(xhat=["a"] * 6), "numbers only"),
+        (KEYS.link(2, 1), _link(vehicles=[1, 1]), "distinct ids"),
+        (KEYS.link(2, 3), _link(), "outside the estimate's vehicles"),
+        (KEYS.link(2, 1), msgpack.packb({"v": 1, "k": 1}), "'src' must be an integer"),
+        ("platoon/test/link/x/1", _link(), "not a vehicle id"),
+        ("platoon/other/link/2/1", _link(), "not in run 'test'"),
+        ("platoon/test/unknown", msgpack.packb({"v": 1}), "unknown key"),
+        (
+            KEYS.est(1),
+            msgpack.packb({"v": 1, "k": 1, "vehicle": 2, "vehicles": [1, 2], "xhat": XHAT.tolist()}),
+            "does not match the key's 1",
+        ),
+        (
+            KEYS.stats("plant"),
+            msgpack.packb({"v": 1, "role": "plant", "counts": {"sent": -1}}),
+            "integers >= 0",
+        ),
+        (KEYS.link(2, 1), b"\x00" * (MAX_PAYLOAD + 1), "exceeds"),
+    ],
+)
+def test_malformed_messages_are_rejected_with_a_reason(key, payload, reason):
+    with pytest.raises(WireError, match=reason):
+        decode(KEYS, key, payload)
+
+
+@pytest.mark.parametrize("run", ["", "a/b", "**", "x" * 65, "run name"])
+def test_run_names_cannot_break_key_expressions(run):
+    with pytest.raises(ValueError, match="run name"):
+        validate_run_name(run)
