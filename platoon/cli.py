@@ -11,12 +11,13 @@ import argparse
 import json
 import os
 import sys
+import tomllib
 from collections.abc import Sequence
 from pathlib import Path
 
 from platoon.ccl import DesignError
 from platoon.compose import render_compose
-from platoon.config import Config, ConfigError, load_config
+from platoon.config import Config, ConfigError, dump_toml, load_config, parse_config
 from platoon.estimation import ErrorModel, FixedModeError
 from platoon.gainbook import (
     GainBookError,
@@ -38,6 +39,7 @@ from platoon.launcher import (
 from platoon.plots import MsePanel, plot_mse
 from platoon.process_args import PACES
 from platoon.simulation import PAPER_RHO, simulate, summarize
+from platoon.survivable import check_network, design_network
 from platoon.wire import Keys, validate_run_name
 from platoon_logger.mcap_log import read_records
 from platoon_logger.rerun_view import write_recording
@@ -225,6 +227,47 @@ def _cmd_compose(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_network_check(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    report = check_network(config.network, config.model)
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=2))
+        return 0
+
+    def names(failures) -> str:
+        return "; ".join(", ".join(map(str, f)) for f in failures) or "none"
+
+    print(f"vehicles {config.network.n}, links {len(config.links)}")
+    print(f"node connectivity {report.node_connectivity}, link connectivity {report.link_connectivity}")
+    print(f"link failures (1 or 2) that break strong connectivity: {names(report.breaking_links)}")
+    print(f"vehicle failures (1 or 2) that break strong connectivity: {names(report.breaking_vehicles)}")
+    print(f"scenarios with fixed modes: {', '.join(report.fixed_mode_failures) or 'none'}")
+    return 0
+
+
+def _cmd_network_design(args: argparse.Namespace) -> int:
+    try:
+        network = design_network(args.vehicles, args.kappa)
+    except ValueError as error:
+        raise NetworkError(str(error)) from None
+    data = load_config(args.base).to_dict()
+    data["name"] = args.out.stem
+    data["platoon"]["vehicles"] = args.vehicles
+    data["network"]["links"] = [list(link) for link in network.links]
+    text = (
+        f"# {args.kappa}-node and {args.kappa}-link connected network for {args.vehicles} vehicles "
+        f"({len(network.links)} links), from `platoon network design`; other settings from {args.base}.\n"
+    ) + dump_toml(data)
+    written = parse_config(tomllib.loads(text), str(args.out))  # what we write must load
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text)
+    print(
+        f"wrote {args.out}: {len(network.links)} links, node connectivity "
+        f"{written.network.node_connectivity()}, link connectivity {written.network.link_connectivity()}"
+    )
+    return 0
+
+
 def _run_name(text: str) -> str:
     try:
         return validate_run_name(text)
@@ -292,6 +335,21 @@ def _parser() -> argparse.ArgumentParser:
     )
     compose.add_argument("--out", type=Path, help="file to write (default: standard output)")
     compose.set_defaults(run_command=_cmd_compose)
+
+    network = sub.add_parser("network", help="survivable networks: check one, or design one")
+    network_sub = network.add_subparsers(dest="network_command", required=True, metavar="ACTION")
+    check = network_sub.add_parser("check", help="connectivity, failures that break it, fixed modes")
+    check.add_argument("config", help="TOML config file")
+    check.add_argument("--json", action="store_true", help="print the report as JSON")
+    check.set_defaults(run_command=_cmd_network_check)
+    make = network_sub.add_parser("design", help="a K-node and K-link connected network with few links")
+    make.add_argument("--vehicles", type=_positive_int, required=True)
+    make.add_argument("--kappa", type=_positive_int, required=True)
+    make.add_argument("--out", type=Path, required=True, help="config file to write")
+    make.add_argument(
+        "--base", type=Path, default=Path("configs/paper.toml"), help="config for the other settings"
+    )
+    make.set_defaults(run_command=_cmd_network_design)
     return parser
 
 

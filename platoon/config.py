@@ -34,6 +34,7 @@ __all__ = [
     "PlatoonSettings",
     "SimulationSettings",
     "ZenohSettings",
+    "dump_toml",
     "load_config",
     "parse_config",
 ]
@@ -364,3 +365,26 @@ def load_config(path: str | Path) -> Config:
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: not valid TOML ({error})") from None
     return parse_config(data, str(path))
+
+
+def dump_toml(data: dict[str, Any]) -> str:
+    """TOML text of plain config data (top-level keys, then one table per section).
+
+    Enough for configs: strings, booleans, numbers and lists of them.
+    """
+    lines = [f"{key} = {_toml_value(value)}" for key, value in data.items() if not isinstance(value, dict)]
+    for section, table in data.items():
+        if isinstance(table, dict):
+            lines.append(f"\n[{section}]")
+            lines.extend(f"{key} = {_toml_value(value)}" for key, value in table.items())
+    return "\n".join(lines) + "\n"
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a valid TOML basic string
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -114,14 +114,16 @@ def write_gain_book(
     directory: str | Path,
     progress: Callable[[str], None] | None = None,
     workers: int = 1,
+    only: Sequence[str] | None = None,
 ) -> list[DesignedScenario]:
     """Design every failure scenario of ``config`` and write the book to ``directory``.
 
     Scenarios are independent, so ``workers > 1`` designs them in that many
-    spawned processes (one SDP solver each).
+    spawned processes (one SDP solver each). ``only`` restricts the book to the
+    named scenario ids (a benchmark that needs the nominal gains, say).
     """
     directory = Path(directory)
-    scenarios = failure_scenarios(config.network)
+    scenarios = [s for s in failure_scenarios(config.network) if only is None or s.id in only]
     designed: dict[str, DesignedScenario] = {}
 
     def report(done: DesignedScenario) -> None:

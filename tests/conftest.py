@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from platoon.config import Config, parse_config
+from platoon.config import Config, dump_toml, parse_config
 from platoon.gainbook import write_gain_book
 
 REPO = Path(__file__).resolve().parent.parent
@@ -26,24 +26,9 @@ def paper_data(**overrides) -> dict:
 
 
 def write_toml(path: Path, data: dict) -> Path:
-    """Write plain nested data (tables, numbers, strings, lists) as TOML."""
-    lines = [f"{key} = {_toml_value(value)}" for key, value in data.items() if not isinstance(value, dict)]
-    for section, table in data.items():
-        if isinstance(table, dict):
-            lines.append(f"\n[{section}]")
-            lines.extend(f"{key} = {_toml_value(value)}" for key, value in table.items())
-    path.write_text("\n".join(lines) + "\n")
+    """Write config data as a TOML file."""
+    path.write_text(dump_toml(data))
     return path
-
-
-def _toml_value(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    return repr(value)
 
 
 #: The paper setup with a stability-only CCL (alpha = 1): one or two SDPs per scenario.

@@ -1,0 +1,182 @@
+"""Deployment speed: lockstep steps per second and per-step latency, beside a raw Zenoh ping-pong.
+
+    python benchmarks/deployment.py [--steps 1000] [--repeats 3] [--out benchmarks/results/deployment.json]
+
+Everything runs on loopback in this one run, so the ratios between the rows are
+what to read on a shared machine: medians over ``--repeats`` runs.
+Step latency is, per step, the time from the logger receiving the true state to
+it receiving the last vehicle's estimate of that step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zenoh
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from platoon.config import load_config, parse_config  # noqa: E402
+from platoon.gainbook import write_gain_book  # noqa: E402
+from platoon.launcher import free_loopback_port  # noqa: E402
+from platoon.transport import zenoh_config  # noqa: E402
+from platoon_logger.mcap_log import read_records  # noqa: E402
+from tests.conftest import write_toml  # noqa: E402
+
+
+def _pong(endpoint: str, ready) -> None:
+    with zenoh.open(zenoh_config("client", 500, connect=[endpoint])) as session:
+        publisher = session.declare_publisher("bench/pong")
+        subscriber = session.declare_subscriber("bench/ping", lambda sample: publisher.put(sample.payload))
+        ready.set()
+        time.sleep(3600)
+        subscriber.undeclare()
+
+
+def zenoh_ping_pong(round_trips: int = 2000, payload: int = 505) -> dict:
+    """Round trip through a Python router between two processes, microseconds."""
+    port = free_loopback_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = zenoh.open(zenoh_config("router", 500, listen=[endpoint]))
+    context = multiprocessing.get_context("spawn")
+    ready = context.Event()
+    pong = context.Process(target=_pong, args=(endpoint, ready), daemon=True)
+    pong.start()
+    try:
+        ready.wait(30)
+        with zenoh.open(zenoh_config("client", 500, connect=[endpoint])) as session:
+            replies = session.declare_subscriber("bench/pong")
+            ping = session.declare_publisher("bench/ping")
+            time.sleep(0.5)
+            times = []
+            data = bytes(payload)
+            for _ in range(round_trips):
+                start = time.perf_counter()
+                ping.put(data)
+                replies.recv()
+                times.append((time.perf_counter() - start) * 1e6)
+            replies.undeclare()
+            ping.undeclare()
+    finally:
+        pong.terminate()
+        pong.join()
+        router.close()
+    return {"p50_us": float(np.percentile(times, 50)), "p99_us": float(np.percentile(times, 99))}
+
+
+def ring_with_chords(n: int) -> list[list[int]]:
+    """Bidirectional ring plus a chord from every vehicle to the one two ahead."""
+    links = set()
+    for i in range(1, n + 1):
+        nxt = i % n + 1
+        links |= {(i, nxt), (nxt, i), (i, (i + 1) % n + 1)}
+    return [list(link) for link in sorted(links)]
+
+
+def make_config(directory: Path, n: int) -> Path:
+    data = load_config(REPO / "configs" / "paper.toml").to_dict()
+    data["name"] = f"bench{n}"
+    data["platoon"]["vehicles"] = n
+    data["network"]["links"] = ring_with_chords(n) if n > 4 else data["network"]["links"]
+    data["design"].update(alpha=1.0, max_iterations=5)
+    path = write_toml(directory / f"bench{n}.toml", data)
+    gains = directory / f"gains{n}"
+    write_gain_book(parse_config(data), gains, only=["nominal"])
+    return path
+
+
+def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dict:
+    command = [
+        sys.executable,
+        "-m",
+        "platoon.cli",
+        "up",
+        str(config),
+        "--gains",
+        str(gains),
+        "--out",
+        str(out),
+        "--steps",
+        str(steps),
+        "--pace",
+        pace,
+    ]
+    subprocess.run(command, check=True, capture_output=True, cwd=REPO)
+    records, _ = read_records(out / "traffic.mcap")
+    truth, last_estimate = {}, {}
+    for record in records:
+        if record.topic.endswith("/plant/truth"):
+            truth[msgpack.unpackb(record.data)["k"]] = record.log_time
+        elif "/est/" in record.topic:
+            k = msgpack.unpackb(record.data)["k"]
+            last_estimate[k] = max(last_estimate.get(k, 0), record.log_time)
+    steps_done = sorted(k for k in last_estimate if k in truth)
+    latency = np.array([(last_estimate[k] - truth[k]) / 1e6 for k in steps_done])
+    span = (truth[steps_done[-1]] - truth[steps_done[0]]) / 1e9
+    summary = json.loads((out / "summary.json").read_text())["scenarios"][0]
+    missed = sum(c.get("missed", 0) for c in summary["deployment"]["stats"].values())
+    late = summary["deployment"]["stats"].get("plant", {}).get("late", 0)
+    return {
+        "steps_per_s": (len(steps_done) - 1) / span,
+        "latency_p50_ms": float(np.percentile(latency, 50)),
+        "latency_p99_ms": float(np.percentile(latency, 99)),
+        "missed": missed,
+        "late": late,
+    }
+
+
+def main(steps: int, repeats: int, out: Path) -> dict:
+    results: dict = {"zenoh_round_trip": [], "runs": {}}
+    with tempfile.TemporaryDirectory() as scratch:
+        scratch = Path(scratch)
+        configs = {n: make_config(scratch, n) for n in (4, 8)}
+        for _ in range(repeats):
+            results["zenoh_round_trip"].append(zenoh_ping_pong())
+            for n, config in configs.items():
+                run = run_once(config, scratch / f"gains{n}", scratch / f"run{n}", steps, "lockstep")
+                results["runs"].setdefault(f"lockstep-{n}", []).append(run)
+            realtime = run_once(configs[4], scratch / "gains4", scratch / "rt4", 100, "realtime")
+            results["runs"].setdefault("realtime-4", []).append(realtime)
+    median = {
+        name: {key: statistics.median(r[key] for r in runs) for key in runs[0]}
+        for name, runs in results["runs"].items()
+    }
+    ping = {
+        key: statistics.median(r[key] for r in results["zenoh_round_trip"]) for key in ("p50_us", "p99_us")
+    }
+    results["median"] = median
+    results["median_zenoh_round_trip"] = ping
+    print(f"raw Zenoh round trip via router: p50 {ping['p50_us']:.0f} us, p99 {ping['p99_us']:.0f} us")
+    print(
+        f"{'run':<14} {'steps/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'missed':>7} {'late':>5}  p50 / round trip"
+    )
+    for name, row in median.items():
+        ratio = row["latency_p50_ms"] * 1000 / ping["p50_us"]
+        print(
+            f"{name:<14} {row['steps_per_s']:8.0f} {row['latency_p50_ms']:8.2f} {row['latency_p99_ms']:8.2f} "
+            f"{row['missed']:7.0f} {row['late']:5.0f}  {ratio:6.1f}"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {out}")
+    return results
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "deployment.json")
+    arguments = parser.parse_args()
+    main(arguments.steps, arguments.repeats, arguments.out)

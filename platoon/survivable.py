@@ -1,0 +1,105 @@
+"""Survivable networks: which failures a network tolerates, and networks built to tolerate k - 1.
+
+A directed network that is k-node and k-link connected stays strongly connected
+after any k - 1 vehicles or any k - 1 links fail, which is what the distributed
+observer needs to keep every survivor tracking every survivor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations
+
+from platoon.estimation import ErrorModel
+from platoon.graph import Network
+from platoon.model import VehicleModel
+
+__all__ = ["NetworkReport", "check_network", "design_network"]
+
+
+@dataclass(frozen=True)
+class NetworkReport:
+    """What :func:`check_network` found.
+
+    Attributes
+    ----------
+    node_connectivity, link_connectivity : int
+        Of the nominal network.
+    breaking_links, breaking_vehicles : list of tuples
+        Single and double failures after which the network is no longer strongly connected.
+    fixed_mode_failures : list of str
+        Scenarios (nominal or single failures that keep strong connectivity) with fixed modes.
+    """
+
+    node_connectivity: int
+    link_connectivity: int
+    breaking_links: list[tuple[tuple[int, int], ...]]
+    breaking_vehicles: list[tuple[int, ...]]
+    fixed_mode_failures: list[str]
+
+    def to_dict(self) -> dict:
+        return {
+            "node_connectivity": self.node_connectivity,
+            "link_connectivity": self.link_connectivity,
+            "breaking_links": [[list(link) for link in failure] for failure in self.breaking_links],
+            "breaking_vehicles": [list(failure) for failure in self.breaking_vehicles],
+            "fixed_mode_failures": self.fixed_mode_failures,
+        }
+
+
+def _without(network: Network, vehicles=(), links=()) -> Network:
+    for src, dst in links:
+        network = network.without_link(src, dst)
+    for vehicle in vehicles:
+        network = network.without_vehicle(vehicle)
+    return network
+
+
+def check_network(network: Network, model: VehicleModel, depth: int = 2) -> NetworkReport:
+    """Connectivity, the failures of up to ``depth`` links or vehicles that break it, fixed modes."""
+    breaking_links = [
+        failure
+        for size in range(1, depth + 1)
+        for failure in combinations(network.links, size)
+        if not _without(network, links=failure).is_strongly_connected()
+    ]
+    breaking_vehicles = [
+        failure
+        for size in range(1, min(depth, network.n - 2) + 1)
+        for failure in combinations(network.vehicles, size)
+        if not _without(network, vehicles=failure).is_strongly_connected()
+    ]
+    candidates = {"nominal": network}
+    candidates |= {f"link-{s}-{d}": network.without_link(s, d) for s, d in network.links}
+    candidates |= {f"node-{v}": network.without_vehicle(v) for v in network.vehicles} if network.n > 2 else {}
+    fixed = [
+        name
+        for name, candidate in candidates.items()
+        if candidate.is_strongly_connected() and ErrorModel(model, candidate).fixed_modes().size
+    ]
+    return NetworkReport(
+        network.node_connectivity(), network.link_connectivity(), breaking_links, breaking_vehicles, fixed
+    )
+
+
+def design_network(vehicles: int, kappa: int) -> Network:
+    """A directed network that is ``kappa``-node and ``kappa``-link connected, with few links.
+
+    Starts from the circulant in which every vehicle sends to the next ``kappa``
+    (mod n), and to the previous ``kappa``, then removes links one at a time, in
+    a fixed order, while both connectivities stay at least ``kappa``.
+    Deterministic: the same arguments always give the same network.
+    """
+    if not 1 <= kappa < vehicles:
+        raise ValueError(f"kappa must be in 1..{vehicles - 1} for {vehicles} vehicles, got {kappa}")
+    ids = tuple(range(1, vehicles + 1))
+    links = sorted(
+        {(i, (i - 1 + s) % vehicles + 1) for i in ids for s in range(1, kappa + 1)}
+        | {(i, (i - 1 - s) % vehicles + 1) for i in ids for s in range(1, kappa + 1)}
+    )
+    network = Network(ids, tuple(links))
+    for link in sorted(links, key=lambda l: (-((l[1] - l[0]) % vehicles), l)):
+        candidate = network.without_link(*link)
+        if candidate.node_connectivity() >= kappa and candidate.link_connectivity() >= kappa:
+            network = candidate
+    return network

@@ -1,0 +1,95 @@
+import subprocess
+import sys
+
+import pytest
+
+from platoon.config import load_config
+from platoon.graph import Network
+from platoon.model import VehicleModel
+from platoon.survivable import check_network, design_network
+from tests.conftest import PAPER
+
+MODEL = VehicleModel(T=0.1, tau=0.5)
+
+
+def test_paper_network_survives_any_single_failure_but_not_every_double():
+    report = check_network(load_config(PAPER).network, MODEL)
+    assert (report.node_connectivity, report.link_connectivity) == (2, 2)
+    assert all(len(failure) == 2 for failure in report.breaking_links)
+    assert ((1, 2), (3, 2)) in report.breaking_links  # vehicle 2 then only hears... nobody
+    assert report.breaking_vehicles == [(1, 3), (2, 4)]
+    assert report.fixed_mode_failures == []
+
+
+def test_a_ring_breaks_at_every_link():
+    ring = Network((1, 2, 3), ((1, 2), (2, 3), (3, 1)))
+    report = check_network(ring, MODEL, depth=1)
+    assert report.breaking_links == [((1, 2),), ((2, 3),), ((3, 1),)]
+
+
+@pytest.mark.parametrize(("vehicles", "kappa"), [(4, 1), (5, 2), (8, 3), (10, 2)])
+def test_designed_networks_have_the_connectivity_with_the_fewest_links(vehicles, kappa):
+    network = design_network(vehicles, kappa)
+    assert network.node_connectivity() >= kappa and network.link_connectivity() >= kappa
+    # Every vehicle must hear and be heard by at least kappa others, so n * kappa links is the floor.
+    assert len(network.links) == vehicles * kappa
+    assert design_network(vehicles, kappa) == network  # deterministic
+    # Any kappa - 1 vehicle failures keep it strongly connected.
+    assert not check_network(network, MODEL, depth=kappa - 1).breaking_vehicles
+
+
+@pytest.mark.parametrize(("vehicles", "kappa"), [(4, 4), (4, 0)])
+def test_impossible_connectivity_is_refused(vehicles, kappa):
+    with pytest.raises(ValueError, match="kappa must be in"):
+        design_network(vehicles, kappa)
+
+
+def test_network_commands(tmp_path):
+    out = tmp_path / "k2.toml"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "platoon.cli",
+            "network",
+            "design",
+            "--vehicles",
+            "6",
+            "--kappa",
+            "2",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    assert load_config(out).network.node_connectivity() == 2
+    done = subprocess.run(
+        [sys.executable, "-m", "platoon.cli", "network", "check", str(out)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert "node connectivity 2, link connectivity 2" in done.stdout
+    assert "vehicle failures (1 or 2) that break strong connectivity:" in done.stdout
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "platoon.cli",
+            "network",
+            "design",
+            "--vehicles",
+            "3",
+            "--kappa",
+            "3",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert done.returncode == 2 and "Traceback" not in done.stderr and "kappa must be in 1..2" in done.stderr
