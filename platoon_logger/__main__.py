@@ -30,7 +30,8 @@ STOP_GRACE = 2.0
 def main(config: Config, config_text: str, run: str, connect: str, mcap: Path, rrd: Path | None) -> int:
     """Record run ``run`` until it stops; returns the exit status."""
     keys = Keys(run)
-    traffic = RunTraffic()
+    records: list[Record] = []
+    stats_from: set[str] = set()
     log = McapLog(mcap, {"config": {"toml": config_text, "run": run}})
     try:
         with (
@@ -42,25 +43,29 @@ def main(config: Config, config_text: str, run: str, connect: str, mcap: Path, r
             watch = LivelinessWatch(node.session, keys)
             node.announce()
             ends_at = None
+            stats_prefix = keys.stats("")
             seen: set[str] = set()  # every process that was alive during the run
             while not stop.is_set():
                 seen |= watch.roles() - {"logger"}
-                if ends_at is not None and (seen <= set(traffic.stats) or time.monotonic() > ends_at):
+                if ends_at is not None and (seen <= stats_from or time.monotonic() > ends_at):
                     break
                 item = inbox.get(timeout=0.1)
                 if item is None:
                     continue
+                # Decoding waits for the end: during the run the logger only stores bytes.
                 record = Record(item[0], time.time_ns(), item[1])
                 log.write(record)
-                traffic.add(keys, record)
+                records.append(record)
                 node.counts["received"] += 1
-                if ends_at is None and traffic.last_step is not None:
+                if record.topic.startswith(stats_prefix):
+                    stats_from.add(record.topic[len(stats_prefix) :])
+                elif ends_at is None and record.topic == keys.stop:
                     ends_at = time.monotonic() + STOP_GRACE
             watch.undeclare()
     finally:
         log.close()
     if rrd is not None:
-        write_recording(rrd, run, config, traffic)
+        write_recording(rrd, run, config, RunTraffic.from_records(keys, records))
     return 0
 
 
