@@ -5,6 +5,11 @@ predecessor, all at the same speed) perturbed by the configured spread, then
 evolves every vehicle by ``x_{k+1} = A x_k + B u_k`` with the configured inputs
 and measures ``y^i_k = p^i_k + r^i_k``, ``r ~ N(0, noise_variance)``.
 
+Inputs (``[inputs] model``): ``nca`` is the paper's white random input;
+``cacc`` is a leader tracking a speed profile and followers holding the spacing
+with a constant-time-headway controller (see :func:`cacc_inputs`), plus a white
+disturbance.
+
 All randomness comes from one seeded generator, drawn in a fixed order (initial
 state, then per step the inputs then the noise), so the in-process simulation
 and the plant process produce the same trajectory from the same seed.
@@ -12,11 +17,13 @@ and the plant process produce the same trajectory from the same seed.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from platoon.config import Config
+from platoon.config import Config, InputSettings
 
-__all__ = ["Plant", "planned_formation"]
+__all__ = ["Plant", "cacc_inputs", "leader_speed", "planned_formation"]
 
 
 def planned_formation(config: Config) -> np.ndarray:
@@ -27,6 +34,34 @@ def planned_formation(config: Config) -> np.ndarray:
     x0[:, 0] = config.initial.leader_position - gap * np.arange(n)
     x0[:, 1] = speed
     return x0.ravel()
+
+
+def leader_speed(settings: InputSettings, speed: float, t: float) -> float:
+    """Speed the leader tracks at time ``t`` (``speed`` is the initial one)."""
+    match settings.profile:
+        case "sinusoid":
+            return speed + settings.amplitude * math.sin(2 * math.pi * t / settings.period)
+        case "braking":
+            return speed if t < settings.brake_at else settings.brake_to
+    return speed
+
+
+def cacc_inputs(config: Config, x: np.ndarray, t: float) -> np.ndarray:
+    """(n,) inputs of a leader tracking its speed profile and followers keeping ``d = h v + D``.
+
+    Follower i commands ``a_i* = kp e_i + kd (v_{i-1} - v_i - h a_i)`` with the
+    spacing error ``e_i = p_{i-1} - p_i - (h v_i + D)`` (constant time headway);
+    the leader commands ``a_0* = kd (v_ref(t) - v_0)``. The paper's ``B = [0, 0, 1/tau]``
+    has no factor ``T``, so the acceleration settles at ``u / T``: the input is
+    ``u = T a*``.
+    """
+    s, platoon = config.inputs, config.platoon
+    p, v, a = x.reshape(-1, 3).T
+    commanded = np.empty(p.size)
+    commanded[0] = s.kd * (leader_speed(s, config.initial.speed, t) - v[0])
+    e = p[:-1] - p[1:] - (platoon.h * v[1:] + platoon.D)
+    commanded[1:] = s.kp * e + s.kd * (v[:-1] - v[1:] - platoon.h * a[1:])
+    return platoon.T * commanded
 
 
 class Plant:
@@ -53,6 +88,7 @@ class Plant:
         self._A_g = config.model.A_g(n)
         self._B_g = config.model.B_g(n)
         self._C_g = config.model.C_g(n)
+        self._config = config
         self._input_std = np.sqrt(config.inputs.variance)
         self._noise_std = np.sqrt(config.noise_variance)
         spread = np.tile(config.initial.std, n)
@@ -63,6 +99,8 @@ class Plant:
         """Advance to sample ``k + 1`` and return the (n,) measurements ``y_k``."""
         n = self._B_g.shape[1]
         u = self._input_std * self._rng.standard_normal(n)  # nearly-constant-acceleration input
+        if self._config.inputs.model == "cacc":
+            u += cacc_inputs(self._config, self.x, self.k * self._config.platoon.T)
         r = self._noise_std * self._rng.standard_normal(n)
         self.x = self._A_g @ self.x + self._B_g @ u  # x_k = A_g x_{k-1} + B_g u_{k-1}
         self.k += 1

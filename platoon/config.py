@@ -113,10 +113,25 @@ class PlatoonSettings:
 
 @dataclass(frozen=True)
 class InputSettings:
-    """Inputs of the vehicles; ``nca`` draws a white input of the given variance."""
+    """Inputs of the vehicles.
+
+    ``nca`` (the paper's): every input is white noise of ``variance``.
+    ``cacc``: the leader tracks a speed ``profile`` (``constant``, ``sinusoid`` of
+    ``amplitude`` m/s and ``period`` s, or ``braking`` to ``brake_to`` m/s at
+    ``brake_at`` s) and every follower holds ``d = h v + D`` with a
+    constant-time-headway controller of gains ``kp``, ``kd``; ``variance`` is then
+    a white disturbance on every input. The observer treats inputs as unknown either way.
+    """
 
     model: str
     variance: float
+    profile: str
+    amplitude: float
+    period: float
+    brake_at: float
+    brake_to: float
+    kp: float
+    kd: float
 
 
 @dataclass(frozen=True)
@@ -232,8 +247,20 @@ SCHEMA: dict[str, dict[str, _Key]] = {
         "noise_variance": _Key(float, check=_positive, rule="must be > 0"),
     },
     "inputs": {
-        "model": _Key(str, "nca", lambda v: v == "nca", "must be 'nca'"),
+        "model": _Key(str, "nca", lambda v: v in ("nca", "cacc"), "must be 'nca' or 'cacc'"),
         "variance": _Key(float, check=_positive, rule="must be > 0"),
+        "profile": _Key(
+            str,
+            "constant",
+            lambda v: v in ("constant", "sinusoid", "braking"),
+            "must be constant, sinusoid or braking",
+        ),
+        "amplitude": _Key(float, 2.0, _non_negative, "must be >= 0"),
+        "period": _Key(float, 10.0, _positive, "must be > 0"),
+        "brake_at": _Key(float, 10.0, _non_negative, "must be >= 0"),
+        "brake_to": _Key(float, 10.0, _non_negative, "must be >= 0"),
+        "kp": _Key(float, 0.45, _positive, "must be > 0"),
+        "kd": _Key(float, 0.25, _positive, "must be > 0"),
     },
     "initial": {
         "leader_position": _Key(float, 0.0),

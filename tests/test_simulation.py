@@ -3,13 +3,17 @@
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from plant_sim.plant import Plant
+from platoon.config import parse_config
 from platoon.estimation import CentralizedKalman, ErrorModel
 from platoon.gainbook import load_vehicle_gains
 from platoon.simulation import simulate
+from tests.conftest import paper_data
 
 
 def _nominal(config, book):
@@ -122,3 +126,22 @@ def test_bad_step_counts_are_refused(fast_config_path, steps):
         check=False,
     )
     assert done.returncode == 2 and "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize(("profile", "final_speed"), [("constant", 20.0), ("braking", 10.0)])
+def test_cacc_plant_holds_the_spacing_while_the_leader_follows_its_profile(profile, final_speed):
+    config = parse_config(
+        paper_data(inputs={"model": "cacc", "variance": 1e-4, "profile": profile, "brake_at": 5.0})
+    )
+    plant = Plant(config, seed=2)
+    for _ in range(600):
+        plant.step()
+    p, v, _ = plant.x.reshape(4, 3).T
+    np.testing.assert_allclose(v, final_speed, atol=0.3)
+    np.testing.assert_allclose(p[:-1] - p[1:], config.platoon.h * v[1:] + config.platoon.D, atol=0.5)
+
+
+def test_the_observer_tracks_a_cacc_platoon_it_does_not_model(fast_config, fast_gain_book):
+    config = replace(fast_config, inputs=replace(fast_config.inputs, model="cacc", profile="braking"))
+    result = simulate(config, _nominal(config, fast_gain_book), steps=300, seed=1)
+    assert result.mse()[100:, :, 0].mean() < 10 * config.noise_variance
