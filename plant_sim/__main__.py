@@ -28,11 +28,15 @@ log = logging.getLogger("platoon")
 def _wait_for_estimates(
     node: Node, inbox: Inbox, watch: LivelinessWatch, k: int, timeout: float, stop: threading.Event
 ) -> None:
-    """Block until every live vehicle has published its estimate of step ``k``."""
+    """Block until every vehicle alive at the start of step ``k`` (and still alive) has estimated it.
+
+    A vehicle that joins during the step is not waited for: it has missed the step's measurement.
+    """
     heard: set[str] = set()
+    started = {role for role in watch.roles() if role.startswith("vehicle-")}
     deadline = time.monotonic() + timeout
     while not stop.is_set():
-        waiting = {role for role in watch.roles() if role.startswith("vehicle-")} - heard
+        waiting = (started & watch.roles()) - heard
         if not waiting:
             return
         remaining = deadline - time.monotonic()

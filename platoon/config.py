@@ -29,8 +29,10 @@ __all__ = [
     "ConfigError",
     "DeploymentSettings",
     "DesignSettings",
+    "FaultSettings",
     "InitialSettings",
     "InputSettings",
+    "LinkLoss",
     "PlatoonSettings",
     "SimulationSettings",
     "ZenohSettings",
@@ -187,6 +189,28 @@ class DeploymentSettings:
 
 
 @dataclass(frozen=True)
+class LinkLoss:
+    """Packet loss on one link: Bernoulli ``p``, or Gilbert-Elliott when ``p_bad > 0``.
+
+    Gilbert-Elliott: a good link turns bad with probability ``p`` per message and
+    a bad one good again with ``p_bad``; every message sent while bad is lost.
+    """
+
+    src: int
+    dst: int
+    p: float
+    p_bad: float = 0.0
+
+
+@dataclass(frozen=True)
+class FaultSettings:
+    """Emulated network faults and how they are detected."""
+
+    silence_steps: int
+    loss: tuple[LinkLoss, ...]
+
+
+@dataclass(frozen=True)
 class Config:
     """A validated configuration. Build it with :func:`load_config` or :func:`parse_config`."""
 
@@ -201,6 +225,7 @@ class Config:
     simulation: SimulationSettings
     zenoh: ZenohSettings
     deployment: DeploymentSettings
+    faults: FaultSettings
 
     @property
     def model(self) -> VehicleModel:
@@ -226,6 +251,10 @@ class Config:
             "simulation": asdict(self.simulation),
             "zenoh": asdict(self.zenoh),
             "deployment": asdict(self.deployment),
+            "faults": {
+                "silence_steps": self.faults.silence_steps,
+                "loss": [{"link": [l.src, l.dst], "p": l.p, "p_bad": l.p_bad} for l in self.faults.loss],
+            },
         }
 
     def design_fingerprint(self) -> str:
@@ -302,7 +331,33 @@ SCHEMA: dict[str, dict[str, _Key]] = {
         "deadline": _Key(float, 0.05, _positive, "must be > 0"),
         "startup_timeout": _Key(float, 30.0, _positive, "must be > 0"),
     },
+    "faults": {
+        "silence_steps": _Key(int, 3, _positive, "must be >= 1"),
+        "loss": _Key(
+            list,
+            [],
+            lambda v: all(_is_loss_entry(entry) for entry in v),
+            "must be a list of {link = [src, dst], p = P} (and optionally p_bad), probabilities in [0, 1]",
+        ),
+    },
 }
+
+
+def _is_probability(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and 0 <= value <= 1
+
+
+def _is_loss_entry(entry: Any) -> bool:
+    return (
+        isinstance(entry, dict)
+        and set(entry) <= {"link", "p", "p_bad"}
+        and isinstance(entry.get("link"), list)
+        and len(entry["link"]) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in entry["link"])
+        and _is_probability(entry.get("p"))
+        and _is_probability(entry.get("p_bad", 0.0))
+    )
+
 
 _TOP_LEVEL = {
     "name": _Key(str, "platoon"),
@@ -366,7 +421,19 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
         simulation=simulation,
         zenoh=ZenohSettings(**sections["zenoh"]),
         deployment=DeploymentSettings(**sections["deployment"]),
+        faults=FaultSettings(
+            silence_steps=sections["faults"]["silence_steps"],
+            loss=tuple(
+                LinkLoss(
+                    entry["link"][0], entry["link"][1], float(entry["p"]), float(entry.get("p_bad", 0.0))
+                )
+                for entry in sections["faults"]["loss"]
+            ),
+        ),
     )
+    for loss in config.faults.loss:
+        if (loss.src, loss.dst) not in links:
+            raise ConfigError(f"{source}: [faults] loss on {loss.src} -> {loss.dst}, which is not a link")
     try:
         config.network.require_strongly_connected()
     except NetworkError as error:
@@ -414,4 +481,6 @@ def _toml_value(value: Any) -> str:
         return json.dumps(value)  # a JSON string is a valid TOML basic string
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
     return repr(value)

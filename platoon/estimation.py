@@ -16,6 +16,7 @@ Everything here is pure numpy/scipy: arrays in, arrays out.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -55,7 +56,7 @@ def mse_by_state(covariance_diagonal: np.ndarray, n: int) -> np.ndarray:
     ----------
     covariance_diagonal : (..., 3 n) array
         Error variance of every entry of one platoon estimate (the leading axes
-        may index vehicles or time).
+        may index vehicles or time). NaN entries are left out of the means.
     n : int
         Number of vehicles in the estimate.
 
@@ -65,8 +66,10 @@ def mse_by_state(covariance_diagonal: np.ndarray, n: int) -> np.ndarray:
         Mean over vehicles of the ``p``, ``v`` and ``a`` variances, then the mean
         over all ``3 n`` entries.
     """
-    parts = covariance_diagonal.reshape(*covariance_diagonal.shape[:-1], n, 3).mean(axis=-2)
-    total = covariance_diagonal.mean(axis=-1, keepdims=True)
+    with warnings.catch_warnings():  # NaN entries (states an estimate lacks) are left out
+        warnings.simplefilter("ignore", RuntimeWarning)
+        parts = np.nanmean(covariance_diagonal.reshape(*covariance_diagonal.shape[:-1], n, 3), axis=-2)
+        total = np.nanmean(covariance_diagonal, axis=-1, keepdims=True)
     return np.concatenate([parts, total], axis=-1)
 
 

@@ -198,8 +198,9 @@ def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
     """The run's trajectories as a one-run :class:`SimulationResult`, centralized KF included.
 
     Sample 0 of every estimate is the planned formation (what each vehicle
-    starts from); a step a vehicle never published is NaN. The centralized
-    filter runs on the measurements the plant published.
+    starts from); a step a vehicle never published, and the states of vehicles
+    an estimate no longer covers, are NaN. The centralized filter runs on the
+    measurements the plant published, for the whole configured platoon.
     """
     vehicles = config.network.vehicles
     n = len(vehicles)
@@ -214,9 +215,9 @@ def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
     prior = planned_formation(config)[states]
     estimates[0, 0, :] = prior
     for slot, vehicle in enumerate(vehicles):
-        for k, (_, xhat) in traffic.estimates.get(vehicle, {}).items():
-            if k <= steps:
-                estimates[0, k, slot] = xhat
+        for k, (estimated, xhat) in traffic.estimates.get(vehicle, {}).items():
+            if k <= steps:  # after a failure an estimate covers fewer vehicles: the rest stays NaN
+                estimates[0, k, slot, state_indices(estimated)] = xhat
     filter_ = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
     kalman[0, 0] = prior
     for k in range(1, steps + 1):
@@ -238,5 +239,17 @@ def run_summary(
         "rejected_in_log": dict(traffic.rejected),
         "stats": traffic.stats,
         "recovered_log": recovered,
+        "events": [
+            {
+                "k": e.k,
+                "vehicle": e.vehicle,
+                "scenario": e.scenario,
+                "vehicles": list(e.vehicles),
+                "dead": list(e.dead),
+                "down": [list(link) for link in e.down],
+                "reason": e.reason,
+            }
+            for e in traffic.events
+        ],
     }
     return entry

@@ -11,6 +11,7 @@ scenario) and the observers see the states and measurements of their vehicles.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -134,7 +135,8 @@ def summarize(
     ``ratio`` divides each vehicle's MSE by the centralized filter's.
     ``predicted`` is the (n, 4) Lyapunov prediction for the same gains, if given.
     """
-    with np.errstate(invalid="ignore"):  # a vehicle without any estimate there gets NaN
+    with warnings.catch_warnings():  # a vehicle without any estimate there gets NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
         mse = np.nanmean(result.mse()[steady_from:], axis=0)
     kalman = result.kalman_mse()[steady_from:].mean(axis=0)
     entry: dict[str, Any] = {

@@ -6,10 +6,16 @@ Keys of a run ``RUN``:
 ``platoon/RUN/plant/meas/<i>``  ``{"v", "k", "t", "y"}``: vehicle i's own position sensor
 ``platoon/RUN/plant/truth``     ``{"v", "k", "t", "vehicles", "x"}``: true state (evaluation only)
 ``platoon/RUN/link/<s>/<d>``    ``{"v", "k", "src", "y", "xhat", "vehicles"}``: one key per link;
-                                sender's measurement of step k and its estimate of step k - 1
+                                sender's measurement of step k and its estimate of step k - 1;
+                                or ``{"v", "k", "src", "gap": true}``: the emulated network
+                                dropped that step's message (lockstep runs only)
 ``platoon/RUN/est/<i>``         ``{"v", "k", "vehicle", "vehicles", "xhat"}``: estimate after step k
 ``platoon/RUN/control/stop``    ``{"v", "k"}``: the plant's last step; every process ends
 ``platoon/RUN/stats/<role>``    ``{"v", "role", "counts"}``: a process's message counters at its end
+``platoon/RUN/topology/<i>``    ``{"v", "k", "vehicle", "scenario", "vehicles", "dead", "down",
+                                "reason"}``: vehicle i switched topology from step k on
+``platoon/RUN/control/fault``   ``{"v", "action", "src", "dst", ...}``: cut or restore a link, or
+                                set its packet loss (``platoon fault``)
 ``platoon/RUN/alive/<role>``    liveliness token of a process (``plant``, ``logger``, ``vehicle-<i>``)
 ==============================  ==============================================================
 
@@ -30,13 +36,17 @@ import numpy as np
 
 __all__ = [
     "ENCODING",
+    "FAULT_ACTIONS",
     "FORMAT_VERSION",
     "Estimate",
+    "Fault",
     "Keys",
+    "LinkGap",
     "LinkMessage",
     "Measurement",
     "Stats",
     "Stop",
+    "Topology",
     "Truth",
     "WireError",
     "decode",
@@ -108,6 +118,17 @@ class Keys:
     def stats(self, role: str) -> str:
         return f"{self.root}/stats/{role}"
 
+    def topology(self, vehicle: int) -> str:
+        return f"{self.root}/topology/{vehicle}"
+
+    @property
+    def all_topology(self) -> str:
+        return f"{self.root}/topology/*"
+
+    @property
+    def fault(self) -> str:
+        return f"{self.root}/control/fault"
+
     def alive(self, role: str) -> str:
         return f"{self.root}/alive/{role}"
 
@@ -141,6 +162,14 @@ class LinkMessage:
 
 
 @dataclass(frozen=True)
+class LinkGap:
+    """Stand-in for a link message the emulated network dropped (so lockstep need not time out)."""
+
+    k: int
+    src: int
+
+
+@dataclass(frozen=True)
 class Estimate:
     k: int
     vehicle: int
@@ -161,7 +190,40 @@ class Stats:
     counts: dict[str, int]
 
 
-Message = Measurement | Truth | LinkMessage | Estimate | Stop | Stats
+@dataclass(frozen=True)
+class Topology:
+    """A vehicle's switch to the network of the surviving vehicles and working links."""
+
+    k: int
+    vehicle: int
+    scenario: str
+    vehicles: tuple[int, ...]
+    dead: tuple[int, ...]
+    down: tuple[tuple[int, int], ...]
+    reason: str
+
+
+#: Fault actions: cut or restore a link; set its loss (``p`` Bernoulli, or Gilbert-Elliott).
+FAULT_ACTIONS = ("link-down", "link-up", "loss")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A fault injected into the emulated network by ``platoon fault`` or a scenario.
+
+    ``loss`` is Bernoulli with drop probability ``p`` when ``p_bad`` is 0, else
+    Gilbert-Elliott: good -> bad with ``p``, bad -> good with ``p_bad``, dropping
+    every message in the bad state.
+    """
+
+    action: str
+    src: int
+    dst: int
+    p: float = 0.0
+    p_bad: float = 0.0
+
+
+Message = Measurement | Truth | LinkMessage | LinkGap | Estimate | Stop | Stats | Topology | Fault
 
 
 def _floats(values: np.ndarray) -> list[float]:
@@ -183,6 +245,20 @@ def encode(message: Message) -> bytes:
             data = {"k": k}
         case Stats(role, counts):
             data = {"role": role, "counts": dict(counts)}
+        case LinkGap(k, src):
+            data = {"k": k, "src": src, "gap": True}
+        case Topology(k, vehicle, scenario, vehicles, dead, down, reason):
+            data = {
+                "k": k,
+                "vehicle": vehicle,
+                "scenario": scenario,
+                "vehicles": list(vehicles),
+                "dead": list(dead),
+                "down": [list(link) for link in down],
+                "reason": reason,
+            }
+        case Fault(action, src, dst, p, p_bad):
+            data = {"action": action, "src": src, "dst": dst, "p": p, "p_bad": p_bad}
     return msgpack.packb({"v": FORMAT_VERSION, **data}, use_single_float=False)
 
 
@@ -210,6 +286,27 @@ def _vehicles(data: dict) -> tuple[int, ...]:
     ):
         raise WireError(f"'vehicles' must be a list of distinct ids >= 1, got {value!r}")
     return tuple(value)
+
+
+def _ids(data: dict, name: str) -> tuple[int, ...]:
+    value = data.get(name)
+    if not isinstance(value, list) or not all(
+        isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value
+    ):
+        raise WireError(f"'{name}' must be a list of vehicle ids")
+    return tuple(value)
+
+
+def _links(data: dict) -> tuple[tuple[int, int], ...]:
+    value = data.get("down")
+    if not isinstance(value, list) or not all(
+        isinstance(link, list)
+        and len(link) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in link)
+        for link in value
+    ):
+        raise WireError("'down' must be a list of [src, dst] links")
+    return tuple((src, dst) for src, dst in value)
 
 
 def _state(data: dict, name: str, size: int) -> np.ndarray:
@@ -266,6 +363,8 @@ def decode(keys: Keys, key: str, payload: bytes) -> Message:
             sender = _int(data, "src", 1)
             if sender != src_id:
                 raise WireError(f"sender {sender} does not match the key's {src_id}")
+            if data.get("gap") is True:
+                return LinkGap(_int(data, "k", 1), sender)
             vehicles = _vehicles(data)
             if src_id not in vehicles or dst_id not in vehicles:
                 raise WireError(f"link {src_id} -> {dst_id} is outside the estimate's vehicles {vehicles}")
@@ -279,6 +378,30 @@ def decode(keys: Keys, key: str, payload: bytes) -> Message:
             return Estimate(_int(data, "k", 1), vehicle_id, vehicles, _state(data, "xhat", 3 * len(vehicles)))
         case ["control", "stop"]:
             return Stop(_int(data, "k"))
+        case ["topology", vehicle]:
+            vehicle_id = _key_int(vehicle, "vehicle")
+            if _int(data, "vehicle", 1) != vehicle_id:
+                raise WireError(f"vehicle {data.get('vehicle')!r} does not match the key's {vehicle_id}")
+            scenario, reason = data.get("scenario"), data.get("reason")
+            if not isinstance(scenario, str) or not isinstance(reason, str):
+                raise WireError("'scenario' and 'reason' must be strings")
+            return Topology(
+                _int(data, "k"),
+                vehicle_id,
+                scenario,
+                _vehicles(data),
+                _ids(data, "dead"),
+                _links(data),
+                reason,
+            )
+        case ["control", "fault"]:
+            action = data.get("action")
+            if action not in FAULT_ACTIONS:
+                raise WireError(f"'action' must be one of {', '.join(FAULT_ACTIONS)}, got {action!r}")
+            p, p_bad = _finite(data, "p"), _finite(data, "p_bad")
+            if not (0 <= p <= 1 and 0 <= p_bad <= 1):
+                raise WireError("loss probabilities must lie in [0, 1]")
+            return Fault(action, _int(data, "src", 1), _int(data, "dst", 1), p, p_bad)
         case ["stats", role]:
             counts = data.get("counts")
             if data.get("role") != role or not isinstance(counts, dict):

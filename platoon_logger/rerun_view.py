@@ -6,11 +6,13 @@ Entities (timelines ``step`` and ``sim_time``):
   vehicle m's position beside the true one;
 - ``mse/vehicle/<i>``: squared error of vehicle i's whole-platoon estimate, mean
   over its entries;
-- ``network``: the communication graph (static).
+- ``network``: the communication graph (static);
+- ``events/vehicle/<i>``: vehicle i's topology switches, as text at their step.
 """
 
 from __future__ import annotations
 
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -42,34 +44,34 @@ def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraf
         rr.GraphEdges(edges=[(str(s), str(d)) for s, d in network.links], graph_type="directed"),
         static=True,
     )
-    truth_steps = np.array(sorted(traffic.truth), dtype=np.int64)
-    truth = np.array([traffic.truth[k] for k in truth_steps]) if truth_steps.size else np.empty((0, 0))
     for vehicle, by_step in sorted(traffic.estimates.items()):
-        steps = np.array(sorted(by_step), dtype=np.int64)
-        if not steps.size:
-            continue
-        vehicles = by_step[steps[0]][0]
-        xhat = np.array([by_step[k][1] for k in steps])
-        known = np.isin(steps, truth_steps)
-        states = state_indices(vehicles)
-        x = truth[np.searchsorted(truth_steps, steps[known])][:, states]
-        for slot, other in enumerate(vehicles):
-            entity = f"vehicle/{vehicle}/position/{other}"
+        # After a failure an estimate covers fewer vehicles, so build each series on its own steps.
+        series: dict[str, tuple[list[int], list[float]]] = defaultdict(lambda: ([], []))
+        for k in sorted(by_step):
+            if k not in traffic.truth:
+                continue
+            vehicles, xhat = by_step[k]
+            x = traffic.truth[k][state_indices(vehicles)]
+            for slot, other in enumerate(vehicles):
+                for name, value in (("estimate", xhat[3 * slot]), ("truth", x[3 * slot])):
+                    steps, values = series[f"vehicle/{vehicle}/position/{other}/{name}"]
+                    steps.append(k)
+                    values.append(value)
+            steps, values = series[f"mse/vehicle/{vehicle}"]
+            steps.append(k)
+            values.append(float(np.mean((x - xhat) ** 2)))
+        for entity, (steps, values) in series.items():
             recording.send_columns(
-                f"{entity}/estimate",
-                indexes=_columns(steps, T),
-                columns=rr.Scalars.columns(scalars=xhat[:, 3 * slot]),
+                entity, indexes=_columns(np.array(steps), T), columns=rr.Scalars.columns(scalars=values)
             )
-            recording.send_columns(
-                f"{entity}/truth",
-                indexes=_columns(steps[known], T),
-                columns=rr.Scalars.columns(scalars=x[:, 3 * slot]),
-            )
-        mse = ((x - xhat[known]) ** 2).mean(axis=1)
-        recording.send_columns(
-            f"mse/vehicle/{vehicle}",
-            indexes=_columns(steps[known], T),
-            columns=rr.Scalars.columns(scalars=mse),
+    for event in traffic.events:
+        recording.set_time("step", sequence=event.k)
+        recording.set_time("sim_time", duration=event.k * T)
+        recording.log(
+            f"events/vehicle/{event.vehicle}",
+            rr.TextLog(
+                f"vehicle {event.vehicle} -> {event.scenario} ({event.reason})", level=rr.TextLogLevel.WARN
+            ),
         )
     recording.flush()
     recording.disconnect()

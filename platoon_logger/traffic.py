@@ -13,7 +13,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from platoon.wire import Estimate, Keys, LinkMessage, Measurement, Stats, Stop, Truth, WireError, decode
+from platoon.wire import (
+    Estimate,
+    Keys,
+    LinkMessage,
+    Measurement,
+    Stats,
+    Stop,
+    Topology,
+    Truth,
+    WireError,
+    decode,
+)
 from platoon_logger.mcap_log import Record
 
 __all__ = ["RunTraffic"]
@@ -37,6 +48,10 @@ class RunTraffic:
         Messages that failed to decode, by key expression.
     stats : dict role -> counts
         The counters each process published at its end.
+    links : Counter
+        Link messages per key expression.
+    events : list of Topology
+        Every topology switch, in the order logged.
     last_step : int or None
         Step of the plant's stop message, if it was recorded.
     """
@@ -50,6 +65,7 @@ class RunTraffic:
     rejected: Counter = field(default_factory=Counter)
     stats: dict[str, dict[str, int]] = field(default_factory=dict)
     links: Counter = field(default_factory=Counter)
+    events: list[Topology] = field(default_factory=list)
     last_step: int | None = None
 
     @classmethod
@@ -80,6 +96,8 @@ class RunTraffic:
                 self.stats[role] = counts
             case Stop(k=k):
                 self.last_step = k
+            case Topology():
+                self.events.append(message)
 
     @property
     def steps(self) -> int:

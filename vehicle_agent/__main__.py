@@ -14,9 +14,8 @@ from pathlib import Path
 from plant_sim.plant import planned_formation
 from platoon.config import Config
 from platoon.gainbook import load_vehicle_gains
-from platoon.model import state_indices
 from platoon.process_args import exit_with, load_process_config, process_parser, setup_logging
-from platoon.transport import Inbox, open_node, stop_on_signals
+from platoon.transport import Inbox, LivelinessWatch, open_node, stop_on_signals
 from platoon.wire import Keys
 from vehicle_agent.agent import VehicleAgent
 
@@ -25,23 +24,26 @@ __all__ = ["main"]
 
 def main(config: Config, run: str, vehicle: int, gains: Path, connect: str, pace: str) -> int:
     """Run vehicle ``vehicle`` until the plant stops; returns the exit status."""
-    local = load_vehicle_gains(gains, vehicle, config.model)["nominal"]
-    network = config.network
-    prior = planned_formation(config)[state_indices(local.vehicles)]
+    book = load_vehicle_gains(gains, vehicle, config.model)
+    prior = planned_formation(config)
     wait = config.deployment.step_timeout if pace == "lockstep" else config.deployment.deadline
     keys = Keys(run)
-    role = f"vehicle-{vehicle}"
     with (
         stop_on_signals() as stop,
-        open_node(keys, role, config.zenoh, connect, config.deployment.startup_timeout) as node,
+        open_node(
+            keys, f"vehicle-{vehicle}", config.zenoh, connect, config.deployment.startup_timeout
+        ) as node,
     ):
-        agent = VehicleAgent(node, local, prior, network.out_neighbors(vehicle), wait)
         inbox = Inbox()
-        node.subscribe(keys.meas(vehicle), inbox)
-        node.subscribe(keys.links_to(vehicle), inbox)
-        node.subscribe(keys.stop, inbox)
+        for key in (keys.meas(vehicle), keys.links_to(vehicle), keys.stop, keys.all_topology, keys.fault):
+            node.subscribe(key, inbox)
+        watch = LivelinessWatch(node.session, keys)
+        # The tokens already declared arrive as the watch's history: wait for them before the first step.
+        watch.wait_for({"plant"}, config.deployment.startup_timeout)
+        agent = VehicleAgent(node, config, book, prior, watch, wait, gaps=pace == "lockstep")
         node.announce()
         agent.run(inbox, stop)
+        watch.undeclare()
     return 0
 
 

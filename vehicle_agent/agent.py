@@ -3,15 +3,28 @@
 Per sample ``k`` the vehicle
 
 1. receives its own position measurement ``y^i_k`` from the plant;
-2. sends ``{k, y^i_k, xhat^i_{k-1}}`` on each of its out-links;
+2. settles the network it runs on (below) and sends ``{k, y^i_k, xhat^i_{k-1}}``
+   on each of its out-links;
 3. waits for the same from each in-neighbour (lockstep: up to ``step_timeout``;
    realtime: up to ``deadline`` after its measurement), then proceeds with what
    arrived, counting every miss;
 4. calls :func:`vehicle_agent.observer.observer_step` and publishes its estimate.
 
+Failures. A vehicle is dead while its liveliness token is absent (a kill is
+seen in milliseconds, a hang after the session lease). A link ``j -> i`` is down
+once ``i`` has missed ``silence_steps`` messages in a row from a live ``j``, and
+up again after as many arrive; ``i`` announces its in-links' state in a topology
+event and every vehicle takes the receiver's word for its own in-links. On any
+change the vehicle switches, from the next sample, to the gain book's scenario
+for the survivors (``node-<id>``, ``link-<src>-<dst>``), carrying its estimate
+over to the new set of vehicles. A failure set the book lacks is designed on
+demand, the same way on every vehicle; until then the vehicle runs its old
+gains restricted to the survivors. A rejoining vehicle starts from its
+neighbours' estimates.
+
 Messages it cannot use are counted and logged, never fatal: malformed ones, ones
-from a vehicle that is not an in-neighbour, estimates over other vehicles, steps
-already done or too far ahead, duplicates.
+from a vehicle that is not a neighbour, steps already done or too far ahead,
+duplicates.
 """
 
 from __future__ import annotations
@@ -19,20 +32,42 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
-from platoon.transport import Inbox, Node
-from platoon.wire import Estimate, LinkMessage, Measurement, Stop
+from platoon.config import Config
+from platoon.transport import Inbox, LivelinessWatch, Node
+from platoon.wire import Estimate, Fault, LinkGap, LinkMessage, Measurement, Stop, Topology
+from vehicle_agent.faults import LinkDropper
 from vehicle_agent.observer import LocalObserver, observer_step
+from vehicle_agent.topology import project_estimate, restrict_observer, scenario_id, surviving_network
 
-__all__ = ["STEP_WINDOW", "VehicleAgent"]
+__all__ = ["STEP_WINDOW", "VehicleAgent", "design_local_observer"]
 
 log = logging.getLogger("platoon")
 
 #: Messages more than this many steps ahead are refused, so no sender can fill our memory.
 STEP_WINDOW = 64
+
+
+def design_local_observer(config: Config, vehicle: int, dead: frozenset, down: frozenset) -> LocalObserver:
+    """Gains for a failure set the gain book lacks, designed as ``platoon design`` would.
+
+    Every survivor runs this on the same inputs, so all arrive at the same gains.
+    """
+    from platoon.gainbook import design_scenario
+    from platoon.graph import Scenario
+
+    network = surviving_network(config.network, dead, down)
+    designed = design_scenario(config, Scenario(scenario_id(dead, down), network))
+    row = network.slot(vehicle)
+    in_neighbors = network.in_neighbors(vehicle)
+    weights = [network.W[row, network.slot(j)] for j in in_neighbors]
+    return LocalObserver.build(
+        config.model, vehicle, network.vehicles, in_neighbors, weights, designed.gains[row]
+    )
 
 
 class VehicleAgent:
@@ -42,28 +77,58 @@ class VehicleAgent:
     ----------
     node : Node
         The vehicle's Zenoh presence (publishing, counters).
-    local : LocalObserver
-        Its weights and gain block for the current topology.
-    prior : (N,) array
-        The estimate it starts from (the planned formation).
-    out_neighbors : tuple of int
-        Vehicles it sends to (one link key each).
+    config : Config
+        The run's config (nominal network, fault settings, design settings).
+    book : dict of scenario id -> LocalObserver
+        The vehicle's gain file.
+    prior : (3n,) array
+        The estimate of the whole nominal platoon it starts from.
+    watch : LivelinessWatch
+        Liveliness of the run's processes.
     wait : float
         Seconds to wait for in-neighbours after its own measurement.
+    gaps : bool
+        Send a gap marker for a message the emulated network drops (lockstep),
+        so the receiver need not wait out its timeout.
     """
 
     def __init__(
-        self, node: Node, local: LocalObserver, prior: np.ndarray, out_neighbors: tuple[int, ...], wait: float
+        self,
+        node: Node,
+        config: Config,
+        book: dict[str, LocalObserver],
+        prior: np.ndarray,
+        watch: LivelinessWatch,
+        wait: float,
+        gaps: bool,
     ) -> None:
-        self.node, self.local, self.wait = node, local, wait
-        self.vehicle = local.vehicle
+        self.node, self.config, self.book, self.watch, self.wait, self.gaps = (
+            node,
+            config,
+            book,
+            watch,
+            wait,
+            gaps,
+        )
+        self.local = book["nominal"]
+        self.vehicle = self.local.vehicle
+        self.scenario = "nominal"
         self.xhat = np.asarray(prior, dtype=float)
         self.k = 0  # last completed step
         self.stopped = False
+        self.nominal = config.network
+        self.dead: frozenset[int] = frozenset()
+        self.down: dict[int, frozenset[tuple[int, int]]] = {}  # receiver -> its in-links that are down
         self._measurements: dict[int, float] = {}
-        self._links: dict[int, dict[int, LinkMessage]] = defaultdict(dict)
-        self._senders = set(local.in_neighbors) - {self.vehicle}
-        self._out = [node.keys.link(self.vehicle, dst) for dst in out_neighbors]
+        self._links: dict[int, dict[int, LinkMessage | LinkGap]] = defaultdict(dict)
+        self._miss_streak: Counter[int] = Counter()
+        self._back_streak: Counter[int] = Counter()
+        self._dropper = LinkDropper(self.vehicle, config.faults.loss, config.seed)
+        self._designer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
+        self._designs: dict[str, Future] = {}
+        self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
+
+    # -- receiving ---------------------------------------------------------------------------
 
     def accept(self, key: str, payload: bytes) -> None:
         """Decode, check and buffer one received message."""
@@ -78,18 +143,23 @@ class VehicleAgent:
                     self.node.reject(key, "duplicate", f"second measurement for step {k}")
                 elif self._in_window(key, k):
                     self._measurements[k] = y
-            case LinkMessage(k=k, src=src):
-                if src not in self._senders:
+            case LinkMessage(k=k, src=src) | LinkGap(k=k, src=src):
+                if src not in self.nominal.in_neighbors(self.vehicle) or src == self.vehicle:
                     self.node.reject(key, "foreign", f"vehicle {src} is not an in-neighbour")
-                elif message.vehicles != self.local.vehicles:
-                    self.node.reject(
-                        key, "foreign", f"estimate over {message.vehicles}, not {self.local.vehicles}"
-                    )
+                elif isinstance(message, LinkMessage) and not set(message.vehicles) <= set(
+                    self.nominal.vehicles
+                ):
+                    self.node.reject(key, "foreign", f"estimate over {message.vehicles}")
                 elif self._in_window(key, k):
                     if src in self._links[k]:
                         self.node.reject(key, "duplicate", f"second message from {src} for step {k}")
                     else:
                         self._links[k][src] = message
+            case Topology(vehicle=receiver, down=down):
+                if receiver != self.vehicle:  # each receiver speaks for its own in-links
+                    self.down[receiver] = frozenset(link for link in down if link[1] == receiver)
+            case Fault():
+                self._dropper.apply(message)
             case _:
                 self.node.reject(key, "unexpected", type(message).__name__)
 
@@ -102,39 +172,129 @@ class VehicleAgent:
             return False
         return True
 
+    # -- topology ----------------------------------------------------------------------------
+
+    def _alive(self) -> set[int]:
+        roles = self.watch.roles()
+        return {v for v in self.nominal.vehicles if f"vehicle-{v}" in roles} | {self.vehicle}
+
+    def _settle_topology(self, k: int) -> None:
+        """Switch to the network of the live vehicles and working links, if it changed."""
+        dead = frozenset(self.nominal.vehicles) - self._alive()
+        down = frozenset(link for links in self.down.values() for link in links if not set(link) & dead)
+        wanted = scenario_id(dead, down)
+        if wanted == self.scenario:
+            return
+        local, reason = self._observer_for(wanted, dead, down)
+        if local is None:
+            return
+        if local.vehicles != self.local.vehicles:
+            h, D = self.config.platoon.h, self.config.platoon.D
+            self.xhat = project_estimate(self.xhat, self.local.vehicles, local.vehicles, h, D)
+        log.warning("vehicle %d step %d: switching to %s (%s)", self.vehicle, k, wanted, reason)
+        self.node.counts["switches"] += 1
+        self.local, self.scenario, self.dead = local, wanted, dead
+        network = surviving_network(self.nominal, dead, down)
+        if not network.is_strongly_connected():
+            log.error(
+                "vehicle %d step %d: the survivors are split: %s", self.vehicle, k, network.unreachable()
+            )
+        self.node.put(
+            self.node.keys.topology(self.vehicle),
+            Topology(
+                k, self.vehicle, wanted, local.vehicles, tuple(sorted(dead)), tuple(sorted(down)), reason
+            ),
+        )
+
+    def _observer_for(
+        self, wanted: str, dead: frozenset, down: frozenset
+    ) -> tuple[LocalObserver | None, str]:
+        if wanted in self.book:
+            return self.book[wanted], "gain book"
+        if wanted not in self._designs:
+            self._designs[wanted] = self._designer.submit(
+                design_local_observer, self.config, self.vehicle, dead, down
+            )
+        design = self._designs[wanted]
+        if design.done() and design.exception() is None:
+            self.book[wanted] = design.result()
+            return self.book[wanted], "designed on demand"
+        if design.done():
+            log.error("vehicle %d: no gains for %s: %s", self.vehicle, wanted, design.exception())
+        # Meanwhile: the current gains over the survivors (needs no design, may be poor).
+        survivors = tuple(v for v in self.local.vehicles if v not in dead)
+        if survivors == self.local.vehicles:
+            return None, ""
+        stopgap = restrict_observer(self.local, survivors, self._alive())
+        return stopgap, "old gains over the survivors until the design is ready"
+
+    # -- the loop ----------------------------------------------------------------------------
+
     def run(self, inbox: Inbox, stop: threading.Event) -> None:
         """Process steps until the plant's stop message or a signal."""
-        while not (self.stopped or stop.is_set()):
-            if not self._measurements:
-                item = inbox.get(timeout=0.1)
-                if item is not None:
-                    self.accept(*item)
+        try:
+            while not (self.stopped or stop.is_set()):
+                if not self._measurements:
+                    item = inbox.get(timeout=0.1)
+                    if item is not None:
+                        self.accept(*item)
+                    continue
+                k = min(self._measurements)
+                self._step(k, self._measurements.pop(k), inbox)
+        finally:
+            self._designer.shutdown(wait=False, cancel_futures=True)
+
+    def _send(self, k: int, y: float) -> None:
+        alive = self._alive()
+        for dst in self.nominal.out_neighbors(self.vehicle):
+            if dst not in alive:
                 continue
-            k = min(self._measurements)
-            self._step(k, self._measurements.pop(k), inbox)
+            key = self.node.keys.link(self.vehicle, dst)
+            if self._dropper.drops(dst):
+                self.node.counts["dropped"] += 1
+                if self.gaps:
+                    self.node.put(key, LinkGap(k, self.vehicle))
+            else:
+                self.node.put(key, LinkMessage(k, self.vehicle, y, self.xhat, self.local.vehicles))
+
+    def _wait_for_neighbours(self, k: int, inbox: Inbox) -> None:
+        deadline = time.monotonic() + self.wait
+        while not self.stopped:
+            expected = (set(self.local.in_neighbors) & self._alive()) - {self.vehicle}
+            if expected <= set(self._links[k]):
+                return
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return
+            item = inbox.get(timeout=min(remaining, 0.05))  # wake up to notice a vanished neighbour
+            if item is not None:
+                self.accept(*item)
 
     def _step(self, k: int, y: float, inbox: Inbox) -> None:
-        for key in self._out:
-            self.node.put(key, LinkMessage(k, self.vehicle, y, self.xhat, self.local.vehicles))
-        deadline = time.monotonic() + self.wait
-        while not self.stopped and not self._senders <= set(self._links[k]):
-            item = inbox.get(timeout=deadline - time.monotonic())
-            if item is None:
-                break
-            self.accept(*item)
+        self._settle_topology(k)
+        self._send(k, y)
+        self._wait_for_neighbours(k, inbox)
         received = self._links.pop(k, {})
-        received[self.vehicle] = LinkMessage(k, self.vehicle, y, self.xhat, self.local.vehicles)
+        if self._fresh and k > 1:
+            self._initialise_from(received, y)
+        self._fresh = False
+        self._watch_links(received)
+        estimates = {
+            j: m.xhat if m.vehicles == self.local.vehicles else self._project(m.xhat, m.vehicles)
+            for j, m in received.items()
+            if isinstance(m, LinkMessage) and set(self.local.vehicles) <= set(m.vehicles)
+        }
+        estimates[self.vehicle] = self.xhat
         order = self.local.in_neighbors
-        arrived = np.array([j in received for j in order])
-        # Rows of missing neighbours are placeholders: observer_step ignores them.
-        xhat_in = np.vstack([received[j].xhat if j in received else self.xhat for j in order])
-        y_in = np.array([received[j].y if j in received else 0.0 for j in order])
-        missed = sorted(self._senders - set(received))
-        for j in missed:
-            self.node.counts[f"missed:{j}"] += 1
+        arrived = np.array([j in estimates for j in order])
+        ys = {j: m.y for j, m in received.items() if isinstance(m, LinkMessage)} | {self.vehicle: y}
+        xhat_in = np.vstack([estimates.get(j, self.xhat) for j in order])  # missing rows are ignored
+        y_in = np.array([ys.get(j, 0.0) if j in estimates else 0.0 for j in order])
+        missed = [j for j in order if j != self.vehicle and j not in estimates]
         if missed:
             self.node.counts["missed"] += len(missed)
-            log.info("vehicle %d step %d: no message from %s", self.vehicle, k, missed)
+            for j in missed:
+                self.node.counts[f"missed:{j}"] += 1
         self.xhat = observer_step(self.local, xhat_in, y_in, None if arrived.all() else arrived)
         self.k = k
         for old in [s for s in self._links if s <= k]:
@@ -144,3 +304,43 @@ class VehicleAgent:
         self.node.put(
             self.node.keys.est(self.vehicle), Estimate(k, self.vehicle, self.local.vehicles, self.xhat)
         )
+
+    def _project(self, xhat: np.ndarray, vehicles: tuple[int, ...]) -> np.ndarray:
+        """An estimate over ``vehicles`` carried over to this vehicle's current set."""
+        return project_estimate(
+            xhat, vehicles, self.local.vehicles, self.config.platoon.h, self.config.platoon.D
+        )
+
+    def _initialise_from(self, received: dict[int, LinkMessage | LinkGap], y: float) -> None:
+        """A vehicle that (re)joins a running platoon starts from its neighbours' mean estimate."""
+        theirs = [self._project(m.xhat, m.vehicles) for m in received.values() if isinstance(m, LinkMessage)]
+        if not theirs:
+            return
+        self.xhat = np.mean(theirs, axis=0)
+        self.xhat[3 * self.local.vehicles.index(self.vehicle)] = y  # its own position it knows best
+        log.warning(
+            "vehicle %d joined at step %s from %d neighbours' estimates", self.vehicle, self.k, len(theirs)
+        )
+        self.node.counts["rejoined"] += 1
+
+    def _watch_links(self, received: dict[int, LinkMessage | LinkGap]) -> None:
+        """Count silent and recovered in-links; announce a change after ``silence_steps``."""
+        threshold = self.config.faults.silence_steps
+        alive = self._alive()
+        mine = set(self.down.get(self.vehicle, frozenset()))
+        for j in self.nominal.in_neighbors(self.vehicle):
+            if j == self.vehicle or j not in alive:
+                continue
+            heard = isinstance(received.get(j), LinkMessage)
+            if (j, self.vehicle) in mine:
+                self._back_streak[j] = self._back_streak[j] + 1 if heard else 0
+                if self._back_streak[j] >= threshold:
+                    mine.discard((j, self.vehicle))
+                    log.warning("vehicle %d: link %d -> %d is back", self.vehicle, j, self.vehicle)
+            else:
+                self._miss_streak[j] = 0 if heard else self._miss_streak[j] + 1
+                if self._miss_streak[j] >= threshold:
+                    mine.add((j, self.vehicle))
+                    self._miss_streak[j] = self._back_streak[j] = 0
+                    log.warning("vehicle %d: link %d -> %d is silent: down", self.vehicle, j, self.vehicle)
+        self.down[self.vehicle] = frozenset(mine)

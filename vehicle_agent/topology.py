@@ -1,0 +1,79 @@
+"""Which network a vehicle runs on after failures, and how its estimate follows the change.
+
+Pure functions: the agent process calls them, the tests call them directly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+from platoon.graph import Network
+from vehicle_agent.observer import LocalObserver
+
+__all__ = ["project_estimate", "restrict_observer", "scenario_id", "surviving_network"]
+
+
+def scenario_id(dead: Iterable[int], down: Iterable[tuple[int, int]]) -> str:
+    """Gain-book id of a failure set: ``nominal``, ``node-3``, ``link-1-3``, or ``node-2+link-1-3``."""
+    parts = [f"node-{v}" for v in sorted(dead)] + [f"link-{s}-{d}" for s, d in sorted(down)]
+    return "+".join(parts) or "nominal"
+
+
+def surviving_network(nominal: Network, dead: Iterable[int], down: Iterable[tuple[int, int]]) -> Network:
+    """``nominal`` without the dead vehicles (and their links) and the links that are down."""
+    network = nominal
+    for vehicle in sorted(dead):
+        network = network.without_vehicle(vehicle)
+    for link in sorted(down):
+        if link in network.links:
+            network = network.without_link(*link)
+    return network
+
+
+def project_estimate(
+    xhat: np.ndarray, vehicles: tuple[int, ...], target: tuple[int, ...], h: float, D: float
+) -> np.ndarray:
+    """Carry an estimate over ``vehicles`` to one over ``target`` (state order of each).
+
+    Vehicles in both keep their states. A vehicle new to the estimate (one that
+    rejoined) starts in formation behind its nearest known predecessor,
+    ``p = p_pred - (id - id_pred)(h v_pred + D)``, ``v = v_pred``, ``a = 0`` (ahead of
+    its nearest successor if it has no predecessor), which is where a platoon
+    that holds its spacing puts it.
+    """
+    known = {v: xhat[3 * slot : 3 * slot + 3] for slot, v in enumerate(vehicles)}
+    out = np.empty(3 * len(target))
+    for slot, vehicle in enumerate(target):
+        if vehicle in known:
+            out[3 * slot : 3 * slot + 3] = known[vehicle]
+            continue
+        ahead = [v for v in known if v < vehicle]
+        anchor = max(ahead) if ahead else min(known)
+        p, v, _ = known[anchor]
+        out[3 * slot : 3 * slot + 3] = (p - (vehicle - anchor) * (h * v + D), v, 0.0)
+    return out
+
+
+def restrict_observer(local: LocalObserver, vehicles: tuple[int, ...], alive: Iterable[int]) -> LocalObserver:
+    """A stop-gap observer over ``vehicles`` from a larger one, until proper gains exist.
+
+    Keeps the rows and columns of ``K`` for those vehicles and renormalises the
+    weights over the in-neighbours still ``alive``. Not designed: it is what a
+    vehicle runs while the gains for a failure set the book lacks are computed.
+    """
+    keep = np.concatenate(
+        [np.arange(3 * local.vehicles.index(v), 3 * local.vehicles.index(v) + 3) for v in vehicles]
+    )
+    alive = set(alive) | {local.vehicle}
+    in_neighbors = tuple(j for j in local.in_neighbors if j in alive and j in vehicles)
+    weights = np.array([local.weights[local.in_neighbors.index(j)] for j in in_neighbors])
+    return LocalObserver(
+        local.vehicle,
+        vehicles,
+        in_neighbors,
+        weights / weights.sum(),
+        local.A_g[np.ix_(keep, keep)],
+        local.K[np.ix_(keep, keep)],
+    )
