@@ -11,14 +11,19 @@ step k + 1 once every live vehicle has published its estimate of step k (or
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
 
 from plant_sim.plant import Plant
-from platoon.config import Config
+from platoon.config import Config, ConfigError
 from platoon.process_args import exit_with, load_process_config, process_parser, setup_logging
+from platoon.scenario import Event, load_scenario
 from platoon.transport import Inbox, LivelinessWatch, Node, open_node, stop_on_signals
-from platoon.wire import Estimate, Keys, Measurement, Stop, Truth
+from platoon.wire import Estimate, Fault, Keys, Measurement, Stop, Truth
 
 __all__ = ["main"]
 
@@ -51,8 +56,18 @@ def _wait_for_estimates(
                 heard.add(f"vehicle-{message.vehicle}")
 
 
-def main(config: Config, run: str, connect: str, steps: int, pace: str, seed: int) -> int:
-    """Run the plant for ``steps`` samples; returns the exit status."""
+def main(
+    config: Config, run: str, connect: str, steps: int, pace: str, seed: int, events: Sequence[Event] = ()
+) -> int:
+    """Run the plant for ``steps`` samples; returns the exit status.
+
+    The link events of a scenario (``events``) are published as faults just
+    before the measurements of their step, so they hit the same sample in every run.
+    """
+    faults: dict[int, list[Fault]] = defaultdict(list)
+    for event in events:
+        if event.link is not None:
+            faults[event.step].append(Fault(event.action, *event.link, event.p, event.p_bad))
     keys = Keys(run)
     vehicles = config.network.vehicles
     expected = {f"vehicle-{v}" for v in vehicles} | {"logger"}
@@ -78,6 +93,9 @@ def main(config: Config, run: str, connect: str, steps: int, pace: str, seed: in
                 break
             y = plant.step()
             t = k * T
+            for fault in faults.get(k, []):
+                log.warning("step %d: %s %d -> %d", k, fault.action, fault.src, fault.dst)
+                node.put(keys.fault, fault)
             node.put(keys.truth, Truth(k, t, vehicles, plant.x))
             for slot, vehicle in enumerate(vehicles):
                 node.put(keys.meas(vehicle), Measurement(k, t, float(y[slot])))
@@ -94,9 +112,15 @@ if __name__ == "__main__":
     parser = process_parser(__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, help="samples to run (default: [simulation] steps)")
     parser.add_argument("--seed", type=int, help="plant seed (default: the config's)")
+    parser.add_argument("--scenario", type=Path, help="timed events; the plant plays the link events")
     args = parser.parse_args()
     setup_logging("plant")
     config = load_process_config(args, "plant")
     steps = args.steps or config.simulation.steps
     seed = config.seed if args.seed is None else args.seed
-    exit_with("plant", lambda: main(config, args.run, args.connect, steps, args.pace, seed))
+    try:
+        events = load_scenario(args.scenario, config) if args.scenario else []
+    except ConfigError as error:
+        print(f"plant: error: {error}", file=sys.stderr)
+        sys.exit(2)
+    exit_with("plant", lambda: main(config, args.run, args.connect, steps, args.pace, seed, events))

@@ -15,6 +15,8 @@ import tomllib
 from collections.abc import Sequence
 from pathlib import Path
 
+import zenoh
+
 from platoon.ccl import DesignError
 from platoon.compose import render_compose
 from platoon.config import Config, ConfigError, dump_toml, load_config, parse_config
@@ -37,13 +39,16 @@ from platoon.launcher import (
     traffic_result,
 )
 from platoon.plots import MsePanel, plot_mse
-from platoon.process_args import PACES
+from platoon.process_args import PACES, parse_loss
+from platoon.scenario import load_scenario
 from platoon.simulation import PAPER_RHO, simulate, summarize
 from platoon.survivable import check_network, design_network
-from platoon.wire import Keys, validate_run_name
+from platoon.transport import zenoh_config
+from platoon.wire import FAULT_ACTIONS, Fault, Keys, encode, validate_run_name
 from platoon_logger.mcap_log import read_records
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic
+from vehicle_agent.agent import ANNOUNCE
 
 __all__ = ["main"]
 
@@ -161,12 +166,18 @@ def _cmd_up(args: argparse.Namespace) -> int:
         gains=str(gains),
         out=str(out),
         lease_ms=config.zenoh.lease_ms,
+        losses=tuple(f"{loss.src}:{loss.dst}:{loss.p}:{loss.p_bad}" for loss in args.loss),
+        scenario=str(args.scenario) if args.scenario else None,
     )
+    events = load_scenario(args.scenario, config) if args.scenario else []
+    for loss in args.loss:
+        if (loss.src, loss.dst) not in config.links:
+            raise ConfigError(f"--loss {loss.src}:{loss.dst}: there is no link {loss.src} -> {loss.dst}")
     _say(
         f"starting {len(plan.vehicles) + 3} processes (router on {endpoint}), "
         f"run {plan.run!r}, pace {plan.pace}"
     )
-    outcomes = run_processes(plan, out, say=_say)
+    outcomes = run_processes(plan, out, say=_say, events=events)
     mcap = out / "traffic.mcap"
     if not mcap.is_file():
         _say(f"platoon: error: the logger wrote no {mcap}; see {out / 'logs' / 'logger.log'}")
@@ -179,7 +190,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         _say(f"platoon: error: {mcap} holds no step of the run; see the logs in {out / 'logs'}")
         return 1
     rho = next(r["rho"] for r in read_design(gains)["scenarios"] if r["id"] == "nominal")
-    entry = run_summary(config, traffic, rho, plan.pace, recovered)
+    entry = run_summary(config, Keys(plan.run), traffic, rho, plan.pace, recovered)
     summary = {
         "format": "platoon-summary/1",
         "config": config.name,
@@ -197,6 +208,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
                 result.vehicles,
                 result.mse(),
                 result.kalman_mse(),
+                _switches(traffic),
             )
         ],
         out / "mse.png",
@@ -214,6 +226,36 @@ def _cmd_up(args: argparse.Namespace) -> int:
             _say(f"{outcome.role} (pid {outcome.pid}) exited with {outcome.returncode}; see {out / 'logs'}")
     print(f"wrote {out}/summary.json, traffic.mcap, traffic.rrd, mse.png")
     return 1 if crashed else 0
+
+
+def _switches(traffic: RunTraffic) -> list[tuple[int, str]]:
+    """One (step, scenario) mark per distinct topology switch of a run."""
+    return sorted({(event.k, event.scenario) for event in traffic.events if event.reason != ANNOUNCE})
+
+
+def _cmd_fault(args: argparse.Namespace) -> int:
+    if args.run_dir is not None:
+        try:
+            run = json.loads((args.run_dir / "run.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            raise GainBookError(f"{args.run_dir}: no run.json of a running platoon here") from None
+        run_name, endpoint = run["run"], run["endpoint"]
+    elif args.run and args.connect:
+        run_name, endpoint = args.run, args.connect
+    else:
+        raise ConfigError("say which run: --run-dir DIR, or --run NAME --connect ENDPOINT")
+    if not (0 <= args.p <= 1 and 0 <= args.p_bad <= 1):
+        raise ConfigError("--p and --p-bad must lie in [0, 1]")
+    keys = Keys(run_name)
+    try:
+        with zenoh.open(zenoh_config("client", 500, connect=[endpoint], connect_timeout_ms=3000)) as session:
+            publisher = session.declare_publisher(keys.fault)
+            publisher.put(encode(Fault(args.action, args.src, args.dst, args.p, args.p_bad)))
+            publisher.undeclare()
+    except zenoh.ZError:
+        raise LaunchError(f"no router answers at {endpoint}: is the run still going?") from None
+    print(f"{args.action} {args.src} -> {args.dst} sent to run {run_name!r}")
+    return 0
 
 
 def _cmd_compose(args: argparse.Namespace) -> int:
@@ -325,8 +367,32 @@ def _parser() -> argparse.ArgumentParser:
     up.add_argument("--run", type=_run_name, help="run name in every key (default: the config's name)")
     up.add_argument("--gains", type=Path, help="gain book directory (designed if absent or stale)")
     up.add_argument("--out", type=Path, help="output directory (default: runs/<name>/up)")
+    up.add_argument("--scenario", type=Path, help="timed failure events to play (configs/scenarios/*.toml)")
+    up.add_argument(
+        "--loss",
+        type=parse_loss,
+        action="append",
+        default=[],
+        metavar="SRC:DST:P[:P_BAD]",
+        help="packet loss on a link: Bernoulli P, or Gilbert-Elliott with P_BAD (repeatable)",
+    )
     up.add_argument("--workers", **workers)
     up.set_defaults(run_command=_cmd_up)
+
+    fault = sub.add_parser("fault", help="cut or restore a link of a running platoon, or set its packet loss")
+    fault.add_argument("action", choices=FAULT_ACTIONS)
+    fault.add_argument("src", type=_positive_int)
+    fault.add_argument("dst", type=_positive_int)
+    fault.add_argument(
+        "--p", type=float, default=0.0, help="loss: Bernoulli drop (or good -> bad) probability"
+    )
+    fault.add_argument(
+        "--p-bad", type=float, default=0.0, help="loss: Gilbert-Elliott bad -> good probability"
+    )
+    fault.add_argument("--run-dir", type=Path, help="output directory of the run (reads its run.json)")
+    fault.add_argument("--run", type=_run_name, help="run name (with --connect, instead of --run-dir)")
+    fault.add_argument("--connect", help="router endpoint of the run")
+    fault.set_defaults(run_command=_cmd_fault)
 
     compose = sub.add_parser("compose", help="print or write the docker-compose.yml of a config")
     compose.add_argument("config", help="TOML config file")

@@ -332,7 +332,7 @@ SCHEMA: dict[str, dict[str, _Key]] = {
         "startup_timeout": _Key(float, 30.0, _positive, "must be > 0"),
     },
     "faults": {
-        "silence_steps": _Key(int, 3, _positive, "must be >= 1"),
+        "silence_steps": _Key(int, 10, _positive, "must be >= 1"),
         "loss": _Key(
             list,
             [],

@@ -20,13 +20,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
+import zenoh
 
 from plant_sim.plant import planned_formation
 from platoon.config import Config
 from platoon.estimation import CentralizedKalman
 from platoon.model import state_indices
+from platoon.scenario import Event
 from platoon.simulation import SimulationResult, summarize
+from platoon.transport import zenoh_config
+from platoon.wire import Keys
 from platoon_logger.traffic import RunTraffic
 
 __all__ = [
@@ -70,6 +75,8 @@ class RunPlan:
     gains: str
     out: str
     lease_ms: int
+    losses: tuple[str, ...] = ()  # "SRC:DST:P[:P_BAD]", on top of the config's [faults] loss
+    scenario: str | None = None  # timed events; the plant plays the link events at their exact step
 
 
 def process_commands(plan: RunPlan) -> dict[str, list[str]]:
@@ -87,17 +94,13 @@ def process_commands(plan: RunPlan) -> dict[str, list[str]]:
             f"{plan.out}/traffic.rrd",
         ],
     }
+    losses = [argument for loss in plan.losses for argument in ("--loss", loss)]
     for vehicle in plan.vehicles:
-        commands[f"vehicle-{vehicle}"] = [
-            "-m",
-            "vehicle_agent",
-            *common,
-            "--id",
-            str(vehicle),
-            "--gains",
-            plan.gains,
-        ]
+        vehicle_arguments = ["--id", str(vehicle), "--gains", plan.gains, *losses]
+        commands[f"vehicle-{vehicle}"] = ["-m", "vehicle_agent", *common, *vehicle_arguments]
     commands["plant"] = ["-m", "plant_sim", *common, "--steps", str(plan.steps), "--seed", str(plan.seed)]
+    if plan.scenario is not None:
+        commands["plant"] += ["--scenario", plan.scenario]
     return commands
 
 
@@ -143,37 +146,90 @@ def _stop(processes: dict[str, subprocess.Popen], roles: Sequence[str], timeout:
             processes[role].wait()
 
 
-def run_processes(plan: RunPlan, out: Path, say=print) -> list[ProcessOutcome]:
+class _EventPlayer:
+    """Plays a scenario's process events (kill, stop, cont, restart) against the running platoon.
+
+    It follows the plant's step on the truth key and signals the vehicle's
+    process once an event is due: a few steps late in a fast lockstep run. (The
+    plant itself plays the link events, at their exact step.)
+    """
+
+    def __init__(self, plan: RunPlan, events: Sequence[Event], say) -> None:
+        self._events = [event for event in events if event.vehicle is not None]
+        self._say = say
+        self._keys = Keys(plan.run)
+        self._session = zenoh.open(zenoh_config("client", plan.lease_ms, connect=[plan.connect]))
+        self.step = 0
+        self._truth = self._session.declare_subscriber(self._keys.truth, self._on_truth)
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        self.step = max(self.step, int(msgpack.unpackb(sample.payload.to_bytes()).get("k", 0)))
+
+    def play_due(self, processes: dict[str, subprocess.Popen], restart) -> None:
+        while self._events and self._events[0].step <= self.step:
+            event = self._events.pop(0)
+            self._say(f"scenario at step {self.step}: {event.describe()}")
+            role = f"vehicle-{event.vehicle}"
+            signals = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}
+            if event.action == "restart":
+                restart(role)
+            elif processes[role].poll() is None:
+                processes[role].send_signal(signals[event.action])
+
+    def close(self) -> None:
+        self._truth.undeclare()
+        self._session.close()
+
+
+def run_processes(plan: RunPlan, out: Path, say=print, events: Sequence[Event] = ()) -> list[ProcessOutcome]:
     """Start every process of ``plan``, wait for the plant, shut down; return how each ended.
 
-    SIGINT or SIGTERM to the launcher stops the platoon cleanly (no orphans).
-    Each process's stderr goes to ``out/logs/<role>.log``.
+    ``events`` (a scenario) are played at their plant steps. SIGINT or SIGTERM
+    to the launcher stops the platoon cleanly (no orphans). Each process's
+    stderr goes to ``out/logs/<role>.log``; a restarted vehicle's earlier
+    process is reported as ``<role>#1``.
     """
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     commands = process_commands(plan)
     processes: dict[str, subprocess.Popen] = {}
+    retired: list[ProcessOutcome] = []
     interrupted = []
+
+    def start(role: str, mode: str = "wb") -> None:
+        with open(logs / f"{role}.log", mode) as log_file:  # a restart appends to the role's log
+            processes[role] = subprocess.Popen(
+                [sys.executable, *commands[role]], stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file
+            )
+
+    def restart(role: str) -> None:
+        old = processes[role]
+        if old.poll() is None:
+            say(f"{role} is still running: not restarted")
+            return
+        retired.append(ProcessOutcome(f"{role}#{len(retired) + 1}", old.pid, old.returncode))
+        start(role, "ab")
 
     def on_signal(signum: int, _frame: Any) -> None:
         interrupted.append(signum)
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    player = None
     try:
-        for role, arguments in commands.items():
-            with open(logs / f"{role}.log", "wb") as log_file:
-                processes[role] = subprocess.Popen(
-                    [sys.executable, *arguments], stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file
-                )
+        for role in commands:
+            start(role)
             if role == "router":
                 _wait_for_port(plan.listen, processes[role], timeout=15.0)
+                player = _EventPlayer(plan, events, say) if events else None
         pids = {role: process.pid for role, process in processes.items()}
         (out / "processes.json").write_text(json.dumps(pids, indent=2) + "\n")
         run = {"run": plan.run, "endpoint": plan.connect, "pace": plan.pace, "steps": plan.steps}
         (out / "run.json").write_text(json.dumps(run, indent=2) + "\n")
         say("processes: " + ", ".join(f"{role}={pid}" for role, pid in pids.items()))
         while processes["plant"].poll() is None and not interrupted:
-            time.sleep(0.05)
+            if player is not None:
+                player.play_due(processes, restart)
+            time.sleep(0.01)
         if interrupted:
             # Stopping the plant first ends the run as a finished one: it publishes the stop
             # message, the vehicles and the logger finish and the log keeps their counters.
@@ -188,10 +244,15 @@ def run_processes(plan: RunPlan, out: Path, say=print) -> list[ProcessOutcome]:
                     say(f"{role} did not finish: stopping it")
                     _stop(processes, [role], timeout=5.0)
     finally:
+        if player is not None:
+            player.close()
+        for process in processes.values():
+            if process.poll() is None:
+                process.send_signal(signal.SIGCONT)  # a stopped process cannot take SIGTERM
         _stop(processes, list(processes), timeout=5.0)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    return [ProcessOutcome(role, p.pid, p.returncode) for role, p in processes.items()]
+    return retired + [ProcessOutcome(role, p.pid, p.returncode) for role, p in processes.items()]
 
 
 def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
@@ -227,9 +288,14 @@ def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
 
 
 def run_summary(
-    config: Config, traffic: RunTraffic, rho: float, pace: str, recovered: bool
+    config: Config, keys: Keys, traffic: RunTraffic, rho: float, pace: str, recovered: bool
 ) -> dict[str, Any]:
-    """The ``summary.json`` of a deployed run (the schema of ``platoon simulate``, plus counters)."""
+    """The ``summary.json`` of a deployed run (the schema of ``platoon simulate``, plus counters).
+
+    ``deployment.links`` gives per link the messages delivered, those the
+    emulated network dropped (gap markers, lockstep) and the receiver's misses;
+    ``deployment.events`` every topology switch.
+    """
     result = traffic_result(config, traffic)
     steady_from = min(config.simulation.steady_from, (result.truth.shape[1] - 1) // 2)
     entry = summarize(result, "nominal", rho, steady_from)
@@ -239,6 +305,14 @@ def run_summary(
         "rejected_in_log": dict(traffic.rejected),
         "stats": traffic.stats,
         "recovered_log": recovered,
+        "links": {
+            f"{src}->{dst}": {
+                "delivered": traffic.links[keys.link(src, dst)],
+                "dropped": traffic.gaps[keys.link(src, dst)],
+                "missed_by_receiver": traffic.stats.get(f"vehicle-{dst}", {}).get(f"missed:{src}", 0),
+            }
+            for src, dst in config.links
+        },
         "events": [
             {
                 "k": e.k,

@@ -34,6 +34,8 @@ class MsePanel:
         MSE of each vehicle's whole-platoon estimate: p, v, a, all.
     kalman : (steps + 1, 4) array
         The same for the centralized Kalman filter.
+    events : sequence of (step, label)
+        Topology changes to mark with a vertical line.
     """
 
     title: str
@@ -41,6 +43,7 @@ class MsePanel:
     vehicles: Sequence[int]
     mse: np.ndarray
     kalman: np.ndarray
+    events: Sequence[tuple[int, str]] = ()
 
 
 def plot_mse(panels: Sequence[MsePanel], path: str | Path) -> Path:
@@ -55,6 +58,18 @@ def plot_mse(panels: Sequence[MsePanel], path: str | Path) -> Path:
             for slot, vehicle in enumerate(panel.vehicles):
                 axis.semilogy(t, panel.mse[:, slot, kind], label=f"vehicle {vehicle}")
             axis.semilogy(t, panel.kalman[:, kind], "k--", label="centralized KF")
+            for step, text in panel.events:
+                axis.axvline(step * panel.T, color="grey", linestyle=":")
+                if row == 0:
+                    axis.annotate(
+                        text,
+                        (step * panel.T, 1),
+                        xycoords=("data", "axes fraction"),
+                        fontsize="small",
+                        rotation=90,
+                        va="top",
+                        ha="right",
+                    )
             axis.set_ylabel(label)
             axis.grid(True, which="both", alpha=0.3)
         axes[0, column].set_title(panel.title)

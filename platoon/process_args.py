@@ -13,12 +13,12 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from platoon.config import Config, ConfigError, load_config
+from platoon.config import Config, ConfigError, LinkLoss, load_config
 from platoon.gainbook import GainBookError
 from platoon.transport import TransportError
 from platoon.wire import validate_run_name
 
-__all__ = ["PACES", "exit_with", "load_process_config", "process_parser", "setup_logging"]
+__all__ = ["PACES", "exit_with", "load_process_config", "parse_loss", "process_parser", "setup_logging"]
 
 #: ``lockstep``: the plant waits for every live vehicle each step; ``realtime``: one step every T.
 PACES = ("lockstep", "realtime")
@@ -29,6 +29,21 @@ def _run_name(text: str) -> str:
         return validate_run_name(text)
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def parse_loss(text: str) -> LinkLoss:
+    """``SRC:DST:P`` (Bernoulli) or ``SRC:DST:P:P_BAD`` (Gilbert-Elliott) as a :class:`LinkLoss`."""
+    parts = text.split(":")
+    try:
+        if len(parts) not in (3, 4):
+            raise ValueError
+        src, dst = int(parts[0]), int(parts[1])
+        p, p_bad = float(parts[2]), float(parts[3]) if len(parts) == 4 else 0.0
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not SRC:DST:P or SRC:DST:P:P_BAD") from None
+    if not (0 <= p <= 1 and 0 <= p_bad <= 1):
+        raise argparse.ArgumentTypeError(f"{text!r}: probabilities must lie in [0, 1]")
+    return LinkLoss(src, dst, p, p_bad)
 
 
 def process_parser(description: str) -> argparse.ArgumentParser:

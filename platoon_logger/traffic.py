@@ -16,6 +16,7 @@ import numpy as np
 from platoon.wire import (
     Estimate,
     Keys,
+    LinkGap,
     LinkMessage,
     Measurement,
     Stats,
@@ -50,6 +51,8 @@ class RunTraffic:
         The counters each process published at its end.
     links : Counter
         Link messages per key expression.
+    gaps : Counter
+        Gap markers (messages the emulated network dropped) per link key.
     events : list of Topology
         Every topology switch, in the order logged.
     last_step : int or None
@@ -65,6 +68,7 @@ class RunTraffic:
     rejected: Counter = field(default_factory=Counter)
     stats: dict[str, dict[str, int]] = field(default_factory=dict)
     links: Counter = field(default_factory=Counter)
+    gaps: Counter = field(default_factory=Counter)
     events: list[Topology] = field(default_factory=list)
     last_step: int | None = None
 
@@ -92,6 +96,8 @@ class RunTraffic:
                 self.estimates[vehicle][k] = (vehicles, xhat)
             case LinkMessage():
                 self.links[record.topic] += 1
+            case LinkGap():
+                self.gaps[record.topic] += 1
             case Stats(role=role, counts=counts):
                 self.stats[role] = counts
             case Stop(k=k):

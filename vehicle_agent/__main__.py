@@ -9,12 +9,13 @@ and ends on the plant's stop message, SIGINT or SIGTERM.
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from plant_sim.plant import planned_formation
 from platoon.config import Config
 from platoon.gainbook import load_vehicle_gains
-from platoon.process_args import exit_with, load_process_config, process_parser, setup_logging
+from platoon.process_args import exit_with, load_process_config, parse_loss, process_parser, setup_logging
 from platoon.transport import Inbox, LivelinessWatch, open_node, stop_on_signals
 from platoon.wire import Keys
 from vehicle_agent.agent import VehicleAgent
@@ -51,9 +52,18 @@ if __name__ == "__main__":
     parser = process_parser(__doc__.splitlines()[0])
     parser.add_argument("--id", type=int, required=True, help="this vehicle's id (1-based)")
     parser.add_argument("--gains", type=Path, required=True, help="gain book directory")
+    parser.add_argument(
+        "--loss",
+        type=parse_loss,
+        action="append",
+        default=[],
+        metavar="SRC:DST:P[:P_BAD]",
+        help="packet loss on a link, on top of the config's (repeatable)",
+    )
     args = parser.parse_args()
     setup_logging(f"vehicle-{args.id}")
     config = load_process_config(args, f"vehicle-{args.id}")
+    config = replace(config, faults=replace(config.faults, loss=config.faults.loss + tuple(args.loss)))
     if args.id not in config.network.vehicles:
         print(f"vehicle-{args.id}: error: no vehicle {args.id} in {args.config}", file=sys.stderr)
         sys.exit(2)

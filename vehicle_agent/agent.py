@@ -14,7 +14,8 @@ Failures. A vehicle is dead while its liveliness token is absent (a kill is
 seen in milliseconds, a hang after the session lease). A link ``j -> i`` is down
 once ``i`` has missed ``silence_steps`` messages in a row from a live ``j``, and
 up again after as many arrive; ``i`` announces its in-links' state in a topology
-event and every vehicle takes the receiver's word for its own in-links. On any
+message, in force ``SWITCH_DELAY`` steps later, and every vehicle takes the
+receiver's word for its own in-links. On any
 change the vehicle switches, from the next sample, to the gain book's scenario
 for the survivors (``node-<id>``, ``link-<src>-<dst>``), carrying its estimate
 over to the new set of vehicles. A failure set the book lacks is designed on
@@ -44,12 +45,17 @@ from vehicle_agent.faults import LinkDropper
 from vehicle_agent.observer import LocalObserver, observer_step
 from vehicle_agent.topology import project_estimate, restrict_observer, scenario_id, surviving_network
 
-__all__ = ["STEP_WINDOW", "VehicleAgent", "design_local_observer"]
+__all__ = ["ANNOUNCE", "STEP_WINDOW", "SWITCH_DELAY", "VehicleAgent", "design_local_observer"]
 
 log = logging.getLogger("platoon")
 
 #: Messages more than this many steps ahead are refused, so no sender can fill our memory.
 STEP_WINDOW = 64
+#: A link's change takes effect this many steps after its receiver announced it, so every
+#: vehicle has heard the announcement and all switch at the same sample.
+SWITCH_DELAY = 2
+#: ``reason`` of a topology message that announces a receiver's in-links (not a switch).
+ANNOUNCE = "announce"
 
 
 def design_local_observer(config: Config, vehicle: int, dead: frozenset, down: frozenset) -> LocalObserver:
@@ -118,7 +124,8 @@ class VehicleAgent:
         self.stopped = False
         self.nominal = config.network
         self.dead: frozenset[int] = frozenset()
-        self.down: dict[int, frozenset[tuple[int, int]]] = {}  # receiver -> its in-links that are down
+        # receiver -> [(from step, its in-links that are down)], as each receiver announced them
+        self._link_reports: dict[int, list[tuple[int, frozenset[tuple[int, int]]]]] = defaultdict(list)
         self._measurements: dict[int, float] = {}
         self._links: dict[int, dict[int, LinkMessage | LinkGap]] = defaultdict(dict)
         self._miss_streak: Counter[int] = Counter()
@@ -155,9 +162,10 @@ class VehicleAgent:
                         self.node.reject(key, "duplicate", f"second message from {src} for step {k}")
                     else:
                         self._links[k][src] = message
-            case Topology(vehicle=receiver, down=down):
-                if receiver != self.vehicle:  # each receiver speaks for its own in-links
-                    self.down[receiver] = frozenset(link for link in down if link[1] == receiver)
+            case Topology(vehicle=receiver, down=down, reason=reason, k=start):
+                if receiver != self.vehicle and reason == ANNOUNCE:  # a receiver speaks for its own in-links
+                    links = frozenset(link for link in down if link[1] == receiver)
+                    self._link_reports[receiver].append((start, links))
             case Fault():
                 self._dropper.apply(message)
             case _:
@@ -181,7 +189,7 @@ class VehicleAgent:
     def _settle_topology(self, k: int) -> None:
         """Switch to the network of the live vehicles and working links, if it changed."""
         dead = frozenset(self.nominal.vehicles) - self._alive()
-        down = frozenset(link for links in self.down.values() for link in links if not set(link) & dead)
+        down = frozenset(link for link in self._down_at(k) if not set(link) & dead)
         wanted = scenario_id(dead, down)
         if wanted == self.scenario:
             return
@@ -205,6 +213,15 @@ class VehicleAgent:
                 k, self.vehicle, wanted, local.vehicles, tuple(sorted(dead)), tuple(sorted(down)), reason
             ),
         )
+
+    def _down_at(self, k: int) -> set[tuple[int, int]]:
+        """Links down at step ``k``: each receiver's latest announcement in force by then."""
+        down: set[tuple[int, int]] = set()
+        for reports in self._link_reports.values():
+            in_force = [links for start, links in reports if start <= k]
+            if in_force:
+                down |= in_force[-1]
+        return down
 
     def _observer_for(
         self, wanted: str, dead: frozenset, down: frozenset
@@ -278,7 +295,7 @@ class VehicleAgent:
         if self._fresh and k > 1:
             self._initialise_from(received, y)
         self._fresh = False
-        self._watch_links(received)
+        self._watch_links(k, received)
         estimates = {
             j: m.xhat if m.vehicles == self.local.vehicles else self._project(m.xhat, m.vehicles)
             for j, m in received.items()
@@ -323,11 +340,16 @@ class VehicleAgent:
         )
         self.node.counts["rejoined"] += 1
 
-    def _watch_links(self, received: dict[int, LinkMessage | LinkGap]) -> None:
-        """Count silent and recovered in-links; announce a change after ``silence_steps``."""
+    def _watch_links(self, k: int, received: dict[int, LinkMessage | LinkGap]) -> None:
+        """Count silent and recovered in-links; after ``silence_steps``, announce the change.
+
+        The announcement takes effect ``SWITCH_DELAY`` steps later on every
+        vehicle, this one included, so all switch at the same sample.
+        """
         threshold = self.config.faults.silence_steps
         alive = self._alive()
-        mine = set(self.down.get(self.vehicle, frozenset()))
+        before = self._own_down()
+        mine = set(before)
         for j in self.nominal.in_neighbors(self.vehicle):
             if j == self.vehicle or j not in alive:
                 continue
@@ -343,4 +365,21 @@ class VehicleAgent:
                     mine.add((j, self.vehicle))
                     self._miss_streak[j] = self._back_streak[j] = 0
                     log.warning("vehicle %d: link %d -> %d is silent: down", self.vehicle, j, self.vehicle)
-        self.down[self.vehicle] = frozenset(mine)
+        if mine != before:
+            start = k + SWITCH_DELAY
+            self._link_reports[self.vehicle].append((start, frozenset(mine)))
+            wanted = scenario_id(self.dead, self._down_at(start))
+            announcement = Topology(
+                start,
+                self.vehicle,
+                wanted,
+                self.local.vehicles,
+                tuple(sorted(self.dead)),
+                tuple(sorted(mine)),
+                ANNOUNCE,
+            )
+            self.node.put(self.node.keys.topology(self.vehicle), announcement)
+
+    def _own_down(self) -> frozenset[tuple[int, int]]:
+        reports = self._link_reports.get(self.vehicle)
+        return reports[-1][1] if reports else frozenset()
