@@ -136,6 +136,7 @@ def _stop(processes: dict[str, subprocess.Popen], roles: Sequence[str], timeout:
     """SIGTERM the given processes, then SIGKILL whatever is left after ``timeout``."""
     for role in roles:
         if processes[role].poll() is None:
+            processes[role].send_signal(signal.SIGCONT)  # a stopped process takes no SIGTERM
             processes[role].send_signal(signal.SIGTERM)
     deadline = time.monotonic() + timeout
     for role in roles:
@@ -161,6 +162,7 @@ class _EventPlayer:
         self._session = zenoh.open(zenoh_config("client", plan.lease_ms, connect=[plan.connect]))
         self.step = 0
         self._truth = self._session.declare_subscriber(self._keys.truth, self._on_truth)
+        self.hung: set[str] = set()  # roles this player stopped and did not continue
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         self.step = max(self.step, int(msgpack.unpackb(sample.payload.to_bytes()).get("k", 0)))
@@ -175,6 +177,10 @@ class _EventPlayer:
                 restart(role)
             elif processes[role].poll() is None:
                 processes[role].send_signal(signals[event.action])
+            if event.action == "stop":
+                self.hung.add(role)
+            elif event.action == "cont":
+                self.hung.discard(role)
 
     def close(self) -> None:
         self._truth.undeclare()
@@ -235,6 +241,9 @@ def run_processes(plan: RunPlan, out: Path, say=print, events: Sequence[Event] =
             # message, the vehicles and the logger finish and the log keeps their counters.
             say("interrupted: stopping the platoon")
             _stop(processes, ["plant"], timeout=5.0)
+        if player is not None and player.hung:
+            # A vehicle left hung has lost its session: it will not see the stop message.
+            _stop(processes, sorted(player.hung), timeout=5.0)
         deadline = time.monotonic() + _SHUTDOWN_GRACE
         for role, process in processes.items():
             if role != "router" and process.poll() is None:
@@ -246,9 +255,6 @@ def run_processes(plan: RunPlan, out: Path, say=print, events: Sequence[Event] =
     finally:
         if player is not None:
             player.close()
-        for process in processes.values():
-            if process.poll() is None:
-                process.send_signal(signal.SIGCONT)  # a stopped process cannot take SIGTERM
         _stop(processes, list(processes), timeout=5.0)
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -133,6 +133,7 @@ class VehicleAgent:
         self._dropper = LinkDropper(self.vehicle, config.faults.loss, config.seed)
         self._designer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
         self._designs: dict[str, Future] = {}
+        self._failed_designs: set[str] = set()
         self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
 
     # -- receiving ---------------------------------------------------------------------------
@@ -146,6 +147,8 @@ class VehicleAgent:
             case Stop():
                 self.stopped = True
             case Measurement(k=k, y=y):
+                if self._fresh and self.k == 0 and not self._measurements:
+                    self.k = k - 1  # joining a running platoon: its first step is ours
                 if k in self._measurements:
                     self.node.reject(key, "duplicate", f"second measurement for step {k}")
                 elif self._in_window(key, k):
@@ -191,10 +194,10 @@ class VehicleAgent:
         dead = frozenset(self.nominal.vehicles) - self._alive()
         down = frozenset(link for link in self._down_at(k) if not set(link) & dead)
         wanted = scenario_id(dead, down)
-        if wanted == self.scenario:
+        if wanted == self.scenario and wanted in self.book:
             return
         local, reason = self._observer_for(wanted, dead, down)
-        if local is None:
+        if local is None or (wanted == self.scenario and reason != "designed on demand"):
             return
         if local.vehicles != self.local.vehicles:
             h, D = self.config.platoon.h, self.config.platoon.D
@@ -236,14 +239,18 @@ class VehicleAgent:
         if design.done() and design.exception() is None:
             self.book[wanted] = design.result()
             return self.book[wanted], "designed on demand"
-        if design.done():
+        if design.done() and wanted not in self._failed_designs:
+            self._failed_designs.add(wanted)
             log.error("vehicle %d: no gains for %s: %s", self.vehicle, wanted, design.exception())
-        # Meanwhile: the current gains over the survivors (needs no design, may be poor).
+        # Meanwhile (or for good, if no gain exists): the current gains over the survivors and the
+        # in-links still up. It needs no design and may be poor; it keeps every sub-group tracking.
         survivors = tuple(v for v in self.local.vehicles if v not in dead)
-        if survivors == self.local.vehicles:
+        heard = self._alive() - {src for src, dst in down if dst == self.vehicle}
+        stopgap = restrict_observer(self.local, survivors, heard)
+        if stopgap.vehicles == self.local.vehicles and stopgap.in_neighbors == self.local.in_neighbors:
             return None, ""
-        stopgap = restrict_observer(self.local, survivors, self._alive())
-        return stopgap, "old gains over the survivors until the design is ready"
+        waiting = "no gain exists" if design.done() else "until the design is ready"
+        return stopgap, f"old gains over the survivors, {waiting}"
 
     # -- the loop ----------------------------------------------------------------------------
 
@@ -292,9 +299,8 @@ class VehicleAgent:
         self._send(k, y)
         self._wait_for_neighbours(k, inbox)
         received = self._links.pop(k, {})
-        if self._fresh and k > 1:
-            self._initialise_from(received, y)
-        self._fresh = False
+        if self._fresh:  # joining a running platoon: wait for a neighbour's estimate to start from
+            self._fresh = k > 1 and not self._initialise_from(received, y)
         self._watch_links(k, received)
         estimates = {
             j: m.xhat if m.vehicles == self.local.vehicles else self._project(m.xhat, m.vehicles)
@@ -328,17 +334,21 @@ class VehicleAgent:
             xhat, vehicles, self.local.vehicles, self.config.platoon.h, self.config.platoon.D
         )
 
-    def _initialise_from(self, received: dict[int, LinkMessage | LinkGap], y: float) -> None:
-        """A vehicle that (re)joins a running platoon starts from its neighbours' mean estimate."""
+    def _initialise_from(self, received: dict[int, LinkMessage | LinkGap], y: float) -> bool:
+        """A vehicle that (re)joins a running platoon starts from its neighbours' mean estimate.
+
+        Returns False while no neighbour's estimate has arrived yet.
+        """
         theirs = [self._project(m.xhat, m.vehicles) for m in received.values() if isinstance(m, LinkMessage)]
         if not theirs:
-            return
+            return False
         self.xhat = np.mean(theirs, axis=0)
         self.xhat[3 * self.local.vehicles.index(self.vehicle)] = y  # its own position it knows best
         log.warning(
             "vehicle %d joined at step %s from %d neighbours' estimates", self.vehicle, self.k, len(theirs)
         )
         self.node.counts["rejoined"] += 1
+        return True
 
     def _watch_links(self, k: int, received: dict[int, LinkMessage | LinkGap]) -> None:
         """Count silent and recovered in-links; after ``silence_steps``, announce the change.

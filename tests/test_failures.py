@@ -1,0 +1,178 @@
+"""Failures of a running platoon: real SIGKILL/SIGSTOP, cut links, packet loss and a rejoin.
+
+After a switch the deployed error dynamics are those of the offline simulation of the same
+scenario, driven by the same noise (same plant seed), so the deployed estimates converge to the
+offline ones: the tests check that convergence, not just "it keeps running".
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from platoon.config import dump_toml, load_config
+from platoon.gainbook import load_vehicle_gains
+from platoon.simulation import simulate
+from platoon.wire import Keys
+from platoon_logger.mcap_log import read_records
+from platoon_logger.traffic import RunTraffic
+from tests.launch import platoon_up
+
+
+def _run(config_path, gains, out, steps, *arguments):
+    with platoon_up(
+        config_path, out, "--steps", str(steps), "--gains", str(gains), "--run", "f", *arguments
+    ) as up:
+        _, stderr = up.communicate(timeout=300)
+    assert up.returncode == 0, stderr
+    records, recovered = read_records(out / "traffic.mcap")
+    assert not recovered
+    summary = json.loads((out / "summary.json").read_text())
+    return RunTraffic.from_records(Keys("f"), records), summary
+
+
+def _offline(config, gains, scenario, steps):
+    vehicles = None
+    observers = {}
+    for v in config.network.vehicles:
+        book = load_vehicle_gains(gains, v, config.model)
+        if scenario in book:
+            observers[v] = book[scenario]
+            vehicles = book[scenario].vehicles
+    return vehicles, simulate(config, observers, steps, config.seed)
+
+
+def _final_gap(traffic, vehicle, vehicles, offline, last):
+    """Largest difference between the deployed and offline estimates over the last steps."""
+    slot = vehicles.index(vehicle)
+    gaps = []
+    for k in range(last - 20, last + 1):
+        estimated, xhat = traffic.estimates[vehicle][k]
+        assert estimated == vehicles, (k, estimated)
+        gaps.append(np.abs(xhat - offline.estimates[0, k, slot]).max())
+    return max(gaps)
+
+
+def _scenario(tmp_path, *events: dict):
+    lines = []
+    for event in events:
+        lines.append("[[event]]")
+        lines.extend(dump_toml(event).strip().splitlines())
+    path = tmp_path / "scenario.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _survivors_logged_everything(traffic, survivors):
+    for v in survivors:
+        sent = traffic.stats[f"vehicle-{v}"]["sent"]
+        mine = sum(
+            count
+            for topic, count in traffic.topics.items()
+            if topic.startswith((f"platoon/f/link/{v}/", f"platoon/f/est/{v}", f"platoon/f/topology/{v}"))
+        )
+        assert mine == sent, (v, mine, sent)
+
+
+@pytest.mark.parametrize("kill_at", [int(k) for k in np.random.default_rng(2024).integers(40, 160, size=3)])
+def test_killing_vehicle_3_at_a_random_step(kill_at, fast_config_path, fast_gain_book, tmp_path):
+    steps = 500
+    scenario = _scenario(tmp_path, {"step": kill_at, "action": "kill", "vehicle": 3})
+    traffic, summary = _run(
+        fast_config_path, fast_gain_book, tmp_path / "run", steps, "--scenario", str(scenario)
+    )
+    outcomes = summary["processes"]
+    assert outcomes["vehicle-3"]["returncode"] == -9
+    assert all(o["returncode"] == 0 for role, o in outcomes.items() if role != "vehicle-3")
+    switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
+    assert sorted(e["vehicle"] for e in switches) == [1, 2, 4]
+    assert {e["scenario"] for e in switches} == {"node-3"} and len({e["k"] for e in switches}) == 1
+    assert switches[0]["k"] >= kill_at
+    config = load_config(fast_config_path)
+    vehicles, offline = _offline(config, fast_gain_book, "node-3", steps)
+    assert vehicles == (1, 2, 4)
+    for v in vehicles:
+        assert _final_gap(traffic, v, vehicles, offline, steps) < 0.05
+    _survivors_logged_everything(traffic, vehicles)
+
+
+def test_a_cut_link_is_noticed_and_everyone_switches(fast_config_path, fast_gain_book, tmp_path):
+    steps = 500
+    scenario = _scenario(tmp_path, {"step": 50, "action": "link-down", "link": [1, 3]})
+    traffic, summary = _run(
+        fast_config_path, fast_gain_book, tmp_path / "run", steps, "--scenario", str(scenario)
+    )
+    silence = load_config(fast_config_path).faults.silence_steps
+    switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
+    assert sorted(e["vehicle"] for e in switches) == [1, 2, 3, 4]
+    assert {(e["k"], e["scenario"]) for e in switches} == {(50 + silence + 1, "link-1-3")}
+    config = load_config(fast_config_path)
+    vehicles, offline = _offline(config, fast_gain_book, "link-1-3", steps)
+    for v in vehicles:
+        assert _final_gap(traffic, v, vehicles, offline, steps) < 0.05
+    link = summary["scenarios"][0]["deployment"]["links"]["1->3"]
+    assert link["delivered"] == 49 and link["dropped"] == steps - 49
+
+
+def test_a_restored_link_brings_back_the_nominal_gains(fast_config_path, fast_gain_book, tmp_path):
+    scenario = _scenario(
+        tmp_path,
+        {"step": 50, "action": "link-down", "link": [2, 3]},
+        {"step": 150, "action": "link-up", "link": [2, 3]},
+    )
+    _, summary = _run(fast_config_path, fast_gain_book, tmp_path / "run", 300, "--scenario", str(scenario))
+    switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
+    assert [e["scenario"] for e in switches if e["vehicle"] == 1] == ["link-2-3", "nominal"]
+
+
+def test_twenty_percent_loss_on_every_link(fast_config_path, fast_gain_book, tmp_path):
+    steps = 400
+    config = load_config(fast_config_path)
+    losses = [argument for s, d in config.links for argument in ("--loss", f"{s}:{d}:0.2")]
+    _, summary = _run(fast_config_path, fast_gain_book, tmp_path / "lossy", steps, *losses)
+    links = summary["scenarios"][0]["deployment"]["links"]
+    dropped = sum(link["dropped"] for link in links.values())
+    total = sum(link["dropped"] + link["delivered"] for link in links.values())
+    assert total == steps * len(config.links)
+    assert 0.17 < dropped / total < 0.23
+    for link in links.values():
+        assert link["missed_by_receiver"] == link["dropped"]
+    assert not [e for e in summary["scenarios"][0]["deployment"]["events"]]  # loss is not a cut
+    _, reference = _offline(config, fast_gain_book, "nominal", steps)
+    lossy = np.mean([m["p"] for m in summary["scenarios"][0]["mse"].values()])
+    clean = reference.mse()[100:, :, 0].mean()
+    assert clean < lossy < 2.0 * clean  # degraded, and still tracking
+
+
+def test_a_hung_vehicle_is_dropped_after_the_lease(fast_config_path, fast_gain_book, tmp_path):
+    scenario = _scenario(tmp_path, {"step": 60, "action": "stop", "vehicle": 2})
+    _, summary = _run(fast_config_path, fast_gain_book, tmp_path / "run", 400, "--scenario", str(scenario))
+    switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
+    assert sorted(e["vehicle"] for e in switches) == [1, 3, 4]
+    assert {e["scenario"] for e in switches} == {"node-2"}
+    assert summary["scenarios"][0]["steps"] == 400  # the platoon went on to the end
+
+
+def test_a_restarted_vehicle_rejoins(fast_config_path, fast_gain_book, tmp_path):
+    steps = 2500  # lockstep outruns a process start: leave the new vehicle time to join
+    scenario = _scenario(
+        tmp_path,
+        {"step": 50, "action": "kill", "vehicle": 3},
+        {"step": 100, "action": "restart", "vehicle": 3},
+    )
+    traffic, summary = _run(
+        fast_config_path, fast_gain_book, tmp_path / "run", steps, "--scenario", str(scenario)
+    )
+    assert summary["processes"]["vehicle-3#1"]["returncode"] == -9
+    assert summary["processes"]["vehicle-3"]["returncode"] == 0
+    assert traffic.stats["vehicle-3"].get("rejoined") == 1
+    by_vehicle = {}
+    for e in summary["scenarios"][0]["deployment"]["events"]:
+        by_vehicle.setdefault(e["vehicle"], []).append(e["scenario"])
+    assert by_vehicle[1] == ["node-3", "nominal"]
+    config = load_config(fast_config_path)
+    vehicles, offline = _offline(config, fast_gain_book, "nominal", steps)
+    for v in vehicles:
+        assert _final_gap(traffic, v, vehicles, offline, steps) < 0.05
