@@ -14,11 +14,14 @@ import pytest
 
 from platoon.config import dump_toml, load_config
 from platoon.gainbook import load_vehicle_gains
+from platoon.scenario import load_scenario
 from platoon.simulation import simulate
 from platoon.wire import Keys
 from platoon_logger.mcap_log import read_records
 from platoon_logger.traffic import RunTraffic
+from tests.conftest import REPO
 from tests.launch import platoon_up
+from vehicle_agent.agent import design_local_observer
 
 
 def _run(config_path, gains, out, steps, *arguments):
@@ -176,3 +179,30 @@ def test_a_restarted_vehicle_rejoins(fast_config_path, fast_gain_book, tmp_path)
     vehicles, offline = _offline(config, fast_gain_book, "nominal", steps)
     for v in vehicles:
         assert _final_gap(traffic, v, vehicles, offline, steps) < 0.05
+
+
+def test_a_double_failure_is_designed_on_demand(fast_config_path, fast_gain_book, tmp_path):
+    steps = 1500
+    scenario = _scenario(
+        tmp_path, {"step": 40, "action": "kill", "vehicle": 1}, {"step": 80, "action": "kill", "vehicle": 2}
+    )
+    traffic, summary = _run(
+        fast_config_path, fast_gain_book, tmp_path / "run", steps, "--scenario", str(scenario)
+    )
+    switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["vehicle"] == 3]
+    assert [e["scenario"] for e in switches][:1] == ["node-1"]
+    final = switches[-1]
+    assert final["scenario"] == "node-1+node-2" and final["reason"] == "designed on demand"
+    # Every survivor designed the same gains: the deployment converges to an offline run of them.
+    config = load_config(fast_config_path)
+    observers = {v: design_local_observer(config, v, frozenset({1, 2}), frozenset()) for v in (3, 4)}
+    offline = simulate(config, observers, steps, config.seed)
+    for v in (3, 4):
+        assert _final_gap(traffic, v, (3, 4), offline, steps) < 0.05
+
+
+def test_the_shipped_scenarios_load(fast_config):
+    paths = sorted((REPO / "configs" / "scenarios").glob("*.toml"))
+    assert {p.stem for p in paths} >= {"paper-link-1-3", "paper-node-3", "loss-20"}
+    for path in paths:
+        assert load_scenario(path, fast_config)
