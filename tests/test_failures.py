@@ -8,6 +8,8 @@ offline ones: the tests check that convergence, not just "it keeps running".
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -20,7 +22,7 @@ from platoon.wire import Keys
 from platoon_logger.mcap_log import read_records
 from platoon_logger.traffic import RunTraffic
 from tests.conftest import REPO
-from tests.launch import platoon_up
+from tests.launch import platoon_up, wait_for_file
 from vehicle_agent.agent import design_local_observer
 
 
@@ -150,12 +152,19 @@ def test_twenty_percent_loss_on_every_link(fast_config_path, fast_gain_book, tmp
 
 
 def test_a_hung_vehicle_is_dropped_after_the_lease(fast_config_path, fast_gain_book, tmp_path):
+    steps = 500
     scenario = _scenario(tmp_path, {"step": 60, "action": "stop", "vehicle": 2})
-    _, summary = _run(fast_config_path, fast_gain_book, tmp_path / "run", 400, "--scenario", str(scenario))
+    traffic, summary = _run(
+        fast_config_path, fast_gain_book, tmp_path / "run", steps, "--scenario", str(scenario)
+    )
     switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
     assert sorted(e["vehicle"] for e in switches) == [1, 3, 4]
     assert {e["scenario"] for e in switches} == {"node-2"}
-    assert summary["scenarios"][0]["steps"] == 400  # the platoon went on to the end
+    assert summary["scenarios"][0]["steps"] == steps  # the platoon went on to the end
+    vehicles, offline = _offline(load_config(fast_config_path), fast_gain_book, "node-2", steps)
+    for v in vehicles:
+        assert _final_gap(traffic, v, vehicles, offline, steps) < 0.05
+    _survivors_logged_everything(traffic, vehicles)
 
 
 def test_a_restarted_vehicle_rejoins(fast_config_path, fast_gain_book, tmp_path):
@@ -206,3 +215,40 @@ def test_the_shipped_scenarios_load(fast_config):
     assert {p.stem for p in paths} >= {"paper-link-1-3", "paper-node-3", "loss-20"}
     for path in paths:
         assert load_scenario(path, fast_config)
+
+
+def test_platoon_fault_cuts_a_link_of_a_running_platoon(fast_config_path, fast_gain_book, tmp_path):
+    out = tmp_path / "run"
+    with platoon_up(
+        fast_config_path, out, "--steps", "3000", "--gains", str(fast_gain_book), "--run", "f"
+    ) as up:
+        wait_for_file(out / "run.json", up, timeout=60)
+        command = [sys.executable, "-m", "platoon.cli", "fault", "link-down", "1", "3", "--run-dir", str(out)]
+        done = subprocess.run(command, capture_output=True, text=True, timeout=60, check=False)
+        assert done.returncode == 0, done.stderr
+        assert "link-down 1 -> 3 sent to run 'f'" in done.stdout
+        _, stderr = up.communicate(timeout=300)
+    assert up.returncode == 0, stderr
+    summary = json.loads((out / "summary.json").read_text())
+    switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
+    assert sorted(e["vehicle"] for e in switches) == [1, 2, 3, 4]
+    assert {e["scenario"] for e in switches} == {"link-1-3"} and len({e["k"] for e in switches}) == 1
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        (["link-down", "1", "3"], "say which run"),
+        (["link-down", "1", "3", "--run", "x", "--connect", "tcp/127.0.0.1:1"], "no router answers"),
+        (["loss", "1", "3", "--run", "x", "--connect", "tcp/127.0.0.1:1", "--p", "2"], "must lie in"),
+    ],
+)
+def test_platoon_fault_mistakes_are_one_line(arguments, message):
+    done = subprocess.run(
+        [sys.executable, "-m", "platoon.cli", "fault", *arguments],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode in (1, 2) and "Traceback" not in done.stderr and message in done.stderr

@@ -56,18 +56,19 @@ def project_estimate(
     return out
 
 
-def restrict_observer(local: LocalObserver, vehicles: tuple[int, ...], alive: Iterable[int]) -> LocalObserver:
+def restrict_observer(local: LocalObserver, vehicles: tuple[int, ...], heard: Iterable[int]) -> LocalObserver:
     """A stop-gap observer over ``vehicles`` from a larger one, until proper gains exist.
 
     Keeps the rows and columns of ``K`` for those vehicles and renormalises the
-    weights over the in-neighbours still ``alive``. Not designed: it is what a
-    vehicle runs while the gains for a failure set the book lacks are computed.
+    weights over the in-neighbours still ``heard`` (alive, link up). Not
+    designed: it is what a vehicle runs while the gains for a failure set the
+    book lacks are computed, or for good when no stabilising gain exists.
     """
     keep = np.concatenate(
         [np.arange(3 * local.vehicles.index(v), 3 * local.vehicles.index(v) + 3) for v in vehicles]
     )
-    alive = set(alive) | {local.vehicle}
-    in_neighbors = tuple(j for j in local.in_neighbors if j in alive and j in vehicles)
+    heard = set(heard) | {local.vehicle}
+    in_neighbors = tuple(j for j in local.in_neighbors if j in heard and j in vehicles)
     weights = np.array([local.weights[local.in_neighbors.index(j)] for j in in_neighbors])
     return LocalObserver(
         local.vehicle,
