@@ -168,6 +168,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         lease_ms=config.zenoh.lease_ms,
         losses=tuple(f"{loss.src}:{loss.dst}:{loss.p}:{loss.p_bad}" for loss in args.loss),
         scenario=str(args.scenario) if args.scenario else None,
+        router_peers=config.zenoh.router_peers,
     )
     events = load_scenario(args.scenario, config) if args.scenario else []
     for loss in args.loss:

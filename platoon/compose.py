@@ -32,6 +32,7 @@ def compose_plan(config: Config, config_path: str, steps: int, pace: str = "lock
         gains=f"build/{config.name}/gains",
         out=f"runs/{config.name}/compose",
         lease_ms=config.zenoh.lease_ms,
+        router_peers=config.zenoh.router_peers,
     )
 
 

@@ -47,6 +47,7 @@ class ConfigError(ValueError):
 
 
 _REQUIRED = object()
+_ENDPOINT = re.compile(r"(tcp|udp|tls|quic)/[^:/]+:\d{1,5}")
 
 
 @dataclass(frozen=True)
@@ -171,12 +172,15 @@ class ZenohSettings:
 
     Every process is a client of one router (``mode = "client"``) with
     multicast scouting off. Port 0 in ``router`` lets ``platoon up`` pick a
-    free loopback port, so parallel runs cannot collide.
+    free loopback port, so parallel runs cannot collide. A platoon spread over
+    several hosts runs a router on each, connected to the others' routers
+    (``router_peers``), each host's processes pointed at their own router.
     """
 
     router: str
     mode: str
     lease_ms: int
+    router_peers: tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -249,7 +253,7 @@ class Config:
             "network": {"links": [list(link) for link in self.links]},
             "design": asdict(self.design),
             "simulation": asdict(self.simulation),
-            "zenoh": asdict(self.zenoh),
+            "zenoh": {**asdict(self.zenoh), "router_peers": list(self.zenoh.router_peers)},
             "deployment": asdict(self.deployment),
             "faults": {
                 "silence_steps": self.faults.silence_steps,
@@ -320,11 +324,17 @@ SCHEMA: dict[str, dict[str, _Key]] = {
         "router": _Key(
             str,
             "tcp/127.0.0.1:0",
-            lambda v: re.fullmatch(r"(tcp|udp|tls|quic)/[^:/]+:\d{1,5}", v) is not None,
+            lambda v: _ENDPOINT.fullmatch(v) is not None,
             "must be an endpoint like 'tcp/127.0.0.1:7447'",
         ),
         "mode": _Key(str, "client", lambda v: v in ("client", "peer"), "must be 'client' or 'peer'"),
         "lease_ms": _Key(int, 500, lambda v: v >= 100, "must be >= 100"),
+        "router_peers": _Key(
+            list,
+            [],
+            lambda v: all(isinstance(e, str) and _ENDPOINT.fullmatch(e) for e in v),
+            "must be a list of endpoints like 'tcp/10.0.0.2:7447'",
+        ),
     },
     "deployment": {
         "step_timeout": _Key(float, 2.0, _positive, "must be > 0"),
@@ -419,7 +429,9 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
         links=links,
         design=DesignSettings(**sections["design"]),
         simulation=simulation,
-        zenoh=ZenohSettings(**sections["zenoh"]),
+        zenoh=ZenohSettings(
+            **{**sections["zenoh"], "router_peers": tuple(sections["zenoh"]["router_peers"])}
+        ),
         deployment=DeploymentSettings(**sections["deployment"]),
         faults=FaultSettings(
             silence_steps=sections["faults"]["silence_steps"],

@@ -77,13 +77,22 @@ class RunPlan:
     lease_ms: int
     losses: tuple[str, ...] = ()  # "SRC:DST:P[:P_BAD]", on top of the config's [faults] loss
     scenario: str | None = None  # timed events; the plant plays the link events at their exact step
+    router_peers: tuple[str, ...] = ()  # other hosts' routers
 
 
 def process_commands(plan: RunPlan) -> dict[str, list[str]]:
     """Role -> module arguments (after ``python``) of every process of a run, in start order."""
     common = ["--config", plan.config_path, "--run", plan.run, "--connect", plan.connect, "--pace", plan.pace]
     commands = {
-        "router": ["-m", "platoon.router", "--listen", plan.listen, "--lease-ms", str(plan.lease_ms)],
+        "router": [
+            "-m",
+            "platoon.router",
+            "--listen",
+            plan.listen,
+            "--lease-ms",
+            str(plan.lease_ms),
+            *[argument for peer in plan.router_peers for argument in ("--connect", peer)],
+        ],
         "logger": [
             "-m",
             "platoon_logger",

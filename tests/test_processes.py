@@ -10,8 +10,10 @@ import sys
 import time
 
 import pytest
+import zenoh
 
 from platoon.launcher import free_loopback_port
+from platoon.transport import zenoh_config
 from platoon_logger.mcap_log import McapLog, Record, read_records
 from tests.launch import platoon_up, wait_for_file
 
@@ -123,3 +125,32 @@ def test_sigterm_to_the_launcher_stops_every_process(fast_config_path, fast_gain
             os.kill(pid, 0)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["scenarios"][0]["steps"] > 10  # it ran, and the summary covers what ran
+
+
+def test_routers_on_two_hosts_relay_between_their_clients():
+    """What a platoon split over two machines relies on: a router per host, connected to each other."""
+    a, b = (f"tcp/127.0.0.1:{free_loopback_port()}" for _ in range(2))
+    routers = [
+        subprocess.Popen([sys.executable, "-m", "platoon.router", "--listen", a]),
+        subprocess.Popen([sys.executable, "-m", "platoon.router", "--listen", b, "--connect", a]),
+    ]
+    try:
+        with (
+            zenoh.open(zenoh_config("client", 500, connect=[a], connect_timeout_ms=10000)) as left,
+            zenoh.open(zenoh_config("client", 500, connect=[b], connect_timeout_ms=10000)) as right,
+        ):
+            subscriber = left.declare_subscriber("platoon/two/hello")
+            publisher = right.declare_publisher("platoon/two/hello")
+            deadline = time.monotonic() + 20
+            received = None
+            while received is None and time.monotonic() < deadline:
+                publisher.put(b"across")
+                received = subscriber.try_recv()
+                time.sleep(0.05)
+            assert received is not None and received.payload.to_bytes() == b"across"
+            subscriber.undeclare()
+            publisher.undeclare()
+    finally:
+        for router in routers:
+            router.send_signal(signal.SIGTERM)
+            router.wait(timeout=10)
