@@ -13,6 +13,7 @@ import os
 import sys
 import tomllib
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import zenoh
@@ -61,8 +62,24 @@ def _say(message: str) -> None:
 
 
 def default_gains_dir(config: Config) -> Path:
-    """Where a config's gain book lives unless ``--gains`` says otherwise."""
-    return Path("build") / config.name / "gains"
+    """Where a config's gain book lives unless ``--gains`` says otherwise (one per design method)."""
+    design = config.design
+    suffix = "" if design.method == "ccl" else f"-{design.method}"
+    suffix += f"-rho{design.max_rho:g}" if design.method == "h2" and design.max_rho else ""
+    return Path("build") / config.name / f"gains{suffix}"
+
+
+def _load_with_design(args: argparse.Namespace) -> Config:
+    """The config of ``args.config`` with ``--method`` and ``--max-rho`` applied."""
+    config = load_config(args.config)
+    overrides = {}
+    if args.method is not None:
+        overrides["method"] = args.method
+    if args.max_rho is not None:
+        if not 0 <= args.max_rho < 1:
+            raise ConfigError(f"--max-rho must be in [0, 1), got {args.max_rho}")
+        overrides["method"], overrides["max_rho"] = overrides.get("method", "h2"), args.max_rho
+    return replace(config, design=replace(config.design, **overrides)) if overrides else config
 
 
 def ensure_gain_book(config: Config, directory: Path, workers: int) -> Path:
@@ -74,15 +91,20 @@ def ensure_gain_book(config: Config, directory: Path, workers: int) -> Path:
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
-    config = load_config(args.config)
+    config = _load_with_design(args)
     out = args.out or default_gains_dir(config)
     designed = write_gain_book(config, out, progress=_say, workers=args.workers)
-    print(f"{'scenario':<12} {'vehicles':<12} {'rho':>8} {'iter':>5} {'seconds':>8}  connectivity")
+    print(
+        f"{'scenario':<12} {'vehicles':<10} {'rho':>7} {'MSE p/KF':>9} {'v/KF':>6} {'iter':>5} {'seconds':>8}"
+        "  connectivity"
+    )
     for done in designed:
         r = done.record
         vehicles = ",".join(str(v) for v in r["vehicles"])
+        ratio = r["mse_ratio"]
         print(
-            f"{r['id']:<12} {vehicles:<12} {r['rho']:8.4f} {r['iterations']:5d} {r['seconds']:8.1f}  "
+            f"{r['id']:<12} {vehicles:<10} {r['rho']:7.4f} {ratio['p']:9.2f} {ratio['v']:6.2f} "
+            f"{r['iterations']:5d} {r['seconds']:8.1f}  "
             f"node {r['node_connectivity']}, link {r['link_connectivity']}"
         )
     print(f"gain book written to {out}")
@@ -106,7 +128,7 @@ def _scenario_summary(config: Config, gains: Path, scenario_id: str, steps: int,
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    config = load_config(args.config)
+    config = _load_with_design(args)
     gains = ensure_gain_book(config, args.gains or default_gains_dir(config), args.workers)
     steps = args.steps or config.simulation.steps
     seed = config.seed if args.seed is None else args.seed
@@ -341,9 +363,13 @@ def _parser() -> argparse.ArgumentParser:
 
     design = sub.add_parser("design", help="design the gain book for every failure scenario")
     design.add_argument("config", help="TOML config file")
-    design.add_argument("--out", type=Path, help="gain book directory (default: build/<name>/gains)")
+    design.add_argument("--out", type=Path, help="gain book directory (default: build/<name>/gains[-h2...])")
     design.add_argument("--workers", **workers)
     design.set_defaults(run_command=_cmd_design)
+    method = {"choices": ("ccl", "h2"), "help": "design method (default: the config's)"}
+    max_rho = {"type": float, "help": "h2 with rho(Ahat) <= this bound"}
+    design.add_argument("--method", **method)
+    design.add_argument("--max-rho", **max_rho)
 
     sim = sub.add_parser("simulate", help="in-process simulation of one scenario or the paper's three")
     sim.add_argument("config", help="TOML config file")
@@ -354,6 +380,8 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--gains", type=Path, help="gain book directory (designed if absent or stale)")
     sim.add_argument("--out", type=Path, help="output directory (default: runs/<name>/simulate)")
     sim.add_argument("--workers", **workers)
+    sim.add_argument("--method", **method)
+    sim.add_argument("--max-rho", **max_rho)
     sim.set_defaults(run_command=_cmd_simulate)
 
     up = sub.add_parser(

@@ -148,7 +148,13 @@ class InitialSettings:
 
 @dataclass(frozen=True)
 class DesignSettings:
-    """Gain design by cone-complementarity linearisation (the paper's LMI)."""
+    """How the gain book is designed.
+
+    ``ccl``: the paper's LMI by cone-complementarity linearisation (``solver``,
+    decay-rate target ``alpha``, ``bisect_steps``, ``max_iterations``, ``eps``).
+    ``h2``: minimum steady-state error covariance (L-BFGS-B), optionally with
+    ``rho <= max_rho`` (0: no bound).
+    """
 
     method: str
     solver: str
@@ -156,6 +162,7 @@ class DesignSettings:
     bisect_steps: int
     max_iterations: int
     eps: float
+    max_rho: float
 
 
 @dataclass(frozen=True)
@@ -309,12 +316,13 @@ SCHEMA: dict[str, dict[str, _Key]] = {
         "links": _Key(list),
     },
     "design": {
-        "method": _Key(str, "ccl", lambda v: v == "ccl", "must be 'ccl'"),
+        "method": _Key(str, "h2", lambda v: v in ("ccl", "h2"), "must be 'ccl' or 'h2'"),
         "solver": _Key(str, "SCS", lambda v: v in ("SCS", "CLARABEL"), "must be 'SCS' or 'CLARABEL'"),
         "alpha": _Key(float, 1.0, lambda v: 0 < v <= 1, "must be in (0, 1]"),
         "bisect_steps": _Key(int, 0, _non_negative, "must be >= 0"),
         "max_iterations": _Key(int, 30, _positive, "must be >= 1"),
         "eps": _Key(float, 1e-3, _positive, "must be > 0"),
+        "max_rho": _Key(float, 0.0, lambda v: 0 <= v < 1, "must be in [0, 1) (0: no bound)"),
     },
     "simulation": {
         "steps": _Key(int, 300, _positive, "must be >= 1"),

@@ -2,8 +2,10 @@
 
 ``platoon design`` writes a directory holding
 
-- ``design.json``: for each scenario its id, vehicles, links, ``W``, ``rho``,
-  design iterations and seconds, connectivity, and the config fingerprint;
+- ``design.json``: for each scenario its id, vehicles, links, ``W``, method,
+  ``rho``, ``objective`` (``tr(P)``), ``mse_ratio`` (predicted p/v/a MSE over the
+  centralized filter's), design iterations and seconds, connectivity, and the
+  config fingerprint;
 - ``vehicle-<i>.msgpack``: ONLY vehicle ``i``'s part, what its agent loads::
 
       {"format": "platoon-gains/1", "vehicle": i, "fingerprint": "...",
@@ -32,8 +34,9 @@ import numpy as np
 
 from platoon.ccl import design_ccl_min_rho
 from platoon.config import Config
-from platoon.estimation import ErrorModel
+from platoon.estimation import CentralizedKalman, ErrorModel
 from platoon.graph import Network, Scenario, failure_scenarios
+from platoon.h2 import design_h2
 from platoon.model import VehicleModel
 from vehicle_agent.observer import LocalObserver
 
@@ -80,27 +83,35 @@ def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
     error_model = ErrorModel(config.model, network)
     error_model.require_no_fixed_modes()
     settings = config.design
-    result = design_ccl_min_rho(
-        error_model,
-        solver=settings.solver,
-        max_iterations=settings.max_iterations,
-        eps=settings.eps,
-        bisect_steps=settings.bisect_steps,
-        alpha=settings.alpha,
-    )
+    q, r = config.inputs.variance, config.noise_variance
+    if settings.method == "h2":
+        result = design_h2(error_model, q, r, max_rho=settings.max_rho or None)
+        details = {"max_rho": settings.max_rho or None}
+    else:
+        result = design_ccl_min_rho(
+            error_model,
+            solver=settings.solver,
+            max_iterations=settings.max_iterations,
+            eps=settings.eps,
+            bisect_steps=settings.bisect_steps,
+            alpha=settings.alpha,
+        )
+        details = {"solver": settings.solver, "alpha": result.alpha, "trace_gap": result.trace_gap}
     gains = error_model.full_gains(result.reduced_gains)
+    predicted = error_model.steady_state_mse(gains, q, r)
+    centralized = CentralizedKalman.design(config.model, network.n, q, r).steady_state_mse()
     record = {
         "id": scenario.id,
         "vehicles": list(network.vehicles),
         "links": [list(link) for link in network.links],
         "W": network.W.tolist(),
         "method": settings.method,
-        "solver": settings.solver,
-        "alpha": result.alpha,
+        **details,
         "rho": result.rho,
+        "objective": float(np.trace(error_model.steady_state_covariance(gains, q, r))),
+        "mse_ratio": {kind: float(predicted[:, i].mean() / centralized[i]) for i, kind in enumerate("pva")},
         "iterations": result.iterations,
         "seconds": result.seconds,
-        "trace_gap": result.trace_gap,
         "strongly_connected": network.is_strongly_connected(),
         "node_connectivity": network.node_connectivity(),
         "link_connectivity": network.link_connectivity(),
