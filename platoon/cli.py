@@ -82,8 +82,17 @@ def _load_with_design(args: argparse.Namespace) -> Config:
     return replace(config, design=replace(config.design, **overrides)) if overrides else config
 
 
-def ensure_gain_book(config: Config, directory: Path, workers: int) -> Path:
-    """Design the gain book into ``directory`` unless a current one is there."""
+def ensure_gain_book(config: Config, chosen: Path | None, workers: int) -> Path:
+    """The gain book to use: ``chosen`` as it is (``--gains``), else the default one, kept current.
+
+    A book the user names is never overwritten, even if it was designed for other
+    settings (another method, say): that is how one runs a config with ``h2`` gains.
+    """
+    if chosen is not None and (chosen / "design.json").is_file():
+        if not is_current(config, chosen):
+            _say(f"note: {chosen} was designed for other settings than {config.name}'s; using it as it is")
+        return chosen
+    directory = chosen or default_gains_dir(config)
     if not is_current(config, directory):
         _say(f"designing gains for every failure scenario into {directory} ...")
         write_gain_book(config, directory, progress=_say, workers=workers)
@@ -129,7 +138,7 @@ def _scenario_summary(config: Config, gains: Path, scenario_id: str, steps: int,
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     config = _load_with_design(args)
-    gains = ensure_gain_book(config, args.gains or default_gains_dir(config), args.workers)
+    gains = ensure_gain_book(config, args.gains, args.workers)
     steps = args.steps or config.simulation.steps
     seed = config.seed if args.seed is None else args.seed
     scenario_ids = PAPER_SCENARIOS if args.scenario == "all" else (args.scenario,)
@@ -168,7 +177,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_up(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    gains = ensure_gain_book(config, args.gains or default_gains_dir(config), args.workers)
+    gains = ensure_gain_book(config, args.gains, args.workers)
     out = Path(args.out or Path("runs") / config.name / "up")
     out.mkdir(parents=True, exist_ok=True)
     endpoint = config.zenoh.router
