@@ -252,3 +252,26 @@ def test_platoon_fault_mistakes_are_one_line(arguments, message):
         check=False,
     )
     assert done.returncode in (1, 2) and "Traceback" not in done.stderr and message in done.stderr
+
+
+def test_a_split_platoon_says_so_and_each_vehicle_keeps_tracking_itself(
+    fast_config_path, fast_gain_book, tmp_path
+):
+    """Losing vehicles 1 and 3 leaves 2 and 4 unable to hear each other: no gain can fix that."""
+    steps = 1500
+    scenario = _scenario(
+        tmp_path, {"step": 40, "action": "kill", "vehicle": 1}, {"step": 80, "action": "kill", "vehicle": 3}
+    )
+    traffic, summary = _run(
+        fast_config_path, fast_gain_book, tmp_path / "run", steps, "--scenario", str(scenario)
+    )
+    assert all(
+        o["returncode"] == 0 for r, o in summary["processes"].items() if r in ("vehicle-2", "vehicle-4")
+    )
+    log = (tmp_path / "run" / "logs" / "vehicle-2.log").read_text()
+    assert "no gains for node-1+node-3" in log and "the survivors are split" in log
+    for v in (2, 4):
+        vehicles, xhat = traffic.estimates[v][steps]
+        assert vehicles == (2, 4)
+        slot = vehicles.index(v)
+        assert abs(xhat[3 * slot] - traffic.truth[steps][3 * (v - 1)]) < 1.0  # its own position
