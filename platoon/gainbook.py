@@ -3,7 +3,7 @@
 ``platoon design`` writes a directory holding
 
 - ``design.json``: for each scenario its id, vehicles, links, ``W``, method,
-  ``rho``, ``objective`` (``tr(P)``), ``mse_ratio`` (predicted p/v/a MSE over the
+  ``rho``, ``trace_P`` (``tr(P)``), ``mse_ratio`` (predicted p/v/a MSE over the
   centralized filter's), design iterations and seconds, connectivity, and the
   config fingerprint;
 - ``vehicle-<i>.msgpack``: ONLY vehicle ``i``'s part, what its agent loads::
@@ -108,7 +108,7 @@ def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
         "method": settings.method,
         **details,
         "rho": result.rho,
-        "objective": float(np.trace(error_model.steady_state_covariance(gains, q, r))),
+        "trace_P": float(np.trace(error_model.steady_state_covariance(gains, q, r))),
         "mse_ratio": {kind: float(predicted[:, i].mean() / centralized[i]) for i, kind in enumerate("pva")},
         "iterations": result.iterations,
         "seconds": result.seconds,

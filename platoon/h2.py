@@ -6,7 +6,10 @@ With ``Z = I - K D_C``, ``F = Z M`` (``M = W kron A_g``) the error covariance so
 
 ``Qbar = 1 1^T kron Q_g`` (every vehicle's error sees the same input) and
 ``Rbar = sigma^2 E E^T`` (neighbours share measurements). The objective is
-``J = tr(P)``; with ``S = F^T S F + I`` (the adjoint Lyapunov equation) its
+``J = tr(Omega P)`` with ``Omega`` the inverse of the centralized Kalman filter's
+error variance per entry, so every state counts by its ratio to the best
+achievable (unweighted, the barely observable accelerations would swamp the
+positions); with ``S = F^T S F + Omega`` (the adjoint Lyapunov equation) its
 gradient in the full gain is
 
 .. math::  \\nabla_K J = 2 S (K \\bar R - Z \\bar Q D_C - F P M^T D_C) ,
@@ -29,7 +32,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from platoon.estimation import RHO_TOLERANCE, ErrorModel, spectral_radius
+from platoon.estimation import RHO_TOLERANCE, CentralizedKalman, ErrorModel, spectral_radius
 
 __all__ = ["H2Result", "design_h2", "h2_cost", "local_kalman_gains"]
 
@@ -40,7 +43,7 @@ _UNSTABLE = 1e12
 
 @dataclass(frozen=True)
 class H2Result:
-    """Outcome of :func:`design_h2`: reduced gains, rho, ``tr(P)``, iterations, seconds."""
+    """Outcome of :func:`design_h2`: reduced gains, rho, ``tr(Omega P)``, iterations, seconds."""
 
     reduced_gains: list[np.ndarray]
     rho: float
@@ -58,11 +61,13 @@ def _noise_terms(error_model: ErrorModel, input_variance: float, noise_variance:
     Qbar = np.kron(np.ones((n, n)), Q_g)
     E = np.vstack([h.T @ h @ error_model.model.C_g(n).T for h in H])
     Rbar = noise_variance * E @ E.T
-    return D, Qbar, Rbar, error_model.consensus_dynamics
+    centralized = CentralizedKalman.design(error_model.model, n, input_variance, noise_variance)
+    Omega = np.diag(np.tile(1.0 / np.diag(centralized.P), n))
+    return D, Qbar, Rbar, error_model.consensus_dynamics, Omega
 
 
-def _lyapunov_cost(K, D, Qbar, Rbar, M, scale: float):
-    """``tr(P)`` and its gradient in ``K`` for the error dynamics ``F / scale``."""
+def _lyapunov_cost(K, D, Qbar, Rbar, M, Omega, scale: float):
+    """``tr(Omega P)`` and its gradient in ``K`` for the error dynamics ``F / scale``."""
     size = K.shape[0]
     Z = np.eye(size) - K @ D
     F = Z @ M / scale
@@ -70,9 +75,9 @@ def _lyapunov_cost(K, D, Qbar, Rbar, M, scale: float):
         return None
     Q = Z @ Qbar @ Z.T + K @ Rbar @ K.T
     P = scipy.linalg.solve_discrete_lyapunov(F, Q)
-    S = scipy.linalg.solve_discrete_lyapunov(F.T, np.eye(size))
+    S = scipy.linalg.solve_discrete_lyapunov(F.T, Omega)
     gradient = 2 * S @ (K @ Rbar - Z @ Qbar @ D - F @ P @ M.T @ D / scale)
-    return float(np.trace(P)), gradient
+    return float(np.sum(np.diag(Omega) * np.diag(P))), gradient
 
 
 def h2_cost(
@@ -83,18 +88,18 @@ def h2_cost(
     max_rho: float | None = None,
     discounted_only: bool = False,
 ) -> tuple[float, list[np.ndarray]]:
-    """``tr(P)`` (plus the barrier if ``max_rho``) and its gradient in each ``G_i``.
+    """``tr(Omega P)`` (plus the barrier if ``max_rho``) and its gradient in each ``G_i``.
 
     ``discounted_only`` leaves out ``tr(P)``: minimising the discounted
     covariance alone pulls rho below ``max_rho`` (a start for the bounded design).
     Returns ``(inf, zeros)`` when the gains do not meet the stability (or rho) bound.
     """
-    D, Qbar, Rbar, M = _noise_terms(error_model, input_variance, noise_variance)
+    D, Qbar, Rbar, M, Omega = _noise_terms(error_model, input_variance, noise_variance)
     H = error_model.selections()
     K = scipy.linalg.block_diag(*error_model.full_gains(reduced))
-    terms = [] if discounted_only else [_lyapunov_cost(K, D, Qbar, Rbar, M, 1.0)]
+    terms = [] if discounted_only else [_lyapunov_cost(K, D, Qbar, Rbar, M, Omega, 1.0)]
     if max_rho is not None:
-        barrier = _lyapunov_cost(K, D, Qbar, Rbar, M, max_rho)
+        barrier = _lyapunov_cost(K, D, Qbar, Rbar, M, Omega, max_rho)
         terms.append(None if barrier is None else (BARRIER * barrier[0], BARRIER * barrier[1]))
     if any(term is None for term in terms):
         return np.inf, [np.zeros_like(G) for G in reduced]
@@ -134,7 +139,7 @@ def design_h2(
     max_rho: float | None = None,
     max_iterations: int = 500,
 ) -> H2Result:
-    """Minimise ``tr(P)`` over block-diagonal gains (L-BFGS-B, exact gradient).
+    """Minimise ``tr(Omega P)`` over block-diagonal gains (L-BFGS-B, exact gradient).
 
     Parameters
     ----------

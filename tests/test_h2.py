@@ -40,10 +40,14 @@ def test_h2_gains_come_close_to_the_centralized_filter():
     mse = error_model.steady_state_mse(gains, Q, R)
     centralized = CentralizedKalman.design(MODEL, 4, Q, R).steady_state_mse()
     assert result.rho < 1
-    assert mse[:, 0].mean() / centralized[0] < 1.2  # CCL is at 2-3.5x here
-    assert result.objective == pytest.approx(np.trace(error_model.steady_state_covariance(gains, Q, R)))
-    start = error_model.full_gains(local_kalman_gains(error_model, Q, R))
-    assert result.objective < np.trace(error_model.steady_state_covariance(start, Q, R))
+    assert mse[:, 0].mean() / centralized[0] <= 1.15  # CCL is at 2-3.5x here
+    assert result.objective == pytest.approx(h2_cost(error_model, result.reduced_gains, Q, R)[0])
+    assert result.objective < h2_cost(error_model, local_kalman_gains(error_model, Q, R), Q, R)[0]
+    # The objective weighs each entry by the centralized filter's variance: the ratios' sum.
+    P = np.diag(error_model.steady_state_covariance(gains, Q, R))
+    assert result.objective == pytest.approx(
+        np.sum(P / np.tile(np.diag(CentralizedKalman.design(MODEL, 4, Q, R).P), 4))
+    )
 
 
 def test_the_rho_bound_is_kept():
@@ -52,7 +56,7 @@ def test_the_rho_bound_is_kept():
     assert bounded.rho <= 0.76
     mse = error_model.steady_state_mse(error_model.full_gains(bounded.reduced_gains), Q, R)
     centralized = CentralizedKalman.design(MODEL, 4, Q, R).steady_state_mse()
-    assert mse[:, 0].mean() / centralized[0] < 2.5
+    assert mse[:, 0].mean() / centralized[0] <= 1.5
 
 
 def test_platoon_design_h2_with_a_rho_bound_for_every_scenario(tmp_path):
