@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -154,3 +155,23 @@ def test_routers_on_two_hosts_relay_between_their_clients():
         for router in routers:
             router.send_signal(signal.SIGTERM)
             router.wait(timeout=10)
+
+
+def test_a_crashed_vehicle_makes_the_launcher_fail(fast_config_path, fast_gain_book, tmp_path):
+    gains = tmp_path / "gains"
+    shutil.copytree(fast_gain_book, gains)
+    (gains / "vehicle-2.msgpack").write_bytes(b"\xc1 corrupt")
+    config = tmp_path / "quick.toml"
+    config.write_text(
+        fast_config_path.read_text().replace(
+            "[simulation]", "[deployment]\nstartup_timeout = 3.0\n\n[simulation]"
+        )
+    )
+    with platoon_up(config, tmp_path / "run", "--steps", "50", "--gains", str(gains)) as up:
+        _, stderr = up.communicate(timeout=120)
+    assert up.returncode == 1
+    assert "vehicle-2" in stderr and "exited with 1" in stderr and "Traceback" not in stderr
+    assert "unreadable gain file" in (tmp_path / "run" / "logs" / "vehicle-2.log").read_text()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["processes"]["vehicle-2"]["returncode"] == 1
+    assert summary["scenarios"][0]["steps"] == 50  # the others ran the platoon without it
