@@ -71,14 +71,14 @@ def main(sizes: list[int], ccl_up_to: int, out: Path) -> list[dict]:
             row = results.get()
             process.join()
             rows.append(row)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(rows, indent=2) + "\n")  # after every row: a long size may be cut short
             print(
                 f"{method:<4} n={n:<3} {row['seconds']:8.1f} s {row['peak_mb']:8.0f} MB  "
                 f"rho {row['rho']:.3f}  MSE/KF p {row['ratio']['p']:.2f} "
                 f"v {row['ratio']['v']:.2f} a {row['ratio']['a']:.2f}",
                 flush=True,
             )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(rows, indent=2) + "\n")
     print(f"wrote {out}")
     return rows
 

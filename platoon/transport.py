@@ -197,8 +197,14 @@ def open_node(keys: Keys, role: str, settings: ZenohSettings, connect: str, time
     TransportError
         No router answered at ``connect`` in time.
     """
+    # A peer listens too, so the others can reach it directly instead of through the router.
+    listen = ["tcp/127.0.0.1:0"] if settings.mode == "peer" else None
     config = zenoh_config(
-        settings.mode, settings.lease_ms, connect=[connect], connect_timeout_ms=int(timeout * 1000)
+        settings.mode,
+        settings.lease_ms,
+        listen=listen,
+        connect=[connect],
+        connect_timeout_ms=int(timeout * 1000),
     )
     try:
         session = zenoh.open(config)
