@@ -164,7 +164,6 @@ def design_ccl_min_rho(
     eps: float = 1e-3,
     bisect_steps: int = 6,
     alpha: float = 1.0,
-    progress: Callable[[str], None] | None = None,
 ) -> CCLResult:
     """CCL at decay rate ``alpha``, then bisect the decay rate to push ``rho`` down.
 
@@ -174,7 +173,7 @@ def design_ccl_min_rho(
     start = time.perf_counter()
     best = design_ccl(error_model, alpha, solver, max_iterations, eps)
     low, high = 0.0, min(alpha, best.rho)
-    for step in range(bisect_steps):
+    for _ in range(bisect_steps):
         trial = (low + high) / 2
         try:
             result = design_ccl(error_model, trial, solver, max_iterations, eps)
@@ -183,8 +182,6 @@ def design_ccl_min_rho(
         else:
             best = result if result.rho < best.rho else best
             high = min(trial, result.rho)
-        if progress is not None:
-            progress(f"bisection {step + 1}/{bisect_steps}: alpha in [{low:.3f}, {high:.3f}]")
     return CCLResult(
         best.reduced_gains, best.rho, best.alpha, best.iterations, time.perf_counter() - start, best.trace_gap
     )

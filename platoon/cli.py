@@ -40,12 +40,12 @@ from platoon.launcher import (
     traffic_result,
 )
 from platoon.plots import MsePanel, plot_mse
-from platoon.process_args import PACES, parse_loss
+from platoon.process_args import PACES, parse_loss, run_name_argument
 from platoon.scenario import load_scenario
 from platoon.simulation import PAPER_RHO, simulate, summarize
 from platoon.survivable import check_network, design_network
 from platoon.transport import zenoh_config
-from platoon.wire import FAULT_ACTIONS, Fault, Keys, encode, validate_run_name
+from platoon.wire import FAULT_ACTIONS, Fault, Keys, encode
 from platoon_logger.mcap_log import read_records
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic
@@ -342,13 +342,6 @@ def _cmd_network_design(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_name(text: str) -> str:
-    try:
-        return validate_run_name(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
-
-
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -402,7 +395,9 @@ def _parser() -> argparse.ArgumentParser:
         "--pace", choices=PACES, default="lockstep", help="lockstep (as fast as possible) or realtime"
     )
     up.add_argument("--seed", type=int, help="plant seed (default: from the config)")
-    up.add_argument("--run", type=_run_name, help="run name in every key (default: the config's name)")
+    up.add_argument(
+        "--run", type=run_name_argument, help="run name in every key (default: the config's name)"
+    )
     up.add_argument("--gains", type=Path, help="gain book directory (designed if absent or stale)")
     up.add_argument("--out", type=Path, help="output directory (default: runs/<name>/up)")
     up.add_argument("--scenario", type=Path, help="timed failure events to play (configs/scenarios/*.toml)")
@@ -428,7 +423,9 @@ def _parser() -> argparse.ArgumentParser:
         "--p-bad", type=float, default=0.0, help="loss: Gilbert-Elliott bad -> good probability"
     )
     fault.add_argument("--run-dir", type=Path, help="output directory of the run (reads its run.json)")
-    fault.add_argument("--run", type=_run_name, help="run name (with --connect, instead of --run-dir)")
+    fault.add_argument(
+        "--run", type=run_name_argument, help="run name (with --connect, instead of --run-dir)"
+    )
     fault.add_argument("--connect", help="router endpoint of the run")
     fault.set_defaults(run_command=_cmd_fault)
 

@@ -16,10 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["STATE_NAMES", "VehicleModel", "position_index", "selection_rows", "state_indices"]
-
-#: Names of the three states of one vehicle, in state-vector order.
-STATE_NAMES = ("p", "v", "a")
+__all__ = ["VehicleModel", "position_index", "selection_rows", "state_indices"]
 
 
 @dataclass(frozen=True)

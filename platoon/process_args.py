@@ -18,13 +18,22 @@ from platoon.gainbook import GainBookError
 from platoon.transport import TransportError
 from platoon.wire import validate_run_name
 
-__all__ = ["PACES", "exit_with", "load_process_config", "parse_loss", "process_parser", "setup_logging"]
+__all__ = [
+    "PACES",
+    "exit_with",
+    "load_process_config",
+    "parse_loss",
+    "process_parser",
+    "run_name_argument",
+    "setup_logging",
+]
 
 #: ``lockstep``: the plant waits for every live vehicle each step; ``realtime``: one step every T.
 PACES = ("lockstep", "realtime")
 
 
-def _run_name(text: str) -> str:
+def run_name_argument(text: str) -> str:
+    """argparse type for a run name: safe inside a key expression."""
     try:
         return validate_run_name(text)
     except ValueError as error:
@@ -50,7 +59,7 @@ def process_parser(description: str) -> argparse.ArgumentParser:
     """A parser with ``--config``, ``--run``, ``--connect`` and ``--pace``."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--config", type=Path, required=True, help="TOML config file")
-    parser.add_argument("--run", type=_run_name, required=True, help="run name (part of every key)")
+    parser.add_argument("--run", type=run_name_argument, required=True, help="run name (part of every key)")
     parser.add_argument("--connect", help="router endpoint (default: [zenoh] router of the config)")
     parser.add_argument("--pace", choices=PACES, default="lockstep")
     return parser

@@ -44,52 +44,19 @@ def test_impossible_connectivity_is_refused(vehicles, kappa):
         design_network(vehicles, kappa)
 
 
+def _platoon(*arguments: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "platoon.cli", *arguments], capture_output=True, text=True, check=False
+    )
+
+
 def test_network_commands(tmp_path):
     out = tmp_path / "k2.toml"
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "platoon.cli",
-            "network",
-            "design",
-            "--vehicles",
-            "6",
-            "--kappa",
-            "2",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    done = _platoon("network", "design", "--vehicles", "6", "--kappa", "2", "--out", str(out))
     assert done.returncode == 0, done.stderr
     assert load_config(out).network.node_connectivity() == 2
-    done = subprocess.run(
-        [sys.executable, "-m", "platoon.cli", "network", "check", str(out)],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    done = _platoon("network", "check", str(out))
     assert "node connectivity 2, link connectivity 2" in done.stdout
     assert "vehicle failures (1 or 2) that break strong connectivity:" in done.stdout
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "platoon.cli",
-            "network",
-            "design",
-            "--vehicles",
-            "3",
-            "--kappa",
-            "3",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    done = _platoon("network", "design", "--vehicles", "3", "--kappa", "3", "--out", str(out))
     assert done.returncode == 2 and "Traceback" not in done.stderr and "kappa must be in 1..2" in done.stderr
