@@ -10,9 +10,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
+import tempfile
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -44,9 +46,10 @@ from platoon.process_args import PACES, parse_loss, run_name_argument
 from platoon.scenario import load_scenario
 from platoon.simulation import PAPER_RHO, simulate, summarize
 from platoon.survivable import check_network, design_network
-from platoon.transport import zenoh_config
+from platoon.transport import LivelinessWatch, zenoh_config
 from platoon.wire import FAULT_ACTIONS, Fault, Keys, encode
 from platoon_logger.mcap_log import read_records
+from platoon_logger.replay import open_recorded_run, republish
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic
 from vehicle_agent.agent import ANNOUNCE
@@ -290,6 +293,55 @@ def _cmd_fault(args: argparse.Namespace) -> int:
     return 0
 
 
+def _progress(label: str) -> Callable[[int, int], None]:
+    """Progress on stderr: one line redrawn at every percent on a terminal, else a line per 25%."""
+    terminal = sys.stderr.isatty()
+    step = 1 if terminal else 25
+    prefix = "\r" if terminal else ""
+    shown = [-1]
+
+    def update(done: int, total: int) -> None:
+        percent = 100 * done // max(total, 1) // step * step
+        if percent != shown[0]:
+            shown[0] = percent
+            end = "\n" if done == total or not terminal else ""
+            print(f"{prefix}{label}: {percent:3d}% ({done}/{total})", end=end, file=sys.stderr)
+
+    return update
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    recorded = open_recorded_run(args.mcap, args.config)
+    if recorded.recovered:
+        _say(f"{args.mcap} was not finished (killed logger?): recovered {len(recorded.records)} messages")
+    keys = Keys(recorded.run)
+    if args.zenoh:
+        if not args.connect:
+            raise ConfigError("--zenoh needs --connect ENDPOINT (the router of the live platoon or logger)")
+        target = Keys(args.run or recorded.run)
+        try:
+            session = zenoh.open(zenoh_config("client", 500, connect=[args.connect], connect_timeout_ms=5000))
+        except zenoh.ZError:
+            raise LaunchError(f"no router answers at {args.connect}") from None
+        with session:
+            if args.wait_for:
+                watch = LivelinessWatch(session, target)
+                if not watch.wait_for({args.wait_for}, timeout=30):
+                    _say(f"no {args.wait_for} in run {target.run!r} after 30 s: replaying anyway")
+                watch.undeclare()
+            count = republish(session, recorded.records, keys, target, args.speed, _progress("replay"))
+        print(f"replayed {count} messages of run {recorded.run!r} as run {target.run!r}")
+        return 0
+    traffic = RunTraffic.from_records(keys, recorded.records)
+    if args.save:
+        write_recording(args.save, recorded.run, recorded.config, traffic)
+        print(f"wrote {args.save}")
+        return 0
+    with tempfile.TemporaryDirectory() as scratch:
+        path = write_recording(Path(scratch) / f"{recorded.run}.rrd", recorded.run, recorded.config, traffic)
+        return subprocess.call([str(Path(sys.executable).with_name("rerun")), str(path)])
+
+
 def _cmd_compose(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     text = render_compose(config, str(args.config), args.steps or config.simulation.steps)
@@ -436,6 +488,23 @@ def _parser() -> argparse.ArgumentParser:
     )
     compose.add_argument("--out", type=Path, help="file to write (default: standard output)")
     compose.set_defaults(run_command=_cmd_compose)
+
+    replay = sub.add_parser(
+        "replay", help="replay a run's MCAP into the Rerun viewer, a .rrd file, or onto Zenoh"
+    )
+    replay.add_argument("mcap", type=Path, help="the run's traffic.mcap")
+    where = replay.add_mutually_exclusive_group(required=True)
+    where.add_argument("--rerun", action="store_true", help="show it in the Rerun viewer (spawned)")
+    where.add_argument("--save", type=Path, help="write the Rerun recording to this .rrd file (headless)")
+    where.add_argument("--zenoh", action="store_true", help="republish it on its keys at its recorded timing")
+    replay.add_argument("--config", type=Path, help="config of the run (when the MCAP holds none)")
+    replay.add_argument("--connect", help="--zenoh: router endpoint to publish through")
+    replay.add_argument("--run", type=run_name_argument, help="--zenoh: publish under this run name instead")
+    replay.add_argument(
+        "--speed", type=float, default=1.0, help="--zenoh: time scale (0: as fast as possible)"
+    )
+    replay.add_argument("--wait-for", help="--zenoh: wait for this role's liveliness (e.g. logger) first")
+    replay.set_defaults(run_command=_cmd_replay)
 
     network = sub.add_parser("network", help="survivable networks: check one, or design one")
     network_sub = network.add_subparsers(dest="network_command", required=True, metavar="ACTION")

@@ -4,8 +4,8 @@
 
 It records every message under ``platoon/RUN/**`` into MCAP (exact wire bytes,
 receive time, the config as metadata) until the plant's stop message has been
-followed by the other processes' counters (or a short grace period), then writes
-the Rerun recording. SIGINT or SIGTERM end it cleanly too.
+followed by the other processes' counters and a moment of quiet (or a short
+grace period), then writes the Rerun recording. SIGINT or SIGTERM end it cleanly too.
 """
 
 from __future__ import annotations
@@ -25,6 +25,8 @@ __all__ = ["main"]
 
 #: After the stop message, how long to wait for the last counters of the other processes.
 STOP_GRACE = 2.0
+#: ... and it ends only once nothing has arrived for this long (a replay has no live processes).
+QUIET = 0.3
 
 
 def main(config: Config, config_text: str, run: str, connect: str, mcap: Path, rrd: Path | None) -> int:
@@ -42,16 +44,18 @@ def main(config: Config, config_text: str, run: str, connect: str, mcap: Path, r
             node.subscribe(keys.everything, inbox)
             watch = LivelinessWatch(node.session, keys)
             node.announce()
-            ends_at = None
+            ends_at, last_message = None, time.monotonic()
             stats_prefix = keys.stats("")
             seen: set[str] = set()  # every process that was alive during the run
             while not stop.is_set():
                 seen |= watch.roles() - {"logger"}
-                if ends_at is not None and (seen <= stats_from or time.monotonic() > ends_at):
+                quiet = time.monotonic() - last_message > QUIET
+                if ends_at is not None and ((seen <= stats_from and quiet) or time.monotonic() > ends_at):
                     break
                 item = inbox.get(timeout=0.1)
                 if item is None:
                     continue
+                last_message = time.monotonic()
                 # Decoding waits for the end: during the run the logger only stores bytes.
                 record = Record(item[0], time.time_ns(), item[1])
                 log.write(record)

@@ -1,0 +1,112 @@
+"""Replaying recorded runs: into Rerun, and back onto Zenoh into a live logger (round trip)."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+from platoon.launcher import free_loopback_port
+from platoon_logger.mcap_log import read_records
+from tests.launch import platoon_up
+
+
+def _cli(*arguments: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "platoon.cli", *arguments]
+    return subprocess.run(command, capture_output=True, text=True, timeout=timeout, check=False)
+
+
+@pytest.fixture(scope="module")
+def recorded(fast_config_path, fast_gain_book, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("recorded")
+    with platoon_up(
+        fast_config_path, out, "--steps", "80", "--gains", str(fast_gain_book), "--run", "orig"
+    ) as up:
+        _, stderr = up.communicate(timeout=180)
+    assert up.returncode == 0, stderr
+    return out / "traffic.mcap"
+
+
+def _streams(path: Path, run: str) -> dict[str, list[bytes]]:
+    records, _ = read_records(path)
+    streams = defaultdict(list)
+    for record in records:
+        streams[record.topic.replace(f"platoon/{run}/", "platoon/RUN/", 1)].append(record.data)
+    return dict(streams)
+
+
+def test_replay_onto_zenoh_and_record_again_gives_the_same_streams(recorded, fast_config_path, tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    again = tmp_path / "again.mcap"
+    router = subprocess.Popen([sys.executable, "-m", "platoon.router", "--listen", endpoint])
+    logger = None
+    try:
+        logger = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "platoon_logger",
+                "--config",
+                str(fast_config_path),
+                "--run",
+                "copy",
+                "--connect",
+                endpoint,
+                "--mcap",
+                str(again),
+            ]
+        )
+        done = _cli(
+            "replay",
+            str(recorded),
+            "--zenoh",
+            "--connect",
+            endpoint,
+            "--run",
+            "copy",
+            "--speed",
+            "0",
+            "--wait-for",
+            "logger",
+        )
+        assert done.returncode == 0, done.stderr
+        assert logger.wait(timeout=60) == 0  # the replayed stop message ends it
+    finally:
+        for process in (logger, router):
+            if process is not None and process.poll() is None:
+                process.send_signal(signal.SIGTERM)
+                process.wait(timeout=20)
+    original, copy = _streams(recorded, "orig"), _streams(again, "copy")
+    assert set(copy) == set(original)
+    for key, payloads in original.items():
+        assert copy[key] == payloads, key  # same messages, same order per key, same bytes
+
+
+def test_replay_save_writes_a_recording_that_verifies(recorded, tmp_path):
+    done = _cli("replay", str(recorded), "--save", str(tmp_path / "replayed.rrd"))
+    assert done.returncode == 0, done.stderr
+    rerun = Path(sys.executable).with_name("rerun")
+    verified = subprocess.run(
+        [str(rerun), "rrd", "verify", str(tmp_path / "replayed.rrd")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert verified.returncode == 0, verified.stderr
+
+
+def test_a_killed_loggers_mcap_replays_with_the_config_given(recorded, fast_config_path, tmp_path):
+    torn = tmp_path / "torn.mcap"
+    data = recorded.read_bytes()
+    torn.write_bytes(data[: int(len(data) * 0.7)])  # what a SIGKILL mid-run leaves: no summary, a torn chunk
+    done = _cli("replay", str(torn), "--save", str(tmp_path / "x.rrd"))
+    assert done.returncode == 2 and "pass --config" in done.stderr and "Traceback" not in done.stderr
+    done = _cli("replay", str(torn), "--save", str(tmp_path / "x.rrd"), "--config", str(fast_config_path))
+    assert done.returncode == 0, done.stderr
+    assert "recovered" in done.stderr
+    records, recovered = read_records(torn)
+    assert recovered and 0.5 * len(read_records(recorded)[0]) < len(records)
