@@ -48,6 +48,7 @@ from platoon.simulation import PAPER_RHO, simulate, summarize
 from platoon.survivable import check_network, design_network
 from platoon.transport import LivelinessWatch, zenoh_config
 from platoon.wire import FAULT_ACTIONS, Fault, Keys, encode
+from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import read_records
 from platoon_logger.replay import open_recorded_run, republish
 from platoon_logger.rerun_view import write_recording
@@ -342,6 +343,14 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         return subprocess.call([str(Path(sys.executable).with_name("rerun")), str(path)])
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    recorded = open_recorded_run(args.mcap, args.config)
+    written, skipped = export_foxglove(recorded.records, Keys(recorded.run), args.foxglove)
+    note = f" ({skipped} that do not decode left out)" if skipped else ""
+    print(f"wrote {args.foxglove}: {written} messages as JSON{note}")
+    return 0
+
+
 def _cmd_compose(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     text = render_compose(config, str(args.config), args.steps or config.simulation.steps)
@@ -505,6 +514,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     replay.add_argument("--wait-for", help="--zenoh: wait for this role's liveliness (e.g. logger) first")
     replay.set_defaults(run_command=_cmd_replay)
+
+    export = sub.add_parser(
+        "export", help="export a run's MCAP for Foxglove (JSON with a JSON schema per channel)"
+    )
+    export.add_argument("mcap", type=Path, help="the run's traffic.mcap")
+    export.add_argument("--foxglove", type=Path, required=True, help="MCAP file to write")
+    export.add_argument("--config", type=Path, help="config of the run (when the MCAP holds none)")
+    export.set_defaults(run_command=_cmd_export)
 
     network = sub.add_parser("network", help="survivable networks: check one, or design one")
     network_sub = network.add_subparsers(dest="network_command", required=True, metavar="ACTION")

@@ -38,6 +38,7 @@ __all__ = [
     "ENCODING",
     "FAULT_ACTIONS",
     "FORMAT_VERSION",
+    "JSON_SCHEMAS",
     "Estimate",
     "Fault",
     "Keys",
@@ -51,6 +52,7 @@ __all__ = [
     "WireError",
     "decode",
     "encode",
+    "message_kind",
     "validate_run_name",
 ]
 
@@ -409,4 +411,80 @@ def decode(keys: Keys, key: str, payload: bytes) -> Message:
             if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts.values()):
                 raise WireError("stats counts must be integers >= 0")
             return Stats(role, {str(name): count for name, count in counts.items()})
+    raise WireError(f"unknown key {key!r}")
+
+
+_NUMBER = {"type": "number"}
+_STEP = {"type": "integer", "minimum": 0}
+_ID = {"type": "integer", "minimum": 1}
+_IDS = {"type": "array", "items": _ID}
+_NUMBERS = {"type": "array", "items": _NUMBER}
+_LINKS = {"type": "array", "items": {"type": "array", "items": _ID, "minItems": 2, "maxItems": 2}}
+
+
+def _object(title: str, **properties: dict) -> dict:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "type": "object",
+        "properties": {"v": {"const": FORMAT_VERSION}, **properties},
+        "required": ["v", *properties],
+        "additionalProperties": False,
+    }
+
+
+#: JSON schema of each kind of message (its payload as JSON), for viewers that cannot read msgpack.
+JSON_SCHEMAS = {
+    "meas": _object("platoon measurement", k=_STEP, t=_NUMBER, y=_NUMBER),
+    "truth": _object("platoon true state", k=_STEP, t=_NUMBER, vehicles=_IDS, x=_NUMBERS),
+    "link": {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "platoon link message",
+        "oneOf": [
+            _object("link message", k=_ID, src=_ID, y=_NUMBER, xhat=_NUMBERS, vehicles=_IDS),
+            _object("link gap", k=_ID, src=_ID, gap={"const": True}),
+        ],
+    },
+    "est": _object("platoon estimate", k=_ID, vehicle=_ID, vehicles=_IDS, xhat=_NUMBERS),
+    "stop": _object("platoon stop", k=_STEP),
+    "stats": _object(
+        "platoon counters",
+        role={"type": "string"},
+        counts={"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}},
+    ),
+    "topology": _object(
+        "platoon topology switch",
+        k=_STEP,
+        vehicle=_ID,
+        scenario={"type": "string"},
+        vehicles=_IDS,
+        dead=_IDS,
+        down=_LINKS,
+        reason={"type": "string"},
+    ),
+    "fault": _object(
+        "platoon fault",
+        action={"enum": list(FAULT_ACTIONS)},
+        src=_ID,
+        dst=_ID,
+        p={"type": "number", "minimum": 0, "maximum": 1},
+        p_bad={"type": "number", "minimum": 0, "maximum": 1},
+    ),
+}
+
+
+def message_kind(keys: Keys, key: str) -> str:
+    """Which of :data:`JSON_SCHEMAS` a key carries (``meas``, ``link``, ...)."""
+    parts = key[len(keys.root) + 1 :].split("/") if key.startswith(keys.root + "/") else []
+    match parts:
+        case ["plant", "meas", _]:
+            return "meas"
+        case ["plant", "truth"]:
+            return "truth"
+        case ["control", "stop"]:
+            return "stop"
+        case ["control", "fault"]:
+            return "fault"
+        case [("link" | "est" | "stats" | "topology") as kind, *_]:
+            return kind
     raise WireError(f"unknown key {key!r}")

@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
 from collections import defaultdict
 from pathlib import Path
 
+import jsonschema
 import pytest
+from mcap.reader import make_reader
 
 from platoon.launcher import free_loopback_port
-from platoon_logger.mcap_log import read_records
+from platoon.wire import Keys
+from platoon_logger.foxglove import export_foxglove
+from platoon_logger.mcap_log import Record, read_records
 from tests.launch import platoon_up
 
 
@@ -110,3 +115,32 @@ def test_a_killed_loggers_mcap_replays_with_the_config_given(recorded, fast_conf
     assert "recovered" in done.stderr
     records, recovered = read_records(torn)
     assert recovered and 0.5 * len(read_records(recorded)[0]) < len(records)
+
+
+def test_foxglove_export_validates_every_message_against_its_schema(recorded, tmp_path):
+    out = tmp_path / "foxglove.mcap"
+    done = _cli("export", str(recorded), "--foxglove", str(out))
+    assert done.returncode == 0, done.stderr
+    with open(out, "rb") as stream:
+        messages = list(make_reader(stream).iter_messages())
+    assert len(messages) == len(read_records(recorded)[0])
+    kinds = set()
+    for schema, channel, message in messages:
+        assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+        jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+        kinds.add(schema.name)
+    assert kinds >= {
+        "platoon.meas",
+        "platoon.truth",
+        "platoon.link",
+        "platoon.est",
+        "platoon.stop",
+        "platoon.stats",
+    }
+
+
+def test_export_leaves_out_what_does_not_decode(recorded, tmp_path):
+    records, _ = read_records(recorded)
+    hostile = [*records, Record("platoon/orig/link/2/1", records[-1].log_time + 1, b"\xc1 garbage")]
+    written, skipped = export_foxglove(hostile, Keys("orig"), tmp_path / "x.mcap")
+    assert (written, skipped) == (len(records), 1)

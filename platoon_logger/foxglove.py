@@ -1,0 +1,51 @@
+"""Export a run's MCAP for Foxglove: the same messages as JSON, one JSON schema per channel.
+
+Foxglove decodes JSON (with a ``jsonschema`` schema), protobuf, flatbuffers and ROS formats,
+not msgpack, so the export transcodes every message that decodes; the ones that do not (a
+hostile sender's bytes) are counted and left out.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import msgpack
+from mcap.writer import CompressionType, Writer
+
+from platoon.wire import JSON_SCHEMAS, Keys, WireError, decode, message_kind
+from platoon_logger.mcap_log import Record
+
+__all__ = ["export_foxglove"]
+
+
+def export_foxglove(records: list[Record], keys: Keys, path: str | Path) -> tuple[int, int]:
+    """Write ``records`` as JSON messages to a new MCAP at ``path``; returns (written, skipped)."""
+    written = skipped = 0
+    schemas: dict[str, int] = {}
+    channels: dict[str, int] = {}
+    with open(path, "wb") as stream:
+        writer = Writer(stream, compression=CompressionType.ZSTD)
+        writer.start(profile="", library="platoon-export")
+        for record in records:
+            try:
+                decode(keys, record.topic, record.data)  # the same checks as every receiver
+                kind = message_kind(keys, record.topic)
+            except WireError:
+                skipped += 1
+                continue
+            if kind not in schemas:
+                schemas[kind] = writer.register_schema(
+                    name=f"platoon.{kind}",
+                    encoding="jsonschema",
+                    data=json.dumps(JSON_SCHEMAS[kind]).encode(),
+                )
+            if record.topic not in channels:
+                channels[record.topic] = writer.register_channel(record.topic, "json", schemas[kind])
+            payload = json.dumps(msgpack.unpackb(record.data)).encode()
+            writer.add_message(
+                channels[record.topic], record.log_time, payload, record.log_time, sequence=written
+            )
+            written += 1
+        writer.finish()
+    return written, skipped
