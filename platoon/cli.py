@@ -38,8 +38,6 @@ from platoon.launcher import (
     RunPlan,
     free_loopback_port,
     run_processes,
-    run_summary,
-    traffic_result,
 )
 from platoon.plots import MsePanel, plot_mse
 from platoon.process_args import PACES, parse_loss, run_name_argument
@@ -49,11 +47,11 @@ from platoon.survivable import check_network, design_network
 from platoon.transport import LivelinessWatch, zenoh_config
 from platoon.wire import FAULT_ACTIONS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
-from platoon_logger.mcap_log import read_records
+from platoon_logger.mcap_log import read_metadata, read_records
 from platoon_logger.replay import open_recorded_run, republish
+from platoon_logger.report import write_report, write_run_outputs
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic
-from vehicle_agent.agent import ANNOUNCE
 
 __all__ = ["main"]
 
@@ -225,32 +223,14 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if 0 not in traffic.truth:
         _say(f"platoon: error: {mcap} holds no step of the run; see the logs in {out / 'logs'}")
         return 1
-    rho = next(r["rho"] for r in read_design(gains)["scenarios"] if r["id"] == "nominal")
-    entry = run_summary(config, Keys(plan.run), traffic, rho, plan.pace, recovered)
-    summary = {
-        "format": "platoon-summary/1",
-        "config": config.name,
-        "seed": seed,
-        "scenarios": [entry],
-        "processes": {o.role: {"pid": o.pid, "returncode": o.returncode} for o in outcomes},
-    }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    result = traffic_result(config, traffic)
-    plot_mse(
-        [
-            MsePanel(
-                f"{plan.run} ({plan.pace}): rho = {rho:.3f}",
-                config.platoon.T,
-                result.vehicles,
-                result.mse(),
-                result.kalman_mse(),
-                _switches(traffic),
-            )
-        ],
-        out / "mse.png",
+    design = read_design(gains)
+    (out / "design.json").write_text(json.dumps(design, indent=2) + "\n")  # the run's rho per topology
+    rho = next(r["rho"] for r in design["scenarios"] if r["id"] == "nominal")
+    processes = {o.role: {"pid": o.pid, "returncode": o.returncode} for o in outcomes}
+    summary = write_run_outputs(
+        out, Keys(plan.run), config, traffic, rho, plan.pace, recovered, processes, seed
     )
-    if not (out / "traffic.rrd").is_file():
-        write_recording(out / "traffic.rrd", plan.run, config, traffic)
+    entry = summary["scenarios"][0]
     for vehicle, ratio in entry["ratio"].items():
         _say(
             f"vehicle {vehicle}: position MSE {entry['mse'][vehicle]['p']:.4f} "
@@ -262,11 +242,6 @@ def _cmd_up(args: argparse.Namespace) -> int:
             _say(f"{outcome.role} (pid {outcome.pid}) exited with {outcome.returncode}; see {out / 'logs'}")
     print(f"wrote {out}/summary.json, traffic.mcap, traffic.rrd, mse.png")
     return 1 if crashed else 0
-
-
-def _switches(traffic: RunTraffic) -> list[tuple[int, str]]:
-    """One (step, scenario) mark per distinct topology switch of a run."""
-    return sorted({(event.k, event.scenario) for event in traffic.events if event.reason != ANNOUNCE})
 
 
 def _cmd_fault(args: argparse.Namespace) -> int:
@@ -348,6 +323,21 @@ def _cmd_export(args: argparse.Namespace) -> int:
     written, skipped = export_foxglove(recorded.records, Keys(recorded.run), args.foxglove)
     note = f" ({skipped} that do not decode left out)" if skipped else ""
     print(f"wrote {args.foxglove}: {written} messages as JSON{note}")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    mcap = args.run / "traffic.mcap" if args.run.is_dir() else args.run
+    recorded = open_recorded_run(mcap, args.config)
+    if recorded.recovered:
+        _say(f"{mcap} was not finished (killed logger?): recovered {len(recorded.records)} messages")
+    design = read_design(mcap.parent) if (mcap.parent / "design.json").is_file() else None
+    pace = read_metadata(mcap).get("config", {}).get("pace", "unknown")
+    out = args.out or mcap.parent / "report"
+    path = write_report(
+        out, Keys(recorded.run), recorded.config, recorded.records, recorded.recovered, design, pace
+    )
+    print(f"wrote {path} (with summary.json, mse.png, estimates.png, topology.png)")
     return 0
 
 
@@ -514,6 +504,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     replay.add_argument("--wait-for", help="--zenoh: wait for this role's liveliness (e.g. logger) first")
     replay.set_defaults(run_command=_cmd_replay)
+
+    report = sub.add_parser("report", help="plots, summary.json and a one-page report.md of a recorded run")
+    report.add_argument("run", type=Path, help="the run's output directory, or its traffic.mcap")
+    report.add_argument("--config", type=Path, help="config of the run (when the MCAP holds none)")
+    report.add_argument("--out", type=Path, help="output directory (default: <run>/report)")
+    report.set_defaults(run_command=_cmd_report)
 
     export = sub.add_parser(
         "export", help="export a run's MCAP for Foxglove (JSON with a JSON schema per channel)"

@@ -21,18 +21,11 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
-import numpy as np
 import zenoh
 
-from plant_sim.plant import planned_formation
-from platoon.config import Config
-from platoon.estimation import CentralizedKalman
-from platoon.model import state_indices
 from platoon.scenario import Event
-from platoon.simulation import SimulationResult, summarize
 from platoon.transport import zenoh_config
 from platoon.wire import Keys
-from platoon_logger.traffic import RunTraffic
 
 __all__ = [
     "LaunchError",
@@ -41,8 +34,6 @@ __all__ = [
     "free_loopback_port",
     "process_commands",
     "run_processes",
-    "run_summary",
-    "traffic_result",
 ]
 
 #: How long the other processes may take to finish after the plant has.
@@ -268,77 +259,3 @@ def run_processes(plan: RunPlan, out: Path, say=print, events: Sequence[Event] =
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return retired + [ProcessOutcome(role, p.pid, p.returncode) for role, p in processes.items()]
-
-
-def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
-    """The run's trajectories as a one-run :class:`SimulationResult`, centralized KF included.
-
-    Sample 0 of every estimate is the planned formation (what each vehicle
-    starts from); a step a vehicle never published, and the states of vehicles
-    an estimate no longer covers, are NaN. The centralized filter runs on the
-    measurements the plant published, for the whole configured platoon.
-    """
-    vehicles = config.network.vehicles
-    n = len(vehicles)
-    # The last step with the truth and every measurement (a stopped plant may leave a partial one).
-    steps = min([traffic.steps] + [max(traffic.measurements.get(v, {0: 0})) for v in vehicles])
-    states = state_indices(vehicles)
-    truth = np.full((1, steps + 1, 3 * n), np.nan)
-    estimates = np.full((1, steps + 1, n, 3 * n), np.nan)
-    kalman = np.full((1, steps + 1, 3 * n), np.nan)
-    for k in range(steps + 1):
-        truth[0, k] = traffic.truth[k][states]
-    prior = planned_formation(config)[states]
-    estimates[0, 0, :] = prior
-    for slot, vehicle in enumerate(vehicles):
-        for k, (estimated, xhat) in traffic.estimates.get(vehicle, {}).items():
-            if k <= steps:  # after a failure an estimate covers fewer vehicles: the rest stays NaN
-                estimates[0, k, slot, state_indices(estimated)] = xhat
-    filter_ = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
-    kalman[0, 0] = prior
-    for k in range(1, steps + 1):
-        y = np.array([traffic.measurements.get(v, {}).get(k, np.nan) for v in vehicles])
-        kalman[0, k] = filter_.step(kalman[0, k - 1], y)
-    return SimulationResult(vehicles, truth, estimates, kalman)
-
-
-def run_summary(
-    config: Config, keys: Keys, traffic: RunTraffic, rho: float, pace: str, recovered: bool
-) -> dict[str, Any]:
-    """The ``summary.json`` of a deployed run (the schema of ``platoon simulate``, plus counters).
-
-    ``deployment.links`` gives per link the messages delivered, those the
-    emulated network dropped (gap markers, lockstep) and the receiver's misses;
-    ``deployment.events`` every topology switch.
-    """
-    result = traffic_result(config, traffic)
-    steady_from = min(config.simulation.steady_from, (result.truth.shape[1] - 1) // 2)
-    entry = summarize(result, "nominal", rho, steady_from)
-    entry["deployment"] = {
-        "pace": pace,
-        "messages": dict(sorted(traffic.topics.items())),
-        "rejected_in_log": dict(traffic.rejected),
-        "stats": traffic.stats,
-        "recovered_log": recovered,
-        "links": {
-            f"{src}->{dst}": {
-                "delivered": traffic.links[keys.link(src, dst)],
-                "dropped": traffic.gaps[keys.link(src, dst)],
-                "missed_by_receiver": traffic.stats.get(f"vehicle-{dst}", {}).get(f"missed:{src}", 0),
-            }
-            for src, dst in config.links
-        },
-        "events": [
-            {
-                "k": e.k,
-                "vehicle": e.vehicle,
-                "scenario": e.scenario,
-                "vehicles": list(e.vehicles),
-                "dead": list(e.dead),
-                "down": [list(link) for link in e.down],
-                "reason": e.reason,
-            }
-            for e in traffic.events
-        ],
-    }
-    return entry

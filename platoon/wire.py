@@ -35,6 +35,7 @@ import msgpack
 import numpy as np
 
 __all__ = [
+    "ANNOUNCE",
     "ENCODING",
     "FAULT_ACTIONS",
     "FORMAT_VERSION",
@@ -204,6 +205,9 @@ class Topology:
     down: tuple[tuple[int, int], ...]
     reason: str
 
+
+#: ``reason`` of a topology message that announces a receiver's in-links (not a switch).
+ANNOUNCE = "announce"
 
 #: Fault actions: cut or restore a link; set its loss (``p`` Bernoulli, or Gilbert-Elliott).
 FAULT_ACTIONS = ("link-down", "link-up", "loss")

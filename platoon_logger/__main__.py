@@ -29,12 +29,20 @@ STOP_GRACE = 2.0
 QUIET = 0.3
 
 
-def main(config: Config, config_text: str, run: str, connect: str, mcap: Path, rrd: Path | None) -> int:
+def main(
+    config: Config,
+    config_text: str,
+    run: str,
+    connect: str,
+    mcap: Path,
+    rrd: Path | None,
+    pace: str = "lockstep",
+) -> int:
     """Record run ``run`` until it stops; returns the exit status."""
     keys = Keys(run)
     records: list[Record] = []
     stats_from: set[str] = set()
-    log = McapLog(mcap, {"config": {"toml": config_text, "run": run}})
+    log = McapLog(mcap, {"config": {"toml": config_text, "run": run, "pace": pace}})
     try:
         with (
             stop_on_signals() as stop,
@@ -81,5 +89,6 @@ if __name__ == "__main__":
     setup_logging("logger")
     config = load_process_config(args, "logger")
     exit_with(
-        "logger", lambda: main(config, args.config.read_text(), args.run, args.connect, args.mcap, args.rrd)
+        "logger",
+        lambda: main(config, args.config.read_text(), args.run, args.connect, args.mcap, args.rrd, args.pace),
     )

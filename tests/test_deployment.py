@@ -15,11 +15,11 @@ import zenoh
 
 from platoon.config import load_config
 from platoon.gainbook import load_vehicle_gains
-from platoon.launcher import traffic_result
 from platoon.simulation import simulate
 from platoon.transport import LivelinessWatch, zenoh_config
 from platoon.wire import Keys
 from platoon_logger.mcap_log import read_metadata, read_records
+from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.launch import platoon_up, wait_for_file
 

@@ -144,3 +144,27 @@ def test_export_leaves_out_what_does_not_decode(recorded, tmp_path):
     hostile = [*records, Record("platoon/orig/link/2/1", records[-1].log_time + 1, b"\xc1 garbage")]
     written, skipped = export_foxglove(hostile, Keys("orig"), tmp_path / "x.mcap")
     assert (written, skipped) == (len(records), 1)
+
+
+def test_report_of_a_run_and_of_a_killed_loggers_mcap(recorded, fast_config_path, tmp_path):
+    done = _cli("report", str(recorded.parent), "--out", str(tmp_path / "report"))
+    assert done.returncode == 0, done.stderr
+    text = (tmp_path / "report" / "report.md").read_text()
+    for section in (
+        "## Topologies and their rho",
+        "## Accuracy",
+        "## Messages per link",
+        "Step latency",
+        "```toml",
+    ):
+        assert section in text
+    assert "| nominal | 0." in text  # rho from the run's design.json
+    for picture in ("mse.png", "estimates.png", "topology.png"):
+        assert (tmp_path / "report" / picture).read_bytes()[:4] == b"\x89PNG"
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert summary["scenarios"][0]["steps"] == 80
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(recorded.read_bytes()[: int(recorded.stat().st_size * 0.7)])
+    done = _cli("report", str(torn), "--config", str(fast_config_path), "--out", str(tmp_path / "torn"))
+    assert done.returncode == 0, done.stderr
+    assert "recovered from an unfinished MCAP" in (tmp_path / "torn" / "report.md").read_text()

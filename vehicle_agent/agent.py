@@ -40,12 +40,12 @@ import numpy as np
 
 from platoon.config import Config
 from platoon.transport import Inbox, LivelinessWatch, Node
-from platoon.wire import Estimate, Fault, LinkGap, LinkMessage, Measurement, Stop, Topology
+from platoon.wire import ANNOUNCE, Estimate, Fault, LinkGap, LinkMessage, Measurement, Stop, Topology
 from vehicle_agent.faults import LinkDropper
 from vehicle_agent.observer import LocalObserver, observer_step
 from vehicle_agent.topology import project_estimate, restrict_observer, scenario_id, surviving_network
 
-__all__ = ["ANNOUNCE", "STEP_WINDOW", "SWITCH_DELAY", "VehicleAgent", "design_local_observer"]
+__all__ = ["STEP_WINDOW", "SWITCH_DELAY", "VehicleAgent", "design_local_observer"]
 
 log = logging.getLogger("platoon")
 
@@ -54,8 +54,6 @@ STEP_WINDOW = 64
 #: A link's change takes effect this many steps after its receiver announced it, so every
 #: vehicle has heard the announcement and all switch at the same sample.
 SWITCH_DELAY = 2
-#: ``reason`` of a topology message that announces a receiver's in-links (not a switch).
-ANNOUNCE = "announce"
 
 
 def design_local_observer(config: Config, vehicle: int, dead: frozenset, down: frozenset) -> LocalObserver:

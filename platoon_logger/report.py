@@ -1,0 +1,307 @@
+"""A recorded run, analysed: its summary, figures and a one-page report, all from the MCAP.
+
+The MCAP is the single source of truth: ``platoon up`` writes its summary and
+``mse.png`` with these functions, and ``platoon report`` makes the same (and
+more) from any run's MCAP, a killed logger's included.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+import msgpack
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from plant_sim.plant import planned_formation
+from platoon.config import Config, dump_toml
+from platoon.estimation import CentralizedKalman
+from platoon.model import state_indices
+from platoon.plots import MsePanel, plot_mse
+from platoon.simulation import SimulationResult, summarize
+from platoon.wire import ANNOUNCE, Keys
+from platoon_logger.mcap_log import Record
+from platoon_logger.rerun_view import write_recording
+from platoon_logger.traffic import RunTraffic
+
+__all__ = ["run_summary", "step_latencies", "switches", "traffic_result", "write_report", "write_run_outputs"]
+
+
+def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
+    """The run's trajectories as a one-run :class:`SimulationResult`, centralized KF included.
+
+    Sample 0 of every estimate is the planned formation (what each vehicle
+    starts from); a step a vehicle never published, and the states of vehicles
+    an estimate no longer covers, are NaN. The centralized filter runs on the
+    measurements the plant published, for the whole configured platoon.
+    """
+    vehicles = config.network.vehicles
+    n = len(vehicles)
+    # The last step with the truth and every measurement (a stopped plant may leave a partial one).
+    steps = min([traffic.steps] + [max(traffic.measurements.get(v, {0: 0})) for v in vehicles])
+    states = state_indices(vehicles)
+    truth = np.full((1, steps + 1, 3 * n), np.nan)
+    estimates = np.full((1, steps + 1, n, 3 * n), np.nan)
+    kalman = np.full((1, steps + 1, 3 * n), np.nan)
+    for k in range(steps + 1):
+        truth[0, k] = traffic.truth[k][states]
+    prior = planned_formation(config)[states]
+    estimates[0, 0, :] = prior
+    for slot, vehicle in enumerate(vehicles):
+        for k, (estimated, xhat) in traffic.estimates.get(vehicle, {}).items():
+            if k <= steps:  # after a failure an estimate covers fewer vehicles: the rest stays NaN
+                estimates[0, k, slot, state_indices(estimated)] = xhat
+    filter_ = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
+    kalman[0, 0] = prior
+    for k in range(1, steps + 1):
+        y = np.array([traffic.measurements.get(v, {}).get(k, np.nan) for v in vehicles])
+        kalman[0, k] = filter_.step(kalman[0, k - 1], y)
+    return SimulationResult(vehicles, truth, estimates, kalman)
+
+
+def run_summary(
+    config: Config, keys: Keys, traffic: RunTraffic, rho: float, pace: str, recovered: bool
+) -> dict[str, Any]:
+    """The ``summary.json`` of a deployed run (the schema of ``platoon simulate``, plus counters).
+
+    ``deployment.links`` gives per link the messages delivered, those the
+    emulated network dropped (gap markers, lockstep) and the receiver's misses;
+    ``deployment.events`` every topology switch.
+    """
+    result = traffic_result(config, traffic)
+    steady_from = min(config.simulation.steady_from, (result.truth.shape[1] - 1) // 2)
+    entry = summarize(result, "nominal", rho, steady_from)
+    entry["deployment"] = {
+        "pace": pace,
+        "messages": dict(sorted(traffic.topics.items())),
+        "rejected_in_log": dict(traffic.rejected),
+        "stats": traffic.stats,
+        "recovered_log": recovered,
+        "links": {
+            f"{src}->{dst}": {
+                "delivered": traffic.links[keys.link(src, dst)],
+                "dropped": traffic.gaps[keys.link(src, dst)],
+                "missed_by_receiver": traffic.stats.get(f"vehicle-{dst}", {}).get(f"missed:{src}", 0),
+            }
+            for src, dst in config.links
+        },
+        "events": [
+            {
+                "k": e.k,
+                "vehicle": e.vehicle,
+                "scenario": e.scenario,
+                "vehicles": list(e.vehicles),
+                "dead": list(e.dead),
+                "down": [list(link) for link in e.down],
+                "reason": e.reason,
+            }
+            for e in traffic.events
+        ],
+    }
+    return entry
+
+
+def switches(traffic: RunTraffic) -> list[tuple[int, str]]:
+    """One (step, scenario) mark per distinct topology switch of a run."""
+    return sorted({(event.k, event.scenario) for event in traffic.events if event.reason != ANNOUNCE})
+
+
+def write_run_outputs(
+    out: Path,
+    keys: Keys,
+    config: Config,
+    traffic: RunTraffic,
+    rho: float,
+    pace: str,
+    recovered: bool,
+    processes: dict[str, Any] | None = None,
+    seed: int | None = None,
+) -> dict[str, Any]:
+    """``summary.json`` and ``mse.png`` of a run into ``out`` (and ``traffic.rrd`` if missing)."""
+    out.mkdir(parents=True, exist_ok=True)
+    entry = run_summary(config, keys, traffic, rho, pace, recovered)
+    summary = {
+        "format": "platoon-summary/1",
+        "config": config.name,
+        "seed": config.seed if seed is None else seed,
+        "scenarios": [entry],
+    }
+    if processes is not None:
+        summary["processes"] = processes
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    result = traffic_result(config, traffic)
+    panel = MsePanel(
+        f"{keys.run} ({pace}): rho = {rho:.3f}",
+        config.platoon.T,
+        result.vehicles,
+        result.mse(),
+        result.kalman_mse(),
+        switches(traffic),
+    )
+    plot_mse([panel], out / "mse.png")
+    if not (out / "traffic.rrd").is_file():
+        write_recording(out / "traffic.rrd", keys.run, config, traffic)
+    return summary
+
+
+def step_latencies(keys: Keys, records: list[Record]) -> np.ndarray:
+    """Per step, ms from the logger receiving the true state to it receiving the last estimate."""
+    truth_at: dict[int, int] = {}
+    last_estimate: dict[int, int] = {}
+    for record in records:
+        is_truth, is_estimate = record.topic == keys.truth, record.topic.startswith(keys.root + "/est/")
+        if not (is_truth or is_estimate):
+            continue
+        try:
+            k = int(msgpack.unpackb(record.data)["k"])
+        except (ValueError, KeyError, TypeError, msgpack.UnpackException):
+            continue  # the traffic's own counters say what did not decode
+        if is_truth:
+            truth_at.setdefault(k, record.log_time)
+        else:
+            last_estimate[k] = max(last_estimate.get(k, 0), record.log_time)
+    steps = sorted(k for k in last_estimate if k in truth_at)
+    return np.array([(last_estimate[k] - truth_at[k]) / 1e6 for k in steps])
+
+
+def _plot_estimates(result: SimulationResult, T: float, path: Path) -> None:
+    """Per vehicle, its position error for every vehicle of the platoon over time."""
+    n = result.n
+    figure, axes = plt.subplots(n, 1, figsize=(8, 2.2 * n), sharex=True, squeeze=False)
+    t = T * np.arange(result.truth.shape[1])
+    for slot, vehicle in enumerate(result.vehicles):
+        axis = axes[slot, 0]
+        for other in range(n):
+            error = result.estimates[0, :, slot, 3 * other] - result.truth[0, :, 3 * other]
+            axis.plot(t, error, label=f"p{result.vehicles[other]}", linewidth=0.8)
+        axis.set_ylabel(f"vehicle {vehicle}\nest - true [m]")
+        axis.grid(True, alpha=0.3)
+    axes[0, 0].legend(ncol=n, fontsize="small")
+    axes[-1, 0].set_xlabel("time [s]")
+    figure.suptitle("each vehicle's estimate of every position, minus the truth")
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+
+
+def _plot_topology(traffic: RunTraffic, config: Config, path: Path) -> None:
+    """Which scenario each vehicle ran, step by step."""
+    vehicles = config.network.vehicles
+    last = traffic.steps
+    figure, axis = plt.subplots(figsize=(8, 0.5 + 0.5 * len(vehicles)))
+    names: dict[str, int] = {}
+    for row, vehicle in enumerate(vehicles):
+        steps = sorted(traffic.estimates.get(vehicle, {}))
+        if not steps:
+            continue
+        changes = sorted(
+            (e.k, e.scenario) for e in traffic.events if e.vehicle == vehicle and e.reason != ANNOUNCE
+        )
+        segments, current, start = [], "nominal", steps[0]
+        for k, scenario in changes:
+            segments.append((start, k, current))
+            start, current = k, scenario
+        segments.append((start, steps[-1], current))
+        for begin, end, scenario in segments:
+            colour = names.setdefault(scenario, len(names))
+            axis.barh(row, max(end - begin, 1), left=begin, color=f"C{colour}", label=scenario)
+    handles, labels = axis.get_legend_handles_labels()
+    unique = dict(zip(labels, handles, strict=True))
+    axis.legend(unique.values(), unique.keys(), fontsize="small", loc="upper right")
+    axis.set_yticks(range(len(vehicles)), [f"vehicle {v}" for v in vehicles])
+    axis.set_xlim(0, max(last, 1))
+    axis.set_xlabel("step")
+    axis.set_title("topology each vehicle ran (gaps: not running)")
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+
+
+def write_report(
+    out: Path,
+    keys: Keys,
+    config: Config,
+    records: list[Record],
+    recovered: bool,
+    design: dict[str, Any] | None,
+    pace: str,
+) -> Path:
+    """Plots, ``summary.json`` and a one-page ``report.md`` of a recorded run into ``out``."""
+    traffic = RunTraffic.from_records(keys, records)
+    rho_by_id = {r["id"]: r["rho"] for r in design["scenarios"]} if design else {}
+    summary = write_run_outputs(
+        out, keys, config, traffic, rho_by_id.get("nominal", float("nan")), pace, recovered
+    )
+    entry = summary["scenarios"][0]
+    result = traffic_result(config, traffic)
+    _plot_estimates(result, config.platoon.T, out / "estimates.png")
+    _plot_topology(traffic, config, out / "topology.png")
+    latency = step_latencies(keys, records)
+    used = ["nominal", *sorted({e.scenario for e in traffic.events if e.reason != ANNOUNCE} - {"nominal"})]
+    lines = [
+        f"# Run `{keys.run}`",
+        "",
+        f"{traffic.steps} steps, pace {pace}, {len(records)} messages"
+        + (" (recovered from an unfinished MCAP: the logger was killed)" if recovered else "")
+        + ".",
+        "",
+        "![MSE](mse.png)",
+        "",
+        "## Topologies and their rho",
+        "",
+        "| scenario | rho | vehicles that ran it |",
+        "|---|---:|---|",
+    ]
+    for scenario in used:
+        runners = sorted(
+            {e.vehicle for e in traffic.events if e.scenario == scenario and e.reason != ANNOUNCE}
+        )
+        who = "all at start" if scenario == "nominal" else ", ".join(map(str, runners))
+        rho = rho_by_id.get(scenario)
+        lines.append(f"| {scenario} | {'-' if rho is None else f'{rho:.4f}'} | {who} |")
+    lines += [
+        "",
+        "![topology](topology.png)",
+        "",
+        "## Accuracy (steady state)",
+        "",
+        "| vehicle | position MSE | ratio to centralized KF (p, v, a) |",
+        "|---|---:|---|",
+    ]
+    for vehicle, ratio in entry["ratio"].items():
+        ratios = ", ".join(f"{ratio[kind]:.2f}" for kind in "pva")
+        lines.append(f"| {vehicle} | {entry['mse'][vehicle]['p']:.4f} | {ratios} |")
+    lines += [
+        "",
+        "![estimates](estimates.png)",
+        "",
+        "## Messages per link",
+        "",
+        "| link | delivered | dropped (emulated) | missed by receiver |",
+        "|---|---:|---:|---:|",
+    ]
+    for link, counts in entry["deployment"]["links"].items():
+        lines.append(
+            f"| {link} | {counts['delivered']} | {counts['dropped']} | {counts['missed_by_receiver']} |"
+        )
+    lines += ["", "| process | sent | received | rejected |", "|---|---:|---:|---:|"]
+    for role, counts in sorted(entry["deployment"]["stats"].items()):
+        sent, received, rejected = (counts.get(name, 0) for name in ("sent", "received", "rejected"))
+        lines.append(f"| {role} | {sent} | {received} | {rejected} |")
+    if len(latency):
+        p50, p95, p99 = np.percentile(latency, [50, 95, 99])
+        lines += [
+            "",
+            f"Step latency (true state to last estimate, at the logger): p50 {p50:.2f} ms, "
+            f"p95 {p95:.2f} ms, p99 {p99:.2f} ms, max {latency.max():.2f} ms.",
+        ]
+    lines += ["", "## Config", "", "```toml", dump_toml(config.to_dict()).strip(), "```", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path
