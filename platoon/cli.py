@@ -228,7 +228,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     rho = next(r["rho"] for r in design["scenarios"] if r["id"] == "nominal")
     processes = {o.role: {"pid": o.pid, "returncode": o.returncode} for o in outcomes}
     summary = write_run_outputs(
-        out, Keys(plan.run), config, traffic, rho, plan.pace, recovered, processes, seed
+        out, Keys(plan.run), config, traffic, rho, plan.pace, recovered, processes, seed, recording=True
     )
     entry = summary["scenarios"][0]
     for vehicle, ratio in entry["ratio"].items():

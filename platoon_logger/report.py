@@ -122,8 +122,9 @@ def write_run_outputs(
     recovered: bool,
     processes: dict[str, Any] | None = None,
     seed: int | None = None,
+    recording: bool = False,
 ) -> dict[str, Any]:
-    """``summary.json`` and ``mse.png`` of a run into ``out`` (and ``traffic.rrd`` if missing)."""
+    """``summary.json`` and ``mse.png`` of a run into ``out`` (and, if asked, ``traffic.rrd`` if missing)."""
     out.mkdir(parents=True, exist_ok=True)
     entry = run_summary(config, keys, traffic, rho, pace, recovered)
     summary = {
@@ -145,7 +146,7 @@ def write_run_outputs(
         switches(traffic),
     )
     plot_mse([panel], out / "mse.png")
-    if not (out / "traffic.rrd").is_file():
+    if recording and not (out / "traffic.rrd").is_file():  # the logger writes it; not if it was killed
         write_recording(out / "traffic.rrd", keys.run, config, traffic)
     return summary
 
