@@ -3,11 +3,13 @@
 Entities (timelines ``step`` and ``sim_time``):
 
 - ``vehicle/<i>/position/<m>/estimate`` and ``.../truth``: vehicle i's estimate of
-  vehicle m's position beside the true one;
+  vehicle m's position beside the true one, and ``vehicle/<i>/error/<m>`` their difference;
 - ``mse/vehicle/<i>``: squared error of vehicle i's whole-platoon estimate, mean
   over its entries;
 - ``network``: the communication graph (static);
 - ``events/vehicle/<i>``: vehicle i's topology switches, as text at their step.
+
+A default blueprint lays out one panel per vehicle, then MSE, network and events.
 """
 
 from __future__ import annotations
@@ -17,12 +19,39 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 from platoon.config import Config
 from platoon.model import state_indices
 from platoon_logger.traffic import RunTraffic
 
 __all__ = ["write_recording"]
+
+
+def _blueprint(vehicles: tuple[int, ...]) -> rrb.Blueprint:
+    """One panel per vehicle (positions, then errors), then MSE, the network and the events."""
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(
+                *[
+                    rrb.TimeSeriesView(origin=f"vehicle/{v}/position", name=f"vehicle {v}: positions")
+                    for v in vehicles
+                ]
+            ),
+            rrb.Horizontal(
+                *[
+                    rrb.TimeSeriesView(origin=f"vehicle/{v}/error", name=f"vehicle {v}: position errors")
+                    for v in vehicles
+                ]
+            ),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(origin="mse", name="MSE per vehicle"),
+                rrb.GraphView(origin="network", name="network"),
+                rrb.TextLogView(origin="events", name="topology switches"),
+            ),
+        ),
+        collapse_panels=True,
+    )
 
 
 def _columns(steps: np.ndarray, T: float) -> list:
@@ -53,8 +82,12 @@ def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraf
             vehicles, xhat = by_step[k]
             x = traffic.truth[k][state_indices(vehicles)]
             for slot, other in enumerate(vehicles):
-                for name, value in (("estimate", xhat[3 * slot]), ("truth", x[3 * slot])):
-                    steps, values = series[f"vehicle/{vehicle}/position/{other}/{name}"]
+                for entity, value in (
+                    (f"vehicle/{vehicle}/position/{other}/estimate", xhat[3 * slot]),
+                    (f"vehicle/{vehicle}/position/{other}/truth", x[3 * slot]),
+                    (f"vehicle/{vehicle}/error/{other}", xhat[3 * slot] - x[3 * slot]),
+                ):
+                    steps, values = series[entity]
                     steps.append(k)
                     values.append(value)
             steps, values = series[f"mse/vehicle/{vehicle}"]
@@ -73,6 +106,7 @@ def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraf
                 f"vehicle {event.vehicle} -> {event.scenario} ({event.reason})", level=rr.TextLogLevel.WARN
             ),
         )
+    recording.send_blueprint(_blueprint(network.vehicles))
     recording.flush()
     recording.disconnect()
     return path
