@@ -308,7 +308,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             count = republish(session, recorded.records, keys, target, args.speed, _progress("replay"))
         print(f"replayed {count} messages of run {recorded.run!r} as run {target.run!r}")
         return 0
-    traffic = RunTraffic.from_records(keys, recorded.records)
+    traffic = RunTraffic.from_records(keys, recorded.records, _progress("decoding"))
     if args.save:
         write_recording(args.save, recorded.run, recorded.config, traffic)
         print(f"wrote {args.save}")
@@ -335,7 +335,14 @@ def _cmd_report(args: argparse.Namespace) -> int:
     pace = read_metadata(mcap).get("config", {}).get("pace", "unknown")
     out = args.out or mcap.parent / "report"
     path = write_report(
-        out, Keys(recorded.run), recorded.config, recorded.records, recorded.recovered, design, pace
+        out,
+        Keys(recorded.run),
+        recorded.config,
+        recorded.records,
+        recorded.recovered,
+        design,
+        pace,
+        progress=_progress("decoding"),
     )
     print(f"wrote {path} (with summary.json, mse.png, estimates.png, topology.png)")
     return 0

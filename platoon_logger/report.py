@@ -8,6 +8,7 @@ more) from any run's MCAP, a killed logger's included.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -232,9 +233,10 @@ def write_report(
     recovered: bool,
     design: dict[str, Any] | None,
     pace: str,
+    progress: Callable[[int, int], None] | None = None,
 ) -> Path:
     """Plots, ``summary.json`` and a one-page ``report.md`` of a recorded run into ``out``."""
-    traffic = RunTraffic.from_records(keys, records)
+    traffic = RunTraffic.from_records(keys, records, progress)
     rho_by_id = {r["id"]: r["rho"] for r in design["scenarios"]} if design else {}
     summary = write_run_outputs(
         out, keys, config, traffic, rho_by_id.get("nominal", float("nan")), pace, recovered

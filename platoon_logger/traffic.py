@@ -8,7 +8,7 @@ summary are computed the same way from the same bytes.
 from __future__ import annotations
 
 from collections import Counter, defaultdict
-from collections.abc import Iterable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,10 +73,15 @@ class RunTraffic:
     last_step: int | None = None
 
     @classmethod
-    def from_records(cls, keys: Keys, records: Iterable[Record]) -> RunTraffic:
+    def from_records(
+        cls, keys: Keys, records: Sequence[Record], progress: Callable[[int, int], None] | None = None
+    ) -> RunTraffic:
+        """Decode ``records`` in order; ``progress(done, total)`` is told as it goes, if given."""
         traffic = cls()
-        for record in records:
+        for index, record in enumerate(records):
             traffic.add(keys, record)
+            if progress is not None:
+                progress(index + 1, len(records))
         return traffic
 
     def add(self, keys: Keys, record: Record) -> None:
