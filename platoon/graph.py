@@ -11,13 +11,14 @@ The consensus matrix is the simple average over in-neighbours,
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cached_property
 
 import networkx as nx
 import numpy as np
 
-__all__ = ["Network", "NetworkError", "Scenario", "failure_scenarios"]
+__all__ = ["Network", "NetworkError", "Scenario", "failure_scenarios", "scenario_id", "surviving_network"]
 
 
 class NetworkError(ValueError):
@@ -155,6 +156,23 @@ class Scenario:
     network: Network
 
 
+def scenario_id(dead: Iterable[int], down: Iterable[tuple[int, int]]) -> str:
+    """Gain-book id of a failure set: ``nominal``, ``node-3``, ``link-1-3``, or ``node-2+link-1-3``."""
+    parts = [f"node-{v}" for v in sorted(dead)] + [f"link-{s}-{d}" for s, d in sorted(down)]
+    return "+".join(parts) or "nominal"
+
+
+def surviving_network(nominal: Network, dead: Iterable[int], down: Iterable[tuple[int, int]]) -> Network:
+    """``nominal`` without the dead vehicles (and their links) and the links that are down."""
+    network = nominal
+    for vehicle in sorted(dead):
+        network = network.without_vehicle(vehicle)
+    for link in sorted(down):
+        if link in network.links:
+            network = network.without_link(*link)
+    return network
+
+
 def failure_scenarios(network: Network) -> list[Scenario]:
     """The nominal network and every single failure that keeps it strongly connected.
 
@@ -164,10 +182,10 @@ def failure_scenarios(network: Network) -> list[Scenario]:
     for src, dst in network.links:
         candidate = network.without_link(src, dst)
         if candidate.is_strongly_connected():
-            scenarios.append(Scenario(f"link-{src}-{dst}", candidate))
+            scenarios.append(Scenario(scenario_id((), [(src, dst)]), candidate))
     if network.n > 2:
         for vehicle in network.vehicles:
             candidate = network.without_vehicle(vehicle)
             if candidate.is_strongly_connected():
-                scenarios.append(Scenario(f"node-{vehicle}", candidate))
+                scenarios.append(Scenario(scenario_id([vehicle], ()), candidate))
     return scenarios

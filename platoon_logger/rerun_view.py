@@ -6,7 +6,7 @@ Entities (timelines ``step`` and ``sim_time``):
   vehicle m's position beside the true one, and ``vehicle/<i>/error/<m>`` their difference;
 - ``mse/vehicle/<i>``: squared error of vehicle i's whole-platoon estimate, mean
   over its entries;
-- ``network``: the communication graph (static);
+- ``network``: the communication graph over time: dead vehicles red, working links only;
 - ``events/vehicle/<i>``: vehicle i's topology switches, as text at their step.
 
 A default blueprint lays out one panel per vehicle, then MSE, network and events.
@@ -22,7 +22,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from platoon.config import Config
+from platoon.graph import Network, surviving_network
 from platoon.model import state_indices
+from platoon.wire import ANNOUNCE
 from platoon_logger.traffic import RunTraffic
 
 __all__ = ["write_recording"]
@@ -54,6 +56,24 @@ def _blueprint(vehicles: tuple[int, ...]) -> rrb.Blueprint:
     )
 
 
+def _log_network(
+    recording: rr.RecordingStream, nominal: Network, dead: frozenset, down: frozenset, step: int, T: float
+) -> None:
+    """The network at ``step``: dead vehicles in red, only the links still working."""
+    recording.set_time("step", sequence=step)
+    recording.set_time("sim_time", duration=step * T)
+    working = surviving_network(nominal, dead, down).links
+    recording.log(
+        "network",
+        rr.GraphNodes(
+            node_ids=[str(v) for v in nominal.vehicles],
+            labels=[f"vehicle {v}" + (" (dead)" if v in dead else "") for v in nominal.vehicles],
+            colors=[(220, 50, 50) if v in dead else (60, 180, 90) for v in nominal.vehicles],
+        ),
+        rr.GraphEdges(edges=[(str(s), str(d)) for s, d in working], graph_type="directed"),
+    )
+
+
 def _columns(steps: np.ndarray, T: float) -> list:
     return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=steps * T)]
 
@@ -65,14 +85,7 @@ def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraf
     recording.save(path)
     T = config.platoon.T
     network = config.network
-    recording.log(
-        "network",
-        rr.GraphNodes(
-            node_ids=[str(v) for v in network.vehicles], labels=[f"vehicle {v}" for v in network.vehicles]
-        ),
-        rr.GraphEdges(edges=[(str(s), str(d)) for s, d in network.links], graph_type="directed"),
-        static=True,
-    )
+    _log_network(recording, network, frozenset(), frozenset(), step=0, T=T)
     for vehicle, by_step in sorted(traffic.estimates.items()):
         # After a failure an estimate covers fewer vehicles, so build each series on its own steps.
         series: dict[str, tuple[list[int], list[float]]] = defaultdict(lambda: ([], []))
@@ -98,6 +111,8 @@ def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraf
                 entity, indexes=_columns(np.array(steps), T), columns=rr.Scalars.columns(scalars=values)
             )
     for event in traffic.events:
+        if event.reason != ANNOUNCE:
+            _log_network(recording, network, frozenset(event.dead), frozenset(event.down), event.k, T)
         recording.set_time("step", sequence=event.k)
         recording.set_time("sim_time", duration=event.k * T)
         recording.log(

@@ -39,11 +39,12 @@ from concurrent.futures import Future, ThreadPoolExecutor
 import numpy as np
 
 from platoon.config import Config
+from platoon.graph import scenario_id, surviving_network
 from platoon.transport import Inbox, LivelinessWatch, Node
 from platoon.wire import ANNOUNCE, Estimate, Fault, LinkGap, LinkMessage, Measurement, Stop, Topology
 from vehicle_agent.faults import LinkDropper
 from vehicle_agent.observer import LocalObserver, observer_step
-from vehicle_agent.topology import project_estimate, restrict_observer, scenario_id, surviving_network
+from vehicle_agent.topology import project_estimate, restrict_observer
 
 __all__ = ["STEP_WINDOW", "SWITCH_DELAY", "VehicleAgent", "design_local_observer"]
 

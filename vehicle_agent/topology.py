@@ -9,27 +9,9 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from platoon.graph import Network
 from vehicle_agent.observer import LocalObserver
 
-__all__ = ["project_estimate", "restrict_observer", "scenario_id", "surviving_network"]
-
-
-def scenario_id(dead: Iterable[int], down: Iterable[tuple[int, int]]) -> str:
-    """Gain-book id of a failure set: ``nominal``, ``node-3``, ``link-1-3``, or ``node-2+link-1-3``."""
-    parts = [f"node-{v}" for v in sorted(dead)] + [f"link-{s}-{d}" for s, d in sorted(down)]
-    return "+".join(parts) or "nominal"
-
-
-def surviving_network(nominal: Network, dead: Iterable[int], down: Iterable[tuple[int, int]]) -> Network:
-    """``nominal`` without the dead vehicles (and their links) and the links that are down."""
-    network = nominal
-    for vehicle in sorted(dead):
-        network = network.without_vehicle(vehicle)
-    for link in sorted(down):
-        if link in network.links:
-            network = network.without_link(*link)
-    return network
+__all__ = ["project_estimate", "restrict_observer"]
 
 
 def project_estimate(
