@@ -29,7 +29,7 @@ def _design(method: str, n: int, results) -> None:
     import time
 
     from platoon.ccl import design_ccl
-    from platoon.estimation import CentralizedKalman, ErrorModel
+    from platoon.estimation import CentralizedKalman, ErrorModel, information_limit_mse
     from platoon.graph import Network
     from platoon.h2 import design_h2
     from platoon.model import VehicleModel
@@ -46,6 +46,7 @@ def _design(method: str, n: int, results) -> None:
     gains = error_model.full_gains(reduced)
     mse = error_model.steady_state_mse(gains, Q, R).mean(axis=0)
     centralized = CentralizedKalman.design(model, n, Q, R).steady_state_mse()
+    limit = information_limit_mse(model, network, Q, R).mean(axis=0)
     results.put(
         {
             "method": method,
@@ -54,6 +55,7 @@ def _design(method: str, n: int, results) -> None:
             "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "rho": error_model.rho(gains),
             "ratio": {kind: float(mse[i] / centralized[i]) for i, kind in enumerate("pva")},
+            "limit_ratio": {kind: float(mse[i] / limit[i]) for i, kind in enumerate("pva")},
         }
     )
 
@@ -76,7 +78,8 @@ def main(sizes: list[int], ccl_up_to: int, out: Path) -> list[dict]:
             print(
                 f"{method:<4} n={n:<3} {row['seconds']:8.1f} s {row['peak_mb']:8.0f} MB  "
                 f"rho {row['rho']:.3f}  MSE/KF p {row['ratio']['p']:.2f} "
-                f"v {row['ratio']['v']:.2f} a {row['ratio']['a']:.2f}",
+                f"v {row['ratio']['v']:.2f} a {row['ratio']['a']:.2f}  "
+                f"over the limit p {row['limit_ratio']['p']:.2f}",
                 flush=True,
             )
     print(f"wrote {out}")

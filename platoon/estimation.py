@@ -20,6 +20,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import networkx as nx
 import numpy as np
 import scipy.linalg
 
@@ -31,6 +32,7 @@ __all__ = [
     "CentralizedKalman",
     "ErrorModel",
     "FixedModeError",
+    "information_limit_mse",
     "mse_by_state",
     "spectral_radius",
 ]
@@ -222,3 +224,41 @@ class CentralizedKalman:
     def steady_state_mse(self) -> np.ndarray:
         """(4,) MSE of ``p``, ``v``, ``a`` and all entries."""
         return mse_by_state(np.diag(self.P), self.C.shape[0])
+
+
+def information_limit_mse(
+    model: VehicleModel, network: Network, input_variance: float, noise_variance: float
+) -> np.ndarray:
+    """(n, 4) best MSE any estimator can reach with one exchange per sample: p, v, a, all.
+
+    With one exchange per sample, vehicle ``i`` can know vehicle ``m``'s
+    measurement of step ``k - d`` only, ``d = max(hops(m -> i) - 1, 0)``. Its best
+    estimate is then the steady-state Kalman filter of the state augmented with
+    its last ``D = max d`` values, measuring ``C_m x_{k - d_m}``: a lower bound for
+    every distributed observer on this network (the centralized filter is ``d = 0``).
+    """
+    n, N = network.n, 3 * network.n
+    hops = nx.single_source_shortest_path_length
+    reversed_graph = network.digraph.reverse()
+    A, Q = model.A_g(n), model.process_covariance(n, input_variance)
+    C = model.C_g(n)
+    mse = np.empty((n, 4))
+    for row, vehicle in enumerate(network.vehicles):
+        distance = hops(reversed_graph, vehicle)
+        delays = [max(distance[m] - 1, 0) for m in network.vehicles]
+        D = max(delays)
+        size = N * (D + 1)
+        # z_k = (x_k, x_{k-1}, ..., x_{k-D}): A on the newest block, the others shift down.
+        A_z = np.zeros((size, size))
+        A_z[:N, :N] = A
+        A_z[N:, :-N] = np.eye(N * D)
+        Q_z = np.zeros((size, size))
+        Q_z[:N, :N] = Q
+        H = np.zeros((n, size))
+        for m, d in enumerate(delays):
+            H[m, d * N : (d + 1) * N] = C[m]
+        P_prior = scipy.linalg.solve_discrete_are(A_z.T, H.T, Q_z, noise_variance * np.eye(n))
+        K = P_prior @ H.T @ np.linalg.inv(H @ P_prior @ H.T + noise_variance * np.eye(n))
+        P = (np.eye(size) - K @ H) @ P_prior
+        mse[row] = mse_by_state(np.diag(P)[:N], n)
+    return mse

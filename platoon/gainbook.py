@@ -4,7 +4,8 @@
 
 - ``design.json``: for each scenario its id, vehicles, links, ``W``, method,
   ``rho``, ``trace_P`` (``tr(P)``), ``mse_ratio`` (predicted p/v/a MSE over the
-  centralized filter's), design iterations and seconds, connectivity, and the
+  centralized filter's) and ``limit_ratio`` (over the information limit of one
+  exchange per sample), design iterations and seconds, connectivity, and the
   config fingerprint;
 - ``vehicle-<i>.msgpack``: ONLY vehicle ``i``'s part, what its agent loads::
 
@@ -34,7 +35,7 @@ import numpy as np
 
 from platoon.ccl import design_ccl_min_rho
 from platoon.config import Config
-from platoon.estimation import CentralizedKalman, ErrorModel
+from platoon.estimation import CentralizedKalman, ErrorModel, information_limit_mse
 from platoon.graph import Network, Scenario, failure_scenarios
 from platoon.h2 import design_h2
 from platoon.model import VehicleModel
@@ -100,6 +101,7 @@ def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
     gains = error_model.full_gains(result.reduced_gains)
     predicted = error_model.steady_state_mse(gains, q, r)
     centralized = CentralizedKalman.design(config.model, network.n, q, r).steady_state_mse()
+    limit = information_limit_mse(config.model, network, q, r)
     record = {
         "id": scenario.id,
         "vehicles": list(network.vehicles),
@@ -110,6 +112,9 @@ def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
         "rho": result.rho,
         "trace_P": float(np.trace(error_model.steady_state_covariance(gains, q, r))),
         "mse_ratio": {kind: float(predicted[:, i].mean() / centralized[i]) for i, kind in enumerate("pva")},
+        "limit_ratio": {
+            kind: float(predicted[:, i].mean() / limit[:, i].mean()) for i, kind in enumerate("pva")
+        },
         "iterations": result.iterations,
         "seconds": result.seconds,
         "strongly_connected": network.is_strongly_connected(),

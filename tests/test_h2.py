@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from platoon.estimation import CentralizedKalman, ErrorModel
+from platoon.estimation import CentralizedKalman, ErrorModel, information_limit_mse
 from platoon.graph import Network
 from platoon.h2 import design_h2, h2_cost, local_kalman_gains
 from platoon.model import VehicleModel
@@ -81,3 +81,21 @@ def test_platoon_design_h2_with_a_rho_bound_for_every_scenario(tmp_path):
         assert record["method"] == "h2" and record["max_rho"] == 0.8
         assert record["rho"] <= 0.8, record["id"]
         assert 1.0 < record["mse_ratio"]["p"] < 5.0  # a tight bound costs accuracy on weak links
+
+
+def test_information_limit_lies_between_the_centralized_filter_and_every_distributed_gain():
+    centralized = CentralizedKalman.design(MODEL, 4, Q, R).steady_state_mse()
+    limit = information_limit_mse(MODEL, NETWORK, Q, R)
+    assert limit[:, 0].mean() / centralized[0] == pytest.approx(1.12, abs=0.01)
+    np.testing.assert_allclose(limit[2], centralized, rtol=1e-6)  # vehicle 3 hears everyone directly
+    complete = Network((1, 2, 3), ((1, 2), (2, 1), (2, 3), (3, 2), (1, 3), (3, 1)))
+    np.testing.assert_allclose(
+        information_limit_mse(MODEL, complete, Q, R),
+        np.tile(CentralizedKalman.design(MODEL, 3, Q, R).steady_state_mse(), (3, 1)),
+        rtol=1e-6,
+    )
+    error_model = ErrorModel(MODEL, NETWORK)
+    h2 = error_model.steady_state_mse(
+        error_model.full_gains(design_h2(error_model, Q, R).reduced_gains), Q, R
+    )
+    assert np.all(h2[:, :3] >= limit[:, :3] * (1 - 1e-9))  # a lower bound, as it must be
