@@ -3,8 +3,9 @@
 The launcher starts a Zenoh router, the logger, one process per vehicle and the
 plant, each as ``python -m ...`` with the arguments :func:`process_commands`
 gives (``docker-compose.yml`` is generated from the same function), writes
-``processes.json`` (role -> pid) so a user can kill one, waits for the plant to
-finish, shuts the rest down and computes the run's summary from its MCAP log.
+``processes.json`` (role -> pid) so a user can kill one, plays a scenario's
+process events, waits for the plant to finish and shuts the rest down. The run's
+summary is then made from its MCAP log (:mod:`platoon_logger.report`).
 """
 
 from __future__ import annotations
