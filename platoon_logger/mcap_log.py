@@ -7,11 +7,13 @@ nearly every message (with the non-seeking reader, in file order).
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
+import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
@@ -19,6 +21,8 @@ from mcap.writer import CompressionType, Writer
 __all__ = ["MESSAGE_ENCODING", "McapLog", "Record", "read_metadata", "read_records"]
 
 MESSAGE_ENCODING = "msgpack"
+#: What the mcap reader raises on a file whose writer died mid-record (a torn tail).
+_TORN = (McapError, EOFError, ValueError, KeyError, struct.error, zstandard.ZstdError)
 _CHUNK_SIZE = 32 * 1024
 _FLUSH_EVERY = 100
 
@@ -82,14 +86,14 @@ def read_records(path: str | Path) -> tuple[list[Record], bool]:
             reader = make_reader(stream)
             records = [Record(c.topic, m.log_time, m.data) for _, c, m in reader.iter_messages()]
             return records, False
-        except (McapError, EOFError, ValueError, KeyError):
+        except _TORN:
             pass
     records = []
     with open(path, "rb") as stream:
         try:
             for _, channel, message in NonSeekingReader(stream).iter_messages(log_time_order=False):
                 records.append(Record(channel.topic, message.log_time, message.data))
-        except (McapError, EOFError, ValueError, KeyError):
+        except _TORN:
             pass  # the torn tail of a killed writer: keep what came before it
     records.sort(key=lambda r: r.log_time)
     return records, True
@@ -100,5 +104,5 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     with open(path, "rb") as stream:
         try:
             return {m.name: dict(m.metadata) for m in make_reader(stream).iter_metadata()}
-        except (McapError, EOFError, ValueError, KeyError):
+        except _TORN:
             return {}

@@ -104,17 +104,20 @@ def test_replay_save_writes_a_recording_that_verifies(recorded, tmp_path):
     assert verified.returncode == 0, verified.stderr
 
 
-def test_a_killed_loggers_mcap_replays_with_the_config_given(recorded, fast_config_path, tmp_path):
+@pytest.mark.parametrize("kept", [0.3, 0.55, 0.7, 0.85, 0.97])
+def test_a_killed_loggers_mcap_replays_with_the_config_given(kept, recorded, fast_config_path, tmp_path):
     torn = tmp_path / "torn.mcap"
     data = recorded.read_bytes()
-    torn.write_bytes(data[: int(len(data) * 0.7)])  # what a SIGKILL mid-run leaves: no summary, a torn chunk
+    torn.write_bytes(
+        data[: int(len(data) * kept)]
+    )  # what a SIGKILL mid-run leaves: no summary, a torn record
+    records, recovered = read_records(torn)
+    assert recovered and (kept - 0.25) * len(read_records(recorded)[0]) < len(records)
     done = _cli("replay", str(torn), "--save", str(tmp_path / "x.rrd"))
     assert done.returncode == 2 and "pass --config" in done.stderr and "Traceback" not in done.stderr
     done = _cli("replay", str(torn), "--save", str(tmp_path / "x.rrd"), "--config", str(fast_config_path))
     assert done.returncode == 0, done.stderr
     assert "recovered" in done.stderr
-    records, recovered = read_records(torn)
-    assert recovered and 0.5 * len(read_records(recorded)[0]) < len(records)
 
 
 def test_foxglove_export_validates_every_message_against_its_schema(recorded, tmp_path):
