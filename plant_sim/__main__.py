@@ -61,13 +61,15 @@ def main(
 ) -> int:
     """Run the plant for ``steps`` samples; returns the exit status.
 
-    The link events of a scenario (``events``) are published as faults just
-    before the measurements of their step, so they hit the same sample in every run.
+    The link events of a scenario (``events``) are published a step ahead as
+    faults that take effect at their step, so they hit the same sample in every
+    run whatever the order in which a vehicle's subscriptions deliver.
     """
     faults: dict[int, list[Fault]] = defaultdict(list)
     for event in events:
         if event.link is not None:
-            faults[event.step].append(Fault(event.action, *event.link, event.p, event.p_bad))
+            fault = Fault(event.action, *event.link, event.p, event.p_bad, k=event.step)
+            faults[max(event.step - 1, 0)].append(fault)
     keys = Keys(run)
     vehicles = config.network.vehicles
     expected = {f"vehicle-{v}" for v in vehicles} | {"logger"}
@@ -87,6 +89,8 @@ def main(
                 break
         plant = Plant(config, seed)
         node.put(keys.truth, Truth(0, 0.0, vehicles, plant.x))
+        for fault in faults.get(0, []):  # due at step 1: sent now, before its measurements
+            node.put(keys.fault, fault)
         start = time.monotonic()
         for k in range(1, steps + 1):
             if stop.is_set():
@@ -94,7 +98,9 @@ def main(
             y = plant.step()
             t = k * T
             for fault in faults.get(k, []):
-                log.warning("step %d: %s %d -> %d", k, fault.action, fault.src, fault.dst)
+                log.warning(
+                    "step %d: %s %d -> %d from step %d", k, fault.action, fault.src, fault.dst, fault.k
+                )
                 node.put(keys.fault, fault)
             node.put(keys.truth, Truth(k, t, vehicles, plant.x))
             for slot, vehicle in enumerate(vehicles):

@@ -14,8 +14,8 @@ Keys of a run ``RUN``:
 ``platoon/RUN/stats/<role>``    ``{"v", "role", "counts"}``: a process's message counters at its end
 ``platoon/RUN/topology/<i>``    ``{"v", "k", "vehicle", "scenario", "vehicles", "dead", "down",
                                 "reason"}``: vehicle i switched topology from step k on
-``platoon/RUN/control/fault``   ``{"v", "action", "src", "dst", ...}``: cut or restore a link, or
-                                set its packet loss (``platoon fault``)
+``platoon/RUN/control/fault``   ``{"v", "action", "src", "dst", "p", "p_bad", "k"}``: cut or
+                                restore a link, or set its loss, from step k (``platoon fault``)
 ``platoon/RUN/alive/<role>``    liveliness token of a process (``plant``, ``logger``, ``vehicle-<i>``)
 ==============================  ==============================================================
 
@@ -219,7 +219,8 @@ class Fault:
 
     ``loss`` is Bernoulli with drop probability ``p`` when ``p_bad`` is 0, else
     Gilbert-Elliott: good -> bad with ``p``, bad -> good with ``p_bad``, dropping
-    every message in the bad state.
+    every message in the bad state. The sender applies it from its step ``k``
+    on (0: at once), so a scenario's fault hits the same sample in every run.
     """
 
     action: str
@@ -227,6 +228,7 @@ class Fault:
     dst: int
     p: float = 0.0
     p_bad: float = 0.0
+    k: int = 0
 
 
 Message = Measurement | Truth | LinkMessage | LinkGap | Estimate | Stop | Stats | Topology | Fault
@@ -263,8 +265,8 @@ def encode(message: Message) -> bytes:
                 "down": [list(link) for link in down],
                 "reason": reason,
             }
-        case Fault(action, src, dst, p, p_bad):
-            data = {"action": action, "src": src, "dst": dst, "p": p, "p_bad": p_bad}
+        case Fault(action, src, dst, p, p_bad, k):
+            data = {"action": action, "src": src, "dst": dst, "p": p, "p_bad": p_bad, "k": k}
     return msgpack.packb({"v": FORMAT_VERSION, **data}, use_single_float=False)
 
 
@@ -407,7 +409,7 @@ def decode(keys: Keys, key: str, payload: bytes) -> Message:
             p, p_bad = _finite(data, "p"), _finite(data, "p_bad")
             if not (0 <= p <= 1 and 0 <= p_bad <= 1):
                 raise WireError("loss probabilities must lie in [0, 1]")
-            return Fault(action, _int(data, "src", 1), _int(data, "dst", 1), p, p_bad)
+            return Fault(action, _int(data, "src", 1), _int(data, "dst", 1), p, p_bad, _int(data, "k"))
         case ["stats", role]:
             counts = data.get("counts")
             if data.get("role") != role or not isinstance(counts, dict):
@@ -473,6 +475,7 @@ JSON_SCHEMAS = {
         dst=_ID,
         p={"type": "number", "minimum": 0, "maximum": 1},
         p_bad={"type": "number", "minimum": 0, "maximum": 1},
+        k=_STEP,
     ),
 }
 

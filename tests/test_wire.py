@@ -9,11 +9,14 @@ import pytest
 from platoon.wire import (
     MAX_PAYLOAD,
     Estimate,
+    Fault,
     Keys,
+    LinkGap,
     LinkMessage,
     Measurement,
     Stats,
     Stop,
+    Topology,
     Truth,
     WireError,
     decode,
@@ -34,6 +37,9 @@ XHAT = np.linspace(-3.0, 8.0, 6)
         (KEYS.est(1), Estimate(4, 1, (1, 2), XHAT)),
         (KEYS.stop, Stop(300)),
         (KEYS.stats("vehicle-1"), Stats("vehicle-1", {"sent": 3, "rejected:stale": 1})),
+        (KEYS.fault, Fault("loss", 1, 2, 0.2, 0.3, k=7)),
+        (KEYS.link(2, 1), LinkGap(5, 2)),
+        (KEYS.topology(2), Topology(9, 2, "node-3", (1, 2, 4), (3,), ((1, 2),), "gain book")),
     ],
 )
 def test_round_trip_is_exact(key, message):

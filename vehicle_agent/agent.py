@@ -130,6 +130,7 @@ class VehicleAgent:
         self._miss_streak: Counter[int] = Counter()
         self._back_streak: Counter[int] = Counter()
         self._dropper = LinkDropper(self.vehicle, config.faults.loss, config.seed)
+        self._faults: list[Fault] = []  # received, not yet in force
         self._designer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
         self._designs: dict[str, Future] = {}
         self._failed_designs: set[str] = set()
@@ -169,7 +170,7 @@ class VehicleAgent:
                     links = frozenset(link for link in down if link[1] == receiver)
                     self._link_reports[receiver].append((start, links))
             case Fault():
-                self._dropper.apply(message)
+                self._faults.append(message)  # applied when its step comes (see _send)
             case _:
                 self.node.reject(key, "unexpected", type(message).__name__)
 
@@ -268,6 +269,10 @@ class VehicleAgent:
             self._designer.shutdown(wait=False, cancel_futures=True)
 
     def _send(self, k: int, y: float) -> None:
+        due = [fault for fault in self._faults if fault.k <= k]
+        self._faults = [fault for fault in self._faults if fault.k > k]
+        for fault in due:
+            self._dropper.apply(fault)
         alive = self._alive()
         for dst in self.nominal.out_neighbors(self.vehicle):
             if dst not in alive:
