@@ -93,7 +93,9 @@ def test_killing_vehicle_3_at_a_random_step(kill_at, fast_config_path, fast_gain
     assert all(o["returncode"] == 0 for role, o in outcomes.items() if role != "vehicle-3")
     switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
     assert sorted(e["vehicle"] for e in switches) == [1, 2, 4]
-    assert {e["scenario"] for e in switches} == {"node-3"} and len({e["k"] for e in switches}) == 1
+    assert {e["scenario"] for e in switches} == {"node-3"}
+    # Each survivor sees the token vanish on its own: a kill mid-step may split them by one sample.
+    assert max(e["k"] for e in switches) - min(e["k"] for e in switches) <= 1
     assert switches[0]["k"] >= kill_at
     config = load_config(fast_config_path)
     vehicles, offline = _offline(config, fast_gain_book, "node-3", steps)
