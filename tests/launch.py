@@ -62,3 +62,12 @@ def wait_for_file(path: Path, launcher: subprocess.Popen, timeout: float) -> dic
         assert launcher.poll() is None, f"launcher exited early: {launcher.communicate()}"
         time.sleep(0.05)
     raise AssertionError(f"{path} did not appear within {timeout} s")
+
+
+def assert_rrd_verifies(path: Path) -> None:
+    """``rerun rrd verify`` (the CLI shipped in the rerun-sdk wheel) accepts the recording at ``path``."""
+    rerun = Path(sys.executable).with_name("rerun")
+    done = subprocess.run(
+        [str(rerun), "rrd", "verify", str(path)], capture_output=True, text=True, check=False
+    )
+    assert done.returncode == 0, done.stderr

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import msgpack
@@ -21,7 +19,7 @@ from platoon.wire import Keys
 from platoon_logger.mcap_log import read_metadata, read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
-from tests.launch import platoon_up, wait_for_file
+from tests.launch import assert_rrd_verifies, platoon_up, wait_for_file
 
 
 def _reference(config_path, gains, steps, seed):
@@ -94,14 +92,7 @@ def test_run_outputs_exist_and_the_recording_verifies(lockstep_run):
     entry = summary["scenarios"][0]
     assert entry["scenario"] == "nominal" and set(entry["mse"]) == {"1", "2", "3", "4"}
     assert (lockstep_run / "mse.png").read_bytes()[:4] == b"\x89PNG"
-    rerun = Path(sys.executable).with_name("rerun")
-    done = subprocess.run(
-        [str(rerun), "rrd", "verify", str(lockstep_run / "traffic.rrd")],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    assert done.returncode == 0, done.stderr
+    assert_rrd_verifies(lockstep_run / "traffic.rrd")
 
 
 def test_realtime_pace_tracks_like_the_simulation(fast_config_path, fast_gain_book, tmp_path):

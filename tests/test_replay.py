@@ -17,7 +17,7 @@ from platoon.launcher import free_loopback_port
 from platoon.wire import Keys
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import Record, read_records
-from tests.launch import platoon_up
+from tests.launch import assert_rrd_verifies, platoon_up
 
 
 def _cli(*arguments: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -94,14 +94,7 @@ def test_replay_onto_zenoh_and_record_again_gives_the_same_streams(recorded, fas
 def test_replay_save_writes_a_recording_that_verifies(recorded, tmp_path):
     done = _cli("replay", str(recorded), "--save", str(tmp_path / "replayed.rrd"))
     assert done.returncode == 0, done.stderr
-    rerun = Path(sys.executable).with_name("rerun")
-    verified = subprocess.run(
-        [str(rerun), "rrd", "verify", str(tmp_path / "replayed.rrd")],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    assert verified.returncode == 0, verified.stderr
+    assert_rrd_verifies(tmp_path / "replayed.rrd")
 
 
 @pytest.mark.parametrize("kept", [0.3, 0.55, 0.7, 0.85, 0.97])
