@@ -25,6 +25,7 @@ while ``rho(F) < a``, so ``J + barrier * tr(P_a)`` cannot cross the bound.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -52,6 +53,7 @@ class H2Result:
     seconds: float
 
 
+@functools.lru_cache(maxsize=8)  # every cost evaluation of a design needs the same terms
 def _noise_terms(error_model: ErrorModel, input_variance: float, noise_variance: float):
     """``D_C``, ``Qbar``, ``Rbar`` and ``M`` of the module docstring."""
     n = error_model.network.n

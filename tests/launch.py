@@ -50,6 +50,13 @@ def platoon_up(config: Path, out: Path, *arguments: str) -> Iterator[subprocess.
                     os.kill(pid, signal.SIGKILL)
 
 
+def run_platoon(config: Path, out: Path, *arguments: str, timeout: float = 300) -> None:
+    """Run ``platoon up`` to its end and require it to succeed."""
+    with platoon_up(config, out, *arguments) as up:
+        _, stderr = up.communicate(timeout=timeout)
+    assert up.returncode == 0, stderr
+
+
 def wait_for_file(path: Path, launcher: subprocess.Popen, timeout: float) -> dict:
     """Parsed JSON at ``path`` once the launcher has written it."""
     deadline = time.monotonic() + timeout

@@ -19,7 +19,7 @@ from platoon.wire import Keys
 from platoon_logger.mcap_log import read_metadata, read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
-from tests.launch import assert_rrd_verifies, platoon_up, wait_for_file
+from tests.launch import assert_rrd_verifies, platoon_up, run_platoon, wait_for_file
 
 
 def _reference(config_path, gains, steps, seed):
@@ -37,11 +37,7 @@ def _traffic(out, run):
 @pytest.fixture(scope="module")
 def lockstep_run(fast_config_path, fast_gain_book, tmp_path_factory):
     out = tmp_path_factory.mktemp("lockstep")
-    with platoon_up(
-        fast_config_path, out, "--steps", "120", "--gains", str(fast_gain_book), "--run", "lock"
-    ) as up:
-        _, stderr = up.communicate(timeout=180)
-    assert up.returncode == 0, stderr
+    run_platoon(fast_config_path, out, "--steps", "120", "--gains", str(fast_gain_book), "--run", "lock")
     return out
 
 

@@ -22,16 +22,12 @@ from platoon.wire import Keys
 from platoon_logger.mcap_log import read_records
 from platoon_logger.traffic import RunTraffic
 from tests.conftest import REPO
-from tests.launch import platoon_up, wait_for_file
+from tests.launch import platoon_up, run_platoon, wait_for_file
 from vehicle_agent.agent import design_local_observer
 
 
 def _run(config_path, gains, out, steps, *arguments):
-    with platoon_up(
-        config_path, out, "--steps", str(steps), "--gains", str(gains), "--run", "f", *arguments
-    ) as up:
-        _, stderr = up.communicate(timeout=300)
-    assert up.returncode == 0, stderr
+    run_platoon(config_path, out, "--steps", str(steps), "--gains", str(gains), "--run", "f", *arguments)
     records, recovered = read_records(out / "traffic.mcap")
     assert not recovered
     summary = json.loads((out / "summary.json").read_text())

@@ -17,7 +17,7 @@ from platoon.launcher import free_loopback_port
 from platoon.wire import Keys
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import Record, read_records
-from tests.launch import assert_rrd_verifies, platoon_up
+from tests.launch import assert_rrd_verifies, run_platoon
 
 
 def _cli(*arguments: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -28,11 +28,7 @@ def _cli(*arguments: str, timeout: float = 120) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def recorded(fast_config_path, fast_gain_book, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("recorded")
-    with platoon_up(
-        fast_config_path, out, "--steps", "80", "--gains", str(fast_gain_book), "--run", "orig"
-    ) as up:
-        _, stderr = up.communicate(timeout=180)
-    assert up.returncode == 0, stderr
+    run_platoon(fast_config_path, out, "--steps", "80", "--gains", str(fast_gain_book), "--run", "orig")
     return out / "traffic.mcap"
 
 
