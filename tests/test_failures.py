@@ -23,7 +23,7 @@ from platoon_logger.mcap_log import read_records
 from platoon_logger.traffic import RunTraffic
 from tests.conftest import REPO
 from tests.launch import platoon_up, run_platoon, wait_for_file
-from vehicle_agent.agent import design_local_observer
+from vehicle_agent.agent import SWITCH_DELAY, design_local_observer
 
 
 def _run(config_path, gains, out, steps, *arguments):
@@ -128,6 +128,12 @@ def test_a_restored_link_brings_back_the_nominal_gains(fast_config_path, fast_ga
     _, summary = _run(fast_config_path, fast_gain_book, tmp_path / "run", 300, "--scenario", str(scenario))
     switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
     assert [e["scenario"] for e in switches if e["vehicle"] == 1] == ["link-2-3", "nominal"]
+    # The receiver no longer waits for a link it declared down, so the restored link's first
+    # messages may come after their step: they must still count, or recovery drags on (or never
+    # comes) on a loaded machine.
+    silence = load_config(fast_config_path).faults.silence_steps
+    back = max(e["k"] for e in switches if e["scenario"] == "nominal")
+    assert back <= 150 + silence + SWITCH_DELAY + 5
 
 
 def test_twenty_percent_loss_on_every_link(fast_config_path, fast_gain_book, tmp_path):

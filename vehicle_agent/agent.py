@@ -13,9 +13,10 @@ Per sample ``k`` the vehicle
 Failures. A vehicle is dead while its liveliness token is absent (a kill is
 seen in milliseconds, a hang after the session lease). A link ``j -> i`` is down
 once ``i`` has missed ``silence_steps`` messages in a row from a live ``j``, and
-up again after as many arrive; ``i`` announces its in-links' state in a topology
-message, in force ``SWITCH_DELAY`` steps later, and every vehicle takes the
-receiver's word for its own in-links. On any
+up again after as many arrive (late ones count, as ``i`` no longer waits for
+them); ``i`` announces its in-links' state in a topology message, in force
+``SWITCH_DELAY`` steps later, and every vehicle takes the receiver's word for
+its own in-links. On any
 change the vehicle switches, from the next sample, to the gain book's scenario
 for the survivors (``node-<id>``, ``link-<src>-<dst>``), carrying its estimate
 over to the new set of vehicles. A failure set the book lacks is designed on
@@ -129,6 +130,9 @@ class VehicleAgent:
         self._links: dict[int, dict[int, LinkMessage | LinkGap]] = defaultdict(dict)
         self._miss_streak: Counter[int] = Counter()
         self._back_streak: Counter[int] = Counter()
+        # Messages on in-links declared down: nobody waits for them, so they may arrive after
+        # their step; they still show the link works (see _watch_links).
+        self._late_on_down: Counter[int] = Counter()
         self._dropper = LinkDropper(self.vehicle, config.faults.loss, config.seed)
         self._faults: list[Fault] = []  # received, not yet in force
         self._designer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
@@ -160,6 +164,9 @@ class VehicleAgent:
                     self.nominal.vehicles
                 ):
                     self.node.reject(key, "foreign", f"estimate over {message.vehicles}")
+                elif k <= self.k and (src, self.vehicle) in self._own_down():
+                    if isinstance(message, LinkMessage):
+                        self._late_on_down[src] += 1
                 elif self._in_window(key, k):
                     if src in self._links[k]:
                         self.node.reject(key, "duplicate", f"second message from {src} for step {k}")
@@ -369,9 +376,15 @@ class VehicleAgent:
                 continue
             heard = isinstance(received.get(j), LinkMessage)
             if (j, self.vehicle) in mine:
+                # This step's message may come after the step, as nothing waits for it: each
+                # late one counts for one step.
+                if not heard and self._late_on_down[j] > 0:
+                    self._late_on_down[j] -= 1
+                    heard = True
                 self._back_streak[j] = self._back_streak[j] + 1 if heard else 0
                 if self._back_streak[j] >= threshold:
                     mine.discard((j, self.vehicle))
+                    self._late_on_down.pop(j, None)
                     log.warning("vehicle %d: link %d -> %d is back", self.vehicle, j, self.vehicle)
             else:
                 self._miss_streak[j] = 0 if heard else self._miss_streak[j] + 1
