@@ -1,11 +1,21 @@
 """Gain design: time, peak memory and accuracy per method and platoon size.
 
-    python benchmarks/design.py [--sizes 4 6 8 12 16] [--ccl-up-to 6] [--out benchmarks/results/design.json]
+    python benchmarks/design.py [--sizes 4 6 8 12 16 24 32] [--network ring-with-chords|circulant]
+                                [--limit ccl=6 h2-shared=16 ...] [--steps 3000] [--out FILE] [--plot PNG]
 
-Networks are bidirectional rings with a chord from every vehicle to the one two ahead
-(`benchmarks.deployment.ring_with_chords`). Each design runs in its own process so its peak
-resident memory can be read. Accuracy is from the Lyapunov solution: rho and the steady-state
-MSE of p, v, a (means over vehicles) as ratios to the centralized Kalman filter's.
+Methods: ``ccl`` (the paper's LMI, stability only), and ``h2`` with the network's averaged
+consensus weights, one optimised ``W`` shared by all targets, or per-target weights (the
+default). Each design is the production one (``platoon.gainbook.design_scenario`` on the
+nominal network) and runs in its own process, so its peak resident memory can be read.
+
+Accuracy, per row: rho, and the steady-state MSE of p, v, a (means over vehicles) as ratios to
+the centralized Kalman filter's and to the information limit of one exchange per sample, from
+the Lyapunov solution; the position ratio is confirmed by simulating ``--steps`` samples of the
+designed observers (the in-process reference simulation, the same observer step the agents run).
+
+Networks: ``ring-with-chords`` (bidirectional ring plus a chord to the vehicle two ahead; 3 links
+per vehicle, diameter about n/4) or ``circulant`` (links to the vehicles 1, 2, 4, ... ahead and
+behind; diameter about log2 n).
 """
 
 from __future__ import annotations
@@ -22,74 +32,150 @@ sys.path.insert(0, str(REPO))
 
 from benchmarks.deployment import ring_with_chords  # noqa: E402
 
-Q, R = 0.1, 0.04
+METHODS = ("ccl", "h2-average", "h2-shared", "h2-per-target")
+#: Largest n each method is run at unless --limit says otherwise (CCL takes 64 s a solve at n = 8).
+LIMITS = {"ccl": 6, "h2-average": 16, "h2-shared": 16, "h2-per-target": 32}
 
 
-def _design(method: str, n: int, results) -> None:
-    import time
+def circulant(n: int) -> list[list[int]]:
+    """Links from every vehicle to those 1, 2, 4, ... ahead and behind (around the ring)."""
+    offsets = [2**k for k in range(n.bit_length()) if 2**k < n]
+    links = {(i, (i - 1 + s * o) % n + 1) for i in range(1, n + 1) for o in offsets for s in (1, -1)}
+    return [list(link) for link in sorted(link for link in links if link[0] != link[1])]
 
-    from platoon.ccl import design_ccl
-    from platoon.estimation import CentralizedKalman, ErrorModel, information_limit_mse
-    from platoon.graph import Network
-    from platoon.h2 import design_h2
-    from platoon.model import VehicleModel
 
-    model = VehicleModel(0.1, 0.5)
-    network = Network(tuple(range(1, n + 1)), tuple(tuple(link) for link in ring_with_chords(n)))
-    error_model = ErrorModel(model, network)
-    start = time.perf_counter()
-    if method == "h2":
-        reduced = design_h2(error_model, Q, R).reduced_gains
+NETWORKS = {"ring-with-chords": ring_with_chords, "circulant": circulant}
+
+
+def _config(method: str, n: int, network: str):
+    from platoon.config import load_config, parse_config
+
+    data = load_config(REPO / "configs" / "paper.toml").to_dict()
+    data["name"] = f"bench-{method}-{n}"
+    data["platoon"]["vehicles"] = n
+    data["network"]["links"] = NETWORKS[network](n)
+    if method == "ccl":
+        data["design"].update(method="ccl", consensus="average", alpha=1.0, max_iterations=5)
     else:
-        reduced = design_ccl(error_model, alpha=1.0, max_iterations=5).reduced_gains
-    seconds = time.perf_counter() - start
-    gains = error_model.full_gains(reduced)
-    mse = error_model.steady_state_mse(gains, Q, R).mean(axis=0)
-    centralized = CentralizedKalman.design(model, n, Q, R).steady_state_mse()
-    limit = information_limit_mse(model, network, Q, R).mean(axis=0)
+        data["design"].update(method="h2", consensus=method.removeprefix("h2-"))
+    return parse_config(data, f"{method}-{n}")
+
+
+def _design(method: str, n: int, network: str, steps: int, results) -> None:
+    import numpy as np
+
+    from platoon.gainbook import design_scenario
+    from platoon.graph import Scenario
+    from platoon.simulation import simulate
+
+    config = _config(method, n, network)
+    row = {"method": method, "n": n, "network": network, "links": len(config.links)}
+    try:
+        designed = design_scenario(config, Scenario("nominal", config.network))
+    except ValueError as error:  # no stabilising start, fixed modes
+        results.put({**row, "error": str(error), "peak_mb": _peak_mb()})
+        return
+    record = designed.record
+    observers = {v: designed.local_observer(config.model, v) for v in config.network.vehicles}
+    run = simulate(config, observers, steps, seed=config.seed)
+    steady = min(500, steps // 2)
+    simulated = np.nanmean(run.mse()[steady:, :, 0]) / run.kalman_mse()[steady:, 0].mean()
     results.put(
         {
-            "method": method,
-            "n": n,
-            "seconds": seconds,
-            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "rho": error_model.rho(gains),
-            "ratio": {kind: float(mse[i] / centralized[i]) for i, kind in enumerate("pva")},
-            "limit_ratio": {kind: float(mse[i] / limit[i]) for i, kind in enumerate("pva")},
+            **row,
+            "seconds": record["seconds"],
+            "iterations": record["iterations"],
+            "peak_mb": _peak_mb(),
+            "rho": record["rho"],
+            "ratio": record["mse_ratio"],
+            "limit_ratio": record["limit_ratio"],
+            "simulated_ratio_p": float(simulated),
+            "simulated_steps": steps,
         }
     )
 
 
-def main(sizes: list[int], ccl_up_to: int, out: Path) -> list[dict]:
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _line(row: dict) -> str:
+    head = f"{row['method']:<14} n={row['n']:<3}"
+    if "error" in row:
+        return f"{head} failed: {row['error']}"
+    return (
+        f"{head} {row['seconds']:8.1f} s {row['peak_mb']:6.0f} MB  rho {row['rho']:.3f}  "
+        f"MSE/KF p {row['ratio']['p']:5.2f} v {row['ratio']['v']:5.2f} a {row['ratio']['a']:5.2f}  "
+        f"(simulated p {row['simulated_ratio_p']:5.2f})  over the limit p {row['limit_ratio']['p']:5.3f}"
+    )
+
+
+def main(sizes: list[int], network: str, limits: dict[str, int], steps: int, out: Path) -> list[dict]:
     context = multiprocessing.get_context("spawn")
     rows = []
+    print(f"network: {network}; MSE ratios from the Lyapunov solution, 'simulated' over {steps} steps")
     for n in sizes:
-        for method in ("h2", "ccl"):
-            if method == "ccl" and n > ccl_up_to:
+        for method in METHODS:
+            if n > limits[method]:
                 continue
             results = context.Queue()
-            process = context.Process(target=_design, args=(method, n, results))
+            process = context.Process(target=_design, args=(method, n, network, steps, results))
             process.start()
             row = results.get()
             process.join()
             rows.append(row)
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps(rows, indent=2) + "\n")  # after every row: a long size may be cut short
-            print(
-                f"{method:<4} n={n:<3} {row['seconds']:8.1f} s {row['peak_mb']:8.0f} MB  "
-                f"rho {row['rho']:.3f}  MSE/KF p {row['ratio']['p']:.2f} "
-                f"v {row['ratio']['v']:.2f} a {row['ratio']['a']:.2f}  "
-                f"over the limit p {row['limit_ratio']['p']:.2f}",
-                flush=True,
-            )
+            print(_line(row), flush=True)
     print(f"wrote {out}")
     return rows
 
 
+def plot(rows: list[dict], path: Path) -> None:
+    """Position MSE over the centralized filter's, and design time, against n per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    done = [row for row in rows if "error" not in row]
+    figure, (accuracy, speed) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for method in METHODS:
+        mine = sorted((row for row in done if row["method"] == method), key=lambda row: row["n"])
+        if mine:
+            sizes = [row["n"] for row in mine]
+            accuracy.plot(sizes, [row["ratio"]["p"] for row in mine], "o-", label=method)
+            speed.plot(sizes, [row["seconds"] for row in mine], "o-", label=method)
+    limit = sorted({(row["n"], row["ratio"]["p"] / row["limit_ratio"]["p"]) for row in done})
+    accuracy.plot(*zip(*limit, strict=True), "k--", label="information limit")
+    accuracy.set(xlabel="vehicles n", ylabel="position MSE / centralized KF", yscale="log")
+    speed.set(xlabel="vehicles n", ylabel="design time [s]", yscale="log")
+    for axes in (accuracy, speed):
+        axes.grid(True, which="both", alpha=0.3)
+        axes.legend(fontsize=8)
+    figure.suptitle(f"Gain design on the {done[0]['network']} network")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+
+
+def _limit(text: str) -> tuple[str, int]:
+    method, _, size = text.partition("=")
+    if method not in METHODS or not size.isdigit():
+        raise argparse.ArgumentTypeError(f"expected METHOD=N with METHOD one of {', '.join(METHODS)}")
+    return method, int(size)
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8, 12, 16])
-    parser.add_argument("--ccl-up-to", type=int, default=6, help="largest n for CCL (64 s a solve at n = 8)")
-    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "design.json")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8, 12, 16, 24, 32])
+    parser.add_argument("--network", choices=tuple(NETWORKS), default="ring-with-chords")
+    parser.add_argument("--limit", type=_limit, nargs="*", default=[], help="largest n per method, METHOD=N")
+    parser.add_argument("--steps", type=int, default=3000, help="simulated samples per design")
+    parser.add_argument("--out", type=Path, help="default benchmarks/results/design-<network>.json")
+    parser.add_argument("--plot", type=Path, help="also draw accuracy and time against n into this PNG")
     arguments = parser.parse_args()
-    main(arguments.sizes, arguments.ccl_up_to, arguments.out)
+    out = arguments.out or REPO / "benchmarks" / "results" / f"design-{arguments.network}.json"
+    rows = main(arguments.sizes, arguments.network, {**LIMITS, **dict(arguments.limit)}, arguments.steps, out)
+    if arguments.plot:
+        plot(rows, arguments.plot)
+        print(f"wrote {arguments.plot}")

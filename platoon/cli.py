@@ -22,8 +22,8 @@ import zenoh
 
 from platoon.ccl import DesignError
 from platoon.compose import render_compose
-from platoon.config import Config, ConfigError, dump_toml, load_config, parse_config
-from platoon.estimation import ErrorModel, FixedModeError
+from platoon.config import CONSENSUS, Config, ConfigError, dump_toml, load_config, parse_config
+from platoon.estimation import FixedModeError
 from platoon.gainbook import (
     GainBookError,
     is_current,
@@ -42,7 +42,7 @@ from platoon.launcher import (
 from platoon.plots import MsePanel, plot_mse
 from platoon.process_args import PACES, parse_loss, run_name_argument
 from platoon.scenario import load_scenario
-from platoon.simulation import PAPER_RHO, simulate, summarize
+from platoon.simulation import PAPER_RHO, predicted_mse, simulate, summarize
 from platoon.survivable import check_network, design_network
 from platoon.transport import LivelinessWatch, zenoh_config
 from platoon.wire import FAULT_ACTIONS, Fault, Keys, encode
@@ -67,12 +67,17 @@ def default_gains_dir(config: Config) -> Path:
     """Where a config's gain book lives unless ``--gains`` says otherwise (one per design method)."""
     design = config.design
     suffix = "" if design.method == "ccl" else f"-{design.method}"
+    suffix += f"-{design.consensus}" if design.consensus != design.default_consensus(design.method) else ""
     suffix += f"-rho{design.max_rho:g}" if design.method == "h2" and design.max_rho else ""
     return Path("build") / config.name / f"gains{suffix}"
 
 
 def _load_with_design(args: argparse.Namespace) -> Config:
-    """The config of ``args.config`` with ``--method`` and ``--max-rho`` applied."""
+    """The config of ``args.config`` with ``--method``, ``--max-rho`` and ``--consensus`` applied.
+
+    ``--max-rho`` and ``--consensus`` imply ``h2``; a new method brings its own
+    default consensus unless ``--consensus`` names one.
+    """
     config = load_config(args.config)
     overrides = {}
     if args.method is not None:
@@ -81,7 +86,16 @@ def _load_with_design(args: argparse.Namespace) -> Config:
         if not 0 <= args.max_rho < 1:
             raise ConfigError(f"--max-rho must be in [0, 1), got {args.max_rho}")
         overrides["method"], overrides["max_rho"] = overrides.get("method", "h2"), args.max_rho
-    return replace(config, design=replace(config.design, **overrides)) if overrides else config
+    if args.consensus is not None:
+        overrides["method"], overrides["consensus"] = overrides.get("method", "h2"), args.consensus
+    if not overrides:
+        return config
+    method = overrides.get("method", config.design.method)
+    if "consensus" not in overrides and method != config.design.method:
+        overrides["consensus"] = config.design.default_consensus(method)
+    if method == "ccl" and overrides.get("consensus", config.design.consensus) != "average":
+        raise ConfigError("--consensus other than 'average' needs --method h2")
+    return replace(config, design=replace(config.design, **overrides))
 
 
 def ensure_gain_book(config: Config, chosen: Path | None, workers: int) -> Path:
@@ -130,10 +144,7 @@ def _scenario_summary(config: Config, gains: Path, scenario_id: str, steps: int,
     network = scenario_network(record)
     observers = {v: load_vehicle_gains(gains, v, config.model)[scenario_id] for v in network.vehicles}
     result = simulate(config, observers, steps, seed, runs)
-    error_model = ErrorModel(config.model, network)
-    predicted = error_model.steady_state_mse(
-        [observers[v].K for v in network.vehicles], config.inputs.variance, config.noise_variance
-    )
+    predicted = predicted_mse(config, observers)
     steady_from = min(config.simulation.steady_from, steps // 2)
     return result, summarize(result, scenario_id, record["rho"], steady_from, predicted)
 
@@ -428,8 +439,10 @@ def _parser() -> argparse.ArgumentParser:
     design.set_defaults(run_command=_cmd_design)
     method = {"choices": ("ccl", "h2"), "help": "design method (default: the config's)"}
     max_rho = {"type": float, "help": "h2 with rho(Ahat) <= this bound"}
+    consensus = {"choices": CONSENSUS, "help": "h2 consensus weights (default per-target)"}
     design.add_argument("--method", **method)
     design.add_argument("--max-rho", **max_rho)
+    design.add_argument("--consensus", **consensus)
 
     sim = sub.add_parser("simulate", help="in-process simulation of one scenario or the paper's three")
     sim.add_argument("config", help="TOML config file")
@@ -442,6 +455,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--workers", **workers)
     sim.add_argument("--method", **method)
     sim.add_argument("--max-rho", **max_rho)
+    sim.add_argument("--consensus", **consensus)
     sim.set_defaults(run_command=_cmd_simulate)
 
     up = sub.add_parser(

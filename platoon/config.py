@@ -23,7 +23,12 @@ from typing import Any
 from platoon.graph import Network, NetworkError
 from platoon.model import VehicleModel
 
+#: Consensus weights a design may use: the network's average, one optimised W for all
+#: targets, one per target (see platoon.h2).
+CONSENSUS = ("average", "shared", "per-target")
+
 __all__ = [
+    "CONSENSUS",
     "SCHEMA",
     "Config",
     "ConfigError",
@@ -153,7 +158,9 @@ class DesignSettings:
     ``ccl``: the paper's LMI by cone-complementarity linearisation (``solver``,
     decay-rate target ``alpha``, ``bisect_steps``, ``max_iterations``, ``eps``).
     ``h2``: minimum steady-state error covariance (L-BFGS-B), optionally with
-    ``rho <= max_rho`` (0: no bound).
+    ``rho <= max_rho`` (0: no bound), optimising the ``consensus`` weights too
+    (``per-target``, the default, or ``shared``) or keeping the network's
+    ``average`` (the only choice for ``ccl``).
     """
 
     method: str
@@ -163,6 +170,12 @@ class DesignSettings:
     max_iterations: int
     eps: float
     max_rho: float
+    consensus: str
+
+    @staticmethod
+    def default_consensus(method: str) -> str:
+        """The consensus weights a method designs unless told otherwise."""
+        return "per-target" if method == "h2" else "average"
 
 
 @dataclass(frozen=True)
@@ -325,6 +338,12 @@ SCHEMA: dict[str, dict[str, _Key]] = {
         "max_iterations": _Key(int, 30, _positive, "must be >= 1"),
         "eps": _Key(float, 1e-3, _positive, "must be > 0"),
         "max_rho": _Key(float, 0.0, lambda v: 0 <= v < 1, "must be in [0, 1) (0: no bound)"),
+        "consensus": _Key(
+            str,
+            "",
+            lambda v: v in CONSENSUS,
+            "must be " + ", ".join(f"'{c}'" for c in CONSENSUS) + " (default: per-target for h2)",
+        ),
     },
     "simulation": {
         "steps": _Key(int, 300, _positive, "must be >= 1"),
@@ -437,7 +456,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
         inputs=InputSettings(**sections["inputs"]),
         initial=InitialSettings(**{**initial, "std": tuple(float(s) for s in initial["std"])}),
         links=links,
-        design=DesignSettings(**sections["design"]),
+        design=_design_settings(source, sections["design"]),
         simulation=simulation,
         zenoh=ZenohSettings(
             **{**sections["zenoh"], "router_peers": tuple(sections["zenoh"]["router_peers"])}
@@ -461,6 +480,15 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
     except NetworkError as error:
         raise ConfigError(f"{source}: [network] {error}") from None
     return config
+
+
+def _design_settings(source: str, values: dict[str, Any]) -> DesignSettings:
+    consensus = values["consensus"] or DesignSettings.default_consensus(values["method"])
+    if values["method"] == "ccl" and consensus != "average":
+        raise ConfigError(
+            f"{source}: [design] consensus '{consensus}' needs method 'h2' (ccl keeps the network's average)"
+        )
+    return DesignSettings(**{**values, "consensus": consensus})
 
 
 def load_config(path: str | Path) -> Config:

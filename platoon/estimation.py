@@ -4,12 +4,28 @@ Every vehicle ``i`` holds an estimate of the whole platoon state (``N = 3 n``
 numbers); stacking the errors ``e^i = x - xhat^i`` of all vehicles gives the
 ``n N`` global error of the paper,
 
-.. math::  e_k = (I - K D_C)(W \\otimes A_g) e_{k-1} + \\eta_k ,
+.. math::  e_k = (I - K D_C) M e_{k-1} + \\eta_k ,
 
 with ``K = blockdiag(K_1, ..., K_n)`` and ``D_C = blockdiag(H_i^T H_i)``, where
 ``H_i`` stacks the output rows ``C_j`` of the in-neighbours of ``i``. A gain
 block only acts on the positions of the in-neighbours, so ``K_i = G_i H_i`` for
 a reduced ``(N, |N(i)|)`` matrix ``G_i``; this module works with either form.
+
+``M`` is the consensus: the paper's ``W kron A_g``, or, with per-target weights
+``w[m, i, j]`` (how much vehicle ``i`` trusts neighbour ``j`` about vehicle
+``m``), the block ``M_ij = diag_m(w[m, i, j]) kron A``.
+
+Per-target decomposition. Vehicles move and sense independently, so when every
+vehicle corrects its estimate of vehicle ``m`` only with ``m``'s own position
+(``K_i`` separable: ``g[m, i] = K_i[3m:3m+3, 3m]`` and zeros elsewhere), the
+global error splits into ``n`` independent systems of size ``3 n``, one per
+target ``m`` (all vehicles' errors about ``m``):
+
+.. math::  e^m_k = Z_m (W_m \\otimes A) e^m_{k-1} + Z_m (1 \\otimes B u^m_k) - g_m r^m_k,
+           \\qquad Z_m = I - blockdiag_i(g[m, i] C) .
+
+Their spectral radii and covariances are those of the global system, at a cost
+of ``n`` problems of size ``3 n`` instead of one of size ``3 n^2``.
 
 Everything here is pure numpy/scipy: arrays in, arrays out.
 """
@@ -18,7 +34,8 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import networkx as nx
 import numpy as np
@@ -34,6 +51,7 @@ __all__ = [
     "FixedModeError",
     "information_limit_mse",
     "mse_by_state",
+    "per_vehicle_filter",
     "spectral_radius",
 ]
 
@@ -75,6 +93,17 @@ def mse_by_state(covariance_diagonal: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([parts, total], axis=-1)
 
 
+def _unmoved_modes(open_loop: np.ndarray, draw_closed_loop, trials: int) -> np.ndarray:
+    """Eigenvalues of ``open_loop`` on or outside the unit circle found again in ``trials`` draws."""
+    candidates = np.linalg.eigvals(open_loop)
+    candidates = candidates[np.abs(candidates) >= 1.0 - RHO_TOLERANCE]
+    for _ in range(trials):
+        moved = np.linalg.eigvals(draw_closed_loop())
+        distance = np.abs(candidates[:, None] - moved[None, :]).min(axis=1)
+        candidates = candidates[distance < 1e-6]
+    return candidates
+
+
 @dataclass(frozen=True)
 class ErrorModel:
     """The distributed observer's error dynamics on one network.
@@ -85,20 +114,46 @@ class ErrorModel:
         Vehicle dynamics.
     network : Network
         Communication network; its vehicle order is the state order.
+    weights : (n, n, n) array, optional
+        Consensus weights ``w[m, i, j]``: the weight vehicle ``i`` gives in-neighbour
+        ``j``'s estimate of vehicle ``m`` (slots in state order). Each ``w[m]`` is
+        row-stochastic with the network's sparsity. Default: the network's
+        averaging ``W`` for every target.
     """
 
     model: VehicleModel
     network: Network
+    weights: np.ndarray | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.weights is None:
+            return
+        n = self.network.n
+        w = np.asarray(self.weights, dtype=float)
+        pattern = np.broadcast_to(self.network.W > 0, (n, n, n))
+        if w.shape != (n, n, n):
+            raise ValueError(f"consensus weights must be {n}x{n}x{n}, got {w.shape}")
+        if np.any(w < 0) or np.any(w[~pattern] != 0) or not np.allclose(w.sum(axis=2), 1.0):
+            raise ValueError("consensus weights must be non-negative, row-stochastic, on the links only")
+        object.__setattr__(self, "weights", w)
 
     @property
     def N(self) -> int:
         """Size ``3 n`` of one platoon estimate."""
         return 3 * self.network.n
 
+    @cached_property
+    def consensus(self) -> np.ndarray:
+        """(n, n, n) consensus weights ``w[m, i, j]`` (see the class parameters)."""
+        n = self.network.n
+        return self.weights if self.weights is not None else np.broadcast_to(self.network.W, (n, n, n))
+
     @property
     def consensus_dynamics(self) -> np.ndarray:
-        """(n N, n N) matrix ``W kron A_g``: the error dynamics with no innovation."""
-        return np.kron(self.network.W, self.model.A_g(self.network.n))
+        """(n N, n N) matrix ``M``: the error dynamics with no innovation (``W kron A_g``)."""
+        n = self.network.n
+        blocks = np.einsum("mij,mp,ab->imajpb", self.consensus, np.eye(n), self.model.A)
+        return blocks.reshape(n * self.N, n * self.N)
 
     def selections(self) -> list[np.ndarray]:
         """Per vehicle, the ``(|N(i)|, N)`` matrix ``H_i`` of its in-neighbours' outputs."""
@@ -116,16 +171,65 @@ class ErrorModel:
         return (np.eye(K.shape[0]) - K @ D_C) @ self.consensus_dynamics
 
     def rho(self, gains: Sequence[np.ndarray]) -> float:
-        """Spectral radius of :meth:`closed_loop`."""
-        return spectral_radius(self.closed_loop(gains))
+        """Spectral radius of :meth:`closed_loop` (per target if the gains are separable)."""
+        g = self.target_gains(gains)
+        if g is None:
+            return spectral_radius(self.closed_loop(gains))
+        return max(spectral_radius(self.target_closed_loop(m, g[m])) for m in range(self.network.n))
 
-    def fixed_modes(self, seed: int = 0, trials: int = 3) -> np.ndarray:
+    def target_gains(self, gains: Sequence[np.ndarray]) -> np.ndarray | None:
+        """(n, n, 3) gains ``g[m, i]`` of separable full blocks ``K_i``; None if some block mixes vehicles."""
+        n = self.network.n
+        slots = np.arange(n)
+        g = np.empty((n, n, 3))
+        for i, K in enumerate(gains):
+            blocks = np.asarray(K).reshape(n, 3, n, 3)
+            g[:, i] = blocks[slots, :, slots, 0]
+            separable = np.zeros_like(blocks)
+            separable[slots, :, slots, 0] = g[:, i]
+            if not np.array_equal(separable, blocks):
+                return None
+        return g
+
+    def separable_gains(self, g: np.ndarray) -> list[np.ndarray]:
+        """Full blocks ``K_i`` from per-target gains ``g[m, i]`` (inverse of :meth:`target_gains`)."""
+        n = self.network.n
+        slots = np.arange(n)
+        gains = []
+        for i in range(n):
+            blocks = np.zeros((n, 3, n, 3))
+            blocks[slots, :, slots, 0] = g[:, i]
+            gains.append(blocks.reshape(self.N, self.N))
+        return gains
+
+    def target_closed_loop(self, m: int, g_m: np.ndarray) -> np.ndarray:
+        """(3n, 3n) error dynamics ``F_m = Z_m (W_m kron A)`` of all vehicles about target slot ``m``."""
+        return self.correction(g_m) @ np.kron(self.consensus[m], self.model.A)
+
+    def target_noise_covariance(self, g_m: np.ndarray, input_variance: float, noise_variance: float):
+        """(3n, 3n) covariance of the noise of any target's system: ``Z Qbar Z^T + r g g^T``.
+
+        ``Qbar = 1 1^T kron q B B^T``: every vehicle's error about ``m`` sees ``m``'s
+        input; ``g = vec(g_m)``: all that hear ``m`` share its sensor noise.
+        """
+        common = self.correction(g_m) @ np.kron(np.ones((self.network.n, 1)), self.model.B)
+        gain = g_m.reshape(-1, 1)
+        return input_variance * common @ common.T + noise_variance * gain @ gain.T
+
+    def correction(self, g_m: np.ndarray) -> np.ndarray:
+        """``Z_m = I - blockdiag_i(g[m, i] C)``."""
+        return np.eye(self.N) - scipy.linalg.block_diag(*(np.outer(g, self.model.C) for g in g_m))
+
+    def fixed_modes(self, seed: int = 0, trials: int = 3, separable: bool = False) -> np.ndarray:
         """Eigenvalues on or outside the unit circle that no block-diagonal gain moves.
 
         An eigenvalue of ``Ahat`` that stays put under several random block-diagonal
         gains (and at ``K = 0``) is a fixed mode of the decentralised structure. A
         rank test of ``(W kron A_g, D_C)`` misses them (it passes on a directed
         path, whose first vehicle never hears anyone), so this is the test to use.
+        ``separable`` draws separable gains only, target by target (cheap for large
+        platoons; it finds every fixed mode of the general structure, and those of
+        the separable one besides).
 
         Returns
         -------
@@ -133,23 +237,38 @@ class ErrorModel:
             The fixed modes with ``|lambda| >= 1 - RHO_TOLERANCE`` (empty if none).
         """
         rng = np.random.default_rng(seed)
+        if separable:
+            n = self.network.n
+            hears = self.network.W > 0  # hears[i, m]: m is an in-neighbour of i
+            return np.concatenate(
+                [
+                    _unmoved_modes(
+                        self.target_closed_loop(m, np.zeros((n, 3))),
+                        lambda m=m: self.target_closed_loop(
+                            m, rng.normal(scale=0.5, size=(n, 3)) * hears[:, m, None]
+                        ),
+                        trials,
+                    )
+                    for m in range(n)
+                ]
+            )
         H = self.selections()
-        candidates = np.linalg.eigvals(self.consensus_dynamics)
-        candidates = candidates[np.abs(candidates) >= 1.0 - RHO_TOLERANCE]
-        for _ in range(trials):
-            reduced = [rng.normal(scale=0.5, size=(self.N, h.shape[0])) for h in H]
-            moved = np.linalg.eigvals(self.closed_loop(self.full_gains(reduced)))
-            distance = np.abs(candidates[:, None] - moved[None, :]).min(axis=1)
-            candidates = candidates[distance < 1e-6]
-        return candidates
+        return _unmoved_modes(
+            self.consensus_dynamics,
+            lambda: self.closed_loop(
+                self.full_gains([rng.normal(scale=0.5, size=(self.N, h.shape[0])) for h in H])
+            ),
+            trials,
+        )
 
-    def require_no_fixed_modes(self) -> None:
+    def require_no_fixed_modes(self, separable: bool = False) -> None:
         """Raise :class:`FixedModeError` if some unstable mode cannot be moved."""
-        modes = self.fixed_modes()
+        modes = self.fixed_modes(separable=separable)
         if modes.size:
+            kind = "separable" if separable else "block-diagonal"
             raise FixedModeError(
                 f"{modes.size} error mode(s) at |lambda| = {np.abs(modes).max():.6f} do not move "
-                "under any block-diagonal gain: some vehicle never hears about some state"
+                f"under any {kind} gain: some vehicle never hears about some state"
             )
 
     def noise_covariance(
@@ -181,12 +300,34 @@ class ErrorModel:
         P = scipy.linalg.solve_discrete_lyapunov(F, Q)
         return (P + P.T) / 2
 
+    def steady_state_variances(
+        self, gains: Sequence[np.ndarray], input_variance: float, noise_variance: float
+    ) -> np.ndarray:
+        """(n, N) error variance of every entry of every vehicle's estimate (needs rho < 1).
+
+        Separable gains take the per-target route, far cheaper for large platoons.
+        """
+        g = self.target_gains(gains)
+        if g is None:
+            return np.diag(self.steady_state_covariance(gains, input_variance, noise_variance)).reshape(
+                self.network.n, self.N
+            )
+        n = self.network.n
+        variances = np.empty((n, n, 3))  # [vehicle, target, state]
+        for m in range(n):
+            F = self.target_closed_loop(m, g[m])
+            if spectral_radius(F) >= 1.0 - RHO_TOLERANCE:
+                raise ValueError("the error dynamics are not Schur stable: no steady state")
+            Q = self.target_noise_covariance(g[m], input_variance, noise_variance)
+            variances[:, m] = np.diag(scipy.linalg.solve_discrete_lyapunov(F, Q)).reshape(n, 3)
+        return variances.reshape(n, self.N)
+
     def steady_state_mse(
         self, gains: Sequence[np.ndarray], input_variance: float, noise_variance: float
     ) -> np.ndarray:
         """(n, 4) predicted MSE per vehicle: ``p``, ``v``, ``a`` and all entries."""
-        P = self.steady_state_covariance(gains, input_variance, noise_variance)
-        return mse_by_state(np.diag(P).reshape(self.network.n, self.N), self.network.n)
+        variances = self.steady_state_variances(gains, input_variance, noise_variance)
+        return mse_by_state(variances, self.network.n)
 
 
 @dataclass(frozen=True)
@@ -226,39 +367,40 @@ class CentralizedKalman:
         return mse_by_state(np.diag(self.P), self.C.shape[0])
 
 
+def per_vehicle_filter(
+    model: VehicleModel, input_variance: float, noise_variance: float
+) -> CentralizedKalman:
+    """One vehicle's steady-state Kalman filter.
+
+    Vehicles move and sense independently, so the centralized filter of a
+    platoon is ``n`` copies of it: its ``P`` is every vehicle's block.
+    """
+    return CentralizedKalman.design(model, 1, input_variance, noise_variance)
+
+
 def information_limit_mse(
     model: VehicleModel, network: Network, input_variance: float, noise_variance: float
 ) -> np.ndarray:
     """(n, 4) best MSE any estimator can reach with one exchange per sample: p, v, a, all.
 
     With one exchange per sample, vehicle ``i`` can know vehicle ``m``'s
-    measurement of step ``k - d`` only, ``d = max(hops(m -> i) - 1, 0)``. Its best
-    estimate is then the steady-state Kalman filter of the state augmented with
-    its last ``D = max d`` values, measuring ``C_m x_{k - d_m}``: a lower bound for
-    every distributed observer on this network (the centralized filter is ``d = 0``).
+    measurement of step ``k - d`` only, ``d = max(hops(m -> i) - 1, 0)``. As
+    vehicles are independent, its best estimate of ``x^m_k`` is the per-vehicle
+    Kalman filter's of step ``k - d`` predicted ``d`` steps ahead, with error
+    covariance ``P_d = A P_{d-1} A^T + q B B^T`` from the filter's ``P_0``: a lower
+    bound for every distributed observer on this network (the centralized filter
+    is ``d = 0``).
     """
-    n, N = network.n, 3 * network.n
-    hops = nx.single_source_shortest_path_length
+    n = network.n
+    A, Q = model.A, model.process_covariance(1, input_variance)
     reversed_graph = network.digraph.reverse()
-    A, Q = model.A_g(n), model.process_covariance(n, input_variance)
-    C = model.C_g(n)
-    mse = np.empty((n, 4))
+    predicted = [per_vehicle_filter(model, input_variance, noise_variance).P]
+    variances = np.empty((n, n, 3))  # [vehicle, target, state]
     for row, vehicle in enumerate(network.vehicles):
-        distance = hops(reversed_graph, vehicle)
-        delays = [max(distance[m] - 1, 0) for m in network.vehicles]
-        D = max(delays)
-        size = N * (D + 1)
-        # z_k = (x_k, x_{k-1}, ..., x_{k-D}): A on the newest block, the others shift down.
-        A_z = np.zeros((size, size))
-        A_z[:N, :N] = A
-        A_z[N:, :-N] = np.eye(N * D)
-        Q_z = np.zeros((size, size))
-        Q_z[:N, :N] = Q
-        H = np.zeros((n, size))
-        for m, d in enumerate(delays):
-            H[m, d * N : (d + 1) * N] = C[m]
-        P_prior = scipy.linalg.solve_discrete_are(A_z.T, H.T, Q_z, noise_variance * np.eye(n))
-        K = P_prior @ H.T @ np.linalg.inv(H @ P_prior @ H.T + noise_variance * np.eye(n))
-        P = (np.eye(size) - K @ H) @ P_prior
-        mse[row] = mse_by_state(np.diag(P)[:N], n)
-    return mse
+        distance = nx.single_source_shortest_path_length(reversed_graph, vehicle)
+        for m, target in enumerate(network.vehicles):
+            delay = max(distance[target] - 1, 0)
+            while len(predicted) <= delay:
+                predicted.append(A @ predicted[-1] @ A.T + Q)
+            variances[row, m] = np.diag(predicted[delay])
+    return mse_by_state(variances.reshape(n, 3 * n), n)

@@ -2,20 +2,23 @@
 
 ``platoon design`` writes a directory holding
 
-- ``design.json``: for each scenario its id, vehicles, links, ``W``, method,
-  ``rho``, ``trace_P`` (``tr(P)``), ``mse_ratio`` (predicted p/v/a MSE over the
-  centralized filter's) and ``limit_ratio`` (over the information limit of one
-  exchange per sample), design iterations and seconds, connectivity, and the
-  config fingerprint;
+- ``design.json``: for each scenario its id, vehicles, links, the consensus
+  weights ``W[m][i][j]`` (vehicle ``i``'s weight on in-neighbour ``j``'s estimate
+  of vehicle ``m``; the same for every ``m`` unless ``consensus`` is
+  ``per-target``), method, ``rho``, ``trace_P`` (``tr(P)``), ``mse_ratio``
+  (predicted p/v/a MSE over the centralized filter's) and ``limit_ratio`` (over
+  the information limit of one exchange per sample), design iterations and
+  seconds, connectivity, and the config fingerprint;
 - ``vehicle-<i>.msgpack``: ONLY vehicle ``i``'s part, what its agent loads::
 
-      {"format": "platoon-gains/1", "vehicle": i, "fingerprint": "...",
+      {"format": "platoon-gains/2", "vehicle": i, "fingerprint": "...",
        "scenarios": {ID: {"vehicles": [...state order...],
                           "in_neighbors": [...self included, summation order...],
-                          "weights": [...], "K": [[...]]}}}
+                          "weights": [[...]], "K": [[...]]}}}
 
-  ``K`` is the ``3n' x 3n'`` block ``K_i`` of the scenario's ``n'`` vehicles.
-  A vehicle's file has no entry for the scenario in which it has failed.
+  ``weights`` has a row per in-neighbour and a column per vehicle of the
+  estimate; ``K`` is the ``3n' x 3n'`` block ``K_i`` of the scenario's ``n'``
+  vehicles. A vehicle's file has no entry for the scenario in which it has failed.
 
 Scenario ids are ``nominal``, ``link-<src>-<dst>`` and ``node-<id>``.
 """
@@ -35,7 +38,7 @@ import numpy as np
 
 from platoon.ccl import design_ccl_min_rho
 from platoon.config import Config
-from platoon.estimation import CentralizedKalman, ErrorModel, information_limit_mse
+from platoon.estimation import ErrorModel, information_limit_mse, mse_by_state, per_vehicle_filter
 from platoon.graph import Network, Scenario, failure_scenarios
 from platoon.h2 import design_h2
 from platoon.model import VehicleModel
@@ -55,7 +58,7 @@ __all__ = [
     "write_gain_book",
 ]
 
-GAINS_FORMAT = "platoon-gains/1"
+GAINS_FORMAT = "platoon-gains/2"
 DESIGN_FORMAT = "platoon-design/1"
 DESIGN_FILE = "design.json"
 
@@ -66,11 +69,30 @@ class GainBookError(ValueError):
 
 @dataclass(frozen=True)
 class DesignedScenario:
-    """One scenario of the book with its full gain blocks and design record."""
+    """One scenario of the book: full gain blocks, consensus weights ``w[m, i, j]``, record."""
 
     scenario: Scenario
     gains: list[np.ndarray]
+    weights: np.ndarray
     record: dict[str, Any]
+
+    def local_weights(self, vehicle: int) -> np.ndarray:
+        """(|N(i)|, n) weights of vehicle ``vehicle``: a row per in-neighbour, a column per vehicle."""
+        network = self.scenario.network
+        senders = [network.slot(j) for j in network.in_neighbors(vehicle)]
+        return self.weights[:, network.slot(vehicle), senders].T
+
+    def local_observer(self, model: VehicleModel, vehicle: int) -> LocalObserver:
+        """What vehicle ``vehicle``'s agent runs on this scenario."""
+        network = self.scenario.network
+        return LocalObserver.build(
+            model,
+            vehicle,
+            network.vehicles,
+            network.in_neighbors(vehicle),
+            self.local_weights(vehicle),
+            self.gains[network.slot(vehicle)],
+        )
 
 
 def gain_file(directory: str | Path, vehicle: int) -> Path:
@@ -82,13 +104,15 @@ def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
     """Design the gains of one scenario with the config's method and record the outcome."""
     network = scenario.network
     error_model = ErrorModel(config.model, network)
-    error_model.require_no_fixed_modes()
     settings = config.design
     q, r = config.inputs.variance, config.noise_variance
     if settings.method == "h2":
-        result = design_h2(error_model, q, r, max_rho=settings.max_rho or None)
+        error_model.require_no_fixed_modes(separable=True)
+        result = design_h2(error_model, q, r, consensus=settings.consensus, max_rho=settings.max_rho or None)
         details = {"max_rho": settings.max_rho or None}
+        weights = result.weights
     else:
+        error_model.require_no_fixed_modes()
         result = design_ccl_min_rho(
             error_model,
             solver=settings.solver,
@@ -98,19 +122,23 @@ def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
             alpha=settings.alpha,
         )
         details = {"solver": settings.solver, "alpha": result.alpha, "trace_gap": result.trace_gap}
-    gains = error_model.full_gains(result.reduced_gains)
-    predicted = error_model.steady_state_mse(gains, q, r)
-    centralized = CentralizedKalman.design(config.model, network.n, q, r).steady_state_mse()
+        weights = np.array(error_model.consensus)
+    designed = ErrorModel(config.model, network, weights)
+    gains = designed.full_gains(result.reduced_gains)
+    variances = designed.steady_state_variances(gains, q, r)
+    predicted = mse_by_state(variances, network.n)
+    centralized = per_vehicle_filter(config.model, q, r).steady_state_mse()
     limit = information_limit_mse(config.model, network, q, r)
     record = {
         "id": scenario.id,
         "vehicles": list(network.vehicles),
         "links": [list(link) for link in network.links],
-        "W": network.W.tolist(),
+        "W": weights.tolist(),
         "method": settings.method,
+        "consensus": settings.consensus,
         **details,
         "rho": result.rho,
-        "trace_P": float(np.trace(error_model.steady_state_covariance(gains, q, r))),
+        "trace_P": float(variances.sum()),
         "mse_ratio": {kind: float(predicted[:, i].mean() / centralized[i]) for i, kind in enumerate("pva")},
         "limit_ratio": {
             kind: float(predicted[:, i].mean() / limit[:, i].mean()) for i, kind in enumerate("pva")
@@ -122,7 +150,7 @@ def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
         "link_connectivity": network.link_connectivity(),
         "fixed_modes": 0,
     }
-    return DesignedScenario(scenario, gains, record)
+    return DesignedScenario(scenario, gains, weights, record)
 
 
 def write_gain_book(
@@ -168,12 +196,11 @@ def write_gain_book(
         for done in ordered:
             network = done.scenario.network
             if vehicle in network.vehicles:
-                row = network.slot(vehicle)
                 entries[done.scenario.id] = {
                     "vehicles": list(network.vehicles),
                     "in_neighbors": list(network.in_neighbors(vehicle)),
-                    "weights": [network.W[row, network.slot(j)] for j in network.in_neighbors(vehicle)],
-                    "K": done.gains[row].tolist(),
+                    "weights": done.local_weights(vehicle).tolist(),
+                    "K": done.gains[network.slot(vehicle)].tolist(),
                 }
         payload = {
             "format": GAINS_FORMAT,

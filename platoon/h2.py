@@ -1,41 +1,58 @@
-"""Block-diagonal gain that minimises the distributed observer's steady-state error.
+"""Gains and consensus weights that minimise the distributed observer's steady-state error.
 
-With ``Z = I - K D_C``, ``F = Z M`` (``M = W kron A_g``) the error covariance solves
+The ``h2`` method works target by target (see :mod:`platoon.estimation`): vehicle
+``i`` corrects its estimate of vehicle ``m`` with ``m``'s position through the
+gain ``g[m, i]`` (3 numbers, for each ``m`` it hears). This loses nothing:
+vehicles move independently, so at the separable optimum the gradient in every
+cross term of a full block ``K_i`` vanishes (tests/test_h2.py checks it). Per
+target ``m``, with ``Z_m = I - blockdiag_i(g[m, i] C)``, ``M_m = W_m kron A`` and
+``F_m = Z_m M_m``, the error covariance solves
 
-.. math::  P = F P F^T + Z \\bar Q Z^T + K \\bar R K^T ,
+.. math::  P_m = F_m P_m F_m^T + Z_m \\bar Q Z_m^T + r g_m g_m^T ,
 
-``Qbar = 1 1^T kron Q_g`` (every vehicle's error sees the same input) and
-``Rbar = sigma^2 E E^T`` (neighbours share measurements). The objective is
-``J = tr(Omega P)`` with ``Omega`` the inverse of the centralized Kalman filter's
-error variance per entry, so every state counts by its ratio to the best
-achievable (unweighted, the barely observable accelerations would swamp the
-positions); with ``S = F^T S F + Omega`` (the adjoint Lyapunov equation) its
-gradient in the full gain is
+``Qbar = 1 1^T kron q B B^T``. The objective ``J = sum_m tr(Omega P_m)`` weighs
+every entry by the inverse of the centralized filter's variance, so each counts
+by its ratio to the best achievable (unweighted, the barely observable
+accelerations would swamp the positions). With the adjoint
+``S_m = F_m^T S_m F_m + Omega``,
 
-.. math::  \\nabla_K J = 2 S (K \\bar R - Z \\bar Q D_C - F P M^T D_C) ,
+.. math::
 
-of which each vehicle's reduced block ``G_i`` (``K_i = G_i H_i``) takes
-``[\\nabla_K J]_{ii} H_i^T``. L-BFGS-B runs on the stacked ``G_i`` from a
-stabilising start.
+    \\partial J / \\partial Z_m &= 2 S_m (Z_m \\bar Q + F_m P_m M_m^T), \\qquad
+    \\partial J / \\partial g[m, i] = -(\\partial J / \\partial Z_m)_{ii} C^T + 2 r (S_m g_m)_i \\\\
+    \\partial J / \\partial M_m &= 2 Z_m^T S_m F_m P_m, \\qquad
+    \\partial J / \\partial W_m[i, j] = \\langle (\\partial J / \\partial M_m)_{ij}, A \\rangle .
+
+The consensus weights are the network's average (the paper's), or optimised
+too: one ``W`` shared by all targets, or one ``W_m`` per target (a vehicle then
+trusts each neighbour about the vehicles that neighbour hears sooner, which
+brings the design to the information limit of one exchange per sample). Weights
+are a softmax over each vehicle's in-neighbours, so they stay positive,
+row-stochastic and on the links. L-BFGS-B runs on gains and weights together
+from the local Kalman gains and the average.
 
 A bound ``rho(Ahat) <= max_rho`` is kept by a barrier: the discounted
 covariance ``P_a = (F / a) P_a (F / a)^T + Q`` with ``a = max_rho`` is finite only
 while ``rho(F) < a``, so ``J + barrier * tr(P_a)`` cannot cross the bound.
+
+Cost: ``n`` pairs of Lyapunov equations of size ``3 n`` per evaluation, against one
+pair of size ``3 n^2`` for a general block-diagonal gain.
 """
 
 from __future__ import annotations
 
-import functools
 import time
 from dataclasses import dataclass
 
+import networkx as nx
 import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from platoon.estimation import RHO_TOLERANCE, CentralizedKalman, ErrorModel, spectral_radius
+from platoon.config import CONSENSUS
+from platoon.estimation import RHO_TOLERANCE, ErrorModel, per_vehicle_filter, spectral_radius
 
-__all__ = ["H2Result", "design_h2", "h2_cost", "local_kalman_gains"]
+__all__ = ["H2Result", "design_h2", "h2_cost", "local_kalman_gains", "routing_weights"]
 
 #: Weight of the discounted-covariance barrier that keeps rho below ``max_rho``.
 BARRIER = 1e-3
@@ -44,155 +61,256 @@ _UNSTABLE = 1e12
 
 @dataclass(frozen=True)
 class H2Result:
-    """Outcome of :func:`design_h2`: reduced gains, rho, ``tr(Omega P)``, iterations, seconds."""
+    """Outcome of :func:`design_h2`.
+
+    Attributes
+    ----------
+    reduced_gains : list of (N, |N(i)|) arrays
+        The gains ``G_i`` (separable).
+    weights : (n, n, n) array
+        Consensus weights ``w[m, i, j]``.
+    rho, objective : float
+        Spectral radius of the error dynamics and ``J = tr(Omega P)``.
+    iterations : int
+    seconds : float
+    """
 
     reduced_gains: list[np.ndarray]
+    weights: np.ndarray
     rho: float
     objective: float
     iterations: int
     seconds: float
 
 
-@functools.lru_cache(maxsize=8)  # every cost evaluation of a design needs the same terms
-def _noise_terms(error_model: ErrorModel, input_variance: float, noise_variance: float):
-    """``D_C``, ``Qbar``, ``Rbar`` and ``M`` of the module docstring."""
-    n = error_model.network.n
-    H = error_model.selections()
-    D = scipy.linalg.block_diag(*(h.T @ h for h in H))
-    Q_g = error_model.model.process_covariance(n, input_variance)
-    Qbar = np.kron(np.ones((n, n)), Q_g)
-    E = np.vstack([h.T @ h @ error_model.model.C_g(n).T for h in H])
-    Rbar = noise_variance * E @ E.T
-    centralized = CentralizedKalman.design(error_model.model, n, input_variance, noise_variance)
-    Omega = np.diag(np.tile(1.0 / np.diag(centralized.P), n))
-    return D, Qbar, Rbar, error_model.consensus_dynamics, Omega
-
-
-def _lyapunov_cost(K, D, Qbar, Rbar, M, Omega, scale: float):
-    """``tr(Omega P)`` and its gradient in ``K`` for the error dynamics ``F / scale``."""
-    size = K.shape[0]
-    Z = np.eye(size) - K @ D
-    F = Z @ M / scale
-    if spectral_radius(F) >= 1.0 - RHO_TOLERANCE:
-        return None
-    Q = Z @ Qbar @ Z.T + K @ Rbar @ K.T
-    P = scipy.linalg.solve_discrete_lyapunov(F, Q)
-    S = scipy.linalg.solve_discrete_lyapunov(F.T, Omega)
-    gradient = 2 * S @ (K @ Rbar - Z @ Qbar @ D - F @ P @ M.T @ D / scale)
-    return float(np.sum(np.diag(Omega) * np.diag(P))), gradient
-
-
 def h2_cost(
     error_model: ErrorModel,
-    reduced: list[np.ndarray],
+    g: np.ndarray,
     input_variance: float,
     noise_variance: float,
     max_rho: float | None = None,
     discounted_only: bool = False,
-) -> tuple[float, list[np.ndarray]]:
-    """``tr(Omega P)`` (plus the barrier if ``max_rho``) and its gradient in each ``G_i``.
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """``J = sum_m tr(Omega P_m)`` (plus the barrier if ``max_rho``) and its gradients.
 
-    ``discounted_only`` leaves out ``tr(P)``: minimising the discounted
-    covariance alone pulls rho below ``max_rho`` (a start for the bounded design).
-    Returns ``(inf, zeros)`` when the gains do not meet the stability (or rho) bound.
+    Parameters
+    ----------
+    error_model : ErrorModel
+        Model, network and the consensus weights ``w[m, i, j]``.
+    g : (n, n, 3) array
+        Per-target gains ``g[m, i]`` (entries of vehicles that do not hear ``m`` are ignored).
+    input_variance, noise_variance : float
+    max_rho : float, optional
+        Add ``BARRIER * tr(P_a)``, the covariance discounted by ``max_rho``.
+    discounted_only : bool
+        Leave out ``J``: minimising the discounted covariance alone pulls rho
+        below ``max_rho`` (a start for the bounded design).
+
+    Returns
+    -------
+    value : float
+        ``inf`` when the gains miss the stability (or rho) bound, with zero gradients.
+    gradient_g : (n, n, 3) array
+    gradient_w : (n, n, n) array
+        Gradient in each ``w[m, i, j]`` (zero off the links).
     """
-    D, Qbar, Rbar, M, Omega = _noise_terms(error_model, input_variance, noise_variance)
-    H = error_model.selections()
-    K = scipy.linalg.block_diag(*error_model.full_gains(reduced))
-    terms = [] if discounted_only else [_lyapunov_cost(K, D, Qbar, Rbar, M, Omega, 1.0)]
+    n = error_model.network.n
+    hears = (error_model.network.W > 0).T  # hears[m, i]: vehicle i hears vehicle m
+    g = g * hears[:, :, None]
+    Omega = np.tile(1.0 / np.diag(per_vehicle_filter(error_model.model, input_variance, noise_variance).P), n)
+    terms = [] if discounted_only else [(1.0, 1.0)]
     if max_rho is not None:
-        barrier = _lyapunov_cost(K, D, Qbar, Rbar, M, Omega, max_rho)
-        terms.append(None if barrier is None else (BARRIER * barrier[0], BARRIER * barrier[1]))
-    if any(term is None for term in terms):
-        return np.inf, [np.zeros_like(G) for G in reduced]
-    value = sum(term[0] for term in terms)
-    gradient = sum(term[1] for term in terms)
-    N = error_model.N
-    blocks = [gradient[i * N : (i + 1) * N, i * N : (i + 1) * N] @ h.T for i, h in enumerate(H)]
-    return value, blocks
+        terms.append((max_rho, BARRIER))
+    value, gradient_g, gradient_w = 0.0, np.zeros_like(g), np.zeros((n, n, n))
+    for m in range(n):
+        for scale, weight in terms:
+            target = _target_terms(error_model, m, g[m], input_variance, noise_variance, Omega, scale)
+            if target is None:
+                return np.inf, np.zeros_like(g), np.zeros((n, n, n))
+            value += weight * target[0]
+            gradient_g[m] += weight * target[1]
+            gradient_w[m] += weight * target[2]
+    pattern = error_model.network.W > 0
+    return value, gradient_g * hears[:, :, None], gradient_w * pattern
 
 
-def local_kalman_gains(
-    error_model: ErrorModel, input_variance: float, noise_variance: float
-) -> list[np.ndarray]:
-    """Start gains: each vehicle applies one vehicle's steady-state Kalman gain to every position it hears."""
+def _target_terms(error_model, m, g_m, input_variance, noise_variance, Omega, scale):
+    """Target ``m``'s ``tr(Omega P_m)`` and its gradients in ``g_m`` and ``W_m``, for ``F_m / scale``.
+
+    None when ``F_m / scale`` is not Schur stable.
+    """
+    n, A = error_model.network.n, error_model.model.A
+    M = np.kron(error_model.consensus[m], A) / scale
+    Z = error_model.correction(g_m)
+    F = Z @ M
+    if spectral_radius(F) >= 1.0 - RHO_TOLERANCE:
+        return None
+    P = scipy.linalg.solve_discrete_lyapunov(
+        F, error_model.target_noise_covariance(g_m, input_variance, noise_variance)
+    )
+    S = scipy.linalg.solve_discrete_lyapunov(F.T, np.diag(Omega))
+    Qbar = input_variance * np.kron(np.ones((n, n)), error_model.model.B @ error_model.model.B.T)
+    dZ = (2 * S @ (Z @ Qbar + F @ P @ M.T)).reshape(n, 3, n, 3)
+    slots = np.arange(n)
+    gradient_g = -dZ[slots, :, slots, 0] + 2 * noise_variance * (S @ g_m.reshape(-1)).reshape(n, 3)
+    dM = (2 * Z.T @ S @ F @ P / scale).reshape(n, 3, n, 3)
+    gradient_w = np.einsum("iajb,ab->ij", dM, A)
+    return float(Omega @ np.diag(P)), gradient_g, gradient_w
+
+
+def local_kalman_gains(error_model: ErrorModel, input_variance: float, noise_variance: float) -> np.ndarray:
+    """(n, n, 3) start gains: every vehicle applies one vehicle's Kalman gain to each position it hears."""
     model = error_model.model
     P = scipy.linalg.solve_discrete_are(
         model.A.T, model.C.T, input_variance * model.B @ model.B.T, np.array([[noise_variance]])
     )
     k = (P @ model.C.T / (model.C @ P @ model.C.T + noise_variance)).ravel()
-    network = error_model.network
-    reduced = []
-    for vehicle in network.vehicles:
-        senders = network.in_neighbors(vehicle)
-        G = np.zeros((error_model.N, len(senders)))
-        for column, j in enumerate(senders):
-            slot = network.slot(j)
-            G[3 * slot : 3 * slot + 3, column] = k
-        reduced.append(G)
-    return reduced
+    hears = (error_model.network.W > 0).T
+    return hears[:, :, None] * k
+
+
+def routing_weights(network, leak: float = 1e-3) -> np.ndarray:
+    """(n, n, n) per-target start weights: trust the in-neighbours nearest to the target.
+
+    About vehicle ``m``, vehicle ``i`` puts almost all its weight on the in-neighbours
+    fewest hops from ``m`` (``m`` itself on its own estimate), ``leak`` on the
+    others. At ``leak = 0`` the errors about ``m`` flow down a tree rooted at ``m``,
+    whose dynamics are triangular with only ``m``'s own filter on the diagonal:
+    stabilising with the local Kalman gains on any strongly connected network,
+    where the average is not (a 24-vehicle ring with chords, say).
+    """
+    n = network.n
+    hops = dict(nx.all_pairs_shortest_path_length(network.digraph))
+    weights = np.zeros((n, n, n))
+    for m, target in enumerate(network.vehicles):
+        for i, vehicle in enumerate(network.vehicles):
+            senders = network.in_neighbors(vehicle)
+            nearest = min(hops[target][j] for j in senders)
+            for j in senders:
+                weights[m, i, network.slot(j)] = 1.0 if hops[target][j] == nearest else leak
+    return weights / weights.sum(axis=2, keepdims=True)
+
+
+class _Packing:
+    """The free variables of a design as one vector: gains where heard, then weight logits.
+
+    Weights are ``w[m, i, :] = softmax(theta[m, i, links of i])``; ``shared`` uses one
+    ``theta[i, :]`` for all targets, ``average`` none (the start weights stay).
+    """
+
+    def __init__(self, error_model: ErrorModel, consensus: str) -> None:
+        n = error_model.network.n
+        self.n, self.consensus = n, consensus
+        self.hears = (error_model.network.W > 0).T
+        self.links = error_model.network.W > 0
+        self.logit_mask = {
+            "average": np.zeros((0, n, n), bool),
+            "shared": self.links[None],
+            "per-target": np.broadcast_to(self.links, (n, n, n)),
+        }[consensus]
+
+    def pack(self, g: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        weights = weights[: len(self.logit_mask)]
+        logits = np.log(np.where(weights > 0, weights, 1.0))
+        return np.concatenate([g[self.hears].ravel(), logits[self.logit_mask]])
+
+    def unpack(self, x: np.ndarray, start_weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        g = np.zeros((self.n, self.n, 3))
+        count = 3 * int(self.hears.sum())
+        g[self.hears] = x[:count].reshape(-1, 3)
+        if self.consensus == "average":
+            return g, start_weights
+        logits = np.full(self.logit_mask.shape, -np.inf)
+        logits[self.logit_mask] = x[count:]
+        weights = np.exp(logits - logits.max(axis=2, keepdims=True))
+        weights /= weights.sum(axis=2, keepdims=True)
+        return g, np.broadcast_to(weights, (self.n, self.n, self.n))
+
+    def gradient(self, gradient_g: np.ndarray, gradient_w: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """Gradient in the packed vector, through the softmax: ``w (dJ/dw - <w, dJ/dw>)``."""
+        parts = [gradient_g[self.hears].ravel()]
+        if self.consensus != "average":
+            through = weights * (gradient_w - np.sum(weights * gradient_w, axis=2, keepdims=True))
+            if self.consensus == "shared":
+                through = through.sum(axis=0, keepdims=True)
+            parts.append(through[self.logit_mask])
+        return np.concatenate(parts)
 
 
 def design_h2(
     error_model: ErrorModel,
     input_variance: float,
     noise_variance: float,
-    start: list[np.ndarray] | None = None,
+    consensus: str = "per-target",
     max_rho: float | None = None,
-    max_iterations: int = 500,
+    max_iterations: int = 1000,
 ) -> H2Result:
-    """Minimise ``tr(Omega P)`` over block-diagonal gains (L-BFGS-B, exact gradient).
+    """Minimise ``J = tr(Omega P)`` over separable gains (and consensus weights), L-BFGS-B.
 
     Parameters
     ----------
     error_model : ErrorModel
-        Model and network.
+        Model and network; its consensus weights are the start (kept if
+        ``consensus`` is ``average``), per target :func:`routing_weights`.
     input_variance, noise_variance : float
         Noise of the plant and the sensors.
-    start : list of (N, |N(i)|) arrays, optional
-        Stabilising start (meeting ``max_rho`` if given); default :func:`local_kalman_gains`.
+    consensus : {"average", "shared", "per-target"}
+        Which consensus weights to optimise along with the gains.
     max_rho : float, optional
         Keep ``rho(Ahat) < max_rho`` by the discounted-covariance barrier.
+    max_iterations : int
+        L-BFGS-B iterations of the main run.
 
     Raises
     ------
     ValueError
-        The start is not stabilising (or violates ``max_rho``).
+        Unknown ``consensus``, or the start gains are not stabilising (or no gain
+        meets ``max_rho``).
     """
+    if consensus not in CONSENSUS:
+        raise ValueError(f"consensus must be one of {', '.join(CONSENSUS)}, got {consensus!r}")
     began = time.perf_counter()
-    start = start if start is not None else local_kalman_gains(error_model, input_variance, noise_variance)
-    shapes = [G.shape for G in start]
-    sizes = np.cumsum([0] + [G.size for G in start])
+    network, model = error_model.network, error_model.model
+    start_weights = routing_weights(network) if consensus == "per-target" else np.array(error_model.consensus)
+    packing = _Packing(error_model, consensus)
 
-    def unpack(x: np.ndarray) -> list[np.ndarray]:
-        return [x[sizes[i] : sizes[i + 1]].reshape(shape) for i, shape in enumerate(shapes)]
+    def cost(x: np.ndarray, bound: float | None, discounted_only: bool) -> tuple[float, np.ndarray]:
+        g, weights = packing.unpack(x, start_weights)
+        value, gradient_g, gradient_w = h2_cost(
+            ErrorModel(model, network, weights), g, input_variance, noise_variance, bound, discounted_only
+        )
+        if not np.isfinite(value):
+            return _UNSTABLE, np.zeros_like(x)
+        return value, packing.gradient(gradient_g, gradient_w, weights)
 
     def minimise(
         x: np.ndarray, bound: float | None, discounted_only: bool = False, iterations=max_iterations
     ):
-        def cost(x: np.ndarray) -> tuple[float, np.ndarray]:
-            value, blocks = h2_cost(
-                error_model, unpack(x), input_variance, noise_variance, bound, discounted_only
-            )
-            if not np.isfinite(value):
-                return _UNSTABLE, np.zeros_like(x)
-            return value, np.concatenate([b.ravel() for b in blocks])
-
-        if cost(x)[0] >= _UNSTABLE:
+        if cost(x, bound, discounted_only)[0] >= _UNSTABLE:
             raise ValueError(
                 "the start gains are not stabilising" + (f" below rho {bound:.3f}" if bound else "")
             )
         return scipy.optimize.minimize(
-            cost, x, jac=True, method="L-BFGS-B", options={"maxiter": iterations, "gtol": 1e-10}
+            cost,
+            x,
+            args=(bound, discounted_only),
+            jac=True,
+            method="L-BFGS-B",
+            options={"maxiter": iterations, "gtol": 1e-10},
         )
 
-    x = np.concatenate([G.ravel() for G in start])
+    def rho_of(x: np.ndarray) -> float:
+        g, weights = packing.unpack(x, start_weights)
+        designed = ErrorModel(model, network, weights)
+        return designed.rho(designed.separable_gains(g))
+
+    x = packing.pack(local_kalman_gains(error_model, input_variance, noise_variance), start_weights)
     iterations = 0
     if max_rho is not None:
         # Homotopy: minimise the covariance discounted just above the current rho, which pulls
         # rho down, until the start meets the bound.
         for _ in range(50):
-            rho = error_model.rho(error_model.full_gains(unpack(x)))
+            rho = rho_of(x)
             if rho < max_rho - 1e-3:
                 break
             step = minimise(x, rho + 0.01, discounted_only=True, iterations=50)
@@ -200,8 +318,15 @@ def design_h2(
         else:
             raise ValueError(f"could not bring rho below {max_rho} (reached {rho:.3f})")
     result = minimise(x, max_rho)
-    iterations += result.nit
-    gains = unpack(result.x)
-    rho = error_model.rho(error_model.full_gains(gains))
-    objective = h2_cost(error_model, gains, input_variance, noise_variance)[0]
-    return H2Result(gains, rho, objective, int(iterations), time.perf_counter() - began)
+    g, weights = packing.unpack(result.x, start_weights)
+    designed = ErrorModel(model, network, np.array(weights))
+    gains = designed.separable_gains(g)
+    H = designed.selections()
+    return H2Result(
+        reduced_gains=[K @ h.T for K, h in zip(gains, H, strict=True)],
+        weights=np.array(weights),
+        rho=designed.rho(gains),
+        objective=h2_cost(designed, g, input_variance, noise_variance)[0],
+        iterations=int(iterations + result.nit),
+        seconds=time.perf_counter() - began,
+    )

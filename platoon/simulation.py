@@ -20,11 +20,12 @@ import numpy as np
 
 from plant_sim.plant import Plant, planned_formation
 from platoon.config import Config
-from platoon.estimation import CentralizedKalman, mse_by_state
+from platoon.estimation import CentralizedKalman, ErrorModel, mse_by_state
+from platoon.graph import Network
 from platoon.model import state_indices
 from vehicle_agent.observer import LocalObserver, observer_step
 
-__all__ = ["PAPER_RHO", "SimulationResult", "simulate", "summarize"]
+__all__ = ["PAPER_RHO", "SimulationResult", "predicted_mse", "simulate", "summarize"]
 
 #: Spectral radii the paper reports for its three experiments.
 PAPER_RHO = {"nominal": 0.76, "link-1-3": 0.81, "node-3": 0.79}
@@ -115,6 +116,25 @@ def simulate(
                 estimates[run, k, slot] = observer_step(local, previous[rows], y[rows])
             central[run, k] = kalman.step(central[run, k - 1], y)
     return SimulationResult(vehicles, truth, estimates, central)
+
+
+def predicted_mse(config: Config, observers: Mapping[int, LocalObserver]) -> np.ndarray:
+    """(n, 4) steady-state MSE per vehicle (p, v, a, all) that the Lyapunov equation predicts.
+
+    Network, weights and gains are read off the local observers themselves, so
+    this is the prediction for exactly what the vehicles run.
+    """
+    vehicles = next(iter(observers.values())).vehicles
+    n = len(vehicles)
+    links = tuple((j, v) for v in vehicles for j in observers[v].in_neighbors if j != v)
+    weights = np.zeros((n, n, n))  # w[m, i, j]
+    for i, vehicle in enumerate(vehicles):
+        local = observers[vehicle]
+        for row, sender in enumerate(local.in_neighbors):
+            weights[:, i, vehicles.index(sender)] = local.weights[row]
+    error_model = ErrorModel(config.model, Network(vehicles, links), weights)
+    gains = [observers[v].K for v in vehicles]
+    return error_model.steady_state_mse(gains, config.inputs.variance, config.noise_variance)
 
 
 def _by_kind(values: np.ndarray) -> dict[str, float]:

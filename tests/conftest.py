@@ -31,8 +31,10 @@ def write_toml(path: Path, data: dict) -> Path:
     return path
 
 
-#: The paper setup with a stability-only CCL (alpha = 1): one or two SDPs per scenario.
-FAST_DESIGN = {"alpha": 1.0, "max_iterations": 10}
+#: The paper setup with the default design (h2, per-target weights): a fraction of a second.
+FAST_DESIGN = {"method": "h2"}
+#: The paper's method, stability only (alpha = 1): one or two SDPs per scenario.
+CCL_DESIGN = {"alpha": 1.0, "max_iterations": 10}
 
 
 @pytest.fixture(scope="session")
@@ -51,4 +53,11 @@ def fast_config_path(tmp_path_factory) -> Path:
 def fast_gain_book(fast_config, tmp_path_factory) -> Path:
     directory = tmp_path_factory.mktemp("gains")
     write_gain_book(fast_config, directory, workers=2)
+    return directory
+
+
+@pytest.fixture(scope="session")
+def ccl_gain_book(tmp_path_factory) -> Path:
+    directory = tmp_path_factory.mktemp("ccl-gains")
+    write_gain_book(parse_config(paper_data(design=CCL_DESIGN, name="ccl"), "ccl.toml"), directory, workers=2)
     return directory

@@ -60,6 +60,8 @@ def _without(section, key):
         ),
         (_with("design", alpha=1.5), r"'alpha' must be in \(0, 1\]"),
         (_with("design", solver="MOSEK"), r"'solver' must be 'SCS' or 'CLARABEL'"),
+        (_with("design", consensus="median"), r"'consensus' must be 'average', 'shared', 'per-target'"),
+        (_with("design", method="ccl", consensus="shared"), r"consensus 'shared' needs method 'h2'"),
         (_with("initial", std=[1, 2]), r"'std' must be three numbers"),
         (_with("simulation", steps=10, steady_from=10), r"'steady_from' \(10\) must be below 'steps'"),
         ({**paper_data(), "platoon": 4}, r"\[platoon\] must be a table"),

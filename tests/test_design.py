@@ -13,6 +13,7 @@ from platoon.ccl import design_ccl
 from platoon.estimation import RHO_TOLERANCE, ErrorModel, FixedModeError
 from platoon.gainbook import GainBookError, gain_file, is_current, load_vehicle_gains, read_design
 from platoon.graph import Network
+from platoon.h2 import design_h2
 from platoon.model import VehicleModel
 
 MODEL = VehicleModel(T=0.1, tau=0.5)
@@ -25,30 +26,36 @@ def test_every_scenario_of_the_paper_is_stable(fast_gain_book):
     for record in design["scenarios"]:
         assert record["rho"] < 1.0 - RHO_TOLERANCE, record["id"]
         assert record["strongly_connected"] and record["fixed_modes"] == 0
-        np.testing.assert_allclose(np.sum(record["W"], axis=1), 1.0)
+        np.testing.assert_allclose(np.sum(record["W"], axis=2), 1.0)  # W[m][i][j]: rows stochastic
 
 
-def test_rho_recomputed_from_the_vehicle_files_alone(fast_gain_book):
-    """Ahat = (I - blockdiag(K_i) D_C)(W kron A_g), built here without the package's helpers."""
-    for record in read_design(fast_gain_book)["scenarios"]:
+@pytest.mark.parametrize("book", ["fast_gain_book", "ccl_gain_book"])
+def test_rho_recomputed_from_the_vehicle_files_alone(book, request):
+    """Ahat = (I - blockdiag(K_i) D_C) M, built here without the package's helpers.
+
+    ``M`` holds ``w^m_ij A`` where vehicle i's estimate of m meets j's (the paper's
+    ``W kron A_g`` when the weights are the same for every m).
+    """
+    directory = request.getfixturevalue(book)
+    A = np.array([[1, 0.1, 0], [0, 1, 0.1], [0, 0, 0.8]])
+    for record in read_design(directory)["scenarios"]:
         vehicles = record["vehicles"]
-        n = len(vehicles)
+        n, N = len(vehicles), 3 * len(vehicles)
         blocks, D_blocks = [], []
-        W = np.zeros((n, n))
-        for row, vehicle in enumerate(vehicles):
-            payload = msgpack.unpackb(gain_file(fast_gain_book, vehicle).read_bytes())
+        M = np.zeros((n * N, n * N))
+        for i, vehicle in enumerate(vehicles):
+            payload = msgpack.unpackb(gain_file(directory, vehicle).read_bytes())
             entry = payload["scenarios"][record["id"]]
             assert entry["vehicles"] == vehicles
             blocks.append(np.array(entry["K"]))
-            D = np.zeros((3 * n, 3 * n))
-            for j, w in zip(entry["in_neighbors"], entry["weights"], strict=True):
-                W[row, vehicles.index(j)] = w
-                D[3 * vehicles.index(j), 3 * vehicles.index(j)] = 1.0
+            D = np.zeros((N, N))
+            for sender, weights in zip(entry["in_neighbors"], entry["weights"], strict=True):
+                j = vehicles.index(sender)
+                D[3 * j, 3 * j] = 1.0
+                for m, w in enumerate(weights):
+                    M[i * N + 3 * m : i * N + 3 * m + 3, j * N + 3 * m : j * N + 3 * m + 3] = w * A
             D_blocks.append(D)
-        A = np.array([[1, 0.1, 0], [0, 1, 0.1], [0, 0, 0.8]])
-        A_hat = (
-            np.eye(3 * n * n) - scipy.linalg.block_diag(*blocks) @ scipy.linalg.block_diag(*D_blocks)
-        ) @ (np.kron(W, np.kron(np.eye(n), A)))
+        A_hat = (np.eye(n * N) - scipy.linalg.block_diag(*blocks) @ scipy.linalg.block_diag(*D_blocks)) @ M
         assert max(abs(np.linalg.eigvals(A_hat))) == pytest.approx(record["rho"], abs=1e-9)
 
 
@@ -75,7 +82,7 @@ def test_corrupt_gain_files_are_refused(tmp_path):
     gain_file(tmp_path, 1).write_bytes(b"\xc1 not msgpack")
     with pytest.raises(GainBookError, match="unreadable gain file"):
         load_vehicle_gains(tmp_path, 1, MODEL)
-    gain_file(tmp_path, 2).write_bytes(msgpack.packb({"format": "platoon-gains/1", "vehicle": 1}))
+    gain_file(tmp_path, 2).write_bytes(msgpack.packb({"format": "platoon-gains/2", "vehicle": 1}))
     with pytest.raises(GainBookError, match="holds vehicle 1, not 2"):
         load_vehicle_gains(tmp_path, 2, MODEL)
     with pytest.raises(GainBookError, match="no gain file for vehicle 3"):
@@ -89,8 +96,10 @@ def test_a_directed_path_has_fixed_modes_at_one():
     assert modes.size > 0 and np.allclose(np.abs(modes), 1.0, atol=1e-6)
     with pytest.raises(FixedModeError, match="do not move under any block-diagonal gain"):
         path.require_no_fixed_modes()
+    with pytest.raises(FixedModeError, match="do not move under any separable gain"):
+        path.require_no_fixed_modes(separable=True)
     ring = ErrorModel(MODEL, Network((1, 2, 3), ((1, 2), (2, 3), (3, 1))))
-    assert ring.fixed_modes().size == 0
+    assert ring.fixed_modes().size == 0 and ring.fixed_modes(separable=True).size == 0
 
 
 @st.composite
@@ -111,3 +120,10 @@ def test_design_stabilises_random_strongly_connected_networks(network):
     result = design_ccl(error_model, alpha=1.0, max_iterations=10)
     assert result.rho < 1.0 - RHO_TOLERANCE
     assert error_model.rho(error_model.full_gains(result.reduced_gains)) == pytest.approx(result.rho)
+    assert error_model.fixed_modes(separable=True).size == 0
+    h2 = design_h2(error_model, 0.1, 0.04)
+    designed = ErrorModel(MODEL, network, h2.weights)
+    assert h2.rho < 1.0 - RHO_TOLERANCE
+    # The dense closed loop agrees with the per-target route the design took.
+    dense = np.linalg.eigvals(designed.closed_loop(designed.full_gains(h2.reduced_gains)))
+    assert max(abs(dense)) == pytest.approx(h2.rho, abs=1e-9)

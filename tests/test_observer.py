@@ -36,6 +36,20 @@ def test_missing_neighbour_drops_out_and_weights_renormalise():
     np.testing.assert_allclose(xhat, [0.8, 1.0, 0.0, -4.9, 1.0, 0.0], atol=1e-12)
 
 
+def test_per_target_weights_blend_each_vehicle_separately():
+    # About vehicle 1 trust vehicle 1 only; about vehicle 2 trust vehicle 2 only:
+    # prediction [0.1, 1, 0, -2.9, 1, 0], innovations 1.4 and -0.6.
+    weights = [[1.0, 0.0], [0.0, 1.0]]  # rows: in-neighbours 1, 2; columns: about vehicles 1, 2
+    observer = LocalObserver.build(MODEL, 1, (1, 2), (1, 2), weights, 0.5 * np.eye(6))
+    xhat = observer_step(observer, np.vstack([XHAT_1, XHAT_2]), Y)
+    np.testing.assert_allclose(xhat, [0.8, 1.0, 0.0, -3.2, 1.0, 0.0], atol=1e-12)
+    # Without vehicle 2, the column about vehicle 2 falls back on vehicle 1's own estimate.
+    alone = observer_step(
+        observer, np.vstack([XHAT_1, np.full(6, np.nan)]), np.array([1.5, np.nan]), np.array([True, False])
+    )
+    np.testing.assert_allclose(alone, [0.8, 1.0, 0.0, -4.9, 1.0, 0.0], atol=1e-12)
+
+
 def test_own_row_is_mandatory():
     with pytest.raises(ValueError, match="own estimate"):
         observer_step(local(np.eye(6)), np.vstack([XHAT_1, XHAT_2]), Y, arrived=np.array([False, True]))
@@ -45,6 +59,8 @@ def test_own_row_is_mandatory():
     ("kwargs", "message"),
     [
         ({"weights": [0.7, 0.7]}, "summing to 1"),
+        ({"weights": [1.5, -0.5]}, "non-negative"),
+        ({"weights": [[0.5, 0.5, 0.5], [0.5, 0.5, 0.5]]}, "one column per vehicle"),
         ({"in_neighbors": (2,)}, "must include 1"),
         ({"K": np.eye(5)}, "must be 6x6"),
     ],

@@ -46,10 +46,13 @@ def test_projection_keeps_known_states_and_places_newcomers_in_formation():
 def test_restricting_an_observer_renormalises_over_what_is_heard():
     model = VehicleModel(0.1, 0.5)
     K = np.arange(144.0).reshape(12, 12)
-    local = LocalObserver.build(model, 1, (1, 2, 3, 4), (1, 2, 4), [0.5, 0.25, 0.25], K)
+    # Rows: in-neighbours 1, 2, 4; columns: the vehicles the weights are about.
+    weights = [[0.5, 0.0, 0.2, 0.5], [0.25, 1.0, 0.4, 0.0], [0.25, 0.0, 0.4, 0.5]]
+    local = LocalObserver.build(model, 1, (1, 2, 3, 4), (1, 2, 4), weights, K)
     stopgap = restrict_observer(local, (1, 2, 4), heard={1, 4})
     assert stopgap.vehicles == (1, 2, 4) and stopgap.in_neighbors == (1, 4)
-    np.testing.assert_allclose(stopgap.weights, [2 / 3, 1 / 3])
+    # About vehicle 2 it trusted only vehicle 2, now unheard: it falls back on its own estimate.
+    np.testing.assert_allclose(stopgap.weights, [[2 / 3, 1.0, 0.5], [1 / 3, 0.0, 0.5]])
     keep = [0, 1, 2, 3, 4, 5, 9, 10, 11]
     np.testing.assert_array_equal(stopgap.K, K[np.ix_(keep, keep)])
     np.testing.assert_array_equal(stopgap.A_g, model.A_g(3))

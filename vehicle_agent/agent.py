@@ -67,12 +67,8 @@ def design_local_observer(config: Config, vehicle: int, dead: frozenset, down: f
     from platoon.graph import Scenario
 
     network = surviving_network(config.network, dead, down)
-    designed = design_scenario(config, Scenario(scenario_id(dead, down), network))
-    row = network.slot(vehicle)
-    in_neighbors = network.in_neighbors(vehicle)
-    weights = [network.W[row, network.slot(j)] for j in in_neighbors]
-    return LocalObserver.build(
-        config.model, vehicle, network.vehicles, in_neighbors, weights, designed.gains[row]
+    return design_scenario(config, Scenario(scenario_id(dead, down), network)).local_observer(
+        config.model, vehicle
     )
 
 

@@ -5,9 +5,14 @@ position measurements (the paper's eqs. (7)-(8)):
 
 .. math::
 
-    \\hat x^i_{k|k-1} &= \\sum_{j \\in N(i)} w_{ij} A_g \\hat x^j_{k-1|k-1} \\\\
+    \\hat x^{i,m}_{k|k-1} &= \\sum_{j \\in N(i)} w^m_{ij} A \\hat x^{j,m}_{k-1|k-1}
+        \\quad \\text{for every vehicle } m \\text{ of the estimate} \\\\
     \\hat x^i_{k|k}   &= \\hat x^i_{k|k-1}
         + K_i \\sum_{j \\in N(i)} C_j^T (y^j_k - C_j \\hat x^i_{k|k-1})
+
+The paper's weights are the same for every ``m`` (``sum_j w_ij A_g xhat^j``);
+designed weights may differ per ``m``: a vehicle trusts each neighbour most
+about the vehicles that neighbour hears sooner.
 
 The in-process reference simulation and every agent process call
 :func:`observer_step`, so both compute the same numbers bit for bit.
@@ -23,7 +28,7 @@ import numpy as np
 
 from platoon.model import VehicleModel, selection_rows
 
-__all__ = ["LocalObserver", "observer_step"]
+__all__ = ["LocalObserver", "normalise_weights", "observer_step"]
 
 
 @dataclass(frozen=True)
@@ -38,8 +43,9 @@ class LocalObserver:
         Ids of the vehicles in the estimate, in state order (``N = 3 len(vehicles)``).
     in_neighbors : tuple of int
         In-neighbours, itself included, in summation order.
-    weights : (m,) array
-        Consensus weights ``w_ij`` of the in-neighbours, summing to 1.
+    weights : (m, n) array
+        Consensus weights ``w^l_ij``: row per in-neighbour ``j``, column per vehicle ``l``
+        of the estimate; non-negative, every column summing to 1.
     A_g : (N, N) array
         Platoon state matrix.
     K : (N, N) array
@@ -60,7 +66,7 @@ class LocalObserver:
         vehicle: int,
         vehicles: Sequence[int],
         in_neighbors: Sequence[int],
-        weights: Sequence[float],
+        weights: Sequence[float] | np.ndarray,
         K: np.ndarray,
     ) -> LocalObserver:
         """Assemble a local observer, checking shapes and the weights' sum."""
@@ -70,8 +76,17 @@ class LocalObserver:
         K = np.asarray(K, dtype=float)
         if vehicle not in in_neighbors or not set(in_neighbors) <= set(vehicles):
             raise ValueError(f"in-neighbours {in_neighbors} must include {vehicle} and lie in {vehicles}")
-        if weights.shape != (len(in_neighbors),) or not np.isclose(weights.sum(), 1.0):
-            raise ValueError(f"need {len(in_neighbors)} weights summing to 1, got {weights}")
+        if weights.ndim == 1:  # the same weights about every vehicle
+            weights = np.repeat(weights[:, None], len(vehicles), axis=1)
+        if (
+            weights.shape != (len(in_neighbors), len(vehicles))
+            or np.any(weights < 0)
+            or not np.allclose(weights.sum(axis=0), 1.0)
+        ):
+            raise ValueError(
+                f"need non-negative weights for {len(in_neighbors)} in-neighbours (one row each, "
+                f"or one column per vehicle of the estimate), each column summing to 1; got {weights}"
+            )
         if K.shape != (N, N):
             raise ValueError(f"gain block must be {N}x{N}, got {K.shape}")
         return cls(vehicle, vehicles, in_neighbors, weights, model.A_g(len(vehicles)), K)
@@ -111,13 +126,26 @@ def observer_step(
     """
     weights, H = local.weights, local.H
     if arrived is not None:
-        if not arrived[local.in_neighbors.index(local.vehicle)]:
+        own = local.in_neighbors.index(local.vehicle)
+        if not arrived[own]:
             raise ValueError("a vehicle always has its own estimate and measurement")
-        weights = np.where(arrived, weights, 0.0)
-        weights = weights / weights.sum()
+        weights = normalise_weights(np.where(arrived[:, None], weights, 0.0), own)
         H = H * arrived[:, None]
         xhat_in = np.where(arrived[:, None], xhat_in, 0.0)
         y_in = np.where(arrived, y_in, 0.0)
-    x_pred = local.A_g @ (weights @ xhat_in)  # sum_j w_ij A_g xhat_j (A_g is linear)
+    blended = np.einsum("jl,jls->ls", weights, xhat_in.reshape(len(weights), -1, 3)).reshape(-1)
+    x_pred = local.A_g @ blended  # sum_j w^l_ij A xhat^{j,l} for every vehicle l (A_g is block diagonal)
     innovation = H.T @ (y_in - H @ x_pred)  # sum_j C_j^T (y_j - C_j x_pred)
     return x_pred + local.K @ innovation
+
+
+def normalise_weights(weights: np.ndarray, own: int) -> np.ndarray:
+    """Rescale each column of ``(m, n)`` weights to sum to 1 over what is left of it.
+
+    A column left with no weight (all the neighbours it trusted are gone) falls
+    back to the vehicle's own estimate, row ``own``.
+    """
+    total = weights.sum(axis=0)
+    fallback = np.zeros_like(weights)
+    fallback[own] = 1.0
+    return np.where(total > 0, weights / np.where(total > 0, total, 1.0), fallback)

@@ -9,7 +9,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from vehicle_agent.observer import LocalObserver
+from vehicle_agent.observer import LocalObserver, normalise_weights
 
 __all__ = ["project_estimate", "restrict_observer"]
 
@@ -51,12 +51,14 @@ def restrict_observer(local: LocalObserver, vehicles: tuple[int, ...], heard: It
     )
     heard = set(heard) | {local.vehicle}
     in_neighbors = tuple(j for j in local.in_neighbors if j in heard and j in vehicles)
-    weights = np.array([local.weights[local.in_neighbors.index(j)] for j in in_neighbors])
+    rows = [local.in_neighbors.index(j) for j in in_neighbors]
+    columns = [local.vehicles.index(v) for v in vehicles]
+    weights = normalise_weights(local.weights[np.ix_(rows, columns)], in_neighbors.index(local.vehicle))
     return LocalObserver(
         local.vehicle,
         vehicles,
         in_neighbors,
-        weights / weights.sum(),
+        weights,
         local.A_g[np.ix_(keep, keep)],
         local.K[np.ix_(keep, keep)],
     )
