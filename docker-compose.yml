@@ -6,6 +6,10 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "platoon.router", "--listen", "tcp/0.0.0.0:7447", "--lease-ms", "500"]
+    environment:
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     volumes:
       - ./runs:/app/runs
     restart: "no"
@@ -13,6 +17,10 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "platoon_logger", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--mcap", "runs/paper/compose/traffic.mcap", "--rrd", "runs/paper/compose/traffic.rrd"]
+    environment:
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     volumes:
       - ./runs:/app/runs
     depends_on:
@@ -22,6 +30,10 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "1", "--gains", "build/paper/gains"]
+    environment:
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     volumes:
       - ./runs:/app/runs
     depends_on:
@@ -31,6 +43,10 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "2", "--gains", "build/paper/gains"]
+    environment:
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     volumes:
       - ./runs:/app/runs
     depends_on:
@@ -40,6 +56,10 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "3", "--gains", "build/paper/gains"]
+    environment:
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     volumes:
       - ./runs:/app/runs
     depends_on:
@@ -49,6 +69,10 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "4", "--gains", "build/paper/gains"]
+    environment:
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     volumes:
       - ./runs:/app/runs
     depends_on:
@@ -58,6 +82,10 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "plant_sim", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--steps", "300", "--seed", "7"]
+    environment:
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     volumes:
       - ./runs:/app/runs
     depends_on:

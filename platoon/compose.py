@@ -12,6 +12,7 @@ import json
 
 from platoon.config import Config
 from platoon.launcher import RunPlan, process_commands
+from platoon.threads import SINGLE_THREAD
 
 __all__ = ["COMPOSE_PORT", "compose_plan", "render_compose"]
 
@@ -51,6 +52,8 @@ def render_compose(config: Config, config_path: str, steps: int) -> str:
             "    build: .",
             "    image: platoon-observer",
             f"    command: {json.dumps(['python', *arguments])}",
+            "    environment:",
+            *(f'      {key}: "{value}"' for key, value in SINGLE_THREAD.items()),
             "    volumes:",
             "      - ./runs:/app/runs",
         ]

@@ -5,7 +5,8 @@
 - ``design.json``: for each scenario its id, vehicles, links, the consensus
   weights ``W[m][i][j]`` (vehicle ``i``'s weight on in-neighbour ``j``'s estimate
   of vehicle ``m``; the same for every ``m`` unless ``consensus`` is
-  ``per-target``), method, ``rho``, ``trace_P`` (``tr(P)``), ``mse_ratio``
+  ``per-target``), method (h2: its ``objective``, ``tr(Omega P)``), ``rho``,
+  ``trace_P`` (``tr(P)``), ``mse_ratio``
   (predicted p/v/a MSE over the centralized filter's) and ``limit_ratio`` (over
   the information limit of one exchange per sample), design iterations and
   seconds, connectivity, and the config fingerprint;
@@ -42,6 +43,7 @@ from platoon.estimation import ErrorModel, information_limit_mse, mse_by_state, 
 from platoon.graph import Network, Scenario, failure_scenarios
 from platoon.h2 import design_h2
 from platoon.model import VehicleModel
+from platoon.threads import single_threaded_children
 from vehicle_agent.observer import LocalObserver
 
 __all__ = [
@@ -109,7 +111,7 @@ def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
     if settings.method == "h2":
         error_model.require_no_fixed_modes(separable=True)
         result = design_h2(error_model, q, r, consensus=settings.consensus, max_rho=settings.max_rho or None)
-        details = {"max_rho": settings.max_rho or None}
+        details = {"max_rho": settings.max_rho or None, "objective": result.objective}
         weights = result.weights
     else:
         error_model.require_no_fixed_modes()
@@ -181,7 +183,10 @@ def write_gain_book(
 
     if workers > 1:
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        with (
+            single_threaded_children(),
+            ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool,
+        ):
             futures = [pool.submit(design_scenario, config, scenario) for scenario in scenarios]
             for future in as_completed(futures):
                 report(future.result())

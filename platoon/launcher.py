@@ -25,6 +25,7 @@ import msgpack
 import zenoh
 
 from platoon.scenario import Event
+from platoon.threads import child_environment
 from platoon.transport import zenoh_config
 from platoon.wire import Keys
 
@@ -206,7 +207,11 @@ def run_processes(plan: RunPlan, out: Path, say=print, events: Sequence[Event] =
     def start(role: str, mode: str = "wb") -> None:
         with open(logs / f"{role}.log", mode) as log_file:  # a restart appends to the role's log
             processes[role] = subprocess.Popen(
-                [sys.executable, *commands[role]], stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file
+                [sys.executable, *commands[role]],
+                stdin=subprocess.DEVNULL,
+                stdout=log_file,
+                stderr=log_file,
+                env=child_environment(),
             )
 
     def restart(role: str) -> None:

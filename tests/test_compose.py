@@ -11,6 +11,7 @@ import pytest
 from platoon.compose import compose_plan, render_compose
 from platoon.config import load_config
 from platoon.launcher import RunPlan, process_commands
+from platoon.threads import SINGLE_THREAD, child_environment
 from tests.conftest import PAPER, REPO
 
 
@@ -66,3 +67,13 @@ def test_docker_compose_validates_the_file():
         cwd=REPO,
     )
     assert done.returncode == 0, done.stderr
+
+
+def test_services_run_single_threaded_like_the_launchers_processes():
+    text = (REPO / "docker-compose.yml").read_text()
+    services = re.split(r"^  (?=[a-z0-9-]+:$)", text.split("services:\n", 1)[1], flags=re.M)[1:]
+    assert len(services) == 7
+    for service in services:
+        for key, value in SINGLE_THREAD.items():
+            assert f'      {key}: "{value}"' in service, service.splitlines()[0]
+    assert child_environment().items() >= SINGLE_THREAD.items()
