@@ -29,7 +29,8 @@ trusts each neighbour about the vehicles that neighbour hears sooner, which
 brings the design to the information limit of one exchange per sample). Weights
 are a softmax over each vehicle's in-neighbours, so they stay positive,
 row-stochastic and on the links. L-BFGS-B runs on gains and weights together
-from the local Kalman gains and the average.
+from the local Kalman gains and the average (per target: the shortest-path
+tree of :func:`routing_weights`, which stabilises where the average may not).
 
 A bound ``rho(Ahat) <= max_rho`` is kept by a barrier: the discounted
 covariance ``P_a = (F / a) P_a (F / a)^T + Q`` with ``a = max_rho`` is finite only
@@ -42,7 +43,7 @@ pair of size ``3 n^2`` for a general block-diagonal gain.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import networkx as nx
 import numpy as np
@@ -191,6 +192,26 @@ def routing_weights(network, leak: float = 1e-3) -> np.ndarray:
     return weights / weights.sum(axis=2, keepdims=True)
 
 
+def _starts(error_model, consensus, bounded, input_variance, noise_variance) -> list[np.ndarray]:
+    """Consensus weights to start from: the model's, or per target routing trees.
+
+    A nearly exact tree starts an unbounded design almost at its optimum. A rho
+    bound needs the estimates mixed more, and softmax weights near zero barely
+    move, so a bounded design also starts from a leakier tree (if stabilising):
+    each start can end in a local minimum the other avoids.
+    """
+    if consensus != "per-target":
+        return [np.array(error_model.consensus)]
+    starts = []
+    for leak in (1e-3, 0.1) if bounded else (1e-3,):
+        weights = routing_weights(error_model.network, leak)
+        start = ErrorModel(error_model.model, error_model.network, weights)
+        gains = start.separable_gains(local_kalman_gains(start, input_variance, noise_variance))
+        if start.rho(gains) < 1.0 - RHO_TOLERANCE:
+            starts.append(weights)
+    return starts or [routing_weights(error_model.network)]
+
+
 class _Packing:
     """The free variables of a design as one vector: gains where heard, then weight logits.
 
@@ -251,7 +272,7 @@ def design_h2(
     ----------
     error_model : ErrorModel
         Model and network; its consensus weights are the start (kept if
-        ``consensus`` is ``average``), per target :func:`routing_weights`.
+        ``consensus`` is ``average``); per target the start is :func:`routing_weights`.
     input_variance, noise_variance : float
         Noise of the plant and the sensors.
     consensus : {"average", "shared", "per-target"}
@@ -270,8 +291,27 @@ def design_h2(
     if consensus not in CONSENSUS:
         raise ValueError(f"consensus must be one of {', '.join(CONSENSUS)}, got {consensus!r}")
     began = time.perf_counter()
+    runs, failures = [], []
+    for weights in _starts(error_model, consensus, max_rho is not None, input_variance, noise_variance):
+        try:
+            runs.append(
+                _design_from(
+                    error_model, weights, consensus, input_variance, noise_variance, max_rho, max_iterations
+                )
+            )
+        except ValueError as failure:  # this start cannot meet the bound; another may
+            failures.append(failure)
+    if not runs:
+        raise failures[0]
+    best = min(runs, key=lambda run: run.objective)
+    return replace(best, iterations=sum(run.iterations for run in runs), seconds=time.perf_counter() - began)
+
+
+def _design_from(
+    error_model, start_weights, consensus, input_variance, noise_variance, max_rho, max_iterations
+):
+    """One L-BFGS-B design (after the rho homotopy, if bounded) from the given start weights."""
     network, model = error_model.network, error_model.model
-    start_weights = routing_weights(network) if consensus == "per-target" else np.array(error_model.consensus)
     packing = _Packing(error_model, consensus)
 
     def cost(x: np.ndarray, bound: float | None, discounted_only: bool) -> tuple[float, np.ndarray]:
@@ -328,5 +368,5 @@ def design_h2(
         rho=designed.rho(gains),
         objective=h2_cost(designed, g, input_variance, noise_variance)[0],
         iterations=int(iterations + result.nit),
-        seconds=time.perf_counter() - began,
+        seconds=0.0,
     )
