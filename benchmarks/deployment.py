@@ -89,7 +89,7 @@ def make_config(directory: Path, n: int) -> Path:
     data["name"] = f"bench{n}"
     data["platoon"]["vehicles"] = n
     data["network"]["links"] = ring_with_chords(n) if n > 4 else data["network"]["links"]
-    data["design"].update(alpha=1.0, max_iterations=5)
+    data["design"].update(method="h2")  # the default design, fast at any size
     path = write_toml(directory / f"bench{n}.toml", data)
     gains = directory / f"gains{n}"
     write_gain_book(parse_config(data), gains, only=["nominal"])
