@@ -130,8 +130,10 @@ class Node:
     """One process's presence on the platoon network: publishers, subscriptions, counters.
 
     ``counts`` holds ``sent``, ``received``, ``rejected`` and ``rejected:<why>``
-    (and whatever the process adds); it is published on ``stats/<role>`` when
-    the node closes, so the logger records it beside the traffic.
+    (and whatever the process adds), and ``rejected on <key>`` for the keys named
+    in :meth:`count_rejections_on` (a fixed set, so no sender can grow it); it
+    is published on ``stats/<role>`` when the node closes, so the logger records
+    it beside the traffic.
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys, role: str) -> None:
@@ -139,6 +141,11 @@ class Node:
         self.counts: Counter[str] = Counter()
         self._declared: list = []
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._keys_counted: frozenset[str] = frozenset()
+
+    def count_rejections_on(self, keys: frozenset[str]) -> None:
+        """Also count rejections per key for these keys (a vehicle's in-links, say)."""
+        self._keys_counted = frozenset(keys)
 
     def put(self, key: str, message: Message) -> None:
         """Publish ``message`` on ``key`` (msgpack, blocking rather than dropping under congestion)."""
@@ -171,6 +178,8 @@ class Node:
         """Count (under ``why``) and log a message this node will not use."""
         self.counts["rejected"] += 1
         self.counts[f"rejected:{why}"] += 1
+        if key in self._keys_counted:
+            self.counts[f"rejected on {key}"] += 1
         log.warning("%s rejected a message on %s (%s): %s", self.role, key, why, detail)
 
     def close(self) -> None:

@@ -72,7 +72,8 @@ def run_summary(
     """The ``summary.json`` of a deployed run (the schema of ``platoon simulate``, plus counters).
 
     ``deployment.links`` gives per link the messages delivered, those the
-    emulated network dropped (gap markers, lockstep) and the receiver's misses;
+    emulated network dropped (gap markers, lockstep), the receiver's misses and
+    the messages on it the receiver rejected (malformed, stale, duplicate...);
     ``deployment.events`` every topology switch.
     """
     result = traffic_result(config, traffic)
@@ -89,6 +90,9 @@ def run_summary(
                 "delivered": traffic.links[keys.link(src, dst)],
                 "dropped": traffic.gaps[keys.link(src, dst)],
                 "missed_by_receiver": traffic.stats.get(f"vehicle-{dst}", {}).get(f"missed:{src}", 0),
+                "rejected_by_receiver": traffic.stats.get(f"vehicle-{dst}", {}).get(
+                    f"rejected on {keys.link(src, dst)}", 0
+                ),
             }
             for src, dst in config.links
         },
@@ -286,12 +290,13 @@ def write_report(
         "",
         "## Messages per link",
         "",
-        "| link | delivered | dropped (emulated) | missed by receiver |",
-        "|---|---:|---:|---:|",
+        "| link | delivered | dropped (emulated) | missed by receiver | rejected by receiver |",
+        "|---|---:|---:|---:|---:|",
     ]
     for link, counts in entry["deployment"]["links"].items():
         lines.append(
-            f"| {link} | {counts['delivered']} | {counts['dropped']} | {counts['missed_by_receiver']} |"
+            f"| {link} | {counts['delivered']} | {counts['dropped']} | {counts['missed_by_receiver']} "
+            f"| {counts['rejected_by_receiver']} |"
         )
     lines += ["", "| process | sent | received | rejected |", "|---|---:|---:|---:|"]
     for role, counts in sorted(entry["deployment"]["stats"].items()):

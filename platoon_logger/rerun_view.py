@@ -4,8 +4,9 @@ Entities (timelines ``step`` and ``sim_time``):
 
 - ``vehicle/<i>/position/<m>/estimate`` and ``.../truth``: vehicle i's estimate of
   vehicle m's position beside the true one, and ``vehicle/<i>/error/<m>`` their difference;
-- ``mse/vehicle/<i>``: squared error of vehicle i's whole-platoon estimate, mean
-  over its entries;
+- ``mse/vehicle/<i>``: log10 of the squared error of vehicle i's whole-platoon
+  estimate, mean over its entries (Rerun's plots have no log axis, so the values are);
+- ``mse/switch/<i>``: a marker on that curve at each of vehicle i's topology switches;
 - ``network``: the communication graph over time: dead vehicles red, working links only;
 - ``events/vehicle/<i>``: vehicle i's topology switches, as text at their step.
 
@@ -29,6 +30,9 @@ from platoon_logger.traffic import RunTraffic
 
 __all__ = ["write_recording"]
 
+#: A perfect estimate would have log10 MSE of minus infinity; plot it at this floor instead.
+_MSE_FLOOR = 1e-12
+
 
 def _blueprint(vehicles: tuple[int, ...]) -> rrb.Blueprint:
     """One panel per vehicle (positions, then errors), then MSE, the network and the events."""
@@ -47,7 +51,7 @@ def _blueprint(vehicles: tuple[int, ...]) -> rrb.Blueprint:
                 ]
             ),
             rrb.Horizontal(
-                rrb.TimeSeriesView(origin="mse", name="MSE per vehicle"),
+                rrb.TimeSeriesView(origin="mse", name="log10 MSE per vehicle, switches marked"),
                 rrb.GraphView(origin="network", name="network"),
                 rrb.TextLogView(origin="events", name="topology switches"),
             ),
@@ -105,7 +109,20 @@ def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraf
                     values.append(value)
             steps, values = series[f"mse/vehicle/{vehicle}"]
             steps.append(k)
-            values.append(float(np.mean((x - xhat) ** 2)))
+            values.append(float(np.log10(max(np.mean((x - xhat) ** 2), _MSE_FLOOR))))
+        switches = sorted({e.k for e in traffic.events if e.vehicle == vehicle and e.reason != ANNOUNCE})
+        mse = dict(zip(*series[f"mse/vehicle/{vehicle}"], strict=True))
+        marked = [k for k in switches if k in mse]
+        if marked:
+            series[f"mse/switch/{vehicle}"] = (marked, [mse[k] for k in marked])
+            recording.log(
+                f"mse/switch/{vehicle}",
+                rr.SeriesPoints(names=f"vehicle {vehicle} switches", markers="cross", marker_sizes=6.0),
+                static=True,
+            )
+        recording.log(
+            f"mse/vehicle/{vehicle}", rr.SeriesLines(names=f"vehicle {vehicle}, log10 MSE"), static=True
+        )
         for entity, (steps, values) in series.items():
             recording.send_columns(
                 entity, indexes=_columns(np.array(steps), T), columns=rr.Scalars.columns(scalars=values)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -71,10 +72,20 @@ def wait_for_file(path: Path, launcher: subprocess.Popen, timeout: float) -> dic
     raise AssertionError(f"{path} did not appear within {timeout} s")
 
 
-def assert_rrd_verifies(path: Path) -> None:
-    """``rerun rrd verify`` (the CLI shipped in the rerun-sdk wheel) accepts the recording at ``path``."""
+def _rerun_rrd(*arguments: str) -> subprocess.CompletedProcess:
+    """``rerun rrd ...``, the CLI shipped in the rerun-sdk wheel."""
     rerun = Path(sys.executable).with_name("rerun")
-    done = subprocess.run(
-        [str(rerun), "rrd", "verify", str(path)], capture_output=True, text=True, check=False
-    )
+    return subprocess.run([str(rerun), "rrd", *arguments], capture_output=True, text=True, check=False)
+
+
+def assert_rrd_verifies(path: Path) -> None:
+    """``rerun rrd verify`` accepts the recording at ``path``."""
+    done = _rerun_rrd("verify", str(path))
     assert done.returncode == 0, done.stderr
+
+
+def rrd_entities(path: Path) -> set[str]:
+    """The entity paths of the recording at ``path`` (from ``rerun rrd print``)."""
+    done = _rerun_rrd("print", str(path))
+    assert done.returncode == 0, done.stderr
+    return set(re.findall(r" - (/\S+) - ", done.stdout))

@@ -175,6 +175,9 @@ def test_hostile_messages_are_rejected_and_change_nothing(fast_config_path, fast
     vehicle_1 = traffic.stats["vehicle-1"]
     for why in ("malformed", "foreign", "ahead", "stale"):
         assert vehicle_1.get(f"rejected:{why}", 0) > 0, (why, vehicle_1)
+    # Per link too, for its own in-links only: 3 -> 1 is no link, so no sender can add counters.
+    assert vehicle_1.get(f"rejected on {keys.link(2, 1)}", 0) > 0
+    assert f"rejected on {keys.link(3, 1)}" not in vehicle_1
     assert traffic.stats["vehicle-2"].get("rejected:malformed", 0) > 0  # the oversized measurement
     assert traffic.stats["plant"].get("rejected:malformed", 0) > 0  # the forged estimate of vehicle 3
     assert traffic.rejected  # the logger keeps even what it cannot decode

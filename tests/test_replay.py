@@ -17,7 +17,7 @@ from platoon.launcher import free_loopback_port
 from platoon.wire import Keys
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import Record, read_records
-from tests.launch import assert_rrd_verifies, run_platoon
+from tests.launch import assert_rrd_verifies, rrd_entities, run_platoon
 
 
 def _cli(*arguments: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -27,8 +27,22 @@ def _cli(*arguments: str, timeout: float = 120) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def recorded(fast_config_path, fast_gain_book, tmp_path_factory) -> Path:
+    """An 80-step run in which link 2 -> 3 goes down at step 20 (so every vehicle switches)."""
     out = tmp_path_factory.mktemp("recorded")
-    run_platoon(fast_config_path, out, "--steps", "80", "--gains", str(fast_gain_book), "--run", "orig")
+    scenario = out / "scenario.toml"
+    scenario.write_text('[[event]]\nstep = 20\naction = "link-down"\nlink = [2, 3]\n')
+    run_platoon(
+        fast_config_path,
+        out,
+        "--steps",
+        "80",
+        "--gains",
+        str(fast_gain_book),
+        "--run",
+        "orig",
+        "--scenario",
+        str(scenario),
+    )
     return out / "traffic.mcap"
 
 
@@ -91,6 +105,10 @@ def test_replay_save_writes_a_recording_that_verifies(recorded, tmp_path):
     done = _cli("replay", str(recorded), "--save", str(tmp_path / "replayed.rrd"))
     assert done.returncode == 0, done.stderr
     assert_rrd_verifies(tmp_path / "replayed.rrd")
+    entities = rrd_entities(tmp_path / "replayed.rrd")
+    for v in (1, 2, 3, 4):  # every vehicle's MSE curve, marked where it switched to link-2-3
+        assert {f"/mse/vehicle/{v}", f"/mse/switch/{v}", f"/events/vehicle/{v}"} <= entities, entities
+    assert {"/network", "/vehicle/1/position/3/estimate", "/vehicle/1/error/3"} <= entities
 
 
 @pytest.mark.parametrize("kept", [0.3, 0.55, 0.7, 0.85, 0.97])

@@ -35,6 +35,9 @@ def main(config: Config, run: str, vehicle: int, gains: Path, connect: str, pace
             keys, f"vehicle-{vehicle}", config.zenoh, connect, config.deployment.startup_timeout
         ) as node,
     ):
+        node.count_rejections_on(
+            frozenset(keys.link(j, vehicle) for j in config.network.in_neighbors(vehicle) if j != vehicle)
+        )
         inbox = Inbox()
         for key in (keys.meas(vehicle), keys.links_to(vehicle), keys.stop, keys.all_topology, keys.fault):
             node.subscribe(key, inbox)
