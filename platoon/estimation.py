@@ -32,6 +32,7 @@ Everything here is pure numpy/scipy: arrays in, arrays out.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -206,19 +207,28 @@ class ErrorModel:
         """(3n, 3n) error dynamics ``F_m = Z_m (W_m kron A)`` of all vehicles about target slot ``m``."""
         return self.correction(g_m) @ np.kron(self.consensus[m], self.model.A)
 
-    def target_noise_covariance(self, g_m: np.ndarray, input_variance: float, noise_variance: float):
-        """(3n, 3n) covariance of the noise of any target's system: ``Z Qbar Z^T + r g g^T``.
+    def target_system(
+        self, m: int, g_m: np.ndarray, input_variance: float, noise_variance: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``Z_m``, ``M_m = W_m kron A`` and the noise covariance of target slot ``m``'s errors.
 
-        ``Qbar = 1 1^T kron q B B^T``: every vehicle's error about ``m`` sees ``m``'s
-        input; ``g = vec(g_m)``: all that hear ``m`` share its sensor noise.
+        ``e^m_k = Z_m M_m e^m_{k-1} + eta^m_k`` with ``E[eta eta^T] = Z Qbar Z^T + r g g^T``:
+        ``Qbar = 1 1^T kron q B B^T`` (every vehicle's error about ``m`` sees ``m``'s
+        input) and ``g = vec(g_m)`` (all that hear ``m`` share its sensor noise).
         """
-        common = self.correction(g_m) @ np.kron(np.ones((self.network.n, 1)), self.model.B)
+        Z = self.correction(g_m)
+        common = Z @ np.kron(np.ones((self.network.n, 1)), self.model.B)
         gain = g_m.reshape(-1, 1)
-        return input_variance * common @ common.T + noise_variance * gain @ gain.T
+        Q = input_variance * common @ common.T + noise_variance * gain @ gain.T
+        return Z, np.kron(self.consensus[m], self.model.A), Q
 
     def correction(self, g_m: np.ndarray) -> np.ndarray:
         """``Z_m = I - blockdiag_i(g[m, i] C)``."""
-        return np.eye(self.N) - scipy.linalg.block_diag(*(np.outer(g, self.model.C) for g in g_m))
+        n = self.network.n
+        slots = np.arange(n)
+        blocks = np.zeros((n, 3, n, 3))
+        blocks[slots, :, slots, :] = g_m[:, :, None] * self.model.C[0]
+        return np.eye(self.N) - blocks.reshape(self.N, self.N)
 
     def fixed_modes(self, seed: int = 0, trials: int = 3, separable: bool = False) -> np.ndarray:
         """Eigenvalues on or outside the unit circle that no block-diagonal gain moves.
@@ -315,10 +325,10 @@ class ErrorModel:
         n = self.network.n
         variances = np.empty((n, n, 3))  # [vehicle, target, state]
         for m in range(n):
-            F = self.target_closed_loop(m, g[m])
+            Z, M, Q = self.target_system(m, g[m], input_variance, noise_variance)
+            F = Z @ M
             if spectral_radius(F) >= 1.0 - RHO_TOLERANCE:
                 raise ValueError("the error dynamics are not Schur stable: no steady state")
-            Q = self.target_noise_covariance(g[m], input_variance, noise_variance)
             variances[:, m] = np.diag(scipy.linalg.solve_discrete_lyapunov(F, Q)).reshape(n, 3)
         return variances.reshape(n, self.N)
 
@@ -367,10 +377,11 @@ class CentralizedKalman:
         return mse_by_state(np.diag(self.P), self.C.shape[0])
 
 
+@functools.lru_cache(maxsize=16)  # every cost evaluation of a design weighs by its P
 def per_vehicle_filter(
     model: VehicleModel, input_variance: float, noise_variance: float
 ) -> CentralizedKalman:
-    """One vehicle's steady-state Kalman filter.
+    """One vehicle's steady-state Kalman filter (its arrays are shared: do not modify them).
 
     Vehicles move and sense independently, so the centralized filter of a
     platoon is ``n`` copies of it: its ``P`` is every vehicle's block.

@@ -122,10 +122,13 @@ def h2_cost(
     terms = [] if discounted_only else [(1.0, 1.0)]
     if max_rho is not None:
         terms.append((max_rho, BARRIER))
+    B = error_model.model.B
+    Qbar = input_variance * np.kron(np.ones((n, n)), B @ B.T)
     value, gradient_g, gradient_w = 0.0, np.zeros_like(g), np.zeros((n, n, n))
     for m in range(n):
+        system = error_model.target_system(m, g[m], input_variance, noise_variance)
         for scale, weight in terms:
-            target = _target_terms(error_model, m, g[m], input_variance, noise_variance, Omega, scale)
+            target = _target_terms(error_model, system, g[m], Qbar, noise_variance, Omega, scale)
             if target is None:
                 return np.inf, np.zeros_like(g), np.zeros((n, n, n))
             value += weight * target[0]
@@ -135,22 +138,20 @@ def h2_cost(
     return value, gradient_g * hears[:, :, None], gradient_w * pattern
 
 
-def _target_terms(error_model, m, g_m, input_variance, noise_variance, Omega, scale):
-    """Target ``m``'s ``tr(Omega P_m)`` and its gradients in ``g_m`` and ``W_m``, for ``F_m / scale``.
+def _target_terms(error_model, system, g_m, Qbar, noise_variance, Omega, scale):
+    """One target's ``tr(Omega P_m)`` and its gradients in ``g_m`` and ``W_m``, for ``F_m / scale``.
 
-    None when ``F_m / scale`` is not Schur stable.
+    ``system`` is the target's ``(Z_m, M_m, noise covariance)``; None when
+    ``F_m / scale`` is not Schur stable.
     """
     n, A = error_model.network.n, error_model.model.A
-    M = np.kron(error_model.consensus[m], A) / scale
-    Z = error_model.correction(g_m)
+    Z, M, Q = system
+    M = M / scale
     F = Z @ M
     if spectral_radius(F) >= 1.0 - RHO_TOLERANCE:
         return None
-    P = scipy.linalg.solve_discrete_lyapunov(
-        F, error_model.target_noise_covariance(g_m, input_variance, noise_variance)
-    )
+    P = scipy.linalg.solve_discrete_lyapunov(F, Q)
     S = scipy.linalg.solve_discrete_lyapunov(F.T, np.diag(Omega))
-    Qbar = input_variance * np.kron(np.ones((n, n)), error_model.model.B @ error_model.model.B.T)
     dZ = (2 * S @ (Z @ Qbar + F @ P @ M.T)).reshape(n, 3, n, 3)
     slots = np.arange(n)
     gradient_g = -dZ[slots, :, slots, 0] + 2 * noise_variance * (S @ g_m.reshape(-1)).reshape(n, 3)
@@ -219,28 +220,31 @@ class _Packing:
     ``theta[i, :]`` for all targets, ``average`` none (the start weights stay).
     """
 
-    def __init__(self, error_model: ErrorModel, consensus: str) -> None:
+    def __init__(self, error_model: ErrorModel, consensus: str, start_weights: np.ndarray) -> None:
         n = error_model.network.n
-        self.n, self.consensus = n, consensus
-        self.hears = (error_model.network.W > 0).T
+        self.n, self.consensus, self.start_weights = n, consensus, start_weights
         self.links = error_model.network.W > 0
+        self.hears = self.links.T
+        # One (n, n) layer of logits per free W: none, one for all targets, or one per target.
         self.logit_mask = {
             "average": np.zeros((0, n, n), bool),
             "shared": self.links[None],
             "per-target": np.broadcast_to(self.links, (n, n, n)),
         }[consensus]
 
-    def pack(self, g: np.ndarray, weights: np.ndarray) -> np.ndarray:
-        weights = weights[: len(self.logit_mask)]
+    def pack(self, g: np.ndarray) -> np.ndarray:
+        """Gains ``g`` and the start weights as the vector L-BFGS-B moves."""
+        weights = self.start_weights[: len(self.logit_mask)]  # the free layers (shared: all alike)
         logits = np.log(np.where(weights > 0, weights, 1.0))
         return np.concatenate([g[self.hears].ravel(), logits[self.logit_mask]])
 
-    def unpack(self, x: np.ndarray, start_weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gains ``g[m, i]`` and weights ``w[m, i, j]`` of a packed vector."""
         g = np.zeros((self.n, self.n, 3))
         count = 3 * int(self.hears.sum())
         g[self.hears] = x[:count].reshape(-1, 3)
         if self.consensus == "average":
-            return g, start_weights
+            return g, self.start_weights
         logits = np.full(self.logit_mask.shape, -np.inf)
         logits[self.logit_mask] = x[count:]
         weights = np.exp(logits - logits.max(axis=2, keepdims=True))
@@ -312,10 +316,10 @@ def _design_from(
 ):
     """One L-BFGS-B design (after the rho homotopy, if bounded) from the given start weights."""
     network, model = error_model.network, error_model.model
-    packing = _Packing(error_model, consensus)
+    packing = _Packing(error_model, consensus, start_weights)
 
     def cost(x: np.ndarray, bound: float | None, discounted_only: bool) -> tuple[float, np.ndarray]:
-        g, weights = packing.unpack(x, start_weights)
+        g, weights = packing.unpack(x)
         value, gradient_g, gradient_w = h2_cost(
             ErrorModel(model, network, weights), g, input_variance, noise_variance, bound, discounted_only
         )
@@ -340,11 +344,11 @@ def _design_from(
         )
 
     def rho_of(x: np.ndarray) -> float:
-        g, weights = packing.unpack(x, start_weights)
+        g, weights = packing.unpack(x)
         designed = ErrorModel(model, network, weights)
         return designed.rho(designed.separable_gains(g))
 
-    x = packing.pack(local_kalman_gains(error_model, input_variance, noise_variance), start_weights)
+    x = packing.pack(local_kalman_gains(error_model, input_variance, noise_variance))
     iterations = 0
     if max_rho is not None:
         # Homotopy: minimise the covariance discounted just above the current rho, which pulls
@@ -358,7 +362,7 @@ def _design_from(
         else:
             raise ValueError(f"could not bring rho below {max_rho} (reached {rho:.3f})")
     result = minimise(x, max_rho)
-    g, weights = packing.unpack(result.x, start_weights)
+    g, weights = packing.unpack(result.x)
     designed = ErrorModel(model, network, np.array(weights))
     gains = designed.separable_gains(g)
     H = designed.selections()
