@@ -22,7 +22,7 @@ from plant_sim.plant import Plant
 from platoon.config import Config, ConfigError
 from platoon.process_args import exit_with, load_process_config, process_parser, setup_logging
 from platoon.scenario import Event, load_scenario
-from platoon.transport import Inbox, LivelinessWatch, Node, open_node, stop_on_signals
+from platoon.transport import LivelinessWatch, Node, open_node, stop_on_signals
 from platoon.wire import Estimate, Fault, Keys, Measurement, Stop, Truth
 
 __all__ = ["main"]
@@ -30,30 +30,52 @@ __all__ = ["main"]
 log = logging.getLogger("platoon")
 
 
-def _wait_for_estimates(
-    node: Node, inbox: Inbox, watch: LivelinessWatch, k: int, timeout: float, stop: threading.Event
-) -> None:
-    """Block until every vehicle alive at the start of step ``k`` (and still alive) has estimated it.
+class EstimateWatch:
+    """The vehicles that have published their estimate of the current step (a subscription callback).
 
-    A vehicle that joins during the step is not waited for: it has missed the step's measurement.
+    It wakes the plant once per step, when the last vehicle it waits for has
+    been heard, not at every estimate.
     """
-    heard: set[str] = set()
-    started = {role for role in watch.roles() if role.startswith("vehicle-")}
-    deadline = time.monotonic() + timeout
-    while not stop.is_set():
-        waiting = (started & watch.roles()) - heard
-        if not waiting:
-            return
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            node.counts["late"] += len(waiting)
-            log.warning("step %d: no estimate from %s within %.1f s", k, sorted(waiting), timeout)
-            return
-        item = inbox.get(timeout=min(remaining, 0.05))  # wake up to notice a vanished vehicle
-        if item is not None:
-            message = node.decode(*item)
-            if isinstance(message, Estimate) and message.k == k:
-                heard.add(f"vehicle-{message.vehicle}")
+
+    def __init__(self, node: Node, watch: LivelinessWatch) -> None:
+        self._node, self._watch = node, watch
+        self._heard_all = threading.Condition()
+        self._k = 0
+        self._waiting: set[str] = set()
+
+    def __call__(self, key: str, payload: bytes) -> None:
+        message = self._node.decode(key, payload)
+        with self._heard_all:
+            if isinstance(message, Estimate) and message.k == self._k:
+                self._waiting.discard(f"vehicle-{message.vehicle}")
+                if not self._waiting:
+                    self._heard_all.notify()
+
+    def expect(self, k: int) -> None:
+        """Wait for step ``k``'s estimates from every vehicle alive now (before its measurements go out).
+
+        A vehicle that joins during the step is not waited for: it has missed the step's measurement.
+        """
+        with self._heard_all:
+            self._k = k
+            self._waiting = {role for role in self._watch.roles() if role.startswith("vehicle-")}
+
+    def wait(self, timeout: float, stop: threading.Event) -> None:
+        """Block until every expected vehicle that is still alive has estimated the step, or ``timeout``."""
+        deadline = time.monotonic() + timeout
+        with self._heard_all:
+            while not stop.is_set():
+                self._waiting &= self._watch.roles()
+                if not self._waiting:
+                    return
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    self._node.counts["late"] += len(self._waiting)
+                    log.warning(
+                        "step %d: no estimate from %s within %.1f s", self._k, sorted(self._waiting), timeout
+                    )
+                    return
+                self._heard_all.wait(min(remaining, 0.05))  # wake up to notice a vanished vehicle
 
 
 def main(
@@ -78,9 +100,9 @@ def main(
         stop_on_signals() as stop,
         open_node(keys, "plant", config.zenoh, connect, config.deployment.startup_timeout) as node,
     ):
-        inbox = Inbox()
-        node.subscribe(keys.all_estimates, inbox)
         watch = LivelinessWatch(node.session, keys)
+        estimates = EstimateWatch(node, watch)
+        node.subscribe(keys.all_estimates, estimates)
         node.announce()
         startup_ends = time.monotonic() + config.deployment.startup_timeout
         while not (stop.is_set() or watch.wait_for(expected, 0.1)):
@@ -102,11 +124,13 @@ def main(
                     "step %d: %s %d -> %d from step %d", k, fault.action, fault.src, fault.dst, fault.k
                 )
                 node.put(keys.fault, fault)
-            node.put(keys.truth, Truth(k, t, vehicles, plant.x))
+            if pace == "lockstep":
+                estimates.expect(k)
             for slot, vehicle in enumerate(vehicles):
                 node.put(keys.meas(vehicle), Measurement(k, t, float(y[slot])))
+            node.put(keys.truth, Truth(k, t, vehicles, plant.x))  # last: no vehicle waits for it
             if pace == "lockstep":
-                _wait_for_estimates(node, inbox, watch, k, config.deployment.step_timeout, stop)
+                estimates.wait(config.deployment.step_timeout, stop)
             else:
                 stop.wait(max(0.0, start + t - time.monotonic()))
         node.put(keys.stop, Stop(plant.k))

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
 import signal
 import threading
-from collections import Counter
-from collections.abc import Iterator
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import zenoh
@@ -22,9 +22,9 @@ from platoon.config import ZenohSettings
 from platoon.wire import ENCODING, Keys, Message, Stats, WireError, decode, encode
 
 __all__ = [
-    "Inbox",
     "LivelinessWatch",
     "Node",
+    "Recorder",
     "TransportError",
     "open_node",
     "stop_on_signals",
@@ -57,25 +57,23 @@ def zenoh_config(
     return config
 
 
-class Inbox:
-    """A thread-safe queue that Zenoh callbacks fill with ``(key, payload)`` pairs.
+class Recorder:
+    """Keeps each message received as ``(key, receive time in ns, payload)``; a ``subscribe`` callback.
 
-    Callbacks run on Zenoh's threads; the process loop reads the queue with a
-    timeout, so no Zenoh object is touched from two threads at once.
+    For a reader that takes messages in batches (the logger): nothing wakes it
+    per message, which on a busy machine costs more than the message itself.
     """
 
     def __init__(self) -> None:
-        self._queue: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self._samples: deque[tuple[str, int, bytes]] = deque()
 
-    def __call__(self, sample: zenoh.Sample) -> None:
-        self._queue.put((str(sample.key_expr), sample.payload.to_bytes()))
+    def __call__(self, key: str, payload: bytes) -> None:
+        self._samples.append((key, time.time_ns(), payload))
 
-    def get(self, timeout: float) -> tuple[str, bytes] | None:
-        """The next message, or None after ``timeout`` seconds."""
-        try:
-            return self._queue.get(timeout=max(timeout, 0.0))
-        except queue.Empty:
-            return None
+    def drain(self) -> list[tuple[str, int, bytes]]:
+        """Every sample received since the last call, in arrival order."""
+        samples = self._samples
+        return [samples.popleft() for _ in range(len(samples))]
 
 
 @contextmanager
@@ -98,7 +96,7 @@ class LivelinessWatch:
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys) -> None:
-        self._roles: set[str] = set()
+        self._roles: frozenset[str] = frozenset()  # replaced, never changed: readers need no lock
         self._changed = threading.Condition()
         self._subscriber = session.liveliness().declare_subscriber(
             keys.all_alive, self._on_sample, history=True
@@ -108,14 +106,14 @@ class LivelinessWatch:
         role = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._changed:
             if sample.kind == zenoh.SampleKind.PUT:
-                self._roles.add(role)
+                self._roles = self._roles | {role}
             else:
-                self._roles.discard(role)
+                self._roles = self._roles - {role}
             self._changed.notify_all()
 
     def roles(self) -> frozenset[str]:
-        with self._changed:
-            return frozenset(self._roles)
+        """The roles alive now; the same object until the next change."""
+        return self._roles
 
     def wait_for(self, roles: set[str], timeout: float) -> bool:
         """Wait until every role in ``roles`` is alive; False after ``timeout`` seconds."""
@@ -157,9 +155,17 @@ class Node:
         self._publishers[key].put(encode(message))
         self.counts["sent"] += 1
 
-    def subscribe(self, key: str, inbox: Inbox) -> None:
-        """Deliver every sample on ``key`` (a key expression) to ``inbox``."""
-        self._declared.append(self.session.declare_subscriber(key, inbox))
+    def subscribe(self, key: str, on_message: Callable[[str, bytes], None]) -> None:
+        """Call ``on_message(key, payload)`` for every sample on ``key`` (a key expression).
+
+        It runs on one of Zenoh's threads, possibly beside the callbacks of the
+        node's other subscriptions.
+        """
+
+        def deliver(sample: zenoh.Sample) -> None:
+            on_message(str(sample.key_expr), sample.payload.to_bytes())
+
+        self._declared.append(self.session.declare_subscriber(key, deliver))
 
     def announce(self) -> None:
         """Declare this role's liveliness token; call it once the subscriptions are in place."""

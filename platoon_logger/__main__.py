@@ -15,7 +15,7 @@ from pathlib import Path
 
 from platoon.config import Config
 from platoon.process_args import exit_with, load_process_config, process_parser, setup_logging
-from platoon.transport import Inbox, LivelinessWatch, open_node, stop_on_signals
+from platoon.transport import LivelinessWatch, Recorder, open_node, stop_on_signals
 from platoon.wire import Keys
 from platoon_logger.mcap_log import McapLog, Record
 from platoon_logger.rerun_view import write_recording
@@ -27,6 +27,8 @@ __all__ = ["main"]
 STOP_GRACE = 2.0
 #: ... and it ends only once nothing has arrived for this long (a replay has no live processes).
 QUIET = 0.3
+#: Seconds between two batches of received messages written to the MCAP file.
+BATCH_PERIOD = 0.01
 
 
 def main(
@@ -48,31 +50,30 @@ def main(
             stop_on_signals() as stop,
             open_node(keys, "logger", config.zenoh, connect, config.deployment.startup_timeout) as node,
         ):
-            inbox = Inbox()
-            node.subscribe(keys.everything, inbox)
+            recorder = Recorder()
+            node.subscribe(keys.everything, recorder)
             watch = LivelinessWatch(node.session, keys)
             node.announce()
             ends_at, last_message = None, time.monotonic()
             stats_prefix = keys.stats("")
             seen: set[str] = set()  # every process that was alive during the run
-            while not stop.is_set():
+            while not stop.wait(BATCH_PERIOD):
                 seen |= watch.roles() - {"logger"}
+                # Decoding waits for the end: during the run the logger only stores bytes.
+                batch = [Record(*sample) for sample in recorder.drain()]
+                for record in batch:
+                    log.write(record)
+                    if record.topic.startswith(stats_prefix):
+                        stats_from.add(record.topic[len(stats_prefix) :])
+                    elif ends_at is None and record.topic == keys.stop:
+                        ends_at = time.monotonic() + STOP_GRACE
+                records += batch
+                node.counts["received"] += len(batch)
+                if batch:
+                    last_message = time.monotonic()
                 quiet = time.monotonic() - last_message > QUIET
                 if ends_at is not None and ((seen <= stats_from and quiet) or time.monotonic() > ends_at):
                     break
-                item = inbox.get(timeout=0.1)
-                if item is None:
-                    continue
-                last_message = time.monotonic()
-                # Decoding waits for the end: during the run the logger only stores bytes.
-                record = Record(item[0], time.time_ns(), item[1])
-                log.write(record)
-                records.append(record)
-                node.counts["received"] += 1
-                if record.topic.startswith(stats_prefix):
-                    stats_from.add(record.topic[len(stats_prefix) :])
-                elif ends_at is None and record.topic == keys.stop:
-                    ends_at = time.monotonic() + STOP_GRACE
             watch.undeclare()
     finally:
         log.close()

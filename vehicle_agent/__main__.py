@@ -16,7 +16,7 @@ from plant_sim.plant import planned_formation
 from platoon.config import Config
 from platoon.gainbook import load_vehicle_gains
 from platoon.process_args import exit_with, load_process_config, parse_loss, process_parser, setup_logging
-from platoon.transport import Inbox, LivelinessWatch, open_node, stop_on_signals
+from platoon.transport import LivelinessWatch, open_node, stop_on_signals
 from platoon.wire import Keys
 from vehicle_agent.agent import VehicleAgent
 
@@ -38,15 +38,14 @@ def main(config: Config, run: str, vehicle: int, gains: Path, connect: str, pace
         node.count_rejections_on(
             frozenset(keys.link(j, vehicle) for j in config.network.in_neighbors(vehicle) if j != vehicle)
         )
-        inbox = Inbox()
-        for key in (keys.meas(vehicle), keys.links_to(vehicle), keys.stop, keys.all_topology, keys.fault):
-            node.subscribe(key, inbox)
         watch = LivelinessWatch(node.session, keys)
         # The tokens already declared arrive as the watch's history: wait for them before the first step.
         watch.wait_for({"plant"}, config.deployment.startup_timeout)
         agent = VehicleAgent(node, config, book, prior, watch, wait, gaps=pace == "lockstep")
+        for key in (keys.meas(vehicle), keys.links_to(vehicle), keys.stop, keys.all_topology, keys.fault):
+            node.subscribe(key, agent.on_message)
         node.announce()
-        agent.run(inbox, stop)
+        agent.run(stop)
         watch.undeclare()
     return 0
 

@@ -41,13 +41,13 @@ import numpy as np
 
 from platoon.config import Config
 from platoon.graph import scenario_id, surviving_network
-from platoon.transport import Inbox, LivelinessWatch, Node
+from platoon.transport import LivelinessWatch, Node
 from platoon.wire import ANNOUNCE, Estimate, Fault, LinkGap, LinkMessage, Measurement, Stop, Topology
 from vehicle_agent.faults import LinkDropper
 from vehicle_agent.observer import LocalObserver, observer_step
 from vehicle_agent.topology import project_estimate, restrict_observer
 
-__all__ = ["STEP_WINDOW", "SWITCH_DELAY", "VehicleAgent", "design_local_observer"]
+__all__ = ["POLL", "STEP_WINDOW", "SWITCH_DELAY", "VehicleAgent", "design_local_observer"]
 
 log = logging.getLogger("platoon")
 
@@ -56,6 +56,8 @@ STEP_WINDOW = 64
 #: A link's change takes effect this many steps after its receiver announced it, so every
 #: vehicle has heard the announcement and all switch at the same sample.
 SWITCH_DELAY = 2
+#: Seconds between two looks at the liveliness of the in-neighbours a step waits for.
+POLL = 0.05
 
 
 def design_local_observer(config: Config, vehicle: int, dead: frozenset, down: frozenset) -> LocalObserver:
@@ -135,6 +137,12 @@ class VehicleAgent:
         self._designs: dict[str, Future] = {}
         self._failed_designs: set[str] = set()
         self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
+        self._running: tuple[int, float] | None = None  # (k, y) of the step waiting for its inputs
+        self._deadline: float | None = None  # when that step goes ahead with what arrived
+        self._wakeup = threading.Condition()  # guards all of the above against the Zenoh callbacks
+        self._wake_at = 0.0  # when run() will look again by itself
+        self._roles_seen: frozenset[str] | None = None
+        self._alive_now: frozenset[int] = frozenset()
 
     # -- receiving ---------------------------------------------------------------------------
 
@@ -188,9 +196,13 @@ class VehicleAgent:
 
     # -- topology ----------------------------------------------------------------------------
 
-    def _alive(self) -> set[int]:
+    def _alive(self) -> frozenset[int]:
         roles = self.watch.roles()
-        return {v for v in self.nominal.vehicles if f"vehicle-{v}" in roles} | {self.vehicle}
+        if roles is not self._roles_seen:  # asked several times a step; changes once in a while
+            self._roles_seen = roles
+            alive = {v for v in self.nominal.vehicles if f"vehicle-{v}" in roles}
+            self._alive_now = frozenset(alive | {self.vehicle})
+        return self._alive_now
 
     def _settle_topology(self, k: int) -> None:
         """Switch to the network of the live vehicles and working links, if it changed."""
@@ -257,19 +269,53 @@ class VehicleAgent:
 
     # -- the loop ----------------------------------------------------------------------------
 
-    def run(self, inbox: Inbox, stop: threading.Event) -> None:
-        """Process steps until the plant's stop message or a signal."""
+    def on_message(self, key: str, payload: bytes) -> None:
+        """Zenoh callback: take one message and run every step it completes.
+
+        Steps run here, on Zenoh's thread, the moment their last input arrives:
+        handing each message to another thread would cost a thread wake-up per
+        message, more than the message's own work. The lock serialises the
+        callbacks of the vehicle's several subscriptions and :meth:`run`.
+        """
+        with self._wakeup:
+            self.accept(key, payload)
+            self._advance()
+            if self.stopped or (self._deadline is not None and self._deadline < self._wake_at):
+                self._wakeup.notify()  # the loop would sleep past the deadline, or must end
+
+    def run(self, stop: threading.Event) -> None:
+        """Until the plant's stop message or a signal, end the steps whose inputs will not come.
+
+        Messages drive the steps (:meth:`on_message`); this loop wakes at the
+        running step's deadline, and every ``POLL`` seconds to notice a vanished
+        neighbour, which nobody must wait for.
+        """
         try:
-            while not (self.stopped or stop.is_set()):
-                if not self._measurements:
-                    item = inbox.get(timeout=0.1)
-                    if item is not None:
-                        self.accept(*item)
-                    continue
-                k = min(self._measurements)
-                self._step(k, self._measurements.pop(k), inbox)
+            with self._wakeup:
+                while not (self.stopped or stop.is_set()):
+                    self._advance()
+                    now = time.monotonic()
+                    self._wake_at = now + POLL if self._deadline is None else min(self._deadline, now + POLL)
+                    self._wakeup.wait(self._wake_at - now)
         finally:
             self._designer.shutdown(wait=False, cancel_futures=True)
+
+    def _advance(self) -> None:
+        """Start the next step once its measurement is in; end it once its inputs are, or at its deadline."""
+        while True:
+            if self._running is None:
+                if self.stopped or not self._measurements:
+                    return
+                k = min(self._measurements)
+                self._running = (k, self._measurements.pop(k))
+                self._settle_topology(k)
+                self._send(k, self._running[1])
+                self._deadline = time.monotonic() + self.wait
+            k, y = self._running
+            if not (self.stopped or self._inputs_in(k) or time.monotonic() >= self._deadline):
+                return
+            self._running = self._deadline = None
+            self._step(k, y)
 
     def _send(self, k: int, y: float) -> None:
         due = [fault for fault in self._faults if fault.k <= k]
@@ -288,23 +334,12 @@ class VehicleAgent:
             else:
                 self.node.put(key, LinkMessage(k, self.vehicle, y, self.xhat, self.local.vehicles))
 
-    def _wait_for_neighbours(self, k: int, inbox: Inbox) -> None:
-        deadline = time.monotonic() + self.wait
-        while not self.stopped:
-            expected = (set(self.local.in_neighbors) & self._alive()) - {self.vehicle}
-            if expected <= set(self._links[k]):
-                return
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return
-            item = inbox.get(timeout=min(remaining, 0.05))  # wake up to notice a vanished neighbour
-            if item is not None:
-                self.accept(*item)
+    def _inputs_in(self, k: int) -> bool:
+        """Whether every live in-neighbour's message for step ``k`` has arrived."""
+        expected = (set(self.local.in_neighbors) & self._alive()) - {self.vehicle}
+        return expected <= self._links[k].keys()
 
-    def _step(self, k: int, y: float, inbox: Inbox) -> None:
-        self._settle_topology(k)
-        self._send(k, y)
-        self._wait_for_neighbours(k, inbox)
+    def _step(self, k: int, y: float) -> None:
         received = self._links.pop(k, {})
         if self._fresh:  # joining a running platoon: wait for a neighbour's estimate to start from
             self._fresh = k > 1 and not self._initialise_from(received, y)
