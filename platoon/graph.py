@@ -63,13 +63,21 @@ class Network:
 
     def in_neighbors(self, vehicle: int) -> tuple[int, ...]:
         """In-neighbours of ``vehicle``, itself included, in summation order (state order)."""
-        senders = {src for src, dst in self.links if dst == vehicle} | {vehicle}
-        return tuple(v for v in self.vehicles if v in senders)
+        return self._neighbors[0].get(vehicle, ())
 
     def out_neighbors(self, vehicle: int) -> tuple[int, ...]:
         """Vehicles that ``vehicle`` sends to, in state order (itself excluded)."""
-        receivers = {dst for src, dst in self.links if src == vehicle}
-        return tuple(v for v in self.vehicles if v in receivers)
+        return self._neighbors[1].get(vehicle, ())
+
+    @cached_property
+    def _neighbors(self) -> tuple[dict[int, tuple[int, ...]], dict[int, tuple[int, ...]]]:
+        """In- and out-neighbours of every vehicle, computed once: a vehicle asks at every step."""
+        senders = {v: {src for src, dst in self.links if dst == v} | {v} for v in self.vehicles}
+        receivers = {v: {dst for src, dst in self.links if src == v} for v in self.vehicles}
+        return (
+            {v: tuple(u for u in self.vehicles if u in senders[v]) for v in self.vehicles},
+            {v: tuple(u for u in self.vehicles if u in receivers[v]) for v in self.vehicles},
+        )
 
     @cached_property
     def W(self) -> np.ndarray:

@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
+from functools import cached_property
 
 import msgpack
 import numpy as np
@@ -84,7 +85,7 @@ class Keys:
     def __post_init__(self) -> None:
         validate_run_name(self.run)
 
-    @property
+    @cached_property
     def root(self) -> str:
         return f"platoon/{self.run}"
 
@@ -235,7 +236,7 @@ Message = Measurement | Truth | LinkMessage | LinkGap | Estimate | Stop | Stats 
 
 
 def _floats(values: np.ndarray) -> list[float]:
-    return [float(v) for v in values]
+    return np.asarray(values, dtype=np.float64).tolist()
 
 
 def encode(message: Message) -> bytes:
@@ -287,9 +288,10 @@ def _finite(data: dict, name: str) -> float:
 def _vehicles(data: dict) -> tuple[int, ...]:
     value = data.get("vehicles")
     if (
-        not isinstance(value, list)
+        type(value) is not list
         or not value
-        or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value)
+        or not all(type(v) is int for v in value)  # bool is an int, but not its type
+        or min(value) < 1
         or len(set(value)) != len(value)
     ):
         raise WireError(f"'vehicles' must be a list of distinct ids >= 1, got {value!r}")
@@ -319,15 +321,15 @@ def _links(data: dict) -> tuple[tuple[int, int], ...]:
 
 def _state(data: dict, name: str, size: int) -> np.ndarray:
     value = data.get(name)
-    if not isinstance(value, list) or len(value) != size:
+    if type(value) is not list or len(value) != size:
         raise WireError(f"'{name}' must be a list of {size} numbers")
-    try:
-        array = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise WireError(f"'{name}' must hold numbers only") from None
-    if array.shape != (size,) or not np.all(np.isfinite(array)):
+    # Checked element by element in Python: for a few dozen numbers that is faster than numpy,
+    # and numpy would take a string such as "1.5" for a number.
+    if not all(type(v) is float for v in value):
+        raise WireError(f"'{name}' must hold float64 numbers only")
+    if not all(map(math.isfinite, value)):
         raise WireError(f"'{name}' must hold {size} finite numbers")
-    return array
+    return np.array(value)
 
 
 def _key_int(part: str, what: str) -> int:
