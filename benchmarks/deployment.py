@@ -4,8 +4,8 @@
 
 Everything runs on loopback in this one run, so the ratios between the rows are
 what to read on a shared machine: medians over ``--repeats`` runs.
-Step latency is, per step, the time from the logger receiving the true state to
-it receiving the last vehicle's estimate of that step.
+Step latency is, per step, the time from the logger receiving the step's first
+measurement to it receiving the last vehicle's estimate of that step.
 """
 
 from __future__ import annotations
@@ -114,16 +114,17 @@ def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dic
     ]
     subprocess.run(command, check=True, capture_output=True, cwd=REPO)
     records, _ = read_records(out / "traffic.mcap")
-    truth, last_estimate = {}, {}
+    first_measurement, last_estimate = {}, {}
     for record in records:
-        if record.topic.endswith("/plant/truth"):
-            truth[msgpack.unpackb(record.data)["k"]] = record.log_time
+        if "/plant/meas/" in record.topic:
+            k = msgpack.unpackb(record.data)["k"]
+            first_measurement[k] = min(first_measurement.get(k, record.log_time), record.log_time)
         elif "/est/" in record.topic:
             k = msgpack.unpackb(record.data)["k"]
             last_estimate[k] = max(last_estimate.get(k, 0), record.log_time)
-    steps_done = sorted(k for k in last_estimate if k in truth)
-    latency = np.array([(last_estimate[k] - truth[k]) / 1e6 for k in steps_done])
-    span = (truth[steps_done[-1]] - truth[steps_done[0]]) / 1e9
+    steps_done = sorted(k for k in last_estimate if k in first_measurement)
+    latency = np.array([(last_estimate[k] - first_measurement[k]) / 1e6 for k in steps_done])
+    span = (first_measurement[steps_done[-1]] - first_measurement[steps_done[0]]) / 1e9
     summary = json.loads((out / "summary.json").read_text())["scenarios"][0]
     missed = sum(c.get("missed", 0) for c in summary["deployment"]["stats"].values())
     late = summary["deployment"]["stats"].get("plant", {}).get("late", 0)
