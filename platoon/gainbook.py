@@ -37,7 +37,6 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from platoon.ccl import design_ccl_min_rho
 from platoon.config import Config
 from platoon.estimation import ErrorModel, information_limit_mse, mse_by_state, per_vehicle_filter
 from platoon.graph import Network, Scenario, failure_scenarios
@@ -114,6 +113,10 @@ def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
         details = {"max_rho": settings.max_rho or None, "objective": result.objective}
         weights = result.weights
     else:
+        # Imported here: cvxpy takes about a second to import, and a vehicle that only
+        # loads its gain file (every vehicle, at every start) never designs by CCL.
+        from platoon.ccl import design_ccl_min_rho
+
         error_model.require_no_fixed_modes()
         result = design_ccl_min_rho(
             error_model,
