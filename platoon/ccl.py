@@ -28,16 +28,12 @@ from dataclasses import dataclass
 import cvxpy as cp
 import numpy as np
 
-from platoon.estimation import RHO_TOLERANCE, ErrorModel, spectral_radius
+from platoon.estimation import RHO_TOLERANCE, DesignError, ErrorModel, spectral_radius
 
-__all__ = ["CCLResult", "DesignError", "design_ccl", "design_ccl_min_rho"]
+__all__ = ["CCLResult", "design_ccl", "design_ccl_min_rho"]
 
 #: Margin that stands in for the strict inequalities of the LMIs.
 _STRICT = 1e-7
-
-
-class DesignError(RuntimeError):
-    """The gain design found no gain meeting its target."""
 
 
 @dataclass(frozen=True)

@@ -20,10 +20,9 @@ from pathlib import Path
 
 import zenoh
 
-from platoon.ccl import DesignError
 from platoon.compose import render_compose
 from platoon.config import CONSENSUS, Config, ConfigError, dump_toml, load_config, parse_config
-from platoon.estimation import FixedModeError
+from platoon.estimation import DesignError, FixedModeError
 from platoon.gainbook import (
     GainBookError,
     is_current,

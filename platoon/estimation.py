@@ -48,6 +48,7 @@ from platoon.model import VehicleModel, selection_rows
 __all__ = [
     "RHO_TOLERANCE",
     "CentralizedKalman",
+    "DesignError",
     "ErrorModel",
     "FixedModeError",
     "information_limit_mse",
@@ -59,6 +60,10 @@ __all__ = [
 #: Eigenvalues within this distance of the unit circle count as on it. The double
 #: integrator makes ``W kron A_g`` report ``1 + 4.5e-9`` in floating point.
 RHO_TOLERANCE = 1e-6
+
+
+class DesignError(RuntimeError):
+    """The gain design found no gain meeting its target."""
 
 
 class FixedModeError(ValueError):
