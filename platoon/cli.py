@@ -10,10 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
+import socket
 import sys
-import tempfile
 import tomllib
+import urllib.parse
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -47,15 +47,18 @@ from platoon.transport import LivelinessWatch, zenoh_config
 from platoon.wire import FAULT_ACTIONS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import read_metadata, read_records
-from platoon_logger.replay import open_recorded_run, republish
+from platoon_logger.replay import RecordedRun, open_recorded_run, republish
 from platoon_logger.report import write_report, write_run_outputs
-from platoon_logger.rerun_view import write_recording
+from platoon_logger.rerun_view import stream_recording, write_recording
 from platoon_logger.traffic import RunTraffic
+from platoon_logger.viewer import ViewerError, require_display, spawn_viewer
 
 __all__ = ["main"]
 
 #: Scenarios ``platoon simulate --scenario all`` runs: the paper's three experiments.
 PAPER_SCENARIOS = ("nominal", "link-1-3", "node-3")
+#: ``--rerun`` given without a URL: spawn a viewer.
+SPAWN = "spawn"
 
 
 def _say(message: str) -> None:
@@ -297,35 +300,76 @@ def _progress(label: str) -> Callable[[int, int], None]:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
+    if args.screenshot is not None and args.rerun != SPAWN:
+        raise ConfigError("--screenshot goes with --rerun and no URL: the viewer it spawns takes the picture")
+    # Checked before the log is decoded, which takes a while for a long run.
+    if args.rerun == SPAWN:
+        if args.screenshot is None:
+            require_display()
+    elif args.rerun is not None:
+        _require_viewer_at(args.rerun)
     recorded = open_recorded_run(args.mcap, args.config)
     if recorded.recovered:
         _say(f"{args.mcap} was not finished (killed logger?): recovered {len(recorded.records)} messages")
-    keys = Keys(recorded.run)
     if args.zenoh:
-        if not args.connect:
-            raise ConfigError("--zenoh needs --connect ENDPOINT (the router of the live platoon or logger)")
-        target = Keys(args.run or recorded.run)
-        try:
-            session = zenoh.open(zenoh_config("client", 500, connect=[args.connect], connect_timeout_ms=5000))
-        except zenoh.ZError:
-            raise LaunchError(f"no router answers at {args.connect}") from None
-        with session:
-            if args.wait_for:
-                watch = LivelinessWatch(session, target)
-                if not watch.wait_for({args.wait_for}, timeout=30):
-                    _say(f"no {args.wait_for} in run {target.run!r} after 30 s: replaying anyway")
-                watch.undeclare()
-            count = republish(session, recorded.records, keys, target, args.speed, _progress("replay"))
-        print(f"replayed {count} messages of run {recorded.run!r} as run {target.run!r}")
-        return 0
-    traffic = RunTraffic.from_records(keys, recorded.records, _progress("decoding"))
+        return _replay_onto_zenoh(args, recorded)
+    return _replay_into_rerun(args, recorded)
+
+
+def _replay_onto_zenoh(args: argparse.Namespace, recorded: RecordedRun) -> int:
+    if not args.connect:
+        raise ConfigError("--zenoh needs --connect ENDPOINT (the router of the live platoon or logger)")
+    target = Keys(args.run or recorded.run)
+    try:
+        session = zenoh.open(zenoh_config("client", 500, connect=[args.connect], connect_timeout_ms=5000))
+    except zenoh.ZError:
+        raise LaunchError(f"no router answers at {args.connect}") from None
+    with session:
+        if args.wait_for:
+            watch = LivelinessWatch(session, target)
+            if not watch.wait_for({args.wait_for}, timeout=30):
+                _say(f"no {args.wait_for} in run {target.run!r} after 30 s: replaying anyway")
+            watch.undeclare()
+        count = republish(
+            session, recorded.records, Keys(recorded.run), target, args.speed, _progress("replay")
+        )
+    print(f"replayed {count} messages of run {recorded.run!r} as run {target.run!r}")
+    return 0
+
+
+def _replay_into_rerun(args: argparse.Namespace, recorded: RecordedRun) -> int:
+    traffic = RunTraffic.from_records(Keys(recorded.run), recorded.records, _progress("decoding"))
     if args.save:
         write_recording(args.save, recorded.run, recorded.config, traffic)
         print(f"wrote {args.save}")
         return 0
-    with tempfile.TemporaryDirectory() as scratch:
-        path = write_recording(Path(scratch) / f"{recorded.run}.rrd", recorded.run, recorded.config, traffic)
-        return subprocess.call([str(Path(sys.executable).with_name("rerun")), str(path)])
+    if args.rerun != SPAWN:
+        stream_recording(args.rerun, recorded.run, recorded.config, traffic)
+        print(f"sent run {recorded.run!r} to the Rerun viewer at {args.rerun}")
+        return 0
+    headless = args.screenshot is not None
+    with spawn_viewer(headless, args.window_size if headless else None) as viewer:
+        _say(f"Rerun viewer: pid {viewer.process.pid}, {viewer.url}")
+        last_step = stream_recording(viewer.url, recorded.run, recorded.config, traffic)
+        if headless:
+            viewer.wait_until_showing(last_step)
+            taken = viewer.save_screenshot(args.screenshot)
+            print(f"wrote {args.screenshot}: steps 0-{last_step} of run {recorded.run!r}")
+            _say(f"the viewer's picture settled after {taken} screenshots")
+        else:
+            print(f"showing run {recorded.run!r} in the Rerun viewer")
+    return 0
+
+
+def _require_viewer_at(url: str) -> None:
+    """Fail clearly unless something listens at the viewer URL (the SDK would drop the data silently)."""
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or not parts.hostname or not parts.port:
+        raise ConfigError(f"--rerun URL must look like rerun+http://HOST:PORT/proxy, got {url!r}")
+    try:
+        socket.create_connection((parts.hostname, parts.port), timeout=5).close()
+    except OSError:
+        raise LaunchError(f"no Rerun viewer answers at {url}") from None
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -408,6 +452,13 @@ def _cmd_network_design(args: argparse.Namespace) -> int:
         f"{written.network.node_connectivity()}, link connectivity {written.network.link_connectivity()}"
     )
     return 0
+
+
+def _window_size(text: str) -> str:
+    width, _, height = text.partition("x")
+    if not (width.isdigit() and height.isdigit() and int(width) >= 100 and int(height) >= 100):
+        raise argparse.ArgumentTypeError(f"must be WIDTHxHEIGHT in pixels, at least 100x100, got {text!r}")
+    return text
 
 
 def _positive_int(text: str) -> int:
@@ -513,9 +564,25 @@ def _parser() -> argparse.ArgumentParser:
     )
     replay.add_argument("mcap", type=Path, help="the run's traffic.mcap")
     where = replay.add_mutually_exclusive_group(required=True)
-    where.add_argument("--rerun", action="store_true", help="show it in the Rerun viewer (spawned)")
+    where.add_argument(
+        "--rerun",
+        nargs="?",
+        const=SPAWN,
+        metavar="URL",
+        help="show it in a Rerun viewer spawned on this machine, or in the one at URL "
+        "(rerun+http://HOST:PORT/proxy, e.g. started with `rerun --port PORT`)",
+    )
     where.add_argument("--save", type=Path, help="write the Rerun recording to this .rrd file (headless)")
     where.add_argument("--zenoh", action="store_true", help="republish it on its keys at its recorded timing")
+    replay.add_argument(
+        "--screenshot", type=Path, help="--rerun: spawn a headless viewer, save a PNG of it here, end it"
+    )
+    replay.add_argument(
+        "--window-size",
+        type=_window_size,
+        default="1600x1000",
+        help="--screenshot: size of the viewer, WIDTHxHEIGHT",
+    )
     replay.add_argument("--config", type=Path, help="config of the run (when the MCAP holds none)")
     replay.add_argument("--connect", help="--zenoh: router endpoint to publish through")
     replay.add_argument("--run", type=run_name_argument, help="--zenoh: publish under this run name instead")
@@ -561,7 +628,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return args.run_command(args)
-    except (ConfigError, GainBookError, NetworkError, FixedModeError, LaunchError) as error:
+    except (ConfigError, GainBookError, NetworkError, FixedModeError, LaunchError, ViewerError) as error:
         _say(f"platoon: error: {error}")
         return 2
     except DesignError as error:

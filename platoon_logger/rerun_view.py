@@ -28,7 +28,7 @@ from platoon.model import state_indices
 from platoon.wire import ANNOUNCE
 from platoon_logger.traffic import RunTraffic
 
-__all__ = ["write_recording"]
+__all__ = ["log_run", "stream_recording", "write_recording"]
 
 #: A perfect estimate would have log10 MSE of minus infinity; plot it at this floor instead.
 _MSE_FLOOR = 1e-12
@@ -87,9 +87,32 @@ def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraf
     path = Path(path)
     recording = rr.RecordingStream("platoon", recording_id=run)
     recording.save(path)
+    log_run(recording, config, traffic)
+    recording.disconnect()
+    return path
+
+
+def stream_recording(url: str, run: str, config: Config, traffic: RunTraffic) -> int:
+    """Send ``traffic`` to the Rerun viewer (or server) at ``url``, ``rerun+http://HOST:PORT/proxy``.
+
+    Returns the last step sent.
+    """
+    recording = rr.RecordingStream("platoon", recording_id=run)
+    recording.connect_grpc(url)
+    last_step = log_run(recording, config, traffic)
+    recording.disconnect()
+    return last_step
+
+
+def log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic) -> int:
+    """Log every entity of ``traffic`` and the default blueprint to ``recording``, then flush it.
+
+    Returns the last step logged (0 for a run without estimates).
+    """
     T = config.platoon.T
     network = config.network
     _log_network(recording, network, frozenset(), frozenset(), step=0, T=T)
+    last_step = 0
     for vehicle, by_step in sorted(traffic.estimates.items()):
         # After a failure an estimate covers fewer vehicles, so build each series on its own steps.
         series: dict[str, tuple[list[int], list[float]]] = defaultdict(lambda: ([], []))
@@ -112,6 +135,7 @@ def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraf
             values.append(float(np.log10(max(np.mean((x - xhat) ** 2), _MSE_FLOOR))))
         switches = sorted({e.k for e in traffic.events if e.vehicle == vehicle and e.reason != ANNOUNCE})
         mse = dict(zip(*series[f"mse/vehicle/{vehicle}"], strict=True))
+        last_step = max(last_step, *mse)
         marked = [k for k in switches if k in mse]
         if marked:
             series[f"mse/switch/{vehicle}"] = (marked, [mse[k] for k in marked])
@@ -128,6 +152,7 @@ def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraf
                 entity, indexes=_columns(np.array(steps), T), columns=rr.Scalars.columns(scalars=values)
             )
     for event in traffic.events:
+        last_step = max(last_step, event.k)
         if event.reason != ANNOUNCE:
             _log_network(recording, network, frozenset(event.dead), frozenset(event.down), event.k, T)
         recording.set_time("step", sequence=event.k)
@@ -140,5 +165,4 @@ def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraf
         )
     recording.send_blueprint(_blueprint(network.vehicles))
     recording.flush()
-    recording.disconnect()
-    return path
+    return last_step

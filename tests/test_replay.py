@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import json
+import os
+import re
 import signal
+import socket
 import subprocess
 import sys
+import time
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import jsonschema
+import matplotlib.image
 import pytest
 from mcap.reader import make_reader
 
@@ -17,6 +24,7 @@ from platoon.launcher import free_loopback_port
 from platoon.wire import Keys
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import Record, read_records
+from platoon_logger.viewer import grpc_url
 from tests.launch import assert_rrd_verifies, rrd_entities, run_platoon
 
 
@@ -109,6 +117,136 @@ def test_replay_save_writes_a_recording_that_verifies(recorded, tmp_path):
     for v in (1, 2, 3, 4):  # every vehicle's MSE curve, marked where it switched to link-2-3
         assert {f"/mse/vehicle/{v}", f"/mse/switch/{v}", f"/events/vehicle/{v}"} <= entities, entities
     assert {"/network", "/vehicle/1/position/3/estimate", "/vehicle/1/error/3"} <= entities
+
+
+def _vulkan_driver() -> bool:
+    """Whether a Vulkan driver is installed: the headless viewer renders with it (mesa-vulkan-drivers)."""
+    return any(Path(d).glob("*.json") for d in ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d"))
+
+
+@contextmanager
+def _rerun_receiver(out: Path) -> Iterator[str]:
+    """A real ``rerun --save OUT`` listening on a free loopback port; yields its gRPC URL.
+
+    Its process group is ended on exit, also when the test failed.
+    """
+    port = free_loopback_port()
+    command = [
+        sys.executable,
+        "-m",
+        "rerun_cli",
+        "--bind",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--save",
+        str(out),
+    ]
+    receiver = subprocess.Popen(
+        command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                assert receiver.poll() is None and time.monotonic() < deadline, "the receiver did not listen"
+                time.sleep(0.05)
+        yield grpc_url(port)
+    finally:
+        os.killpg(receiver.pid, signal.SIGKILL)
+        receiver.wait()
+
+
+def _settled(path: Path, quiet: float = 1.0, timeout: float = 30) -> None:
+    """Wait until ``path`` exists and has not grown for ``quiet`` seconds."""
+    deadline, size, since = time.monotonic() + timeout, -1, time.monotonic()
+    while time.monotonic() < deadline:
+        now = path.stat().st_size if path.exists() else -1
+        if now != size:
+            size, since = now, time.monotonic()
+        elif size > 0 and time.monotonic() - since > quiet:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{path} did not settle within {timeout} s")
+
+
+def _layout(path: Path) -> tuple[set[str], int]:
+    """The data entities of a recording, and the number of views of its blueprint."""
+    entities = rrd_entities(path)
+    views = {e for e in entities if re.fullmatch(r"/view/[0-9a-f-]+", e)}
+    data = {e for e in entities if not e.startswith(("/view/", "/container/"))}
+    assert len(views) == 2 * 4 + 3 and "/mse/vehicle/1" in data, (views, data)
+    return data, len(views)
+
+
+def test_replay_rerun_streams_to_the_viewer_at_a_url(recorded, tmp_path):
+    done = _cli("replay", str(recorded), "--save", str(tmp_path / "saved.rrd"))
+    assert done.returncode == 0, done.stderr
+    with _rerun_receiver(tmp_path / "received.rrd") as url:
+        done = _cli("replay", str(recorded), "--rerun", url)
+        assert done.returncode == 0, done.stderr
+        assert f"to the Rerun viewer at {url}" in done.stdout
+        _settled(tmp_path / "received.rrd")
+    # The viewer received the saved recording's entities and as many views (blueprint ids are random).
+    assert _layout(tmp_path / "received.rrd") == _layout(tmp_path / "saved.rrd")
+
+
+@pytest.mark.skipif(
+    not _vulkan_driver(), reason="no Vulkan driver for the headless viewer (mesa-vulkan-drivers)"
+)
+def test_replay_rerun_screenshot_spawns_a_headless_viewer_and_ends_it(recorded, tmp_path):
+    shot = tmp_path / "replay.png"
+    done = _cli("replay", str(recorded), "--rerun", "--screenshot", str(shot), "--window-size", "1200x800")
+    assert done.returncode == 0, done.stderr
+    assert "steps 0-80 of run 'orig'" in done.stdout
+    image = matplotlib.image.imread(shot)
+    assert image.shape[:2] == (800, 1200)
+    assert image[..., :3].std() > 0.05  # panels with curves, not a blank window
+    pid = int(re.search(r"Rerun viewer: pid (\d+)", done.stderr).group(1))
+    assert not Path(f"/proc/{pid}").exists(), "the headless viewer outlived the command"
+
+
+def test_replay_rerun_screenshot_says_why_a_viewer_that_cannot_render_exited(recorded, tmp_path):
+    # With no Vulkan driver to be found, the viewer listens, then panics: the command must say so.
+    environment = dict(os.environ, VK_ICD_FILENAMES=str(tmp_path / "no-driver.json"))
+    command = [
+        sys.executable,
+        "-m",
+        "platoon.cli",
+        "replay",
+        str(recorded),
+        "--rerun",
+        "--screenshot",
+        "x.png",
+    ]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120, env=environment, cwd=tmp_path)
+    assert done.returncode == 2, done.stderr
+    assert "the Rerun viewer exited" in done.stderr and "mesa-vulkan-drivers" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr and not (tmp_path / "x.png").exists()
+    pid = int(re.search(r"Rerun viewer: pid (\d+)", done.stderr).group(1))
+    assert not Path(f"/proc/{pid}").exists()
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        (["--rerun"], "no display to open the viewer on"),
+        (["--rerun", "replay.rrd"], "must look like rerun+http://HOST:PORT/proxy"),
+        (["--rerun", "rerun+http://127.0.0.1:PORT/proxy"], "no Rerun viewer answers"),
+        (["--save", "x.rrd", "--screenshot", "x.png"], "--screenshot goes with --rerun and no URL"),
+        (["--rerun", "--screenshot", "x.png", "--window-size", "big"], "must be WIDTHxHEIGHT"),
+    ],
+)
+def test_replay_rerun_mistakes_get_a_clear_error_before_decoding(recorded, tmp_path, arguments, message):
+    arguments = [a.replace("PORT", str(free_loopback_port())) for a in arguments]
+    environment = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    command = [sys.executable, "-m", "platoon.cli", "replay", str(recorded), *arguments]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=60, env=environment, cwd=tmp_path)
+    assert done.returncode == 2 and message in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr and "decoding" not in done.stderr
 
 
 @pytest.mark.parametrize("kept", [0.3, 0.55, 0.7, 0.85, 0.97])
