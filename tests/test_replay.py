@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -12,13 +13,14 @@ import sys
 import time
 from collections import defaultdict
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 import jsonschema
 import matplotlib.image
 import pytest
 from mcap.reader import make_reader
+from rerun.experimental import ViewerClient
 
 from platoon.launcher import free_loopback_port
 from platoon.wire import Keys
@@ -207,6 +209,57 @@ def test_replay_rerun_screenshot_spawns_a_headless_viewer_and_ends_it(recorded, 
     assert image[..., :3].std() > 0.05  # panels with curves, not a blank window
     pid = int(re.search(r"Rerun viewer: pid (\d+)", done.stderr).group(1))
     assert not Path(f"/proc/{pid}").exists(), "the headless viewer outlived the command"
+
+
+@contextmanager
+def _virtual_display() -> Iterator[str]:
+    """A real Xvfb X server on a display number it picks itself (no TCP); yields the DISPLAY value."""
+    read_end, write_end = os.pipe()
+    server = subprocess.Popen(
+        ["Xvfb", "-displayfd", str(write_end), "-nolisten", "tcp", "-screen", "0", "1600x1000x24"],
+        pass_fds=(write_end,),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    os.close(write_end)
+    try:
+        with os.fdopen(read_end) as announced:
+            number = announced.readline().strip()
+        assert number.isdigit(), "Xvfb did not start"
+        yield f":{number}"
+    finally:
+        server.kill()
+        server.wait()
+
+
+@pytest.mark.skipif(
+    not (_vulkan_driver() and shutil.which("Xvfb")),
+    reason="needs Xvfb and a Vulkan driver (xvfb, mesa-vulkan-drivers)",
+)
+def test_replay_rerun_spawns_a_viewer_window_that_shows_the_run(recorded, tmp_path):
+    with _virtual_display() as display:
+        environment = dict(os.environ, DISPLAY=display)
+        command = [sys.executable, "-m", "platoon.cli", "replay", str(recorded), "--rerun"]
+        done = subprocess.run(command, capture_output=True, text=True, timeout=120, env=environment)
+        found = re.search(r"Rerun viewer: pid (\d+), (\S+)", done.stderr)
+        try:
+            assert done.returncode == 0 and found, done.stderr
+            assert "showing run 'orig' in the Rerun viewer" in done.stdout
+            assert b"--headless" not in Path(f"/proc/{found.group(1)}/cmdline").read_bytes()  # a window
+            # The viewer outlives the command, with the whole run and the default blueprint in it.
+            client = ViewerClient.connect(found.group(2))
+            deadline = time.monotonic() + 60
+            while True:
+                state = client.get_state()
+                steps = [t.end for r in state.recordings for t in r.timelines if t.name == "step"]
+                if steps == [80] and len(state.views) == 2 * 4 + 3:
+                    break
+                assert time.monotonic() < deadline, state
+                time.sleep(0.2)
+        finally:
+            if found:  # its own session: the viewer and the launcher it runs under
+                with suppress(ProcessLookupError):
+                    os.killpg(int(found.group(1)), signal.SIGKILL)
 
 
 def test_replay_rerun_screenshot_says_why_a_viewer_that_cannot_render_exited(recorded, tmp_path):
