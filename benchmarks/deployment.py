@@ -2,8 +2,11 @@
 
     python benchmarks/deployment.py [--steps 1000] [--repeats 3] [--out benchmarks/results/deployment.json]
 
-Everything runs on loopback in this one run, so the ratios between the rows are
-what to read on a shared machine: medians over ``--repeats`` runs.
+Every row runs in both Zenoh modes of ``[zenoh] mode``: ``client`` (every
+message through the router, the default) and ``peer`` (processes on one host
+talk directly, the router only introduces them). Everything runs on loopback in
+this one run, so the ratios between the rows are what to read on a shared
+machine: medians over ``--repeats`` runs.
 Step latency is, per step, the time from the logger receiving the step's first
 measurement to it receiving the last vehicle's estimate of that step.
 """
@@ -28,15 +31,20 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from platoon.config import load_config, parse_config  # noqa: E402
-from platoon.gainbook import write_gain_book  # noqa: E402
+from platoon.gainbook import is_current, write_gain_book  # noqa: E402
 from platoon.launcher import free_loopback_port  # noqa: E402
 from platoon.transport import zenoh_config  # noqa: E402
 from platoon_logger.mcap_log import read_records  # noqa: E402
 from tests.conftest import write_toml  # noqa: E402
 
 
-def _pong(endpoint: str, ready) -> None:
-    with zenoh.open(zenoh_config("client", 500, connect=[endpoint])) as session:
+def _session_config(mode: str, router: str) -> zenoh.Config:
+    """As the platoon's processes open theirs: a peer also listens, to be reached directly."""
+    return zenoh_config(mode, 500, listen=["tcp/127.0.0.1:0"] if mode == "peer" else None, connect=[router])
+
+
+def _pong(endpoint: str, mode: str, ready) -> None:
+    with zenoh.open(_session_config(mode, endpoint)) as session:
         publisher = session.declare_publisher("bench/pong")
         subscriber = session.declare_subscriber("bench/ping", lambda sample: publisher.put(sample.payload))
         ready.set()
@@ -44,18 +52,18 @@ def _pong(endpoint: str, ready) -> None:
         subscriber.undeclare()
 
 
-def zenoh_ping_pong(round_trips: int = 2000, payload: int = 505) -> dict:
-    """Round trip through a Python router between two processes, microseconds."""
+def zenoh_ping_pong(mode: str, round_trips: int = 2000, payload: int = 505) -> dict:
+    """Round trip between two processes, microseconds: through a Python router (client) or direct (peer)."""
     port = free_loopback_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router = zenoh.open(zenoh_config("router", 500, listen=[endpoint]))
     context = multiprocessing.get_context("spawn")
     ready = context.Event()
-    pong = context.Process(target=_pong, args=(endpoint, ready), daemon=True)
+    pong = context.Process(target=_pong, args=(endpoint, mode, ready), daemon=True)
     pong.start()
     try:
         ready.wait(30)
-        with zenoh.open(zenoh_config("client", 500, connect=[endpoint])) as session:
+        with zenoh.open(_session_config(mode, endpoint)) as session:
             replies = session.declare_subscriber("bench/pong")
             ping = session.declare_publisher("bench/ping")
             time.sleep(0.5)
@@ -84,15 +92,18 @@ def ring_with_chords(n: int) -> list[list[int]]:
     return [list(link) for link in sorted(links)]
 
 
-def make_config(directory: Path, n: int) -> Path:
+def make_config(directory: Path, n: int, mode: str = "client") -> Path:
+    """The paper's config with ``n`` vehicles and Zenoh ``mode`` (client: through the router)."""
     data = load_config(REPO / "configs" / "paper.toml").to_dict()
     data["name"] = f"bench{n}"
+    data["zenoh"]["mode"] = mode
     data["platoon"]["vehicles"] = n
     data["network"]["links"] = ring_with_chords(n) if n > 4 else data["network"]["links"]
     data["design"].update(method="h2")  # the default design, fast at any size
-    path = write_toml(directory / f"bench{n}.toml", data)
+    path = write_toml(directory / f"bench{n}-{mode}.toml", data)
     gains = directory / f"gains{n}"
-    write_gain_book(parse_config(data), gains, only=["nominal"])
+    if not is_current(parse_config(data), gains):  # shared by both modes
+        write_gain_book(parse_config(data), gains, only=["nominal"])
     return path
 
 
@@ -138,35 +149,42 @@ def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dic
 
 
 def main(steps: int, repeats: int, out: Path) -> dict:
-    results: dict = {"zenoh_round_trip": [], "runs": {}}
+    modes = ("client", "peer")
+    results: dict = {"zenoh_round_trip": {mode: [] for mode in modes}, "runs": {}}
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
-        configs = {n: make_config(scratch, n) for n in (4, 8)}
+        configs = {(n, mode): make_config(scratch, n, mode) for n in (4, 8) for mode in modes}
         for _ in range(repeats):
-            results["zenoh_round_trip"].append(zenoh_ping_pong())
-            for n, config in configs.items():
+            for mode in modes:
+                results["zenoh_round_trip"][mode].append(zenoh_ping_pong(mode))
+            for (n, mode), config in configs.items():
                 run = run_once(config, scratch / f"gains{n}", scratch / f"run{n}", steps, "lockstep")
-                results["runs"].setdefault(f"lockstep-{n}", []).append(run)
-            realtime = run_once(configs[4], scratch / "gains4", scratch / "rt4", 100, "realtime")
-            results["runs"].setdefault("realtime-4", []).append(realtime)
+                results["runs"].setdefault(f"lockstep-{n}-{mode}", []).append(run)
+            realtime = run_once(configs[4, "client"], scratch / "gains4", scratch / "rt4", 100, "realtime")
+            results["runs"].setdefault("realtime-4-client", []).append(realtime)
     median = {
         name: {key: statistics.median(r[key] for r in runs) for key in runs[0]}
         for name, runs in results["runs"].items()
     }
     ping = {
-        key: statistics.median(r[key] for r in results["zenoh_round_trip"]) for key in ("p50_us", "p99_us")
+        mode: {key: statistics.median(r[key] for r in trips) for key in ("p50_us", "p99_us")}
+        for mode, trips in results["zenoh_round_trip"].items()
     }
     results["median"] = median
     results["median_zenoh_round_trip"] = ping
-    print(f"raw Zenoh round trip via router: p50 {ping['p50_us']:.0f} us, p99 {ping['p99_us']:.0f} us")
+    for mode, row in ping.items():
+        print(f"raw Zenoh round trip, {mode}: p50 {row['p50_us']:.0f} us, p99 {row['p99_us']:.0f} us")
     print(
-        f"{'run':<14} {'steps/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'missed':>7} {'late':>5}  p50 / round trip"
+        f"{'run':<18} {'steps/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'missed':>7} {'late':>5}  step / round trip"
     )
     for name, row in median.items():
-        ratio = row["latency_p50_ms"] * 1000 / ping["p50_us"]
+        # A lockstep step's duration in raw round trips of its mode: what carries over between
+        # machines (a realtime step lasts T whatever the machine).
+        ratio = 1e6 / row["steps_per_s"] / ping[name.rsplit("-", 1)[1]]["p50_us"]
         print(
-            f"{name:<14} {row['steps_per_s']:8.0f} {row['latency_p50_ms']:8.2f} {row['latency_p99_ms']:8.2f} "
-            f"{row['missed']:7.0f} {row['late']:5.0f}  {ratio:6.1f}"
+            f"{name:<18} {row['steps_per_s']:8.0f} {row['latency_p50_ms']:8.2f} {row['latency_p99_ms']:8.2f} "
+            f"{row['missed']:7.0f} {row['late']:5.0f}  "
+            + (f"{ratio:6.1f}" if name.startswith("lockstep") else "")
         )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2) + "\n")
