@@ -10,10 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import sys
 import tomllib
-import urllib.parse
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -51,7 +49,7 @@ from platoon_logger.replay import RecordedRun, open_recorded_run, republish
 from platoon_logger.report import write_report, write_run_outputs
 from platoon_logger.rerun_view import stream_recording, write_recording
 from platoon_logger.traffic import RunTraffic
-from platoon_logger.viewer import ViewerError, require_display, spawn_viewer
+from platoon_logger.viewer import ViewerError, require_display, require_viewer_at, spawn_viewer
 
 __all__ = ["main"]
 
@@ -307,7 +305,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         if args.screenshot is None:
             require_display()
     elif args.rerun is not None:
-        _require_viewer_at(args.rerun)
+        require_viewer_at(args.rerun)
     recorded = open_recorded_run(args.mcap, args.config)
     if recorded.recovered:
         _say(f"{args.mcap} was not finished (killed logger?): recovered {len(recorded.records)} messages")
@@ -359,17 +357,6 @@ def _replay_into_rerun(args: argparse.Namespace, recorded: RecordedRun) -> int:
         else:
             print(f"showing run {recorded.run!r} in the Rerun viewer")
     return 0
-
-
-def _require_viewer_at(url: str) -> None:
-    """Fail clearly unless something listens at the viewer URL (the SDK would drop the data silently)."""
-    parts = urllib.parse.urlsplit(url)
-    if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or not parts.hostname or not parts.port:
-        raise ConfigError(f"--rerun URL must look like rerun+http://HOST:PORT/proxy, got {url!r}")
-    try:
-        socket.create_connection((parts.hostname, parts.port), timeout=5).close()
-    except OSError:
-        raise LaunchError(f"no Rerun viewer answers at {url}") from None
 
 
 def _cmd_export(args: argparse.Namespace) -> int:

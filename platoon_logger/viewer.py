@@ -15,6 +15,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.parse
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -61,6 +62,18 @@ def require_display() -> None:
             "no display to open the viewer on: use --save OUT.rrd, --screenshot PNG (headless), "
             "or --rerun URL to stream to a viewer running elsewhere"
         )
+
+
+def require_viewer_at(url: str) -> None:
+    """Raise :class:`ViewerError` unless ``url`` is a viewer URL that something listens at.
+
+    The SDK would keep retrying a URL that nobody answers, and drop the data.
+    """
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or not parts.hostname or not parts.port:
+        raise ViewerError(f"--rerun URL must look like rerun+http://HOST:PORT/proxy, got {url!r}")
+    if not _listens(parts.hostname, parts.port, timeout=5):
+        raise ViewerError(f"no Rerun viewer answers at {url}")
 
 
 @dataclass
@@ -175,7 +188,7 @@ def spawn_viewer(headless: bool, window_size: str | None = None) -> Iterator[Vie
         viewer = Viewer(process, grpc_url(port), log, headless)
         try:
             deadline = time.monotonic() + STARTUP_TIMEOUT
-            while not _listens(port):
+            while not _listens("127.0.0.1", port):
                 if process.poll() is not None:
                     raise ViewerError(f"the Rerun viewer exited at startup: {viewer.exited_because()}")
                 if time.monotonic() > deadline:
@@ -189,9 +202,9 @@ def spawn_viewer(headless: bool, window_size: str | None = None) -> Iterator[Vie
             _end(process)
 
 
-def _listens(port: int) -> bool:
+def _listens(host: str, port: int, timeout: float = 0.2) -> bool:
     try:
-        socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+        socket.create_connection((host, port), timeout=timeout).close()
     except OSError:
         return False
     return True
