@@ -130,10 +130,11 @@ def test_a_restored_link_brings_back_the_nominal_gains(fast_config_path, fast_ga
     assert [e["scenario"] for e in switches if e["vehicle"] == 1] == ["link-2-3", "nominal"]
     # The receiver no longer waits for a link it declared down, so the restored link's first
     # messages may come after their step: they must still count, or recovery drags on (or never
-    # comes) on a loaded machine.
+    # comes) on a loaded machine. The link is back after messages of `silence` consecutive steps
+    # from step 150, the last possibly a step late; one more step of slack.
     silence = load_config(fast_config_path).faults.silence_steps
     back = max(e["k"] for e in switches if e["scenario"] == "nominal")
-    assert back <= 150 + silence + SWITCH_DELAY + 5
+    assert back <= 150 + silence + SWITCH_DELAY + 3
 
 
 def test_twenty_percent_loss_on_every_link(fast_config_path, fast_gain_book, tmp_path):

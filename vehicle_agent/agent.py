@@ -13,8 +13,8 @@ Per sample ``k`` the vehicle
 Failures. A vehicle is dead while its liveliness token is absent (a kill is
 seen in milliseconds, a hang after the session lease). A link ``j -> i`` is down
 once ``i`` has missed ``silence_steps`` messages in a row from a live ``j``, and
-up again after as many arrive (late ones count, as ``i`` no longer waits for
-them); ``i`` announces its in-links' state in a topology message, in force
+up again once messages of as many consecutive steps have arrived (late ones
+count, as ``i`` no longer waits for them); ``i`` announces its in-links' state in a topology message, in force
 ``SWITCH_DELAY`` steps later, and every vehicle takes the receiver's word for
 its own in-links. On any
 change the vehicle switches, from the next sample, to the gain book's scenario
@@ -74,6 +74,18 @@ def design_local_observer(config: Config, vehicle: int, dead: frozenset, down: f
     )
 
 
+def _run_up_to(steps: set[int], k: int) -> int:
+    """Length of the run of consecutive ``steps`` that ends at ``k``.
+
+    Or at ``k - 1`` when ``k`` is missing: step k's message may still be on its way.
+    """
+    last = k if k in steps else k - 1
+    run = 0
+    while last - run in steps:
+        run += 1
+    return run
+
+
 class VehicleAgent:
     """State and loop of one vehicle.
 
@@ -127,10 +139,9 @@ class VehicleAgent:
         self._measurements: dict[int, float] = {}
         self._links: dict[int, dict[int, LinkMessage | LinkGap]] = defaultdict(dict)
         self._miss_streak: Counter[int] = Counter()
-        self._back_streak: Counter[int] = Counter()
-        # Messages on in-links declared down: nobody waits for them, so they may arrive after
-        # their step; they still show the link works (see _watch_links).
-        self._late_on_down: Counter[int] = Counter()
+        # Steps heard on each in-link declared down. Nobody waits for such a link, so its
+        # messages may arrive after their step; they still show that it works (see _watch_links).
+        self._heard_on_down: dict[int, set[int]] = defaultdict(set)
         self._dropper = LinkDropper(self.vehicle, config.faults.loss, config.seed)
         self._faults: list[Fault] = []  # received, not yet in force
         self._designer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
@@ -170,7 +181,7 @@ class VehicleAgent:
                     self.node.reject(key, "foreign", f"estimate over {message.vehicles}")
                 elif k <= self.k and (src, self.vehicle) in self._own_down():
                     if isinstance(message, LinkMessage):
-                        self._late_on_down[src] += 1
+                        self._heard_on_down[src].add(k)
                 elif self._in_window(key, k):
                     if src in self._links[k]:
                         self.node.reject(key, "duplicate", f"second message from {src} for step {k}")
@@ -407,21 +418,20 @@ class VehicleAgent:
                 continue
             heard = isinstance(received.get(j), LinkMessage)
             if (j, self.vehicle) in mine:
-                # This step's message may come after the step, as nothing waits for it: each
-                # late one counts for one step.
-                if not heard and self._late_on_down[j] > 0:
-                    self._late_on_down[j] -= 1
-                    heard = True
-                self._back_streak[j] = self._back_streak[j] + 1 if heard else 0
-                if self._back_streak[j] >= threshold:
+                steps = self._heard_on_down[j]
+                if heard:
+                    steps.add(k)
+                if _run_up_to(steps, k) >= threshold:
                     mine.discard((j, self.vehicle))
-                    self._late_on_down.pop(j, None)
+                    del self._heard_on_down[j]
                     log.warning("vehicle %d: link %d -> %d is back", self.vehicle, j, self.vehicle)
+                else:  # only the last steps can still make a run
+                    self._heard_on_down[j] = {step for step in steps if step >= k - threshold}
             else:
                 self._miss_streak[j] = 0 if heard else self._miss_streak[j] + 1
                 if self._miss_streak[j] >= threshold:
                     mine.add((j, self.vehicle))
-                    self._miss_streak[j] = self._back_streak[j] = 0
+                    self._miss_streak[j] = 0
                     log.warning("vehicle %d: link %d -> %d is silent: down", self.vehicle, j, self.vehicle)
         if mine != before:
             start = k + SWITCH_DELAY
