@@ -33,18 +33,13 @@ sys.path.insert(0, str(REPO))
 from platoon.config import load_config, parse_config  # noqa: E402
 from platoon.gainbook import is_current, write_gain_book  # noqa: E402
 from platoon.launcher import free_loopback_port  # noqa: E402
-from platoon.transport import zenoh_config  # noqa: E402
+from platoon.transport import process_session_config, zenoh_config  # noqa: E402
 from platoon_logger.mcap_log import read_records  # noqa: E402
 from tests.conftest import write_toml  # noqa: E402
 
 
-def _session_config(mode: str, router: str) -> zenoh.Config:
-    """As the platoon's processes open theirs: a peer also listens, to be reached directly."""
-    return zenoh_config(mode, 500, listen=["tcp/127.0.0.1:0"] if mode == "peer" else None, connect=[router])
-
-
 def _pong(endpoint: str, mode: str, ready) -> None:
-    with zenoh.open(_session_config(mode, endpoint)) as session:
+    with zenoh.open(process_session_config(mode, 500, endpoint)) as session:
         publisher = session.declare_publisher("bench/pong")
         subscriber = session.declare_subscriber("bench/ping", lambda sample: publisher.put(sample.payload))
         ready.set()
@@ -63,7 +58,7 @@ def zenoh_ping_pong(mode: str, round_trips: int = 2000, payload: int = 505) -> d
     pong.start()
     try:
         ready.wait(30)
-        with zenoh.open(_session_config(mode, endpoint)) as session:
+        with zenoh.open(process_session_config(mode, 500, endpoint)) as session:
             replies = session.declare_subscriber("bench/pong")
             ping = session.declare_publisher("bench/ping")
             time.sleep(0.5)
@@ -101,9 +96,9 @@ def make_config(directory: Path, n: int, mode: str = "client") -> Path:
     data["network"]["links"] = ring_with_chords(n) if n > 4 else data["network"]["links"]
     data["design"].update(method="h2")  # the default design, fast at any size
     path = write_toml(directory / f"bench{n}-{mode}.toml", data)
-    gains = directory / f"gains{n}"
-    if not is_current(parse_config(data), gains):  # shared by both modes
-        write_gain_book(parse_config(data), gains, only=["nominal"])
+    config, gains = parse_config(data), directory / f"gains{n}"
+    if not is_current(config, gains):  # shared by both modes
+        write_gain_book(config, gains, only=["nominal"])
     return path
 
 

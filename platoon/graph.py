@@ -63,21 +63,22 @@ class Network:
 
     def in_neighbors(self, vehicle: int) -> tuple[int, ...]:
         """In-neighbours of ``vehicle``, itself included, in summation order (state order)."""
-        return self._neighbors[0].get(vehicle, ())
+        return self._in_neighbors.get(vehicle, ())
 
     def out_neighbors(self, vehicle: int) -> tuple[int, ...]:
         """Vehicles that ``vehicle`` sends to, in state order (itself excluded)."""
-        return self._neighbors[1].get(vehicle, ())
+        return self._out_neighbors.get(vehicle, ())
+
+    # Computed once per network: a vehicle asks at every step.
+    @cached_property
+    def _in_neighbors(self) -> dict[int, tuple[int, ...]]:
+        senders = {v: {src for src, dst in self.links if dst == v} | {v} for v in self.vehicles}
+        return {v: tuple(u for u in self.vehicles if u in senders[v]) for v in self.vehicles}
 
     @cached_property
-    def _neighbors(self) -> tuple[dict[int, tuple[int, ...]], dict[int, tuple[int, ...]]]:
-        """In- and out-neighbours of every vehicle, computed once: a vehicle asks at every step."""
-        senders = {v: {src for src, dst in self.links if dst == v} | {v} for v in self.vehicles}
+    def _out_neighbors(self) -> dict[int, tuple[int, ...]]:
         receivers = {v: {dst for src, dst in self.links if src == v} for v in self.vehicles}
-        return (
-            {v: tuple(u for u in self.vehicles if u in senders[v]) for v in self.vehicles},
-            {v: tuple(u for u in self.vehicles if u in receivers[v]) for v in self.vehicles},
-        )
+        return {v: tuple(u for u in self.vehicles if u in receivers[v]) for v in self.vehicles}
 
     @cached_property
     def W(self) -> np.ndarray:

@@ -27,6 +27,7 @@ __all__ = [
     "Recorder",
     "TransportError",
     "open_node",
+    "process_session_config",
     "stop_on_signals",
     "zenoh_config",
 ]
@@ -55,6 +56,20 @@ def zenoh_config(
     if connect and connect_timeout_ms:
         config.insert_json5("connect/timeout_ms", str(connect_timeout_ms))
     return config
+
+
+def process_session_config(
+    mode: str, lease_ms: int, router: str, connect_timeout_ms: int = 0
+) -> zenoh.Config:
+    """The session of a platoon process: a client of the router at ``router``, or a peer.
+
+    A peer listens on a free loopback port too, so the others can reach it
+    directly instead of through the router.
+    """
+    listen = ["tcp/127.0.0.1:0"] if mode == "peer" else None
+    return zenoh_config(
+        mode, lease_ms, listen=listen, connect=[router], connect_timeout_ms=connect_timeout_ms
+    )
 
 
 class Recorder:
@@ -212,15 +227,7 @@ def open_node(keys: Keys, role: str, settings: ZenohSettings, connect: str, time
     TransportError
         No router answered at ``connect`` in time.
     """
-    # A peer listens too, so the others can reach it directly instead of through the router.
-    listen = ["tcp/127.0.0.1:0"] if settings.mode == "peer" else None
-    config = zenoh_config(
-        settings.mode,
-        settings.lease_ms,
-        listen=listen,
-        connect=[connect],
-        connect_timeout_ms=int(timeout * 1000),
-    )
+    config = process_session_config(settings.mode, settings.lease_ms, connect, int(timeout * 1000))
     try:
         session = zenoh.open(config)
     except zenoh.ZError as error:

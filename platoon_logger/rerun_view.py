@@ -16,6 +16,7 @@ A default blueprint lays out one panel per vehicle, then MSE, network and events
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,7 @@ from platoon.model import state_indices
 from platoon.wire import ANNOUNCE
 from platoon_logger.traffic import RunTraffic
 
-__all__ = ["log_run", "stream_recording", "write_recording"]
+__all__ = ["stream_recording", "write_recording"]
 
 #: A perfect estimate would have log10 MSE of minus infinity; plot it at this floor instead.
 _MSE_FLOOR = 1e-12
@@ -85,10 +86,7 @@ def _columns(steps: np.ndarray, T: float) -> list:
 def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraffic) -> Path:
     """Write ``traffic`` as a Rerun recording (``.rrd``) at ``path``."""
     path = Path(path)
-    recording = rr.RecordingStream("platoon", recording_id=run)
-    recording.save(path)
-    log_run(recording, config, traffic)
-    recording.disconnect()
+    _record(run, config, traffic, lambda recording: recording.save(path))
     return path
 
 
@@ -97,14 +95,21 @@ def stream_recording(url: str, run: str, config: Config, traffic: RunTraffic) ->
 
     Returns the last step sent.
     """
+    return _record(run, config, traffic, lambda recording: recording.connect_grpc(url))
+
+
+def _record(
+    run: str, config: Config, traffic: RunTraffic, attach: Callable[[rr.RecordingStream], None]
+) -> int:
+    """Log ``traffic`` to a recording of run ``run`` whose sink ``attach`` sets; returns its last step."""
     recording = rr.RecordingStream("platoon", recording_id=run)
-    recording.connect_grpc(url)
-    last_step = log_run(recording, config, traffic)
+    attach(recording)
+    last_step = _log_run(recording, config, traffic)
     recording.disconnect()
     return last_step
 
 
-def log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic) -> int:
+def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic) -> int:
     """Log every entity of ``traffic`` and the default blueprint to ``recording``, then flush it.
 
     Returns the last step logged (0 for a run without estimates).

@@ -19,6 +19,7 @@ import urllib.parse
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import TypeVar
 
@@ -33,6 +34,7 @@ __all__ = [
     "ViewerError",
     "grpc_url",
     "require_display",
+    "require_viewer_at",
     "spawn_viewer",
 ]
 
@@ -139,10 +141,14 @@ class Viewer:
             reason += " (a headless viewer needs a Vulkan driver: on Debian, mesa-vulkan-drivers)"
         return reason
 
+    @cached_property
+    def _client(self) -> ViewerClient:
+        return ViewerClient.connect(self.url)
+
     def _ask(self, question: Callable[[ViewerClient], _Answer]) -> _Answer:
         """Ask the viewer over its control API; a lost viewer becomes a :class:`ViewerError`."""
         try:
-            return question(ViewerClient.connect(self.url))
+            return question(self._client)
         except (ConnectionError, TimeoutError) as error:
             reason = self.exited_because()
             raise ViewerError(

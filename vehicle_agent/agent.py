@@ -10,19 +10,18 @@ Per sample ``k`` the vehicle
    arrived, counting every miss;
 4. calls :func:`vehicle_agent.observer.observer_step` and publishes its estimate.
 
-Failures. A vehicle is dead while its liveliness token is absent (a kill is
-seen in milliseconds, a hang after the session lease). A link ``j -> i`` is down
-once ``i`` has missed ``silence_steps`` messages in a row from a live ``j``, and
-up again once messages of as many consecutive steps have arrived (late ones
-count, as ``i`` no longer waits for them); ``i`` announces its in-links' state in a topology message, in force
-``SWITCH_DELAY`` steps later, and every vehicle takes the receiver's word for
-its own in-links. On any
-change the vehicle switches, from the next sample, to the gain book's scenario
-for the survivors (``node-<id>``, ``link-<src>-<dst>``), carrying its estimate
-over to the new set of vehicles. A failure set the book lacks is designed on
-demand, the same way on every vehicle; until then the vehicle runs its old
-gains restricted to the survivors. A rejoining vehicle starts from its
-neighbours' estimates.
+Failures. A vehicle is dead while its liveliness token is absent (a kill is seen
+in milliseconds, a hang after the session lease). A link ``j -> i`` is down once
+``i`` has missed ``silence_steps`` messages in a row from a live ``j``, and up
+again once messages of as many consecutive steps have arrived (late ones count,
+as ``i`` no longer waits for them); ``i`` announces its in-links' state in a
+topology message, in force ``SWITCH_DELAY`` steps later, and every vehicle takes
+the receiver's word for its own in-links. On any change the vehicle switches,
+from the next sample, to the gain book's scenario for the survivors
+(``node-<id>``, ``link-<src>-<dst>``), carrying its estimate over to the new set
+of vehicles. A failure set the book lacks is designed on demand, the same way on
+every vehicle; until then the vehicle runs its old gains restricted to the
+survivors. A rejoining vehicle starts from its neighbours' estimates.
 
 Messages it cannot use are counted and logged, never fatal: malformed ones, ones
 from a vehicle that is not a neighbour, steps already done or too far ahead,
