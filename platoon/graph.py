@@ -72,13 +72,16 @@ class Network:
     # Computed once per network: a vehicle asks at every step.
     @cached_property
     def _in_neighbors(self) -> dict[int, tuple[int, ...]]:
-        senders = {v: {src for src, dst in self.links if dst == v} | {v} for v in self.vehicles}
-        return {v: tuple(u for u in self.vehicles if u in senders[v]) for v in self.vehicles}
+        return {
+            v: self._in_state_order({src for src, dst in self.links if dst == v} | {v}) for v in self.vehicles
+        }
 
     @cached_property
     def _out_neighbors(self) -> dict[int, tuple[int, ...]]:
-        receivers = {v: {dst for src, dst in self.links if src == v} for v in self.vehicles}
-        return {v: tuple(u for u in self.vehicles if u in receivers[v]) for v in self.vehicles}
+        return {v: self._in_state_order({dst for src, dst in self.links if src == v}) for v in self.vehicles}
+
+    def _in_state_order(self, members: set[int]) -> tuple[int, ...]:
+        return tuple(v for v in self.vehicles if v in members)
 
     @cached_property
     def W(self) -> np.ndarray:

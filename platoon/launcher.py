@@ -34,6 +34,7 @@ __all__ = [
     "ProcessOutcome",
     "RunPlan",
     "free_loopback_port",
+    "listens",
     "process_commands",
     "run_processes",
 ]
@@ -51,6 +52,15 @@ def free_loopback_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
+
+
+def listens(host: str, port: int, timeout: float = 0.2) -> bool:
+    """Whether something accepts TCP connections at ``host:port``."""
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except OSError:
+        return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -126,11 +136,9 @@ def _wait_for_port(endpoint: str, router: subprocess.Popen, timeout: float) -> N
     while time.monotonic() < deadline:
         if router.poll() is not None:
             raise LaunchError(f"the router exited with status {router.returncode} before listening")
-        try:
-            with socket.create_connection((host, int(port)), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
+        if listens(host, int(port)):
+            return
+        time.sleep(0.05)
     raise LaunchError(f"the router did not listen on {endpoint} within {timeout:.0f} s")
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,7 +24,7 @@ from typing import TypeVar
 
 from rerun.experimental import ViewerClient
 
-from platoon.launcher import free_loopback_port
+from platoon.launcher import free_loopback_port, listens
 
 __all__ = [
     "SETTLE",
@@ -74,7 +73,7 @@ def require_viewer_at(url: str) -> None:
     parts = urllib.parse.urlsplit(url)
     if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or not parts.hostname or not parts.port:
         raise ViewerError(f"--rerun URL must look like rerun+http://HOST:PORT/proxy, got {url!r}")
-    if not _listens(parts.hostname, parts.port, timeout=5):
+    if not listens(parts.hostname, parts.port, timeout=5):
         raise ViewerError(f"no Rerun viewer answers at {url}")
 
 
@@ -194,7 +193,7 @@ def spawn_viewer(headless: bool, window_size: str | None = None) -> Iterator[Vie
         viewer = Viewer(process, grpc_url(port), log, headless)
         try:
             deadline = time.monotonic() + STARTUP_TIMEOUT
-            while not _listens("127.0.0.1", port):
+            while not listens("127.0.0.1", port):
                 if process.poll() is not None:
                     raise ViewerError(f"the Rerun viewer exited at startup: {viewer.exited_because()}")
                 if time.monotonic() > deadline:
@@ -206,14 +205,6 @@ def spawn_viewer(headless: bool, window_size: str | None = None) -> Iterator[Vie
             raise
         if headless:
             _end(process)
-
-
-def _listens(host: str, port: int, timeout: float = 0.2) -> bool:
-    try:
-        socket.create_connection((host, port), timeout=timeout).close()
-    except OSError:
-        return False
-    return True
 
 
 def _end(process: subprocess.Popen) -> None:

@@ -7,7 +7,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -22,7 +21,7 @@ import pytest
 from mcap.reader import make_reader
 from rerun.experimental import ViewerClient
 
-from platoon.launcher import free_loopback_port
+from platoon.launcher import free_loopback_port, listens
 from platoon.wire import Keys
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import Record, read_records
@@ -149,13 +148,9 @@ def _rerun_receiver(out: Path) -> Iterator[str]:
     )
     try:
         deadline = time.monotonic() + 30
-        while True:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-                break
-            except OSError:
-                assert receiver.poll() is None and time.monotonic() < deadline, "the receiver did not listen"
-                time.sleep(0.05)
+        while not listens("127.0.0.1", port):
+            assert receiver.poll() is None and time.monotonic() < deadline, "the receiver did not listen"
+            time.sleep(0.05)
         yield grpc_url(port)
     finally:
         os.killpg(receiver.pid, signal.SIGKILL)

@@ -346,7 +346,7 @@ class VehicleAgent:
 
     def _inputs_in(self, k: int) -> bool:
         """Whether every live in-neighbour's message for step ``k`` has arrived."""
-        expected = (set(self.local.in_neighbors) & self._alive()) - {self.vehicle}
+        expected = self._alive().intersection(self.local.in_neighbors) - {self.vehicle}
         return expected <= self._links[k].keys()
 
     def _step(self, k: int, y: float) -> None:
