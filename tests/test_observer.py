@@ -50,6 +50,27 @@ def test_per_target_weights_blend_each_vehicle_separately():
     np.testing.assert_allclose(alone, [0.8, 1.0, 0.0, -4.9, 1.0, 0.0], atol=1e-12)
 
 
+@pytest.mark.parametrize("arrived", [None, np.array([True, True, False])])
+def test_one_linear_map_equals_prediction_then_innovation(arrived):
+    # observer_step applies F vec(xhat) + G y; written out, a step is the paper's eqs. (7)-(8):
+    # x_pred^l = sum_j w^l_ij A xhat^{j,l}, then x_pred + K sum_j C_j^T (y_j - C_j x_pred).
+    rng = np.random.default_rng(11)
+    weights = rng.uniform(0.1, 1.0, size=(3, 3))
+    weights /= weights.sum(axis=0)
+    K = rng.normal(scale=0.3, size=(9, 9))
+    observer = LocalObserver.build(MODEL, 2, (1, 2, 3), (1, 2, 3), weights, K)
+    xhat_in, y_in = rng.normal(size=(3, 9)), rng.normal(size=3)
+    heard = np.ones(3, dtype=bool) if arrived is None else arrived
+    w = weights * heard[:, None]
+    w /= w.sum(axis=0)
+    blocks = xhat_in.reshape(3, 3, 3)  # [neighbour j, vehicle l, state]
+    heard_rows = [j for j in range(3) if heard[j]]
+    x_pred = np.concatenate([MODEL.A @ sum(w[j, l] * blocks[j, l] for j in heard_rows) for l in range(3)])
+    innovation = sum(np.eye(9)[3 * j] * (y_in[j] - x_pred[3 * j]) for j in heard_rows)
+    expected = x_pred + K @ innovation
+    np.testing.assert_allclose(observer_step(observer, xhat_in, y_in, arrived), expected, atol=1e-12)
+
+
 def test_own_row_is_mandatory():
     with pytest.raises(ValueError, match="own estimate"):
         observer_step(local(np.eye(6)), np.vstack([XHAT_1, XHAT_2]), Y, arrived=np.array([False, True]))

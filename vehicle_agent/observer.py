@@ -28,7 +28,7 @@ import numpy as np
 
 from platoon.model import VehicleModel, selection_rows
 
-__all__ = ["LocalObserver", "normalise_weights", "observer_step"]
+__all__ = ["LocalObserver", "normalise_weights", "observer_step", "step_matrices"]
 
 
 @dataclass(frozen=True)
@@ -96,6 +96,42 @@ class LocalObserver:
         """(m, N) output rows ``C_j`` of the in-neighbours, in summation order."""
         return selection_rows([self.vehicles.index(j) for j in self.in_neighbors], len(self.vehicles))
 
+    @cached_property
+    def step_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(F, G)`` of a step in which every in-neighbour was heard (:func:`step_matrices`)."""
+        return step_matrices(self, self.weights, self.H)
+
+
+def step_matrices(local: LocalObserver, weights: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The observer step as one linear map: ``xhat^i_{k|k} = F vec(xhat_in) + G y_in``.
+
+    With ``P`` the prediction ``sum_j w^l_ij A xhat^{j,l}`` written as an
+    ``(N, m N)`` matrix on the stacked estimates,
+
+    .. math::
+
+        F = (I - K H^T H) P, \\qquad G = K H^T.
+
+    Parameters
+    ----------
+    local : LocalObserver
+        The vehicle's weights and gain block.
+    weights : (m, n) array
+        Consensus weights to use (``local.weights``, or renormalised ones).
+    H : (m, N) array
+        Output rows of the in-neighbours (rows of missing ones zeroed).
+
+    Returns
+    -------
+    F : (N, m N) array
+    G : (N, m) array
+    """
+    m, N = H.shape
+    # Row (l, s) of P's block j is w^l_ij times row (l, s) of A_g: A_g is block diagonal.
+    P = np.hstack([np.repeat(weights[j], 3)[:, None] * local.A_g for j in range(m)])
+    G = local.K @ H.T
+    return (np.eye(N) - G @ H) @ P, G
+
 
 def observer_step(
     local: LocalObserver,
@@ -122,21 +158,20 @@ def observer_step(
     Returns
     -------
     (N,) array
-        The new estimate ``xhat^i_{k|k}``.
+        The new estimate ``xhat^i_{k|k}``, computed as ``F vec(xhat_in) + G y_in``
+        (:func:`step_matrices`; the matrices of a full step are computed once).
     """
-    weights, H = local.weights, local.H
-    if arrived is not None:
+    if arrived is None:
+        F, G = local.step_matrices
+    else:
         own = local.in_neighbors.index(local.vehicle)
         if not arrived[own]:
             raise ValueError("a vehicle always has its own estimate and measurement")
-        weights = normalise_weights(np.where(arrived[:, None], weights, 0.0), own)
-        H = H * arrived[:, None]
+        weights = normalise_weights(np.where(arrived[:, None], local.weights, 0.0), own)
+        F, G = step_matrices(local, weights, local.H * arrived[:, None])
         xhat_in = np.where(arrived[:, None], xhat_in, 0.0)
         y_in = np.where(arrived, y_in, 0.0)
-    blended = np.einsum("jl,jls->ls", weights, xhat_in.reshape(len(weights), -1, 3)).reshape(-1)
-    x_pred = local.A_g @ blended  # sum_j w^l_ij A xhat^{j,l} for every vehicle l (A_g is block diagonal)
-    innovation = H.T @ (y_in - H @ x_pred)  # sum_j C_j^T (y_j - C_j x_pred)
-    return x_pred + local.K @ innovation
+    return F @ xhat_in.reshape(-1) + G @ y_in
 
 
 def normalise_weights(weights: np.ndarray, own: int) -> np.ndarray:
