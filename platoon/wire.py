@@ -271,6 +271,9 @@ def encode(message: Message) -> bytes:
     return msgpack.packb({"v": FORMAT_VERSION, **data}, use_single_float=False)
 
 
+_INT_ONLY, _FLOAT_ONLY = {int}, {float}
+
+
 def _int(data: dict, name: str, low: int = 0) -> int:
     value = data.get(name)
     if not isinstance(value, int) or isinstance(value, bool) or value < low:
@@ -290,7 +293,7 @@ def _vehicles(data: dict) -> tuple[int, ...]:
     if (
         type(value) is not list
         or not value
-        or not all(type(v) is int for v in value)  # bool is an int, but not its type
+        or set(map(type, value)) != _INT_ONLY  # bool is an int, but not its type
         or min(value) < 1
         or len(set(value)) != len(value)
     ):
@@ -323,9 +326,9 @@ def _state(data: dict, name: str, size: int) -> np.ndarray:
     value = data.get(name)
     if type(value) is not list or len(value) != size:
         raise WireError(f"'{name}' must be a list of {size} numbers")
-    # Checked element by element in Python: for a few dozen numbers that is faster than numpy,
-    # and numpy would take a string such as "1.5" for a number.
-    if not all(type(v) is float for v in value):
+    # Checked in Python: for a few dozen numbers that is faster than numpy, and numpy would
+    # take a string such as "1.5" for a number.
+    if set(map(type, value)) != _FLOAT_ONLY:
         raise WireError(f"'{name}' must hold float64 numbers only")
     if not all(map(math.isfinite, value)):
         raise WireError(f"'{name}' must hold {size} finite numbers")

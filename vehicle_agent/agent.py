@@ -132,6 +132,7 @@ class VehicleAgent:
         self.k = 0  # last completed step
         self.stopped = False
         self.nominal = config.network
+        self._fleet = frozenset(self.nominal.vehicles)
         self.dead: frozenset[int] = frozenset()
         # receiver -> [(from step, its in-links that are down)], as each receiver announced them
         self._link_reports: dict[int, list[tuple[int, frozenset[tuple[int, int]]]]] = defaultdict(list)
@@ -153,6 +154,7 @@ class VehicleAgent:
         self._wake_at = 0.0  # when run() will look again by itself
         self._roles_seen: frozenset[str] | None = None
         self._alive_now: frozenset[int] = frozenset()
+        self._awaited: tuple[frozenset[int], LocalObserver, frozenset[int]] | None = None
 
     # -- receiving ---------------------------------------------------------------------------
 
@@ -174,9 +176,7 @@ class VehicleAgent:
             case LinkMessage(k=k, src=src) | LinkGap(k=k, src=src):
                 if src not in self.nominal.in_neighbors(self.vehicle) or src == self.vehicle:
                     self.node.reject(key, "foreign", f"vehicle {src} is not an in-neighbour")
-                elif isinstance(message, LinkMessage) and not set(message.vehicles) <= set(
-                    self.nominal.vehicles
-                ):
+                elif isinstance(message, LinkMessage) and not self._fleet.issuperset(message.vehicles):
                     self.node.reject(key, "foreign", f"estimate over {message.vehicles}")
                 elif k <= self.k and (src, self.vehicle) in self._own_down():
                     if isinstance(message, LinkMessage):
@@ -216,7 +216,7 @@ class VehicleAgent:
 
     def _settle_topology(self, k: int) -> None:
         """Switch to the network of the live vehicles and working links, if it changed."""
-        dead = frozenset(self.nominal.vehicles) - self._alive()
+        dead = self._fleet - self._alive()
         down = frozenset(link for link in self._down_at(k) if not set(link) & dead)
         wanted = scenario_id(dead, down)
         if wanted == self.scenario and wanted in self.book:
@@ -346,31 +346,40 @@ class VehicleAgent:
 
     def _inputs_in(self, k: int) -> bool:
         """Whether every live in-neighbour's message for step ``k`` has arrived."""
-        expected = self._alive().intersection(self.local.in_neighbors) - {self.vehicle}
-        return expected <= self._links[k].keys()
+        alive = self._alive()
+        if self._awaited is None or self._awaited[0] is not alive or self._awaited[1] is not self.local:
+            # asked at every message; changes only with the live set or the topology
+            self._awaited = (alive, self.local, alive.intersection(self.local.in_neighbors) - {self.vehicle})
+        return self._awaited[2] <= self._links[k].keys()
 
     def _step(self, k: int, y: float) -> None:
         received = self._links.pop(k, {})
         if self._fresh:  # joining a running platoon: wait for a neighbour's estimate to start from
             self._fresh = k > 1 and not self._initialise_from(received, y)
         self._watch_links(k, received)
-        estimates = {
-            j: m.xhat if m.vehicles == self.local.vehicles else self._project(m.xhat, m.vehicles)
-            for j, m in received.items()
-            if isinstance(m, LinkMessage) and set(self.local.vehicles) <= set(m.vehicles)
-        }
-        estimates[self.vehicle] = self.xhat
-        order = self.local.in_neighbors
-        arrived = np.array([j in estimates for j in order])
-        ys = {j: m.y for j, m in received.items() if isinstance(m, LinkMessage)} | {self.vehicle: y}
-        xhat_in = np.vstack([estimates.get(j, self.xhat) for j in order])  # missing rows are ignored
-        y_in = np.array([ys.get(j, 0.0) if j in estimates else 0.0 for j in order])
-        missed = [j for j in order if j != self.vehicle and j not in estimates]
+        # One row per in-neighbour, in summation order; a neighbour not heard (or whose estimate
+        # does not cover our vehicles) keeps a placeholder row that observer_step ignores.
+        rows, ys, missed = [], [], []
+        for j in self.local.in_neighbors:
+            message = received.get(j)
+            if j == self.vehicle:
+                rows.append(self.xhat)
+                ys.append(y)
+            elif isinstance(message, LinkMessage) and self._covers(message.vehicles):
+                same = message.vehicles == self.local.vehicles
+                rows.append(message.xhat if same else self._project(message))
+                ys.append(message.y)
+            else:
+                rows.append(self.xhat)
+                ys.append(0.0)
+                missed.append(j)
+        arrived = None
         if missed:
             self.node.counts["missed"] += len(missed)
             for j in missed:
                 self.node.counts[f"missed:{j}"] += 1
-        self.xhat = observer_step(self.local, xhat_in, y_in, None if arrived.all() else arrived)
+            arrived = np.array([j not in missed for j in self.local.in_neighbors])
+        self.xhat = observer_step(self.local, np.array(rows), np.array(ys), arrived)
         self.k = k
         for old in [s for s in self._links if s <= k]:
             del self._links[old]
@@ -380,10 +389,14 @@ class VehicleAgent:
             self.node.keys.est(self.vehicle), Estimate(k, self.vehicle, self.local.vehicles, self.xhat)
         )
 
-    def _project(self, xhat: np.ndarray, vehicles: tuple[int, ...]) -> np.ndarray:
-        """An estimate over ``vehicles`` carried over to this vehicle's current set."""
+    def _covers(self, vehicles: tuple[int, ...]) -> bool:
+        """Whether an estimate over ``vehicles`` includes every vehicle of ours."""
+        return vehicles == self.local.vehicles or set(self.local.vehicles) <= set(vehicles)
+
+    def _project(self, message: LinkMessage) -> np.ndarray:
+        """A neighbour's estimate carried over to this vehicle's current set of vehicles."""
         return project_estimate(
-            xhat, vehicles, self.local.vehicles, self.config.platoon.h, self.config.platoon.D
+            message.xhat, message.vehicles, self.local.vehicles, self.config.platoon.h, self.config.platoon.D
         )
 
     def _initialise_from(self, received: dict[int, LinkMessage | LinkGap], y: float) -> bool:
@@ -391,7 +404,7 @@ class VehicleAgent:
 
         Returns False while no neighbour's estimate has arrived yet.
         """
-        theirs = [self._project(m.xhat, m.vehicles) for m in received.values() if isinstance(m, LinkMessage)]
+        theirs = [self._project(m) for m in received.values() if isinstance(m, LinkMessage)]
         if not theirs:
             return False
         self.xhat = np.mean(theirs, axis=0)
