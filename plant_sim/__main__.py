@@ -114,10 +114,11 @@ def main(
         for fault in faults.get(0, []):  # due at step 1: sent now, before its measurements
             node.put(keys.fault, fault)
         start = time.monotonic()
+        published = 0
+        y = plant.step()
         for k in range(1, steps + 1):
             if stop.is_set():
                 break
-            y = plant.step()
             t = k * T
             for fault in faults.get(k, []):
                 log.warning(
@@ -129,11 +130,16 @@ def main(
             for slot, vehicle in enumerate(vehicles):
                 node.put(keys.meas(vehicle), Measurement(k, t, float(y[slot])))
             node.put(keys.truth, Truth(k, t, vehicles, plant.x))  # last: no vehicle waits for it
+            published = k
+            if k < steps:
+                # The next sample is ready before the last estimate of this one arrives (the
+                # truth does not depend on the estimates), so nothing delays the next step.
+                y = plant.step()
             if pace == "lockstep":
                 estimates.wait(config.deployment.step_timeout, stop)
             else:
                 stop.wait(max(0.0, start + t - time.monotonic()))
-        node.put(keys.stop, Stop(plant.k))
+        node.put(keys.stop, Stop(published))
         watch.undeclare()
     return 0
 
