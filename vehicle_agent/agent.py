@@ -356,7 +356,6 @@ class VehicleAgent:
         received = self._links.pop(k, {})
         if self._fresh:  # joining a running platoon: wait for a neighbour's estimate to start from
             self._fresh = k > 1 and not self._initialise_from(received, y)
-        self._watch_links(k, received)
         # One row per in-neighbour, in summation order; a neighbour not heard (or whose estimate
         # does not cover our vehicles) keeps a placeholder row that observer_step ignores.
         rows, ys, missed = [], [], []
@@ -381,13 +380,15 @@ class VehicleAgent:
             arrived = np.array([j not in missed for j in self.local.in_neighbors])
         self.xhat = observer_step(self.local, np.array(rows), np.array(ys), arrived)
         self.k = k
+        self.node.put(
+            self.node.keys.est(self.vehicle), Estimate(k, self.vehicle, self.local.vehicles, self.xhat)
+        )
+        # The bookkeeping waits until the estimate is out: the plant waits for it.
+        self._watch_links(k, received)
         for old in [s for s in self._links if s <= k]:
             del self._links[old]
         for old in [s for s in self._measurements if s <= k]:
             del self._measurements[old]
-        self.node.put(
-            self.node.keys.est(self.vehicle), Estimate(k, self.vehicle, self.local.vehicles, self.xhat)
-        )
 
     def _covers(self, vehicles: tuple[int, ...]) -> bool:
         """Whether an estimate over ``vehicles`` includes every vehicle of ours."""
