@@ -10,6 +10,9 @@ grace period), then writes the Rerun recording. SIGINT or SIGTERM end it cleanly
 
 from __future__ import annotations
 
+import os
+import sys
+import threading
 import time
 from pathlib import Path
 
@@ -29,6 +32,15 @@ STOP_GRACE = 2.0
 QUIET = 0.3
 #: Seconds between two batches of received messages written to the MCAP file.
 BATCH_PERIOD = 0.01
+#: Niceness of the thread that writes the file: it yields the cores to the platoon, whose
+#: steps it would delay otherwise. It needs a few percent of a core; receive times are taken
+#: on Zenoh's callback thread, which keeps its priority.
+WRITER_NICENESS = 5
+
+
+def _lower_this_threads_priority() -> None:
+    if sys.platform == "linux":  # where a thread id names one thread, not the process
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICENESS)
 
 
 def main(
@@ -54,6 +66,7 @@ def main(
             node.subscribe(keys.everything, recorder)
             watch = LivelinessWatch(node.session, keys)
             node.announce()
+            _lower_this_threads_priority()  # after Zenoh's threads started: they keep theirs
             ends_at, last_message = None, time.monotonic()
             stats_prefix = keys.stats("")
             seen: set[str] = set()  # every process that was alive during the run
