@@ -155,6 +155,7 @@ class VehicleAgent:
         self._roles_seen: frozenset[str] | None = None
         self._alive_now: frozenset[int] = frozenset()
         self._awaited: tuple[frozenset[int], LocalObserver, frozenset[int]] | None = None
+        self._settled_on: frozenset[int] | None = None  # the live set the topology was settled on
 
     # -- receiving ---------------------------------------------------------------------------
 
@@ -216,10 +217,14 @@ class VehicleAgent:
 
     def _settle_topology(self, k: int) -> None:
         """Switch to the network of the live vehicles and working links, if it changed."""
-        dead = self._fleet - self._alive()
+        alive = self._alive()
+        if alive is self._settled_on and not self._link_reports:
+            return  # the live set is the one last settled on, and no link was ever reported down
+        dead = self._fleet - alive
         down = frozenset(link for link in self._down_at(k) if not set(link) & dead)
         wanted = scenario_id(dead, down)
         if wanted == self.scenario and wanted in self.book:
+            self._settled_on = alive
             return
         local, reason = self._observer_for(wanted, dead, down)
         if local is None or (wanted == self.scenario and reason != "designed on demand"):
@@ -333,16 +338,17 @@ class VehicleAgent:
         for fault in due:
             self._dropper.apply(fault)
         alive = self._alive()
+        delivered, dropped = [], []
         for dst in self.nominal.out_neighbors(self.vehicle):
-            if dst not in alive:
-                continue
-            key = self.node.keys.link(self.vehicle, dst)
-            if self._dropper.drops(dst):
-                self.node.counts["dropped"] += 1
-                if self.gaps:
-                    self.node.put(key, LinkGap(k, self.vehicle))
-            else:
-                self.node.put(key, LinkMessage(k, self.vehicle, y, self.xhat, self.local.vehicles))
+            if dst in alive:
+                key = self.node.keys.link(self.vehicle, dst)
+                (dropped if self._dropper.drops(dst) else delivered).append(key)
+        # Every out-link carries the same message: it is encoded once.
+        self.node.put_on_each(delivered, LinkMessage(k, self.vehicle, y, self.xhat, self.local.vehicles))
+        if dropped:
+            self.node.counts["dropped"] += len(dropped)
+            if self.gaps:
+                self.node.put_on_each(dropped, LinkGap(k, self.vehicle))
 
     def _inputs_in(self, k: int) -> bool:
         """Whether every live in-neighbour's message for step ``k`` has arrived."""
