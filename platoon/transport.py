@@ -13,7 +13,7 @@ import signal
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 
 import zenoh
@@ -162,13 +162,19 @@ class Node:
 
     def put(self, key: str, message: Message) -> None:
         """Publish ``message`` on ``key`` (msgpack, blocking rather than dropping under congestion)."""
-        if key not in self._publishers:
-            self._publishers[key] = self.session.declare_publisher(
-                key, encoding=zenoh.Encoding(ENCODING), congestion_control=zenoh.CongestionControl.BLOCK
-            )
-            self._declared.append(self._publishers[key])
-        self._publishers[key].put(encode(message))
-        self.counts["sent"] += 1
+        self.put_on_each((key,), message)
+
+    def put_on_each(self, keys: Sequence[str], message: Message) -> None:
+        """Publish the same ``message`` on every key of ``keys``, encoded once."""
+        payload = encode(message)
+        for key in keys:
+            if key not in self._publishers:
+                self._publishers[key] = self.session.declare_publisher(
+                    key, encoding=zenoh.Encoding(ENCODING), congestion_control=zenoh.CongestionControl.BLOCK
+                )
+                self._declared.append(self._publishers[key])
+            self._publishers[key].put(payload)
+            self.counts["sent"] += 1
 
     def subscribe(self, key: str, on_message: Callable[[str, bytes], None]) -> None:
         """Call ``on_message(key, payload)`` for every sample on ``key`` (a key expression).
