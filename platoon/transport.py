@@ -166,6 +166,8 @@ class Node:
 
     def put_on_each(self, keys: Sequence[str], message: Message) -> None:
         """Publish the same ``message`` on every key of ``keys``, encoded once."""
+        if not keys:
+            return
         payload = encode(message)
         for key in keys:
             if key not in self._publishers:

@@ -271,7 +271,7 @@ def encode(message: Message) -> bytes:
     return msgpack.packb({"v": FORMAT_VERSION, **data}, use_single_float=False)
 
 
-_INT_ONLY, _FLOAT_ONLY = {int}, {float}
+_INT_ONLY, _FLOAT_ONLY = frozenset({int}), frozenset({float})
 
 
 def _int(data: dict, name: str, low: int = 0) -> int:

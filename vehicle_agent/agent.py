@@ -370,9 +370,11 @@ class VehicleAgent:
             if j == self.vehicle:
                 rows.append(self.xhat)
                 ys.append(y)
-            elif isinstance(message, LinkMessage) and self._covers(message.vehicles):
-                same = message.vehicles == self.local.vehicles
-                rows.append(message.xhat if same else self._project(message))
+            elif isinstance(message, LinkMessage) and message.vehicles == self.local.vehicles:
+                rows.append(message.xhat)
+                ys.append(message.y)
+            elif isinstance(message, LinkMessage) and set(self.local.vehicles) <= set(message.vehicles):
+                rows.append(self._project(message))  # an estimate over more vehicles than ours
                 ys.append(message.y)
             else:
                 rows.append(self.xhat)
@@ -395,10 +397,6 @@ class VehicleAgent:
             del self._links[old]
         for old in [s for s in self._measurements if s <= k]:
             del self._measurements[old]
-
-    def _covers(self, vehicles: tuple[int, ...]) -> bool:
-        """Whether an estimate over ``vehicles`` includes every vehicle of ours."""
-        return vehicles == self.local.vehicles or set(self.local.vehicles) <= set(vehicles)
 
     def _project(self, message: LinkMessage) -> np.ndarray:
         """A neighbour's estimate carried over to this vehicle's current set of vehicles."""

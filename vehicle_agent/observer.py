@@ -97,7 +97,7 @@ class LocalObserver:
         return selection_rows([self.vehicles.index(j) for j in self.in_neighbors], len(self.vehicles))
 
     @cached_property
-    def step_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+    def full_step_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """``(F, G)`` of a step in which every in-neighbour was heard (:func:`step_matrices`)."""
         return step_matrices(self, self.weights, self.H)
 
@@ -162,7 +162,7 @@ def observer_step(
         (:func:`step_matrices`; the matrices of a full step are computed once).
     """
     if arrived is None:
-        F, G = local.step_matrices
+        F, G = local.full_step_matrices
     else:
         own = local.in_neighbors.index(local.vehicle)
         if not arrived[own]:
