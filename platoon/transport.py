@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -22,6 +23,7 @@ from platoon.config import ZenohSettings
 from platoon.wire import ENCODING, Keys, Message, Stats, WireError, decode, encode
 
 __all__ = [
+    "CLIENT_RUNTIME",
     "LivelinessWatch",
     "Node",
     "Recorder",
@@ -33,6 +35,19 @@ __all__ = [
 ]
 
 log = logging.getLogger("platoon")
+
+#: Zenoh's thread pools (``ZENOH_RUNTIME``, RON) of a client of the router, the plant, a vehicle
+#: or the logger: all of its session's tasks on one worker thread. By default each runtime (rx,
+#: tx, app, acc, net) has threads of its own, so every message a process sends or receives wakes
+#: two or three of them in turn, each wake-up a context switch on cores the seven processes
+#: share. Here it cut a lockstep step's context switches from about 145 to 100 (a vehicle's from
+#: 16 to 9) and its CPU time by a few percent. A router or a peer, with a link to
+#: every other process, keeps Zenoh's default: a router on one thread, flooded with large
+#: messages, delayed the other sessions' keep-alives past their lease and closed them.
+CLIENT_RUNTIME = (
+    "(rx: (worker_threads: 1), tx: (handover: rx), app: (handover: rx), acc: (handover: rx), "
+    "net: (handover: rx))"
+)
 
 
 def zenoh_config(
@@ -230,11 +245,17 @@ def open_node(keys: Keys, role: str, settings: ZenohSettings, connect: str, time
     The session is opened here, inside the running process: Zenoh does not
     survive ``fork``. Connecting is retried for ``timeout`` seconds.
 
+    In client mode the process's Zenoh runs on :data:`CLIENT_RUNTIME`, unless
+    ``ZENOH_RUNTIME`` is set in its environment (Zenoh reads it once, at the
+    process's first session).
+
     Raises
     ------
     TransportError
         No router answered at ``connect`` in time.
     """
+    if settings.mode == "client":
+        os.environ.setdefault("ZENOH_RUNTIME", CLIENT_RUNTIME)
     config = process_session_config(settings.mode, settings.lease_ms, connect, int(timeout * 1000))
     try:
         session = zenoh.open(config)

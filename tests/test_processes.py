@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -126,6 +128,37 @@ def test_sigterm_to_the_launcher_stops_every_process(fast_config_path, fast_gain
             os.kill(pid, 0)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["scenarios"][0]["steps"] > 10  # it ran, and the summary covers what ran
+
+
+def _zenoh_runtimes(pid: int) -> set[str]:
+    """Which of Zenoh's runtimes (rx, tx, app, acc, net) have threads in process ``pid``."""
+    names = (Path(task, "comm").read_text().strip() for task in Path(f"/proc/{pid}/task").iterdir())
+    return {match[1] for name in names if (match := re.fullmatch(r"(rx|tx|app|acc|net)-\d+", name))}
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="reads thread names from /proc")
+@pytest.mark.parametrize(
+    ("environment", "client_runtimes"),
+    [({}, {"rx"}), ({"ZENOH_RUNTIME": "(rx: (worker_threads: 2))"}, {"rx", "tx", "app", "net"})],
+    ids=["platoon's", "the user's"],
+)
+def test_the_clients_run_zenoh_on_one_thread_unless_told_otherwise(
+    environment, client_runtimes, fast_config_path, fast_gain_book, tmp_path, monkeypatch
+):
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    for name, value in environment.items():
+        monkeypatch.setenv(name, value)
+    with platoon_up(fast_config_path, tmp_path, "--steps", "100000", "--gains", str(fast_gain_book)) as up:
+        pids = wait_for_file(tmp_path / "processes.json", up, timeout=60)
+        deadline = time.monotonic() + 60
+        mcap = tmp_path / "traffic.mcap"
+        while not mcap.is_file() or mcap.stat().st_size < 20_000:  # every session open, and working
+            assert time.monotonic() < deadline and up.poll() is None
+            time.sleep(0.05)
+        runtimes = {role: _zenoh_runtimes(pid) for role, pid in pids.items()}
+    router = runtimes.pop("router")
+    assert runtimes == {role: client_runtimes for role in runtimes}
+    assert {"rx", "tx"} <= router  # the router keeps Zenoh's own pools
 
 
 def test_routers_on_two_hosts_relay_between_their_clients():
