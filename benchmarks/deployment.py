@@ -8,7 +8,10 @@ talk directly, the router only introduces them). Everything runs on loopback in
 this one run, so the ratios between the rows are what to read on a shared
 machine: medians over ``--repeats`` runs.
 Step latency is, per step, the time from the logger receiving the step's first
-measurement to it receiving the last vehicle's estimate of that step.
+measurement to it receiving the last vehicle's estimate of that step. The raw
+round trip runs on Zenoh's default thread pools; the platoon's clients run
+theirs on one thread (``platoon.transport.CLIENT_RUNTIME``). ``stolen`` is the
+share of the machine's CPU time the hypervisor gave to others during the runs.
 """
 
 from __future__ import annotations
@@ -102,6 +105,15 @@ def make_config(directory: Path, n: int, mode: str = "client") -> Path:
     return path
 
 
+def cpu_times() -> tuple[int, int]:
+    """Ticks of all CPUs since boot: (total, stolen by the hypervisor); zeros off Linux."""
+    try:
+        ticks = [int(field) for field in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except OSError:
+        return 0, 0
+    return sum(ticks[:8]), ticks[7]  # user nice system idle iowait irq softirq steal
+
+
 def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dict:
     command = [
         sys.executable,
@@ -118,7 +130,9 @@ def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dic
         "--pace",
         pace,
     ]
+    total_before, stolen_before = cpu_times()
     subprocess.run(command, check=True, capture_output=True, cwd=REPO)
+    total_after, stolen_after = cpu_times()
     records, _ = read_records(out / "traffic.mcap")
     first_measurement, last_estimate = {}, {}
     for record in records:
@@ -140,6 +154,8 @@ def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dic
         "latency_p99_ms": float(np.percentile(latency, 99)),
         "missed": missed,
         "late": late,
+        # A busy neighbour on the host takes CPU from this machine: a run with much stolen is slow.
+        "stolen_percent": 100 * (stolen_after - stolen_before) / max(total_after - total_before, 1),
     }
 
 
@@ -170,7 +186,8 @@ def main(steps: int, repeats: int, out: Path) -> dict:
     for mode, row in ping.items():
         print(f"raw Zenoh round trip, {mode}: p50 {row['p50_us']:.0f} us, p99 {row['p99_us']:.0f} us")
     print(
-        f"{'run':<18} {'steps/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'missed':>7} {'late':>5}  step / round trip"
+        f"{'run':<18} {'steps/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'missed':>7} {'late':>5} {'stolen':>7}"
+        "  step / round trip"
     )
     for name, row in median.items():
         # A lockstep step's duration in raw round trips of its mode: what carries over between
@@ -178,7 +195,7 @@ def main(steps: int, repeats: int, out: Path) -> dict:
         ratio = 1e6 / row["steps_per_s"] / ping[name.rsplit("-", 1)[1]]["p50_us"]
         print(
             f"{name:<18} {row['steps_per_s']:8.0f} {row['latency_p50_ms']:8.2f} {row['latency_p99_ms']:8.2f} "
-            f"{row['missed']:7.0f} {row['late']:5.0f}  "
+            f"{row['missed']:7.0f} {row['late']:5.0f} {row['stolen_percent']:6.1f}%  "
             + (f"{ratio:6.1f}" if name.startswith("lockstep") else "")
         )
     out.parent.mkdir(parents=True, exist_ok=True)
