@@ -111,15 +111,20 @@ def test_a_finished_mcap_reads_back_unrecovered(tmp_path):
     assert not recovered and len(records) == 10
 
 
+def _wait_until_logged(out: Path, up: subprocess.Popen, size: int, timeout: float = 60) -> None:
+    """Wait until the run's MCAP file holds ``size`` bytes (while its launcher still runs)."""
+    deadline = time.monotonic() + timeout
+    mcap = out / "traffic.mcap"
+    while not mcap.is_file() or mcap.stat().st_size < size:
+        assert time.monotonic() < deadline and up.poll() is None
+        time.sleep(0.05)
+
+
 def test_sigterm_to_the_launcher_stops_every_process(fast_config_path, fast_gain_book, tmp_path):
     with platoon_up(fast_config_path, tmp_path, "--steps", "100000", "--gains", str(fast_gain_book)) as up:
         pids = wait_for_file(tmp_path / "processes.json", up, timeout=60)
         wait_for_file(tmp_path / "run.json", up, timeout=60)
-        deadline = time.monotonic() + 60
-        mcap = tmp_path / "traffic.mcap"
-        while not mcap.is_file() or mcap.stat().st_size < 100_000:  # running, and logged
-            assert time.monotonic() < deadline and up.poll() is None
-            time.sleep(0.05)
+        _wait_until_logged(tmp_path, up, 100_000)  # running, and logged
         up.send_signal(signal.SIGTERM)
         _, stderr = up.communicate(timeout=60)
     assert up.returncode == 0, stderr
@@ -150,11 +155,7 @@ def test_the_clients_run_zenoh_on_one_thread_unless_told_otherwise(
         monkeypatch.setenv(name, value)
     with platoon_up(fast_config_path, tmp_path, "--steps", "100000", "--gains", str(fast_gain_book)) as up:
         pids = wait_for_file(tmp_path / "processes.json", up, timeout=60)
-        deadline = time.monotonic() + 60
-        mcap = tmp_path / "traffic.mcap"
-        while not mcap.is_file() or mcap.stat().st_size < 20_000:  # every session open, and working
-            assert time.monotonic() < deadline and up.poll() is None
-            time.sleep(0.05)
+        _wait_until_logged(tmp_path, up, 20_000)  # every session open, and working
         runtimes = {role: _zenoh_runtimes(pid) for role, pid in pids.items()}
     router = runtimes.pop("router")
     assert runtimes == {role: client_runtimes for role in runtimes}
