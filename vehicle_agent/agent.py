@@ -154,8 +154,6 @@ class VehicleAgent:
         self._wake_at = 0.0  # when run() will look again by itself
         self._roles_seen: frozenset[str] | None = None
         self._alive_now: frozenset[int] = frozenset()
-        self._awaited: tuple[frozenset[int], LocalObserver, frozenset[int]] | None = None
-        self._settled_on: frozenset[int] | None = None  # the live set the topology was settled on
 
     # -- receiving ---------------------------------------------------------------------------
 
@@ -217,14 +215,10 @@ class VehicleAgent:
 
     def _settle_topology(self, k: int) -> None:
         """Switch to the network of the live vehicles and working links, if it changed."""
-        alive = self._alive()
-        if alive is self._settled_on and not self._link_reports:
-            return  # the live set is the one last settled on, and no link was ever reported down
-        dead = self._fleet - alive
+        dead = self._fleet - self._alive()
         down = frozenset(link for link in self._down_at(k) if not set(link) & dead)
         wanted = scenario_id(dead, down)
         if wanted == self.scenario and wanted in self.book:
-            self._settled_on = alive
             return
         local, reason = self._observer_for(wanted, dead, down)
         if local is None or (wanted == self.scenario and reason != "designed on demand"):
@@ -352,11 +346,8 @@ class VehicleAgent:
 
     def _inputs_in(self, k: int) -> bool:
         """Whether every live in-neighbour's message for step ``k`` has arrived."""
-        alive = self._alive()
-        if self._awaited is None or self._awaited[0] is not alive or self._awaited[1] is not self.local:
-            # asked at every message; changes only with the live set or the topology
-            self._awaited = (alive, self.local, alive.intersection(self.local.in_neighbors) - {self.vehicle})
-        return self._awaited[2] <= self._links[k].keys()
+        expected = self._alive().intersection(self.local.in_neighbors) - {self.vehicle}
+        return expected <= self._links[k].keys()
 
     def _step(self, k: int, y: float) -> None:
         received = self._links.pop(k, {})
