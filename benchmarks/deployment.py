@@ -12,6 +12,8 @@ measurement to it receiving the last vehicle's estimate of that step. The raw
 round trip runs on Zenoh's default thread pools; the platoon's clients run
 theirs on one thread (``platoon.transport.CLIENT_RUNTIME``). ``stolen`` is the
 share of the machine's CPU time the hypervisor gave to others during the runs.
+A round trip between two processes over a local socket, pinned to one core and then to two,
+shows what waking a thread on another core costs on this machine (Linux only).
 """
 
 from __future__ import annotations
@@ -19,11 +21,13 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
+import os
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from multiprocessing.connection import Connection
 from pathlib import Path
 
 import msgpack
@@ -39,6 +43,42 @@ from platoon.launcher import free_loopback_port  # noqa: E402
 from platoon.transport import process_session_config, zenoh_config  # noqa: E402
 from platoon_logger.mcap_log import read_records  # noqa: E402
 from tests.conftest import write_toml  # noqa: E402
+
+
+def _echo(connection: Connection, core: int, round_trips: int) -> None:
+    os.sched_setaffinity(0, {core})
+    for _ in range(round_trips):
+        connection.send_bytes(connection.recv_bytes())
+
+
+def wake_round_trip(across_cores: bool, round_trips: int = 5000) -> float | None:
+    """Median round trip between two processes over a local socket, us; None without two cores.
+
+    Both processes are pinned to one core, or to two: what waking a thread
+    costs on this machine, beneath every Zenoh hop.
+    """
+    if not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2:
+        return None
+    saved = os.sched_getaffinity(0)
+    here, other = sorted(saved)[:2]
+    context = multiprocessing.get_context("spawn")
+    mine, theirs = context.Pipe()
+    echo = context.Process(
+        target=_echo, args=(theirs, other if across_cores else here, round_trips), daemon=True
+    )
+    echo.start()
+    os.sched_setaffinity(0, {here})
+    try:
+        times = []
+        for _ in range(round_trips):
+            start = time.perf_counter()
+            mine.send_bytes(b"x")
+            mine.recv_bytes()
+            times.append((time.perf_counter() - start) * 1e6)
+    finally:
+        os.sched_setaffinity(0, saved)  # before any Zenoh thread inherits it
+        echo.join(timeout=10)
+    return statistics.median(times)
 
 
 def _pong(endpoint: str, mode: str, ready) -> None:
@@ -161,11 +201,17 @@ def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dic
 
 def main(steps: int, repeats: int, out: Path) -> dict:
     modes = ("client", "peer")
-    results: dict = {"zenoh_round_trip": {mode: [] for mode in modes}, "runs": {}}
+    results: dict = {
+        "wake_round_trip_us": {"one_core": [], "two_cores": []},
+        "zenoh_round_trip": {mode: [] for mode in modes},
+        "runs": {},
+    }
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
         configs = {(n, mode): make_config(scratch, n, mode) for n in (4, 8) for mode in modes}
         for _ in range(repeats):
+            for cores, across in (("one_core", False), ("two_cores", True)):
+                results["wake_round_trip_us"][cores].append(wake_round_trip(across))
             for mode in modes:
                 results["zenoh_round_trip"][mode].append(zenoh_ping_pong(mode))
             for (n, mode), config in configs.items():
@@ -181,8 +227,18 @@ def main(steps: int, repeats: int, out: Path) -> dict:
         mode: {key: statistics.median(r[key] for r in trips) for key in ("p50_us", "p99_us")}
         for mode, trips in results["zenoh_round_trip"].items()
     }
+    wake = {
+        cores: statistics.median(trips) if None not in trips else None
+        for cores, trips in results["wake_round_trip_us"].items()
+    }
     results["median"] = median
     results["median_zenoh_round_trip"] = ping
+    results["median_wake_round_trip_us"] = wake
+    if None not in wake.values():
+        print(
+            f"socket round trip, two processes: on one core {wake['one_core']:.0f} us, "
+            f"across two cores {wake['two_cores']:.0f} us"
+        )
     for mode, row in ping.items():
         print(f"raw Zenoh round trip, {mode}: p50 {row['p50_us']:.0f} us, p99 {row['p99_us']:.0f} us")
     print(
