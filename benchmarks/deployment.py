@@ -12,8 +12,9 @@ measurement to it receiving the last vehicle's estimate of that step. The raw
 round trip runs on Zenoh's default thread pools; the platoon's clients run
 theirs on one thread (``platoon.transport.CLIENT_RUNTIME``). ``stolen`` is the
 share of the machine's CPU time the hypervisor gave to others during the runs.
-A round trip between two processes over a local socket, pinned to one core and then to two,
-shows what waking a thread on another core costs on this machine (Linux only).
+A round trip between two processes over a local socket, pinned to one core and
+then to two, shows what waking a thread on another core costs on this machine
+(Linux only).
 """
 
 from __future__ import annotations
@@ -57,9 +58,9 @@ def wake_round_trip(across_cores: bool, round_trips: int = 5000) -> float | None
     Both processes are pinned to one core, or to two: what waking a thread
     costs on this machine, beneath every Zenoh hop.
     """
-    if not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2:
+    saved = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+    if len(saved) < 2:
         return None
-    saved = os.sched_getaffinity(0)
     here, other = sorted(saved)[:2]
     context = multiprocessing.get_context("spawn")
     mine, theirs = context.Pipe()

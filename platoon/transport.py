@@ -41,9 +41,9 @@ log = logging.getLogger("platoon")
 #: tx, app, acc, net) has threads of its own, so every message a process sends or receives wakes
 #: two or three of them in turn, each wake-up a context switch on cores the seven processes
 #: share. Here it cut a lockstep step's context switches from about 145 to 100 (a vehicle's from
-#: 16 to 9) and its CPU time by a few percent. A router or a peer, with a link to
-#: every other process, keeps Zenoh's default: a router on one thread, flooded with large
-#: messages, delayed the other sessions' keep-alives past their lease and closed them.
+#: 16 to 9) and its CPU time by a few percent. A router or a peer, with a link to every other
+#: process, keeps Zenoh's default: a router on one thread, flooded with large messages, delayed
+#: the other sessions' keep-alives past their lease and closed them.
 CLIENT_RUNTIME = (
     "(rx: (worker_threads: 1), tx: (handover: rx), app: (handover: rx), acc: (handover: rx), "
     "net: (handover: rx))"
