@@ -247,6 +247,12 @@ def _cmd_up(args: argparse.Namespace) -> int:
             f"vehicle {vehicle}: position MSE {entry['mse'][vehicle]['p']:.4f} "
             f"= {ratio['p']:.2f} x centralized"
         )
+    if entry["deployment"]["counters_missing"]:
+        _say(
+            "the log lacks the counters of "
+            + ", ".join(entry["deployment"]["counters_missing"])
+            + f"; see {out / 'logs'}"
+        )
     crashed = [o for o in outcomes if o.crashed]
     for outcome in outcomes:
         if outcome.returncode not in (0, None):

@@ -4,12 +4,15 @@
 
 It records every message under ``platoon/RUN/**`` into MCAP (exact wire bytes,
 receive time, the config as metadata) until the plant's stop message has been
-followed by the other processes' counters and a moment of quiet (or a short
-grace period), then writes the Rerun recording. SIGINT or SIGTERM end it cleanly too.
+followed by the counters of every live process and a moment of quiet, or by a
+grace period that grows with the run's size (:mod:`platoon_logger.ending`; the
+processes whose counters are missing then are logged), then writes the Rerun
+recording. SIGINT or SIGTERM end it cleanly too.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 import threading
@@ -20,16 +23,15 @@ from platoon.config import Config
 from platoon.process_args import exit_with, load_process_config, process_parser, setup_logging
 from platoon.transport import LivelinessWatch, Recorder, open_node, stop_on_signals
 from platoon.wire import Keys
+from platoon_logger.ending import RunEnd
 from platoon_logger.mcap_log import McapLog, Record
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic
 
 __all__ = ["main"]
 
-#: After the stop message, how long to wait for the last counters of the other processes.
-STOP_GRACE = 2.0
-#: ... and it ends only once nothing has arrived for this long (a replay has no live processes).
-QUIET = 0.3
+log = logging.getLogger("platoon")
+
 #: Seconds between two batches of received messages written to the MCAP file.
 BATCH_PERIOD = 0.01
 #: Niceness of the thread that writes the file: it yields the cores to the platoon, whose
@@ -55,8 +57,8 @@ def main(
     """Record run ``run`` until it stops; returns the exit status."""
     keys = Keys(run)
     records: list[Record] = []
-    stats_from: set[str] = set()
-    log = McapLog(mcap, {"config": {"toml": config_text, "run": run, "pace": pace}})
+    end = RunEnd()
+    mcap_log = McapLog(mcap, {"config": {"toml": config_text, "run": run, "pace": pace}})
     try:
         with (
             stop_on_signals() as stop,
@@ -67,29 +69,31 @@ def main(
             watch = LivelinessWatch(node.session, keys)
             node.announce()
             _lower_this_threads_priority()  # after Zenoh's threads started: they keep theirs
-            ends_at, last_message = None, time.monotonic()
+            last_message = time.monotonic()
             stats_prefix = keys.stats("")
-            seen: set[str] = set()  # every process that was alive during the run
             while not stop.wait(BATCH_PERIOD):
-                seen |= watch.roles() - {"logger"}
+                now, alive = time.monotonic(), watch.roles() - {"logger"}
+                end.saw_alive(alive)
                 # Decoding waits for the end: during the run the logger only stores bytes.
                 batch = [Record(*sample) for sample in recorder.drain()]
                 for record in batch:
-                    log.write(record)
+                    mcap_log.write(record)
                     if record.topic.startswith(stats_prefix):
-                        stats_from.add(record.topic[len(stats_prefix) :])
-                    elif ends_at is None and record.topic == keys.stop:
-                        ends_at = time.monotonic() + STOP_GRACE
+                        end.saw_counters(record.topic[len(stats_prefix) :])
+                    elif record.topic == keys.stop:
+                        end.saw_stop(now)
                 records += batch
                 node.counts["received"] += len(batch)
                 if batch:
-                    last_message = time.monotonic()
-                quiet = time.monotonic() - last_message > QUIET
-                if ends_at is not None and ((seen <= stats_from and quiet) or time.monotonic() > ends_at):
+                    last_message = now
+                if end.is_over(now, alive, last_message):
                     break
             watch.undeclare()
     finally:
-        log.close()
+        mcap_log.close()
+    if end.stopped_at is not None and end.missing():
+        missing = ", ".join(end.missing())
+        log.warning("the counters of %s did not arrive (waited up to %.1f s)", missing, end.grace)
     if rrd is not None:
         write_recording(rrd, run, config, RunTraffic.from_records(keys, records))
     return 0

@@ -74,7 +74,9 @@ def run_summary(
     ``deployment.links`` gives per link the messages delivered, those the
     emulated network dropped (gap markers, lockstep), the receiver's misses and
     the messages on it the receiver rejected (malformed, stale, duplicate...);
-    ``deployment.events`` every topology switch.
+    ``deployment.events`` every topology switch; ``deployment.counters_missing``
+    the processes of the config (plant, vehicles) whose counters the log lacks: a
+    killed process's, or those the logger stopped waiting for.
     """
     result = traffic_result(config, traffic)
     steady_from = min(config.simulation.steady_from, (result.truth.shape[1] - 1) // 2)
@@ -84,6 +86,9 @@ def run_summary(
         "messages": dict(sorted(traffic.topics.items())),
         "rejected_in_log": dict(traffic.rejected),
         "stats": traffic.stats,
+        "counters_missing": sorted(
+            {"plant", *(f"vehicle-{v}" for v in config.network.vehicles)} - set(traffic.stats)
+        ),
         "recovered_log": recovered,
         "links": {
             f"{src}->{dst}": {

@@ -11,14 +11,16 @@ import numpy as np
 import pytest
 import zenoh
 
-from platoon.config import load_config
-from platoon.gainbook import load_vehicle_gains
+from platoon.config import load_config, parse_config
+from platoon.gainbook import load_vehicle_gains, write_gain_book
 from platoon.simulation import simulate
+from platoon.survivable import design_network
 from platoon.transport import LivelinessWatch, zenoh_config
 from platoon.wire import Keys
 from platoon_logger.mcap_log import read_metadata, read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
+from tests.conftest import FAST_DESIGN, paper_data, write_toml
 from tests.launch import assert_rrd_verifies, platoon_up, run_platoon, wait_for_file
 
 
@@ -48,6 +50,25 @@ def test_lockstep_run_equals_the_in_process_simulation(lockstep_run, fast_config
     assert not np.isnan(deployed.estimates).any()
     np.testing.assert_allclose(deployed.estimates, reference.estimates, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(deployed.truth, reference.truth)
+
+
+def test_sixteen_vehicles_in_lockstep_leave_every_processs_counters_in_the_log(tmp_path):
+    # Seventeen processes closing at once on two cores: the logger must wait for all their counters.
+    links = [list(link) for link in design_network(16, 2).links]
+    data = paper_data(name="k16", design=FAST_DESIGN, platoon={"vehicles": 16}, network={"links": links})
+    config_path = write_toml(tmp_path / "k16.toml", data)
+    gains = tmp_path / "gains"
+    write_gain_book(parse_config(data, "k16.toml"), gains, only=["nominal"])  # no failure here
+    out = tmp_path / "up"
+    run_platoon(config_path, out, "--steps", "200", "--gains", str(gains), "--run", "k16")
+    records, traffic = _traffic(out, "k16")
+    roles = {"plant", *(f"vehicle-{v}" for v in range(1, 17))}
+    assert set(traffic.stats) == roles
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scenarios"][0]["deployment"]["counters_missing"] == []
+    sent = sum(counts["sent"] for counts in traffic.stats.values())
+    assert sent == len(records) - len(roles)  # every message sent is in the log
+    assert traffic.last_step == 200
 
 
 def test_seven_separate_processes_ran_and_are_gone(lockstep_run):

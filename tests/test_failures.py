@@ -87,6 +87,7 @@ def test_killing_vehicle_3_at_a_random_step(kill_at, fast_config_path, fast_gain
     outcomes = summary["processes"]
     assert outcomes["vehicle-3"]["returncode"] == -9
     assert all(o["returncode"] == 0 for role, o in outcomes.items() if role != "vehicle-3")
+    assert summary["scenarios"][0]["deployment"]["counters_missing"] == ["vehicle-3"]  # killed: none sent
     switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
     assert sorted(e["vehicle"] for e in switches) == [1, 2, 4]
     assert {e["scenario"] for e in switches} == {"node-3"}
@@ -185,6 +186,7 @@ def test_a_restarted_vehicle_rejoins(fast_config_path, fast_gain_book, tmp_path)
     assert summary["processes"]["vehicle-3#1"]["returncode"] == -9
     assert summary["processes"]["vehicle-3"]["returncode"] == 0
     assert traffic.stats["vehicle-3"].get("rejoined") == 1
+    assert summary["scenarios"][0]["deployment"]["counters_missing"] == []  # the new vehicle-3 sent its own
     by_vehicle = {}
     for e in summary["scenarios"][0]["deployment"]["events"]:
         by_vehicle.setdefault(e["vehicle"], []).append(e["scenario"])

@@ -1,0 +1,66 @@
+"""When the logger ends a run: the counters of every live process, or a grace that grows with the run."""
+
+from __future__ import annotations
+
+import pytest
+
+from platoon_logger.ending import GRACE_BASE, GRACE_PER_PROCESS, QUIET, RunEnd
+
+ROLES = {"plant", "vehicle-1", "vehicle-2"}
+
+
+def _run_end(counted=()) -> RunEnd:
+    end = RunEnd()
+    end.saw_alive(ROLES)
+    for role in counted:
+        end.saw_counters(role)
+    return end
+
+
+def test_a_run_is_not_over_before_the_stop_however_quiet():
+    end = _run_end(counted=ROLES)
+    assert not end.is_over(now=100.0, alive=set(), last_message=0.0)
+
+
+def test_it_waits_for_a_live_process_whose_counters_are_missing():
+    end = _run_end(counted={"plant", "vehicle-1"})
+    end.saw_stop(10.0)
+    assert end.awaited(ROLES) == {"vehicle-2"}
+    assert not end.is_over(now=10.0 + QUIET * 3, alive=ROLES, last_message=10.0)
+    end.saw_counters("vehicle-2")
+    assert end.is_over(now=10.0 + QUIET * 3, alive=ROLES, last_message=10.0)
+    assert end.missing() == []
+
+
+def test_it_ends_only_after_a_moment_of_quiet():
+    end = _run_end(counted=ROLES)
+    end.saw_stop(10.0)
+    assert not end.is_over(now=10.0 + QUIET / 2, alive=set(), last_message=10.0)
+    assert end.is_over(now=10.0 + QUIET * 2, alive=set(), last_message=10.0)
+
+
+def test_a_process_that_died_without_counters_is_not_awaited_but_named_missing():
+    end = _run_end(counted={"plant", "vehicle-1"})
+    end.saw_stop(10.0)
+    alive = {"plant", "vehicle-1"}  # vehicle-2 was killed during the run
+    assert end.is_over(now=10.0 + QUIET * 2, alive=alive, last_message=10.0)
+    assert end.missing() == ["vehicle-2"]
+
+
+@pytest.mark.parametrize("processes", [6, 17, 35])
+def test_the_grace_grows_with_the_number_of_processes(processes):
+    end = RunEnd()
+    end.saw_alive({f"vehicle-{i}" for i in range(processes)})
+    end.saw_stop(0.0)
+    grace = GRACE_BASE + GRACE_PER_PROCESS * processes
+    assert end.grace == pytest.approx(grace)
+    assert not end.is_over(now=grace - 0.01, alive=end.seen, last_message=0.0)
+    assert end.is_over(now=grace + 0.01, alive=end.seen, last_message=grace)
+    assert len(end.missing()) == processes
+
+
+def test_only_the_first_stop_counts():
+    end = _run_end()
+    end.saw_stop(1.0)
+    end.saw_stop(5.0)
+    assert end.stopped_at == 1.0
