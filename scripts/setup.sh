@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Create (or refresh) the project's virtual environment in .venv and install the project into it.
-# Sourced by the other scripts; running it alone just sets up.
+# Create (or refresh) the project's virtual environment in .venv and install the project into it;
+# as root with apt, also the Debian packages some features and tests use. Sourced by the other
+# scripts; running it alone just sets up.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 python="${PYTHON:-python3}"
@@ -8,9 +9,34 @@ if ! "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
   echo "setup: Python 3.11 or newer is needed ($("$python" --version 2>&1) found); set PYTHON=..." >&2
   exit 2
 fi
+
+# Debian packages, each with how to tell it is there: docker-compose validates docker-compose.yml
+# offline; mesa-vulkan-drivers is the software Vulkan driver the headless Rerun viewer renders
+# with; xvfb is the screen a viewer window opens on in the tests. Only what is missing is
+# installed, only as root with apt (PLATOON_SYSTEM_PACKAGES=0 leaves the system alone); elsewhere
+# the tests that need a package are skipped and name it.
+install_system_packages() {
+  local missing=()
+  command -v docker-compose >/dev/null || missing+=(docker-compose)
+  compgen -G "/usr/share/vulkan/icd.d/*.json" >/dev/null || compgen -G "/etc/vulkan/icd.d/*.json" >/dev/null \
+    || missing+=(mesa-vulkan-drivers)
+  command -v Xvfb >/dev/null || missing+=(xvfb)
+  [ ${#missing[@]} -gt 0 ] && [ "${PLATOON_SYSTEM_PACKAGES:-1}" != 0 ] || return 0
+  if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
+    echo "setup: ${missing[*]} not installed (that needs root and apt): the tests that need them are skipped" >&2
+    return 0
+  fi
+  echo "setup: installing ${missing[*]} with apt-get" >&2
+  if ! (apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+        apt-get install -y -qq --no-install-recommends "${missing[@]}") >"$root/.venv/apt.log" 2>&1; then
+    echo "setup: could not install ${missing[*]} (see .venv/apt.log): the tests that need them are skipped" >&2
+  fi
+}
+
 if [ ! -x "$root/.venv/bin/python" ]; then
   "$python" -m venv "$root/.venv"
 fi
+install_system_packages
 stamp="$root/.venv/.installed"
 if [ ! -f "$stamp" ] || [ "$root/pyproject.toml" -nt "$stamp" ]; then
   "$root/.venv/bin/python" -m pip install --quiet --upgrade pip

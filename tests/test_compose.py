@@ -2,17 +2,15 @@
 
 import json
 import re
-import shutil
 import subprocess
 import sys
-
-import pytest
 
 from platoon.compose import compose_plan, render_compose
 from platoon.config import load_config
 from platoon.launcher import RunPlan, process_commands
 from platoon.threads import SINGLE_THREAD, child_environment
 from tests.conftest import PAPER, REPO
+from tests.system import needs_docker_compose
 
 
 def test_committed_compose_file_is_what_platoon_compose_generates():
@@ -57,7 +55,7 @@ def test_platoon_compose_prints_the_file():
     assert done.stdout == (REPO / "docker-compose.yml").read_text()
 
 
-@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="Debian's docker-compose is not installed")
+@needs_docker_compose
 def test_docker_compose_validates_the_file():
     done = subprocess.run(
         ["docker-compose", "-f", "docker-compose.yml", "config", "-q"],

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -18,8 +17,8 @@ from pathlib import Path
 import jsonschema
 import matplotlib.image
 import pytest
+import rerun
 from mcap.reader import make_reader
-from rerun.experimental import ViewerClient
 
 from platoon.launcher import free_loopback_port, listens
 from platoon.wire import Keys
@@ -27,6 +26,7 @@ from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import Record, read_records
 from platoon_logger.viewer import grpc_url
 from tests.launch import assert_rrd_verifies, rrd_entities, run_platoon
+from tests.system import needs_vulkan, needs_xvfb
 
 
 def _cli(*arguments: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -120,11 +120,6 @@ def test_replay_save_writes_a_recording_that_verifies(recorded, tmp_path):
     assert {"/network", "/vehicle/1/position/3/estimate", "/vehicle/1/error/3"} <= entities
 
 
-def _vulkan_driver() -> bool:
-    """Whether a Vulkan driver is installed: the headless viewer renders with it (mesa-vulkan-drivers)."""
-    return any(Path(d).glob("*.json") for d in ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d"))
-
-
 @contextmanager
 def _rerun_receiver(out: Path) -> Iterator[str]:
     """A real ``rerun --save OUT`` listening on a free loopback port; yields its gRPC URL.
@@ -191,9 +186,7 @@ def test_replay_rerun_streams_to_the_viewer_at_a_url(recorded, tmp_path):
     assert _layout(tmp_path / "received.rrd") == _layout(tmp_path / "saved.rrd")
 
 
-@pytest.mark.skipif(
-    not _vulkan_driver(), reason="no Vulkan driver for the headless viewer (mesa-vulkan-drivers)"
-)
+@needs_vulkan
 def test_replay_rerun_screenshot_spawns_a_headless_viewer_and_ends_it(recorded, tmp_path):
     shot = tmp_path / "replay.png"
     done = _cli("replay", str(recorded), "--rerun", "--screenshot", str(shot), "--window-size", "1200x800")
@@ -227,10 +220,8 @@ def _virtual_display() -> Iterator[str]:
         server.wait()
 
 
-@pytest.mark.skipif(
-    not (_vulkan_driver() and shutil.which("Xvfb")),
-    reason="needs Xvfb and a Vulkan driver (xvfb, mesa-vulkan-drivers)",
-)
+@needs_vulkan
+@needs_xvfb
 def test_replay_rerun_spawns_a_viewer_window_that_shows_the_run(recorded, tmp_path):
     with _virtual_display() as display:
         environment = dict(os.environ, DISPLAY=display)
@@ -242,7 +233,7 @@ def test_replay_rerun_spawns_a_viewer_window_that_shows_the_run(recorded, tmp_pa
             assert "showing run 'orig' in the Rerun viewer" in done.stdout
             assert b"--headless" not in Path(f"/proc/{found.group(1)}/cmdline").read_bytes()  # a window
             # The viewer outlives the command, with the whole run and the default blueprint in it.
-            client = ViewerClient.connect(found.group(2))
+            client = rerun.Viewer.connect(found.group(2))
             deadline = time.monotonic() + 60
             while True:
                 state = client.get_state()

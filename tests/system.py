@@ -1,0 +1,40 @@
+"""What some tests need from the system, and the skip markers that name it when it is missing.
+
+``scripts/setup.sh`` installs these Debian packages when it runs as root with
+apt; elsewhere the tests that need them are skipped with the package's name.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import shutil
+from collections.abc import Iterable
+from pathlib import Path
+
+import pytest
+
+__all__ = ["VULKAN_ICD_DIRECTORIES", "needs_docker_compose", "needs_vulkan", "needs_xvfb", "vulkan_driver"]
+
+#: Where the Vulkan loader looks for installable client drivers (one JSON manifest per driver).
+VULKAN_ICD_DIRECTORIES = ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d")
+
+
+def vulkan_driver(
+    directories: Iterable[str | Path] = VULKAN_ICD_DIRECTORIES, loader: str | None = "vulkan"
+) -> bool:
+    """Whether a Vulkan driver can be loaded: the loader library and at least one driver manifest.
+
+    The headless Rerun viewer renders with it (on Debian, ``mesa-vulkan-drivers``
+    renders on the CPU). ``loader=None`` skips the library check.
+    """
+    has_loader = loader is None or ctypes.util.find_library(loader) is not None
+    return has_loader and any(any(Path(d).glob("*.json")) for d in directories)
+
+
+needs_vulkan = pytest.mark.skipif(
+    not vulkan_driver(), reason="no Vulkan driver for the headless Rerun viewer (Debian: mesa-vulkan-drivers)"
+)
+needs_xvfb = pytest.mark.skipif(shutil.which("Xvfb") is None, reason="no Xvfb X server (Debian: xvfb)")
+needs_docker_compose = pytest.mark.skipif(
+    shutil.which("docker-compose") is None, reason="no docker-compose (Debian: docker-compose)"
+)
