@@ -22,7 +22,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import TypeVar
 
-from rerun.experimental import ViewerClient
+import rerun
 
 from platoon.launcher import free_loopback_port, listens
 
@@ -94,7 +94,7 @@ class Viewer:
         """
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            state = self._ask(ViewerClient.get_state)
+            state = self._ask(rerun.Viewer.get_state)
             recording = next((r for r in state.recordings if r.store_id == state.active_recording), None)
             step = next((t for t in recording.timelines if t.name == "step"), None) if recording else None
             if step is not None and step.end is not None and step.end >= last_step and state.views:
@@ -113,7 +113,7 @@ class Viewer:
         previous, taken = None, 0
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            picture = self._ask(ViewerClient.take_screenshot)
+            picture = self._ask(rerun.Viewer.take_screenshot)
             taken += 1
             if picture == previous:
                 path.write_bytes(picture)
@@ -141,10 +141,10 @@ class Viewer:
         return reason
 
     @cached_property
-    def _client(self) -> ViewerClient:
-        return ViewerClient.connect(self.url)
+    def _client(self) -> rerun.Viewer:
+        return rerun.Viewer.connect(self.url)
 
-    def _ask(self, question: Callable[[ViewerClient], _Answer]) -> _Answer:
+    def _ask(self, question: Callable[[rerun.Viewer], _Answer]) -> _Answer:
         """Ask the viewer over its control API; a lost viewer becomes a :class:`ViewerError`."""
         try:
             return question(self._client)
