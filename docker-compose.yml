@@ -5,7 +5,7 @@ services:
   router:
     build: .
     image: platoon-observer
-    command: ["python", "-m", "platoon.router", "--listen", "tcp/0.0.0.0:7447", "--lease-ms", "500"]
+    command: ["python", "-m", "platoon.deploy.router", "--listen", "tcp/0.0.0.0:7447", "--lease-ms", "500"]
     environment:
       OPENBLAS_NUM_THREADS: "1"
       OMP_NUM_THREADS: "1"

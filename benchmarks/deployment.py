@@ -10,7 +10,7 @@ machine: medians over ``--repeats`` runs.
 Step latency is, per step, the time from the logger receiving the step's first
 measurement to it receiving the last vehicle's estimate of that step. The raw
 round trip runs on Zenoh's default thread pools; the platoon's clients run
-theirs on one thread (``platoon.transport.CLIENT_RUNTIME``). ``stolen`` is the
+theirs on one thread (``platoon.deploy.transport.CLIENT_RUNTIME``). ``stolen`` is the
 share of the machine's CPU time the hypervisor gave to others during the runs.
 A round trip between two processes over a local socket, pinned to one core and
 then to two, shows what waking a thread on another core costs on this machine
@@ -38,10 +38,10 @@ import zenoh
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from platoon.config import load_config, parse_config  # noqa: E402
-from platoon.gainbook import is_current, write_gain_book  # noqa: E402
-from platoon.launcher import free_loopback_port  # noqa: E402
-from platoon.transport import process_session_config, zenoh_config  # noqa: E402
+from platoon.core.config import load_config, parse_config  # noqa: E402
+from platoon.core.gainbook import is_current, write_gain_book  # noqa: E402
+from platoon.deploy.launcher import free_loopback_port  # noqa: E402
+from platoon.deploy.transport import process_session_config, zenoh_config  # noqa: E402
 from platoon_logger.mcap_log import read_records  # noqa: E402
 from tests.conftest import write_toml  # noqa: E402
 

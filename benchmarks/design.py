@@ -5,7 +5,7 @@
 
 Methods: ``ccl`` (the paper's LMI, stability only), and ``h2`` with the network's averaged
 consensus weights, one optimised ``W`` shared by all targets, or per-target weights (the
-default). Each design is the production one (``platoon.gainbook.design_scenario`` on the
+default). Each design is the production one (``platoon.core.gainbook.design_scenario`` on the
 nominal network) and runs in its own process, so its peak resident memory can be read.
 
 Accuracy, per row: rho, and the steady-state MSE of p, v, a (means over vehicles) as ratios to
@@ -48,7 +48,7 @@ NETWORKS = {"ring-with-chords": ring_with_chords, "circulant": circulant}
 
 
 def _config(method: str, n: int, network: str):
-    from platoon.config import load_config, parse_config
+    from platoon.core.config import load_config, parse_config
 
     data = load_config(REPO / "configs" / "paper.toml").to_dict()
     data["name"] = f"bench-{method}-{n}"
@@ -64,9 +64,9 @@ def _config(method: str, n: int, network: str):
 def _design(method: str, n: int, network: str, steps: int, results) -> None:
     import numpy as np
 
-    from platoon.gainbook import design_scenario
-    from platoon.graph import Scenario
-    from platoon.simulation import simulate
+    from platoon.core.gainbook import design_scenario
+    from platoon.core.graph import Scenario
+    from platoon.core.simulation import simulate
 
     config = _config(method, n, network)
     row = {"method": method, "n": n, "network": network, "links": len(config.links)}

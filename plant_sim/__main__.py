@@ -18,12 +18,12 @@ from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
 
-from plant_sim.plant import Plant
-from platoon.config import Config, ConfigError
-from platoon.process_args import exit_with, load_process_config, process_parser, setup_logging
-from platoon.scenario import Event, load_scenario
-from platoon.transport import LivelinessWatch, Node, open_node, stop_on_signals
-from platoon.wire import Estimate, Fault, Keys, Measurement, Stop, Truth
+from platoon.core.config import Config, ConfigError
+from platoon.core.plant import Plant
+from platoon.deploy.process_args import exit_with, load_process_config, process_parser, setup_logging
+from platoon.deploy.scenario import Event, load_scenario
+from platoon.deploy.transport import LivelinessWatch, Node, open_node, stop_on_signals
+from platoon.deploy.wire import Estimate, Fault, Keys, Measurement, Stop, Truth
 
 __all__ = ["main"]
 

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import zenoh
 
-from platoon.compose import render_compose
-from platoon.config import CONSENSUS, Config, ConfigError, dump_toml, load_config, parse_config
-from platoon.estimation import DesignError, FixedModeError
-from platoon.gainbook import (
+from platoon.core.config import CONSENSUS, Config, ConfigError, dump_toml, load_config, parse_config
+from platoon.core.errors import PlatoonError
+from platoon.core.estimation import DesignError
+from platoon.core.gainbook import (
     GainBookError,
     is_current,
     load_vehicle_gains,
@@ -29,27 +29,28 @@ from platoon.gainbook import (
     scenario_network,
     write_gain_book,
 )
-from platoon.graph import NetworkError
-from platoon.launcher import (
+from platoon.core.graph import NetworkError
+from platoon.core.plots import MsePanel, plot_mse
+from platoon.core.simulation import PAPER_RHO, predicted_mse, simulate, summarize
+from platoon.core.survivable import check_network, design_network
+from platoon.deploy.compose import render_compose
+from platoon.deploy.launcher import (
     LaunchError,
     RunPlan,
     free_loopback_port,
     run_processes,
 )
-from platoon.plots import MsePanel, plot_mse
-from platoon.process_args import PACES, parse_loss, run_name_argument
-from platoon.scenario import load_scenario
-from platoon.simulation import PAPER_RHO, predicted_mse, simulate, summarize
-from platoon.survivable import check_network, design_network
-from platoon.transport import LivelinessWatch, zenoh_config
-from platoon.wire import FAULT_ACTIONS, Fault, Keys, encode
+from platoon.deploy.process_args import PACES, parse_loss, run_name_argument
+from platoon.deploy.scenario import load_scenario
+from platoon.deploy.transport import LivelinessWatch, zenoh_config
+from platoon.deploy.wire import FAULT_ACTIONS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import read_metadata, read_records
 from platoon_logger.replay import RecordedRun, open_recorded_run, republish
 from platoon_logger.report import write_report, write_run_outputs
 from platoon_logger.rerun_view import stream_recording, write_recording
 from platoon_logger.traffic import RunTraffic
-from platoon_logger.viewer import ViewerError, require_display, require_viewer_at, spawn_viewer
+from platoon_logger.viewer import require_display, require_viewer_at, spawn_viewer
 
 __all__ = ["main"]
 
@@ -621,12 +622,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return args.run_command(args)
-    except (ConfigError, GainBookError, NetworkError, FixedModeError, LaunchError, ViewerError) as error:
-        _say(f"platoon: error: {error}")
-        return 2
     except DesignError as error:
         _say(f"platoon: design failed: {error}")
         return 1
+    except PlatoonError as error:
+        _say(f"platoon: error: {error}")
+        return 2
     except KeyboardInterrupt:
         _say("platoon: interrupted")
         return 130

@@ -19,10 +19,10 @@ import threading
 import time
 from pathlib import Path
 
-from platoon.config import Config
-from platoon.process_args import exit_with, load_process_config, process_parser, setup_logging
-from platoon.transport import LivelinessWatch, Recorder, open_node, stop_on_signals
-from platoon.wire import Keys
+from platoon.core.config import Config
+from platoon.deploy.process_args import exit_with, load_process_config, process_parser, setup_logging
+from platoon.deploy.transport import LivelinessWatch, Recorder, open_node, stop_on_signals
+from platoon.deploy.wire import Keys
 from platoon_logger.ending import RunEnd
 from platoon_logger.mcap_log import McapLog, Record
 from platoon_logger.rerun_view import write_recording

@@ -13,7 +13,7 @@ from pathlib import Path
 import msgpack
 from mcap.writer import CompressionType, Writer
 
-from platoon.wire import JSON_SCHEMAS, Keys, WireError, decode, message_kind
+from platoon.deploy.wire import JSON_SCHEMAS, Keys, WireError, decode, message_kind
 from platoon_logger.mcap_log import Record
 
 __all__ = ["export_foxglove"]

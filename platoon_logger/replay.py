@@ -14,8 +14,8 @@ from pathlib import Path
 
 import zenoh
 
-from platoon.config import Config, ConfigError, load_config, parse_config
-from platoon.wire import ENCODING, Keys
+from platoon.core.config import Config, ConfigError, load_config, parse_config
+from platoon.deploy.wire import ENCODING, Keys
 from platoon_logger.mcap_log import Record, read_metadata, read_records
 
 __all__ = ["RecordedRun", "open_recorded_run", "republish"]

@@ -20,13 +20,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from plant_sim.plant import planned_formation
-from platoon.config import Config, dump_toml
-from platoon.estimation import CentralizedKalman
-from platoon.model import state_indices
-from platoon.plots import MsePanel, plot_mse
-from platoon.simulation import SimulationResult, summarize
-from platoon.wire import ANNOUNCE, Keys
+from platoon.core.config import Config, dump_toml
+from platoon.core.estimation import CentralizedKalman
+from platoon.core.model import state_indices
+from platoon.core.plant import planned_formation
+from platoon.core.plots import MsePanel, plot_mse
+from platoon.core.simulation import SimulationResult, summarize
+from platoon.deploy.wire import ANNOUNCE, Keys
 from platoon_logger.mcap_log import Record
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic

@@ -23,10 +23,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from platoon.config import Config
-from platoon.graph import Network, surviving_network
-from platoon.model import state_indices
-from platoon.wire import ANNOUNCE
+from platoon.core.config import Config
+from platoon.core.graph import Network, surviving_network
+from platoon.core.model import state_indices
+from platoon.deploy.wire import ANNOUNCE
 from platoon_logger.traffic import RunTraffic
 
 __all__ = ["stream_recording", "write_recording"]

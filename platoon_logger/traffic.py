@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from platoon.wire import (
+from platoon.deploy.wire import (
     Estimate,
     Keys,
     LinkGap,

@@ -24,7 +24,8 @@ from typing import TypeVar
 
 import rerun
 
-from platoon.launcher import free_loopback_port, listens
+from platoon.core.errors import PlatoonError
+from platoon.deploy.launcher import free_loopback_port, listens
 
 __all__ = [
     "SETTLE",
@@ -45,7 +46,7 @@ SETTLE = 1.0
 _Answer = TypeVar("_Answer")
 
 
-class ViewerError(RuntimeError):
+class ViewerError(PlatoonError, RuntimeError):
     """The viewer could not be started, reached or asked for a screenshot."""
 
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from platoon.config import Config, dump_toml, parse_config
-from platoon.gainbook import write_gain_book
+from platoon.core.config import Config, dump_toml, parse_config
+from platoon.core.gainbook import write_gain_book
 
 REPO = Path(__file__).resolve().parent.parent
 PAPER = REPO / "configs" / "paper.toml"

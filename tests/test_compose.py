@@ -5,10 +5,10 @@ import re
 import subprocess
 import sys
 
-from platoon.compose import compose_plan, render_compose
-from platoon.config import load_config
-from platoon.launcher import RunPlan, process_commands
-from platoon.threads import SINGLE_THREAD, child_environment
+from platoon.core.config import load_config
+from platoon.core.threads import SINGLE_THREAD, child_environment
+from platoon.deploy.compose import compose_plan, render_compose
+from platoon.deploy.launcher import RunPlan, process_commands
 from tests.conftest import PAPER, REPO
 from tests.system import needs_docker_compose
 

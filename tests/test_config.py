@@ -3,7 +3,7 @@ import sys
 
 import pytest
 
-from platoon.config import SCHEMA, ConfigError, load_config, parse_config
+from platoon.core.config import SCHEMA, ConfigError, load_config, parse_config
 from tests.conftest import PAPER, paper_data, write_toml
 
 

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from platoon.config import load_config, parse_config
-from platoon.gainbook import load_vehicle_gains, write_gain_book
-from platoon.simulation import simulate
-from platoon.survivable import design_network
-from platoon.transport import LivelinessWatch, zenoh_config
-from platoon.wire import Keys
+from platoon.core.config import load_config, parse_config
+from platoon.core.gainbook import load_vehicle_gains, write_gain_book
+from platoon.core.simulation import simulate
+from platoon.core.survivable import design_network
+from platoon.deploy.transport import LivelinessWatch, zenoh_config
+from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_metadata, read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic

@@ -1,6 +1,9 @@
 """Gain design: the CCL result, the gain book files, fixed modes, random networks."""
 
 import json
+import re
+import subprocess
+import sys
 
 import msgpack
 import numpy as np
@@ -9,23 +12,30 @@ import scipy.linalg
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from platoon.ccl import design_ccl
-from platoon.estimation import RHO_TOLERANCE, ErrorModel, FixedModeError
-from platoon.gainbook import GainBookError, gain_file, is_current, load_vehicle_gains, read_design
-from platoon.graph import Network
-from platoon.h2 import design_h2
-from platoon.model import VehicleModel
+from platoon.core.ccl import design_ccl
+from platoon.core.estimation import RHO_TOLERANCE, ErrorModel, FixedModeError
+from platoon.core.gainbook import GainBookError, gain_file, is_current, load_vehicle_gains, read_design
+from platoon.core.graph import Network
+from platoon.core.h2 import design_h2
+from platoon.core.model import VehicleModel
+from platoon.core.survivable import design_network
+from tests.conftest import paper_data, write_toml
 
 MODEL = VehicleModel(T=0.1, tau=0.5)
 
 
-def test_every_scenario_of_the_paper_is_stable(fast_gain_book):
-    design = read_design(fast_gain_book)
+@pytest.mark.parametrize(
+    ("book", "gains"), [("fast_gain_book", "separable"), ("ccl_gain_book", "block-diagonal")]
+)
+def test_every_scenario_of_the_paper_is_stable(book, gains, request):
+    design = read_design(request.getfixturevalue(book))
     ids = [s["id"] for s in design["scenarios"]]
     assert ids[0] == "nominal" and "link-1-3" in ids and "node-3" in ids and len(ids) == 14
     for record in design["scenarios"]:
         assert record["rho"] < 1.0 - RHO_TOLERANCE, record["id"]
-        assert record["strongly_connected"] and record["fixed_modes"] == 0
+        assert record["strongly_connected"]
+        # The fixed-mode check ran with the structure of the method's gains (h2's are separable).
+        assert record["fixed_modes"] == {"gains": gains, "trials": 3, "unmoved": 0}
         np.testing.assert_allclose(np.sum(record["W"], axis=2), 1.0)  # W[m][i][j]: rows stochastic
 
 
@@ -127,3 +137,22 @@ def test_design_stabilises_random_strongly_connected_networks(network):
     # The dense closed loop agrees with the per-target route the design took.
     dense = np.linalg.eigvals(designed.closed_loop(designed.full_gains(h2.reduced_gains)))
     assert max(abs(dense)) == pytest.approx(h2.rho, abs=1e-9)
+
+
+def test_a_design_that_finds_no_gain_is_one_line_not_a_traceback(tmp_path):
+    # Averaged consensus over this 16-vehicle ring of chords gives no stabilising start for h2.
+    links = [list(link) for link in design_network(16, 2).links]
+    data = paper_data(
+        name="k16",
+        design={"method": "h2", "consensus": "average"},
+        platoon={"vehicles": 16},
+        network={"links": links},
+    )
+    config = write_toml(tmp_path / "k16.toml", data)
+    command = [sys.executable, "-m", "platoon.cli", "design", str(config), "--out", str(tmp_path / "gains")]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr
+    (line,) = done.stderr.strip().splitlines()[-1:]
+    assert re.fullmatch(
+        r"platoon: design failed: scenario \S+: the start gains .* are not stabilising.*", line
+    )

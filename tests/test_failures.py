@@ -14,11 +14,11 @@ import sys
 import numpy as np
 import pytest
 
-from platoon.config import dump_toml, load_config
-from platoon.gainbook import load_vehicle_gains
-from platoon.scenario import load_scenario
-from platoon.simulation import simulate
-from platoon.wire import Keys
+from platoon.core.config import dump_toml, load_config
+from platoon.core.gainbook import load_vehicle_gains
+from platoon.core.simulation import simulate
+from platoon.deploy.scenario import load_scenario
+from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_records
 from platoon_logger.traffic import RunTraffic
 from tests.conftest import REPO

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from platoon.graph import Network, NetworkError, failure_scenarios
+from platoon.core.graph import Network, NetworkError, failure_scenarios
 
 PAPER_LINKS = ((1, 2), (2, 1), (2, 3), (3, 2), (3, 4), (4, 3), (4, 1), (1, 4), (1, 3))
 PAPER = Network((1, 2, 3, 4), PAPER_LINKS)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from platoon.model import VehicleModel, selection_rows
+from platoon.core.model import VehicleModel, selection_rows
 
 
 def test_vehicle_matrices_are_the_papers():

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from platoon.model import VehicleModel
-from vehicle_agent.observer import LocalObserver, observer_step
+from platoon.core.model import VehicleModel
+from platoon.core.observer import LocalObserver, observer_step
 
 MODEL = VehicleModel(T=0.1, tau=0.5)
 XHAT_1 = np.array([0.0, 1.0, 0.0, -5.0, 1.0, 0.0])

@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from platoon.launcher import free_loopback_port
-from platoon.transport import zenoh_config
+from platoon.deploy.launcher import free_loopback_port
+from platoon.deploy.transport import zenoh_config
 from platoon_logger.mcap_log import McapLog, Record, read_records
 from tests.launch import platoon_up, wait_for_file
 
@@ -166,8 +166,8 @@ def test_routers_on_two_hosts_relay_between_their_clients():
     """What a platoon split over two machines relies on: a router per host, connected to each other."""
     a, b = (f"tcp/127.0.0.1:{free_loopback_port()}" for _ in range(2))
     routers = [
-        subprocess.Popen([sys.executable, "-m", "platoon.router", "--listen", a]),
-        subprocess.Popen([sys.executable, "-m", "platoon.router", "--listen", b, "--connect", a]),
+        subprocess.Popen([sys.executable, "-m", "platoon.deploy.router", "--listen", a]),
+        subprocess.Popen([sys.executable, "-m", "platoon.deploy.router", "--listen", b, "--connect", a]),
     ]
     try:
         with (

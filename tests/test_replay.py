@@ -20,8 +20,8 @@ import pytest
 import rerun
 from mcap.reader import make_reader
 
-from platoon.launcher import free_loopback_port, listens
-from platoon.wire import Keys
+from platoon.deploy.launcher import free_loopback_port, listens
+from platoon.deploy.wire import Keys
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import Record, read_records
 from platoon_logger.viewer import grpc_url
@@ -66,7 +66,7 @@ def _streams(path: Path, run: str) -> dict[str, list[bytes]]:
 def test_replay_onto_zenoh_and_record_again_gives_the_same_streams(recorded, fast_config_path, tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     again = tmp_path / "again.mcap"
-    router = subprocess.Popen([sys.executable, "-m", "platoon.router", "--listen", endpoint])
+    router = subprocess.Popen([sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint])
     logger = None
     try:
         logger = subprocess.Popen(

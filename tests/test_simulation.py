@@ -8,11 +8,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from plant_sim.plant import Plant
-from platoon.config import parse_config
-from platoon.estimation import CentralizedKalman
-from platoon.gainbook import load_vehicle_gains
-from platoon.simulation import predicted_mse, simulate
+from platoon.core.config import parse_config
+from platoon.core.estimation import CentralizedKalman
+from platoon.core.gainbook import load_vehicle_gains
+from platoon.core.plant import Plant
+from platoon.core.simulation import predicted_mse, simulate
 from tests.conftest import paper_data
 
 

@@ -3,10 +3,10 @@ import sys
 
 import pytest
 
-from platoon.config import load_config
-from platoon.graph import Network
-from platoon.model import VehicleModel
-from platoon.survivable import check_network, design_network
+from platoon.core.config import load_config
+from platoon.core.graph import Network
+from platoon.core.model import VehicleModel
+from platoon.core.survivable import check_network, design_network
 from tests.conftest import PAPER
 
 MODEL = VehicleModel(T=0.1, tau=0.5)

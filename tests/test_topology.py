@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from platoon.config import LinkLoss
-from platoon.graph import Network, scenario_id, surviving_network
-from platoon.model import VehicleModel
-from platoon.wire import Fault
+from platoon.core.config import LinkLoss
+from platoon.core.graph import Network, scenario_id, surviving_network
+from platoon.core.model import VehicleModel
+from platoon.core.observer import LocalObserver
+from platoon.deploy.wire import Fault
 from vehicle_agent.faults import LinkDropper
-from vehicle_agent.observer import LocalObserver
 from vehicle_agent.topology import project_estimate, restrict_observer
 
 PAPER = Network((1, 2, 3, 4), ((1, 2), (2, 1), (2, 3), (3, 2), (3, 4), (4, 3), (4, 1), (1, 4), (1, 3)))

@@ -6,7 +6,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from platoon.wire import (
+from platoon.deploy.wire import (
     MAX_PAYLOAD,
     Estimate,
     Fault,

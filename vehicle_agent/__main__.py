@@ -12,12 +12,18 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from plant_sim.plant import planned_formation
-from platoon.config import Config
-from platoon.gainbook import load_vehicle_gains
-from platoon.process_args import exit_with, load_process_config, parse_loss, process_parser, setup_logging
-from platoon.transport import LivelinessWatch, open_node, stop_on_signals
-from platoon.wire import Keys
+from platoon.core.config import Config
+from platoon.core.gainbook import load_vehicle_gains
+from platoon.core.plant import planned_formation
+from platoon.deploy.process_args import (
+    exit_with,
+    load_process_config,
+    parse_loss,
+    process_parser,
+    setup_logging,
+)
+from platoon.deploy.transport import LivelinessWatch, open_node, stop_on_signals
+from platoon.deploy.wire import Keys
 from vehicle_agent.agent import VehicleAgent
 
 __all__ = ["main"]

@@ -8,7 +8,7 @@ Per sample ``k`` the vehicle
 3. waits for the same from each in-neighbour (lockstep: up to ``step_timeout``;
    realtime: up to ``deadline`` after its measurement), then proceeds with what
    arrived, counting every miss;
-4. calls :func:`vehicle_agent.observer.observer_step` and publishes its estimate.
+4. calls :func:`platoon.core.observer.observer_step` and publishes its estimate.
 
 Failures. A vehicle is dead while its liveliness token is absent (a kill is seen
 in milliseconds, a hang after the session lease). A link ``j -> i`` is down once
@@ -38,12 +38,12 @@ from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
-from platoon.config import Config
-from platoon.graph import scenario_id, surviving_network
-from platoon.transport import LivelinessWatch, Node
-from platoon.wire import ANNOUNCE, Estimate, Fault, LinkGap, LinkMessage, Measurement, Stop, Topology
+from platoon.core.config import Config
+from platoon.core.graph import scenario_id, surviving_network
+from platoon.core.observer import LocalObserver, observer_step
+from platoon.deploy.transport import LivelinessWatch, Node
+from platoon.deploy.wire import ANNOUNCE, Estimate, Fault, LinkGap, LinkMessage, Measurement, Stop, Topology
 from vehicle_agent.faults import LinkDropper
-from vehicle_agent.observer import LocalObserver, observer_step
 from vehicle_agent.topology import project_estimate, restrict_observer
 
 __all__ = ["POLL", "STEP_WINDOW", "SWITCH_DELAY", "VehicleAgent", "design_local_observer"]
@@ -64,8 +64,8 @@ def design_local_observer(config: Config, vehicle: int, dead: frozenset, down: f
 
     Every survivor runs this on the same inputs, so all arrive at the same gains.
     """
-    from platoon.gainbook import design_scenario
-    from platoon.graph import Scenario
+    from platoon.core.gainbook import design_scenario
+    from platoon.core.graph import Scenario
 
     network = surviving_network(config.network, dead, down)
     return design_scenario(config, Scenario(scenario_id(dead, down), network)).local_observer(

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from platoon.config import LinkLoss
-from platoon.wire import Fault
+from platoon.core.config import LinkLoss
+from platoon.deploy.wire import Fault
 
 __all__ = ["LinkDropper"]
 

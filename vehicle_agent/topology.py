@@ -9,7 +9,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from vehicle_agent.observer import LocalObserver, normalise_weights
+from platoon.core.observer import LocalObserver, normalise_weights
 
 __all__ = ["project_estimate", "restrict_observer"]
 

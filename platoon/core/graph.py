@@ -18,10 +18,12 @@ from functools import cached_property
 import networkx as nx
 import numpy as np
 
+from platoon.core.errors import PlatoonError
+
 __all__ = ["Network", "NetworkError", "Scenario", "failure_scenarios", "scenario_id", "surviving_network"]
 
 
-class NetworkError(ValueError):
+class NetworkError(PlatoonError, ValueError):
     """A network that the observer cannot run on (unknown ids, not strongly connected)."""
 
 

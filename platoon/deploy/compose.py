@@ -1,6 +1,6 @@
 """``docker-compose.yml`` for a config: the processes of ``platoon up``, one service each.
 
-The services run exactly the module commands of :func:`platoon.launcher.process_commands`;
+The services run exactly the module commands of :func:`platoon.deploy.launcher.process_commands`;
 only the endpoints differ (the router listens on all of its container's
 interfaces and the others dial it by service name), so ``docker compose kill
 vehicle-3`` is the same node failure as ``kill -9`` on a native run.
@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import json
 
-from platoon.config import Config
-from platoon.launcher import RunPlan, process_commands
-from platoon.threads import SINGLE_THREAD
+from platoon.core.config import Config
+from platoon.core.threads import SINGLE_THREAD
+from platoon.deploy.launcher import RunPlan, process_commands
 
 __all__ = ["COMPOSE_PORT", "compose_plan", "render_compose"]
 

@@ -1,6 +1,6 @@
 """The Zenoh router of a platoon, run from zenoh-python (the PyPI wheel ships no zenohd).
 
-    python -m platoon.router --listen tcp/127.0.0.1:7447 [--lease-ms 500] [--connect EP ...]
+    python -m platoon.deploy.router --listen tcp/127.0.0.1:7447 [--lease-ms 500] [--connect EP ...]
 
 It routes for every client of the run, and to the routers of other hosts given
 with ``--connect``; it exits on SIGINT or SIGTERM.
@@ -13,7 +13,7 @@ import sys
 
 import zenoh
 
-from platoon.transport import stop_on_signals, zenoh_config
+from platoon.deploy.transport import stop_on_signals, zenoh_config
 
 __all__ = ["main"]
 

@@ -35,6 +35,8 @@ from functools import cached_property
 import msgpack
 import numpy as np
 
+from platoon.core.errors import PlatoonError
+
 __all__ = [
     "ANNOUNCE",
     "ENCODING",
@@ -65,7 +67,7 @@ _RUN_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 MAX_PAYLOAD = 1 << 20
 
 
-class WireError(ValueError):
+class WireError(PlatoonError, ValueError):
     """A message that is rejected: malformed, from the wrong sender, or the wrong shape."""
 
 

@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from platoon.config import Config, InputSettings
+from platoon.core.config import Config, InputSettings
 
 __all__ = ["Plant", "cacc_inputs", "leader_speed", "planned_formation"]
 

@@ -1,6 +1,6 @@
 """Gains and consensus weights that minimise the distributed observer's steady-state error.
 
-The ``h2`` method works target by target (see :mod:`platoon.estimation`): vehicle
+The ``h2`` method works target by target (see :mod:`platoon.core.estimation`): vehicle
 ``i`` corrects its estimate of vehicle ``m`` with ``m``'s position through the
 gain ``g[m, i]`` (3 numbers, for each ``m`` it hears). This loses nothing:
 vehicles move independently, so at the separable optimum the gradient in every
@@ -50,8 +50,14 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from platoon.config import CONSENSUS
-from platoon.estimation import RHO_TOLERANCE, ErrorModel, per_vehicle_filter, spectral_radius
+from platoon.core.config import CONSENSUS
+from platoon.core.estimation import (
+    RHO_TOLERANCE,
+    DesignError,
+    ErrorModel,
+    per_vehicle_filter,
+    spectral_radius,
+)
 
 __all__ = ["H2Result", "design_h2", "h2_cost", "local_kalman_gains", "routing_weights"]
 
@@ -289,8 +295,9 @@ def design_h2(
     Raises
     ------
     ValueError
-        Unknown ``consensus``, or the start gains are not stabilising (or no gain
-        meets ``max_rho``).
+        Unknown ``consensus``.
+    DesignError
+        No start gains are stabilising, or no gain meets ``max_rho``.
     """
     if consensus not in CONSENSUS:
         raise ValueError(f"consensus must be one of {', '.join(CONSENSUS)}, got {consensus!r}")
@@ -303,7 +310,7 @@ def design_h2(
                     error_model, weights, consensus, input_variance, noise_variance, max_rho, max_iterations
                 )
             )
-        except ValueError as failure:  # this start cannot meet the bound; another may
+        except DesignError as failure:  # this start cannot meet the bound; another may
             failures.append(failure)
     if not runs:
         raise failures[0]
@@ -331,8 +338,10 @@ def _design_from(
         x: np.ndarray, bound: float | None, discounted_only: bool = False, iterations=max_iterations
     ):
         if cost(x, bound, discounted_only)[0] >= _UNSTABLE:
-            raise ValueError(
-                "the start gains are not stabilising" + (f" below rho {bound:.3f}" if bound else "")
+            raise DesignError(
+                f"the start gains (local Kalman gains, {consensus} consensus) are not stabilising"
+                + (f" below rho {bound:.3f}" if bound else "")
+                + "; another [design] consensus may be"
             )
         return scipy.optimize.minimize(
             cost,
@@ -360,7 +369,7 @@ def _design_from(
             step = minimise(x, rho + 0.01, discounted_only=True, iterations=50)
             x, iterations = step.x, iterations + step.nit
         else:
-            raise ValueError(f"could not bring rho below {max_rho} (reached {rho:.3f})")
+            raise DesignError(f"could not bring rho below {max_rho} (reached {rho:.3f}): raise max_rho")
     result = minimise(x, max_rho)
     g, weights = packing.unpack(result.x)
     designed = ErrorModel(model, network, np.array(weights))

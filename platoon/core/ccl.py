@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import cvxpy as cp
 import numpy as np
 
-from platoon.estimation import RHO_TOLERANCE, DesignError, ErrorModel, spectral_radius
+from platoon.core.estimation import RHO_TOLERANCE, DesignError, ErrorModel, spectral_radius
 
 __all__ = ["CCLResult", "design_ccl", "design_ccl_min_rho"]
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from platoon.config import Config, ConfigError
+from platoon.core.config import Config, ConfigError
 
 __all__ = ["LINK_ACTIONS", "PROCESS_ACTIONS", "Event", "load_scenario"]
 

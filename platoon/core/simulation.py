@@ -1,7 +1,7 @@
 """In-process reference simulation of the whole platoon and its summary.
 
-The plant is :class:`plant_sim.plant.Plant` and every vehicle runs
-:func:`vehicle_agent.observer.observer_step`, the same code the processes of a
+The plant is :class:`platoon.core.plant.Plant` and every vehicle runs
+:func:`platoon.core.observer.observer_step`, the same code the processes of a
 deployment run, so a deployment must reproduce these numbers exactly.
 
 A scenario that has lost a vehicle tracks only the remaining vehicles: the plant
@@ -18,12 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from plant_sim.plant import Plant, planned_formation
-from platoon.config import Config
-from platoon.estimation import CentralizedKalman, ErrorModel, mse_by_state
-from platoon.graph import Network
-from platoon.model import state_indices
-from vehicle_agent.observer import LocalObserver, observer_step
+from platoon.core.config import Config
+from platoon.core.estimation import CentralizedKalman, ErrorModel, mse_by_state
+from platoon.core.graph import Network
+from platoon.core.model import state_indices
+from platoon.core.observer import LocalObserver, observer_step
+from platoon.core.plant import Plant, planned_formation
 
 __all__ = ["PAPER_RHO", "SimulationResult", "predicted_mse", "simulate", "summarize"]
 

@@ -26,7 +26,7 @@ from functools import cached_property
 
 import numpy as np
 
-from platoon.model import VehicleModel, selection_rows
+from platoon.core.model import VehicleModel, selection_rows
 
 __all__ = ["LocalObserver", "normalise_weights", "observer_step", "step_matrices"]
 

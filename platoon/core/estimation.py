@@ -42,8 +42,9 @@ import networkx as nx
 import numpy as np
 import scipy.linalg
 
-from platoon.graph import Network
-from platoon.model import VehicleModel, selection_rows
+from platoon.core.errors import PlatoonError
+from platoon.core.graph import Network
+from platoon.core.model import VehicleModel, selection_rows
 
 __all__ = [
     "RHO_TOLERANCE",
@@ -62,11 +63,11 @@ __all__ = [
 RHO_TOLERANCE = 1e-6
 
 
-class DesignError(RuntimeError):
+class DesignError(PlatoonError, RuntimeError):
     """The gain design found no gain meeting its target."""
 
 
-class FixedModeError(ValueError):
+class FixedModeError(PlatoonError, ValueError):
     """The network has modes on or outside the unit circle that no block-diagonal gain moves."""
 
 
@@ -276,15 +277,24 @@ class ErrorModel:
             trials,
         )
 
-    def require_no_fixed_modes(self, separable: bool = False) -> None:
-        """Raise :class:`FixedModeError` if some unstable mode cannot be moved."""
-        modes = self.fixed_modes(separable=separable)
+    def require_no_fixed_modes(self, separable: bool = False, trials: int = 3) -> dict[str, object]:
+        """Raise :class:`FixedModeError` if some unstable mode cannot be moved; else say what was checked.
+
+        Returns
+        -------
+        dict
+            ``{"gains": "separable" | "block-diagonal", "trials": trials, "unmoved": 0}``:
+            the structure of the random gains drawn, how many draws, and how many
+            modes on or outside the unit circle none of them moved.
+        """
+        modes = self.fixed_modes(trials=trials, separable=separable)
+        kind = "separable" if separable else "block-diagonal"
         if modes.size:
-            kind = "separable" if separable else "block-diagonal"
             raise FixedModeError(
                 f"{modes.size} error mode(s) at |lambda| = {np.abs(modes).max():.6f} do not move "
                 f"under any {kind} gain: some vehicle never hears about some state"
             )
+        return {"gains": kind, "trials": trials, "unmoved": int(modes.size)}
 
     def noise_covariance(
         self, gains: Sequence[np.ndarray], input_variance: float, noise_variance: float

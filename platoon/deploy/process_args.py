@@ -13,10 +13,9 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from platoon.config import Config, ConfigError, LinkLoss, load_config
-from platoon.gainbook import GainBookError
-from platoon.transport import TransportError
-from platoon.wire import validate_run_name
+from platoon.core.config import Config, ConfigError, LinkLoss, load_config
+from platoon.core.errors import PlatoonError
+from platoon.deploy.wire import validate_run_name
 
 __all__ = [
     "PACES",
@@ -85,10 +84,11 @@ def setup_logging(role: str) -> None:
 
 
 def exit_with(role: str, main: Callable[[], int]) -> None:
-    """Exit with ``main()``'s status; a missing router or gain book is one line and status 1."""
+    """Exit with ``main()``'s status; a :class:`PlatoonError` (no router, no gain book...) is one line and
+    status 1."""
     try:
         status = main()
-    except (TransportError, GainBookError) as error:
+    except PlatoonError as error:
         print(f"{role}: error: {error}", file=sys.stderr)
         status = 1
     sys.exit(status)

@@ -19,8 +19,9 @@ from contextlib import contextmanager
 
 import zenoh
 
-from platoon.config import ZenohSettings
-from platoon.wire import ENCODING, Keys, Message, Stats, WireError, decode, encode
+from platoon.core.config import ZenohSettings
+from platoon.core.errors import PlatoonError
+from platoon.deploy.wire import ENCODING, Keys, Message, Stats, WireError, decode, encode
 
 __all__ = [
     "CLIENT_RUNTIME",
@@ -234,7 +235,7 @@ class Node:
         self._declared.clear()
 
 
-class TransportError(RuntimeError):
+class TransportError(PlatoonError, RuntimeError):
     """The router could not be reached."""
 
 

@@ -37,13 +37,21 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from platoon.config import Config
-from platoon.estimation import ErrorModel, information_limit_mse, mse_by_state, per_vehicle_filter
-from platoon.graph import Network, Scenario, failure_scenarios
-from platoon.h2 import design_h2
-from platoon.model import VehicleModel
-from platoon.threads import single_threaded_children
-from vehicle_agent.observer import LocalObserver
+from platoon.core.config import Config
+from platoon.core.errors import PlatoonError
+from platoon.core.estimation import (
+    DesignError,
+    ErrorModel,
+    FixedModeError,
+    information_limit_mse,
+    mse_by_state,
+    per_vehicle_filter,
+)
+from platoon.core.graph import Network, Scenario, failure_scenarios
+from platoon.core.h2 import design_h2
+from platoon.core.model import VehicleModel
+from platoon.core.observer import LocalObserver
+from platoon.core.threads import single_threaded_children
 
 __all__ = [
     "DESIGN_FILE",
@@ -64,7 +72,7 @@ DESIGN_FORMAT = "platoon-design/1"
 DESIGN_FILE = "design.json"
 
 
-class GainBookError(ValueError):
+class GainBookError(PlatoonError, ValueError):
     """A gain book that is missing, stale or malformed."""
 
 
@@ -102,22 +110,35 @@ def gain_file(directory: str | Path, vehicle: int) -> Path:
 
 
 def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
-    """Design the gains of one scenario with the config's method and record the outcome."""
+    """Design the gains of one scenario with the config's method and record the outcome.
+
+    Raises
+    ------
+    DesignError, FixedModeError
+        As the design method does, the message prefixed with the scenario's id.
+    """
+    try:
+        return _design_scenario(config, scenario)
+    except (DesignError, FixedModeError) as error:
+        raise type(error)(f"scenario {scenario.id}: {error}") from None
+
+
+def _design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
     network = scenario.network
     error_model = ErrorModel(config.model, network)
     settings = config.design
     q, r = config.inputs.variance, config.noise_variance
     if settings.method == "h2":
-        error_model.require_no_fixed_modes(separable=True)
+        fixed_modes = error_model.require_no_fixed_modes(separable=True)
         result = design_h2(error_model, q, r, consensus=settings.consensus, max_rho=settings.max_rho or None)
         details = {"max_rho": settings.max_rho or None, "objective": result.objective}
         weights = result.weights
     else:
         # Imported here: cvxpy takes about a second to import, and a vehicle that only
         # loads its gain file (every vehicle, at every start) never designs by CCL.
-        from platoon.ccl import design_ccl_min_rho
+        from platoon.core.ccl import design_ccl_min_rho
 
-        error_model.require_no_fixed_modes()
+        fixed_modes = error_model.require_no_fixed_modes()
         result = design_ccl_min_rho(
             error_model,
             solver=settings.solver,
@@ -153,7 +174,7 @@ def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
         "strongly_connected": network.is_strongly_connected(),
         "node_connectivity": network.node_connectivity(),
         "link_connectivity": network.link_connectivity(),
-        "fixed_modes": 0,
+        "fixed_modes": fixed_modes,
     }
     return DesignedScenario(scenario, gains, weights, record)
 

@@ -20,11 +20,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from platoon.graph import Network, NetworkError
-from platoon.model import VehicleModel
+from platoon.core.errors import PlatoonError
+from platoon.core.graph import Network, NetworkError
+from platoon.core.model import VehicleModel
 
 #: Consensus weights a design may use: the network's average, one optimised W for all
-#: targets, one per target (see platoon.h2).
+#: targets, one per target (see platoon.core.h2).
 CONSENSUS = ("average", "shared", "per-target")
 
 __all__ = [
@@ -47,7 +48,7 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
+class ConfigError(PlatoonError, ValueError):
     """A configuration that cannot be used, with a message meant for the user."""
 
 

@@ -10,9 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from itertools import combinations
 
-from platoon.estimation import ErrorModel
-from platoon.graph import Network
-from platoon.model import VehicleModel
+from platoon.core.estimation import ErrorModel
+from platoon.core.graph import Network
+from platoon.core.model import VehicleModel
 
 __all__ = ["NetworkReport", "check_network", "design_network"]
 

@@ -24,10 +24,11 @@ from typing import Any
 import msgpack
 import zenoh
 
-from platoon.scenario import Event
-from platoon.threads import child_environment
-from platoon.transport import zenoh_config
-from platoon.wire import Keys
+from platoon.core.errors import PlatoonError
+from platoon.core.threads import child_environment
+from platoon.deploy.scenario import Event
+from platoon.deploy.transport import zenoh_config
+from platoon.deploy.wire import Keys
 
 __all__ = [
     "LaunchError",
@@ -43,7 +44,7 @@ __all__ = [
 _SHUTDOWN_GRACE = 15.0
 
 
-class LaunchError(RuntimeError):
+class LaunchError(PlatoonError, RuntimeError):
     """The platoon could not be started (the router never came up, say)."""
 
 
@@ -89,7 +90,7 @@ def process_commands(plan: RunPlan) -> dict[str, list[str]]:
     commands = {
         "router": [
             "-m",
-            "platoon.router",
+            "platoon.deploy.router",
             "--listen",
             plan.listen,
             "--lease-ms",
