@@ -355,7 +355,7 @@ def _replay_into_rerun(args: argparse.Namespace, recorded: RecordedRun) -> int:
     headless = args.screenshot is not None
     with spawn_viewer(headless, args.window_size if headless else None) as viewer:
         _say(f"Rerun viewer: pid {viewer.process.pid}, {viewer.url}")
-        last_step = stream_recording(viewer.url, recorded.run, recorded.config, traffic)
+        last_step = viewer.stream(recorded.run, recorded.config, traffic)
         if headless:
             viewer.wait_until_showing(last_step)
             taken = viewer.save_screenshot(args.screenshot)

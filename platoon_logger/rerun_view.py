@@ -24,6 +24,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from platoon.core.config import Config
+from platoon.core.errors import PlatoonError
 from platoon.core.graph import Network, surviving_network
 from platoon.core.model import state_indices
 from platoon.deploy.wire import ANNOUNCE
@@ -90,12 +91,26 @@ def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraf
     return path
 
 
+class StreamError(PlatoonError, RuntimeError):
+    """The Rerun viewer (or server) a recording was streamed to stopped receiving it."""
+
+
 def stream_recording(url: str, run: str, config: Config, traffic: RunTraffic) -> int:
     """Send ``traffic`` to the Rerun viewer (or server) at ``url``, ``rerun+http://HOST:PORT/proxy``.
 
     Returns the last step sent.
+
+    Raises
+    ------
+    StreamError
+        The connection broke (the viewer exited, say).
     """
-    return _record(run, config, traffic, lambda recording: recording.connect_grpc(url))
+    try:
+        return _record(run, config, traffic, lambda recording: recording.connect_grpc(url))
+    except RuntimeError as error:  # what the SDK raises for "gRPC connection severed"
+        raise StreamError(
+            f"the Rerun viewer at {url} stopped receiving: {str(error).splitlines()[0]}"
+        ) from None
 
 
 def _record(

@@ -24,8 +24,11 @@ from typing import TypeVar
 
 import rerun
 
+from platoon.core.config import Config
 from platoon.core.errors import PlatoonError
 from platoon.deploy.launcher import free_loopback_port, listens
+from platoon_logger.rerun_view import StreamError, stream_recording
+from platoon_logger.traffic import RunTraffic
 
 __all__ = [
     "SETTLE",
@@ -141,6 +144,19 @@ class Viewer:
             reason += " (a headless viewer needs a Vulkan driver: on Debian, mesa-vulkan-drivers)"
         return reason
 
+    def stream(self, run: str, config: Config, traffic: RunTraffic) -> int:
+        """Stream a run's recording into this viewer; returns the last step sent.
+
+        Raises
+        ------
+        ViewerError
+            The viewer exited (or stopped answering) while it received the recording.
+        """
+        try:
+            return stream_recording(self.url, run, config, traffic)
+        except StreamError as error:
+            raise self._lost(error) from None
+
     @cached_property
     def _client(self) -> rerun.Viewer:
         return rerun.Viewer.connect(self.url)
@@ -150,12 +166,14 @@ class Viewer:
         try:
             return question(self._client)
         except (ConnectionError, TimeoutError) as error:
-            reason = self.exited_because()
-            raise ViewerError(
-                f"the Rerun viewer exited: {reason}"
-                if reason
-                else f"the Rerun viewer does not answer: {error}"
-            ) from None
+            raise self._lost(error) from None
+
+    def _lost(self, error: Exception) -> ViewerError:
+        """The error to raise for a viewer that stopped answering: why it exited, if it did."""
+        reason = self.exited_because()
+        return ViewerError(
+            f"the Rerun viewer exited: {reason}" if reason else f"the Rerun viewer does not answer: {error}"
+        )
 
 
 @contextmanager
