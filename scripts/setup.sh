@@ -11,16 +11,22 @@ if ! "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
 fi
 
 # Debian packages, each with how to tell it is there: docker-compose validates docker-compose.yml
-# offline; mesa-vulkan-drivers is the software Vulkan driver the headless Rerun viewer renders
-# with; xvfb is the screen a viewer window opens on in the tests. Only what is missing is
-# installed, only as root with apt (PLATOON_SYSTEM_PACKAGES=0 leaves the system alone); elsewhere
-# the tests that need a package are skipped and name it.
+# offline; mesa-vulkan-drivers is the software Vulkan driver the Rerun viewer renders with; xvfb is
+# the screen a viewer window opens on in the tests, and the X client libraries are what the
+# viewer's window loads. Only what is missing is installed, only as root with apt
+# (PLATOON_SYSTEM_PACKAGES=0 leaves the system alone); elsewhere the tests that need a package are
+# skipped and name it. tests/system.py holds the same checks.
+has_library() { { ldconfig -p 2>/dev/null || /sbin/ldconfig -p; } | grep -q "$1"; }
 install_system_packages() {
-  local missing=()
+  local missing=() library
   command -v docker-compose >/dev/null || missing+=(docker-compose)
   compgen -G "/usr/share/vulkan/icd.d/*.json" >/dev/null || compgen -G "/etc/vulkan/icd.d/*.json" >/dev/null \
     || missing+=(mesa-vulkan-drivers)
   command -v Xvfb >/dev/null || missing+=(xvfb)
+  for library in libX11-xcb.so.1:libx11-xcb1 libXcursor.so.1:libxcursor1 libXrandr.so.2:libxrandr2 \
+                 libXi.so.6:libxi6 libxkbcommon-x11.so.0:libxkbcommon-x11-0; do
+    has_library "${library%%:*}" || missing+=("${library##*:}")
+  done
   [ ${#missing[@]} -gt 0 ] && [ "${PLATOON_SYSTEM_PACKAGES:-1}" != 0 ] || return 0
   if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
     echo "setup: ${missing[*]} not installed (that needs root and apt): the tests that need them are skipped" >&2

@@ -13,8 +13,18 @@ from pathlib import Path
 
 import pytest
 
-__all__ = ["VULKAN_ICD_DIRECTORIES", "needs_docker_compose", "needs_vulkan", "needs_xvfb", "vulkan_driver"]
+__all__ = [
+    "VULKAN_ICD_DIRECTORIES",
+    "WINDOW_LIBRARIES",
+    "missing_window_libraries",
+    "needs_docker_compose",
+    "needs_viewer_window",
+    "needs_vulkan",
+    "vulkan_driver",
+]
 
+#: The X client libraries the Rerun viewer's window loads at start (winit), by ``find_library`` name.
+WINDOW_LIBRARIES = ("X11", "X11-xcb", "Xcursor", "Xrandr", "Xi", "xkbcommon-x11")
 #: Where the Vulkan loader looks for installable client drivers (one JSON manifest per driver).
 VULKAN_ICD_DIRECTORIES = ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d")
 
@@ -34,7 +44,18 @@ def vulkan_driver(
 needs_vulkan = pytest.mark.skipif(
     not vulkan_driver(), reason="no Vulkan driver for the headless Rerun viewer (Debian: mesa-vulkan-drivers)"
 )
-needs_xvfb = pytest.mark.skipif(shutil.which("Xvfb") is None, reason="no Xvfb X server (Debian: xvfb)")
+
+
+def missing_window_libraries(names: Iterable[str] = WINDOW_LIBRARIES) -> list[str]:
+    """The libraries of ``names`` that the dynamic loader cannot find."""
+    return [name for name in names if ctypes.util.find_library(name) is None]
+
+
+needs_viewer_window = pytest.mark.skipif(
+    shutil.which("Xvfb") is None or bool(missing_window_libraries()),
+    reason="no Xvfb X server or X client libraries for the viewer's window (Debian: xvfb, libxcursor1, "
+    "libxrandr2, libxi6, libx11-xcb1, libxkbcommon-x11-0)",
+)
 needs_docker_compose = pytest.mark.skipif(
     shutil.which("docker-compose") is None, reason="no docker-compose (Debian: docker-compose)"
 )

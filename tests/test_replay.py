@@ -26,7 +26,7 @@ from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import Record, read_records
 from platoon_logger.viewer import grpc_url
 from tests.launch import assert_rrd_verifies, rrd_entities, run_platoon
-from tests.system import needs_vulkan, needs_xvfb
+from tests.system import needs_viewer_window, needs_vulkan
 
 
 def _cli(*arguments: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -221,7 +221,7 @@ def _virtual_display() -> Iterator[str]:
 
 
 @needs_vulkan
-@needs_xvfb
+@needs_viewer_window
 def test_replay_rerun_spawns_a_viewer_window_that_shows_the_run(recorded, tmp_path):
     with _virtual_display() as display:
         environment = dict(os.environ, DISPLAY=display)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.system import vulkan_driver
+from tests.system import missing_window_libraries, vulkan_driver
 
 
 @pytest.mark.parametrize(
@@ -30,3 +30,7 @@ def test_missing_icd_directories_mean_no_driver(tmp_path):
 def test_no_loader_library_means_no_driver(tmp_path):
     (tmp_path / "lvp_icd.x86_64.json").write_text("{}")
     assert vulkan_driver([tmp_path], loader="no-such-vulkan-loader-anywhere") is False
+
+
+def test_a_window_library_the_loader_cannot_find_is_named():
+    assert missing_window_libraries(["c", "no-such-x-library"]) == ["no-such-x-library"]
