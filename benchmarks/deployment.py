@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from platoon.core.config import load_config, parse_config  # noqa: E402
 from platoon.core.gainbook import is_current, write_gain_book  # noqa: E402
+from platoon.core.survivable import ring_with_chords  # noqa: E402
 from platoon.deploy.launcher import free_loopback_port  # noqa: E402
 from platoon.deploy.transport import process_session_config, zenoh_config  # noqa: E402
 from platoon_logger.mcap_log import read_records  # noqa: E402
@@ -120,15 +121,6 @@ def zenoh_ping_pong(mode: str, round_trips: int = 2000, payload: int = 505) -> d
         pong.join()
         router.close()
     return {"p50_us": float(np.percentile(times, 50)), "p99_us": float(np.percentile(times, 99))}
-
-
-def ring_with_chords(n: int) -> list[list[int]]:
-    """Bidirectional ring plus a chord from every vehicle to the one two ahead."""
-    links = set()
-    for i in range(1, n + 1):
-        nxt = i % n + 1
-        links |= {(i, nxt), (nxt, i), (i, (i + 1) % n + 1)}
-    return [list(link) for link in sorted(links)]
 
 
 def make_config(directory: Path, n: int, mode: str = "client") -> Path:

@@ -30,18 +30,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from benchmarks.deployment import ring_with_chords  # noqa: E402
+from platoon.core.survivable import circulant, ring_with_chords  # noqa: E402
 
 METHODS = ("ccl", "h2-average", "h2-shared", "h2-per-target")
 #: Largest n each method is run at unless --limit says otherwise (CCL takes 64 s a solve at n = 8).
 LIMITS = {"ccl": 6, "h2-average": 16, "h2-shared": 16, "h2-per-target": 32}
-
-
-def circulant(n: int) -> list[list[int]]:
-    """Links from every vehicle to those 1, 2, 4, ... ahead and behind (around the ring)."""
-    offsets = [2**k for k in range(n.bit_length()) if 2**k < n]
-    links = {(i, (i - 1 + s * o) % n + 1) for i in range(1, n + 1) for o in offsets for s in (1, -1)}
-    return [list(link) for link in sorted(link for link in links if link[0] != link[1])]
 
 
 NETWORKS = {"ring-with-chords": ring_with_chords, "circulant": circulant}

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from benchmarks.deployment import ring_with_chords
 from platoon.core.estimation import CentralizedKalman, ErrorModel, information_limit_mse
 from platoon.core.graph import Network
 from platoon.core.h2 import design_h2, h2_cost, local_kalman_gains, routing_weights
 from platoon.core.model import VehicleModel
+from platoon.core.survivable import ring_with_chords
 from tests.conftest import PAPER
 
 MODEL = VehicleModel(T=0.1, tau=0.5)

@@ -6,7 +6,7 @@ import pytest
 from platoon.core.config import load_config
 from platoon.core.graph import Network
 from platoon.core.model import VehicleModel
-from platoon.core.survivable import check_network, design_network
+from platoon.core.survivable import check_network, circulant, design_network, ring_with_chords
 from tests.conftest import PAPER
 
 MODEL = VehicleModel(T=0.1, tau=0.5)
@@ -60,3 +60,17 @@ def test_network_commands(tmp_path):
     assert "vehicle failures (1 or 2) that break strong connectivity:" in done.stdout
     done = _platoon("network", "design", "--vehicles", "3", "--kappa", "3", "--out", str(out))
     assert done.returncode == 2 and "Traceback" not in done.stderr and "kappa must be in 1..2" in done.stderr
+
+
+@pytest.mark.parametrize("family", [ring_with_chords, circulant])
+@pytest.mark.parametrize("n", [5, 8, 16])
+def test_the_benchmark_networks_are_strongly_connected_without_self_loops(family, n):
+    links = family(n)
+    assert links == sorted(links) and len({tuple(link) for link in links}) == len(links)
+    assert all(src != dst and 1 <= src <= n and 1 <= dst <= n for src, dst in links)
+    assert Network(tuple(range(1, n + 1)), tuple(tuple(link) for link in links)).is_strongly_connected()
+
+
+def test_a_ring_with_chords_has_three_out_links_per_vehicle():
+    links = ring_with_chords(8)
+    assert len(links) == 3 * 8 and [1, 2] in links and [2, 1] in links and [1, 3] in links

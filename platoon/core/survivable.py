@@ -14,7 +14,7 @@ from platoon.core.estimation import ErrorModel
 from platoon.core.graph import Network
 from platoon.core.model import VehicleModel
 
-__all__ = ["NetworkReport", "check_network", "design_network"]
+__all__ = ["NetworkReport", "check_network", "circulant", "design_network", "ring_with_chords"]
 
 
 @dataclass(frozen=True)
@@ -103,3 +103,23 @@ def design_network(vehicles: int, kappa: int) -> Network:
         if candidate.node_connectivity() >= kappa and candidate.link_connectivity() >= kappa:
             network = candidate
     return network
+
+
+def ring_with_chords(n: int) -> list[list[int]]:
+    """Links of a bidirectional ring plus a chord from every vehicle to the one two ahead, sorted.
+
+    Three out-links per vehicle, diameter about n / 4: the benchmarks' network of
+    every size.
+    """
+    links = set()
+    for i in range(1, n + 1):
+        following = i % n + 1
+        links |= {(i, following), (following, i), (i, (i + 1) % n + 1)}
+    return [list(link) for link in sorted(links)]
+
+
+def circulant(n: int) -> list[list[int]]:
+    """Links from every vehicle to those 1, 2, 4, ... ahead and behind (around the ring), sorted."""
+    offsets = [2**k for k in range(n.bit_length()) if 2**k < n]
+    links = {(i, (i - 1 + s * o) % n + 1) for i in range(1, n + 1) for o in offsets for s in (1, -1)}
+    return [list(link) for link in sorted(link for link in links if link[0] != link[1])]
