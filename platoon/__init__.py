@@ -14,7 +14,22 @@ The code is in four layers, each importing only the layers before it
 
 from importlib.metadata import PackageNotFoundError, version
 
-try:
-    __version__ = version("platoon-observer")
-except PackageNotFoundError:  # run from a source tree that was never installed
-    __version__ = "0+unknown"
+__all__ = ["__version__", "versions"]
+
+#: The distributions whose versions decide what a run does and records, ours first.
+_DISTRIBUTIONS = ("platoon-observer", "eclipse-zenoh", "rerun-sdk", "mcap", "numpy", "scipy", "cvxpy")
+
+
+def _version_of(distribution: str) -> str:
+    try:
+        return version(distribution)
+    except PackageNotFoundError:  # a source tree that was never installed, say
+        return "unknown"
+
+
+__version__ = _version_of("platoon-observer")
+
+
+def versions() -> dict[str, str]:
+    """Distribution -> installed version, for the project and what it runs on (MCAP metadata, summaries)."""
+    return {distribution: _version_of(distribution) for distribution in _DISTRIBUTIONS}

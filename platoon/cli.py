@@ -18,6 +18,7 @@ from pathlib import Path
 
 import zenoh
 
+from platoon import versions
 from platoon.core.config import CONSENSUS, Config, ConfigError, dump_toml, load_config, parse_config
 from platoon.core.errors import PlatoonError
 from platoon.core.estimation import DesignError
@@ -171,7 +172,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             )
         )
     out.mkdir(parents=True, exist_ok=True)
-    summary = {"format": "platoon-summary/1", "config": config.name, "seed": seed, "scenarios": entries}
+    summary = {
+        "format": "platoon-summary/1",
+        "config": config.name,
+        "seed": seed,
+        "scenarios": entries,
+        "versions": versions(),
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot_mse(panels, out / "mse.png")
     print(
@@ -468,6 +475,11 @@ def _positive_int(text: str) -> int:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="platoon", description="Distributed observer for a platoon of connected vehicles."
+    )
+    parser.add_argument(
+        "--version",
+        action="version",
+        version="%(prog)s " + ", ".join(f"{name} {number}" for name, number in versions().items()),
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     workers = {

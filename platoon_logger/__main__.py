@@ -19,6 +19,7 @@ import threading
 import time
 from pathlib import Path
 
+from platoon import versions
 from platoon.core.config import Config
 from platoon.deploy.process_args import exit_with, load_process_config, process_parser, setup_logging
 from platoon.deploy.transport import LivelinessWatch, Recorder, open_node, stop_on_signals
@@ -58,7 +59,8 @@ def main(
     keys = Keys(run)
     records: list[Record] = []
     end = RunEnd()
-    mcap_log = McapLog(mcap, {"config": {"toml": config_text, "run": run, "pace": pace}})
+    metadata = {"config": {"toml": config_text, "run": run, "pace": pace}, "versions": versions()}
+    mcap_log = McapLog(mcap, metadata)
     try:
         with (
             stop_on_signals() as stop,

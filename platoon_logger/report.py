@@ -20,6 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from platoon import versions
 from platoon.core.config import Config, dump_toml
 from platoon.core.estimation import CentralizedKalman
 from platoon.core.model import state_indices
@@ -142,6 +143,7 @@ def write_run_outputs(
         "config": config.name,
         "seed": config.seed if seed is None else seed,
         "scenarios": [entry],
+        "versions": versions(),
     }
     if processes is not None:
         summary["processes"] = processes

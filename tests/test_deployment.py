@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 from pathlib import Path
@@ -101,7 +102,13 @@ def test_mcap_holds_every_message_and_the_links_are_exactly_the_network(lockstep
     assert sent == len(records) - len(stats)  # stats are sent after their own count
     assert all(counts.get("rejected", 0) == 0 and counts.get("missed", 0) == 0 for counts in stats.values())
     assert all(r.topic.startswith("platoon/lock/") for r in records)
-    assert "[network]" in read_metadata(lockstep_run / "traffic.mcap")["config"]["toml"]
+    metadata = read_metadata(lockstep_run / "traffic.mcap")
+    assert "[network]" in metadata["config"]["toml"]
+    # What ran is recorded with the run: the project's version and those of what it runs on.
+    assert metadata["versions"]["eclipse-zenoh"] == importlib.metadata.version("eclipse-zenoh")
+    assert metadata["versions"]["rerun-sdk"] == importlib.metadata.version("rerun-sdk")
+    summary = json.loads((lockstep_run / "summary.json").read_text())
+    assert summary["versions"] == metadata["versions"]
 
 
 def test_run_outputs_exist_and_the_recording_verifies(lockstep_run):

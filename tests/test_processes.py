@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import re
@@ -25,6 +26,16 @@ def _run(*arguments: str, timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, *arguments], capture_output=True, text=True, timeout=timeout, check=False
     )
+
+
+@pytest.mark.parametrize("command", [["-m", "platoon"], ["-m", "platoon.cli"]])
+def test_the_command_line_says_its_version_and_what_it_runs_on(command):
+    done = _run(*command, "--version")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith(
+        f"platoon platoon-observer {importlib.metadata.version('platoon-observer')}"
+    )
+    assert f"eclipse-zenoh {importlib.metadata.version('eclipse-zenoh')}" in done.stdout
 
 
 @pytest.mark.parametrize("module", ["plant_sim", "vehicle_agent", "platoon_logger"])
