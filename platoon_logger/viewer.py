@@ -214,9 +214,13 @@ def spawn_viewer(headless: bool, window_size: str | None = None) -> Iterator[Vie
             deadline = time.monotonic() + STARTUP_TIMEOUT
             while not listens("127.0.0.1", port):
                 if process.poll() is not None:
-                    raise ViewerError(f"the Rerun viewer exited at startup: {viewer.exited_because()}")
+                    raise ViewerError(
+                        f"the Rerun viewer exited at startup (pid {process.pid}): {viewer.exited_because()}"
+                    )
                 if time.monotonic() > deadline:
-                    raise ViewerError(f"the Rerun viewer did not listen within {STARTUP_TIMEOUT:.0f} s")
+                    raise ViewerError(
+                        f"the Rerun viewer did not listen within {STARTUP_TIMEOUT:.0f} s (pid {process.pid})"
+                    )
                 time.sleep(0.05)
             yield viewer
         except BaseException:

@@ -265,7 +265,8 @@ def test_replay_rerun_screenshot_says_why_a_viewer_that_cannot_render_exited(rec
     assert done.returncode == 2, done.stderr
     assert "the Rerun viewer exited" in done.stderr and "mesa-vulkan-drivers" in done.stderr, done.stderr
     assert "Traceback" not in done.stderr and not (tmp_path / "x.png").exists()
-    pid = int(re.search(r"Rerun viewer: pid (\d+)", done.stderr).group(1))
+    # It may die before it listens or while it receives the run: either way it is named and gone.
+    pid = int(re.search(r"pid (\d+)", done.stderr).group(1))
     assert not Path(f"/proc/{pid}").exists()
 
 
