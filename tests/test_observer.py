@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from platoon.core.model import VehicleModel
-from platoon.core.observer import LocalObserver, observer_step
+from platoon.core.observer import LocalObserver, observer_step, predict_then_correct
 
 MODEL = VehicleModel(T=0.1, tau=0.5)
 XHAT_1 = np.array([0.0, 1.0, 0.0, -5.0, 1.0, 0.0])
@@ -50,25 +50,29 @@ def test_per_target_weights_blend_each_vehicle_separately():
     np.testing.assert_allclose(alone, [0.8, 1.0, 0.0, -4.9, 1.0, 0.0], atol=1e-12)
 
 
-@pytest.mark.parametrize("arrived", [None, np.array([True, True, False])])
+@pytest.mark.parametrize(
+    "arrived",
+    [None, np.array([True, True, False]), np.array([False, True, False]), np.array([True, True, True])],
+)
 def test_one_linear_map_equals_prediction_then_innovation(arrived):
-    # observer_step applies F vec(xhat) + G y; written out, a step is the paper's eqs. (7)-(8):
-    # x_pred^l = sum_j w^l_ij A xhat^{j,l}, then x_pred + K sum_j C_j^T (y_j - C_j x_pred).
+    # observer_step applies F vec(xhat) + G y; predict_then_correct writes out the paper's (7)-(8).
     rng = np.random.default_rng(11)
     weights = rng.uniform(0.1, 1.0, size=(3, 3))
     weights /= weights.sum(axis=0)
     K = rng.normal(scale=0.3, size=(9, 9))
     observer = LocalObserver.build(MODEL, 2, (1, 2, 3), (1, 2, 3), weights, K)
     xhat_in, y_in = rng.normal(size=(3, 9)), rng.normal(size=3)
-    heard = np.ones(3, dtype=bool) if arrived is None else arrived
-    w = weights * heard[:, None]
-    w /= w.sum(axis=0)
-    blocks = xhat_in.reshape(3, 3, 3)  # [neighbour j, vehicle l, state]
-    heard_rows = [j for j in range(3) if heard[j]]
-    x_pred = np.concatenate([MODEL.A @ sum(w[j, l] * blocks[j, l] for j in heard_rows) for l in range(3)])
-    innovation = sum(np.eye(9)[3 * j] * (y_in[j] - x_pred[3 * j]) for j in heard_rows)
-    expected = x_pred + K @ innovation
-    np.testing.assert_allclose(observer_step(observer, xhat_in, y_in, arrived), expected, atol=1e-12)
+    if arrived is not None:  # what a missing neighbour's row holds must not matter
+        xhat_in[~arrived], y_in[~arrived] = np.nan, np.nan
+    fast = observer_step(observer, xhat_in, y_in, arrived)
+    np.testing.assert_allclose(fast, predict_then_correct(observer, xhat_in, y_in, arrived), atol=1e-12)
+
+
+def test_the_readable_step_is_the_hand_worked_one():
+    K = 0.5 * np.eye(6)
+    K[1, 0] = 2.0
+    xhat = predict_then_correct(local(K), np.vstack([XHAT_1, XHAT_2]), Y)
+    np.testing.assert_allclose(xhat, [1.3, 1.8, 0.0, -3.7, 1.0, 0.0], atol=1e-12)
 
 
 def test_own_row_is_mandatory():

@@ -1,12 +1,12 @@
-"""Block-diagonal observer gain by cone-complementarity linearisation (the paper's LMI).
+r"""Block-diagonal observer gain by cone-complementarity linearisation (the paper's LMI).
 
 ``Ahat = (I - K D_C)(W kron A_g)`` is Schur stable with decay rate ``alpha``
 (``rho(Ahat) < alpha``) iff some ``X > 0`` satisfies ``alpha^2 X - Ahat^T X Ahat > 0``,
 i.e. with ``Y = X^{-1}``
 
-.. math::  \\begin{pmatrix} \\alpha^2 X & \\hat A^T \\\\ \\hat A & Y \\end{pmatrix} \\succ 0 ,
-           \\qquad \\begin{pmatrix} X & I \\\\ I & Y \\end{pmatrix} \\succeq 0 ,
-           \\qquad \\operatorname{tr}(XY) = N .
+.. math::  \begin{pmatrix} \alpha^2 X & \hat A^T \\ \hat A & Y \end{pmatrix} \succ 0 ,
+           \qquad \begin{pmatrix} X & I \\ I & Y \end{pmatrix} \succeq 0 ,
+           \qquad \operatorname{tr}(XY) = N .
 
 The rank condition ``XY = I`` is non-convex; cone-complementarity linearisation
 (El Ghaoui, Oustry and Ait Rami, 1997) minimises its linearisation

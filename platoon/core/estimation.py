@@ -1,10 +1,10 @@
-"""Error dynamics of the distributed observer and the centralized Kalman baseline.
+r"""Error dynamics of the distributed observer and the centralized Kalman baseline.
 
 Every vehicle ``i`` holds an estimate of the whole platoon state (``N = 3 n``
 numbers); stacking the errors ``e^i = x - xhat^i`` of all vehicles gives the
 ``n N`` global error of the paper,
 
-.. math::  e_k = (I - K D_C) M e_{k-1} + \\eta_k ,
+.. math::  e_k = (I - K D_C) M e_{k-1} + \eta_k ,
 
 with ``K = blockdiag(K_1, ..., K_n)`` and ``D_C = blockdiag(H_i^T H_i)``, where
 ``H_i`` stacks the output rows ``C_j`` of the in-neighbours of ``i``. A gain
@@ -21,8 +21,8 @@ vehicle corrects its estimate of vehicle ``m`` only with ``m``'s own position
 global error splits into ``n`` independent systems of size ``3 n``, one per
 target ``m`` (all vehicles' errors about ``m``):
 
-.. math::  e^m_k = Z_m (W_m \\otimes A) e^m_{k-1} + Z_m (1 \\otimes B u^m_k) - g_m r^m_k,
-           \\qquad Z_m = I - blockdiag_i(g[m, i] C) .
+.. math::  e^m_k = Z_m (W_m \otimes A) e^m_{k-1} + Z_m (1 \otimes B u^m_k) - g_m r^m_k,
+           \qquad Z_m = I - blockdiag_i(g[m, i] C) .
 
 Their spectral radii and covariances are those of the global system, at a cost
 of ``n`` problems of size ``3 n`` instead of one of size ``3 n^2``.

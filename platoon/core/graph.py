@@ -1,4 +1,4 @@
-"""Communication network of the platoon: links, consensus weights, connectivity.
+r"""Communication network of the platoon: links, consensus weights, connectivity.
 
 A network is a set of vehicle ids (1-based, as in the paper) and directed links
 ``(src, dst)``: ``src`` sends to ``dst``, so ``src`` is an in-neighbour of
@@ -6,7 +6,7 @@ A network is a set of vehicle ids (1-based, as in the paper) and directed links
 
 The consensus matrix is the simple average over in-neighbours,
 
-.. math::  w_{ij} = 1 / |N(i)| \\text{ for } j \\in N(i), \\qquad W 1 = 1 .
+.. math::  w_{ij} = 1 / |N(i)| \text{ for } j \in N(i), \qquad W 1 = 1 .
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Gains and consensus weights that minimise the distributed observer's steady-state error.
+r"""Gains and consensus weights that minimise the distributed observer's steady-state error.
 
 The ``h2`` method works target by target (see :mod:`platoon.core.estimation`): vehicle
 ``i`` corrects its estimate of vehicle ``m`` with ``m``'s position through the
@@ -8,7 +8,7 @@ cross term of a full block ``K_i`` vanishes (tests/test_h2.py checks it). Per
 target ``m``, with ``Z_m = I - blockdiag_i(g[m, i] C)``, ``M_m = W_m kron A`` and
 ``F_m = Z_m M_m``, the error covariance solves
 
-.. math::  P_m = F_m P_m F_m^T + Z_m \\bar Q Z_m^T + r g_m g_m^T ,
+.. math::  P_m = F_m P_m F_m^T + Z_m \bar Q Z_m^T + r g_m g_m^T ,
 
 ``Qbar = 1 1^T kron q B B^T``. The objective ``J = sum_m tr(Omega P_m)`` weighs
 every entry by the inverse of the centralized filter's variance, so each counts
@@ -18,10 +18,10 @@ accelerations would swamp the positions). With the adjoint
 
 .. math::
 
-    \\partial J / \\partial Z_m &= 2 S_m (Z_m \\bar Q + F_m P_m M_m^T), \\qquad
-    \\partial J / \\partial g[m, i] = -(\\partial J / \\partial Z_m)_{ii} C^T + 2 r (S_m g_m)_i \\\\
-    \\partial J / \\partial M_m &= 2 Z_m^T S_m F_m P_m, \\qquad
-    \\partial J / \\partial W_m[i, j] = \\langle (\\partial J / \\partial M_m)_{ij}, A \\rangle .
+    \partial J / \partial Z_m &= 2 S_m (Z_m \bar Q + F_m P_m M_m^T), \qquad
+    \partial J / \partial g[m, i] = -(\partial J / \partial Z_m)_{ii} C^T + 2 r (S_m g_m)_i \\
+    \partial J / \partial M_m &= 2 Z_m^T S_m F_m P_m, \qquad
+    \partial J / \partial W_m[i, j] = \langle (\partial J / \partial M_m)_{ij}, A \rangle .
 
 The consensus weights are the network's average (the paper's), or optimised
 too: one ``W`` shared by all targets, or one ``W_m`` per target (a vehicle then

@@ -1,9 +1,9 @@
-"""Vehicle and platoon models of the paper (third-order longitudinal dynamics).
+r"""Vehicle and platoon models of the paper (third-order longitudinal dynamics).
 
 Every vehicle ``i`` has the state ``x^i = (p^i, v^i, a^i)`` and, sampled with
 interval ``T``, follows
 
-.. math::  x^i_{k+1} = A x^i_k + B u^i_k,\\qquad y^i_k = C x^i_k + r^i_k
+.. math::  x^i_{k+1} = A x^i_k + B u^i_k,\qquad y^i_k = C x^i_k + r^i_k
 
 with ``A = [[1, T, 0], [0, 1, T], [0, 0, 1 - T/tau]]``, ``B = [0, 0, 1/tau]^T``
 and ``C = [1, 0, 0]``. The platoon stacks the vehicles in a fixed order, so the

@@ -1,21 +1,24 @@
-"""The observer step of one vehicle: the only estimation code an agent runs.
+r"""The observer step of one vehicle: the only estimation code an agent runs.
 
 Vehicle ``i`` combines its in-neighbours' previous estimates and their fresh
 position measurements (the paper's eqs. (7)-(8)):
 
 .. math::
 
-    \\hat x^{i,m}_{k|k-1} &= \\sum_{j \\in N(i)} w^m_{ij} A \\hat x^{j,m}_{k-1|k-1}
-        \\quad \\text{for every vehicle } m \\text{ of the estimate} \\\\
-    \\hat x^i_{k|k}   &= \\hat x^i_{k|k-1}
-        + K_i \\sum_{j \\in N(i)} C_j^T (y^j_k - C_j \\hat x^i_{k|k-1})
+    \hat x^{i,m}_{k|k-1} &= \sum_{j \in N(i)} w^m_{ij} A \hat x^{j,m}_{k-1|k-1}
+        \quad \text{for every vehicle } m \text{ of the estimate} \\
+    \hat x^i_{k|k}   &= \hat x^i_{k|k-1}
+        + K_i \sum_{j \in N(i)} C_j^T (y^j_k - C_j \hat x^i_{k|k-1})
 
 The paper's weights are the same for every ``m`` (``sum_j w_ij A_g xhat^j``);
 designed weights may differ per ``m``: a vehicle trusts each neighbour most
 about the vehicles that neighbour hears sooner.
 
 The in-process reference simulation and every agent process call
-:func:`observer_step`, so both compute the same numbers bit for bit.
+:func:`observer_step`, so both compute the same numbers bit for bit. It applies
+the step as one precomputed linear map (two small matrix products, the fast
+path); :func:`predict_then_correct` is the same step written out equation by
+equation, which the tests hold it to.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import numpy as np
 
 from platoon.core.model import VehicleModel, selection_rows
 
-__all__ = ["LocalObserver", "normalise_weights", "observer_step", "step_matrices"]
+__all__ = ["LocalObserver", "normalise_weights", "observer_step", "predict_then_correct", "step_matrices"]
 
 
 @dataclass(frozen=True)
@@ -103,14 +106,14 @@ class LocalObserver:
 
 
 def step_matrices(local: LocalObserver, weights: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The observer step as one linear map: ``xhat^i_{k|k} = F vec(xhat_in) + G y_in``.
+    r"""The observer step as one linear map: ``xhat^i_{k|k} = F vec(xhat_in) + G y_in``.
 
     With ``P`` the prediction ``sum_j w^l_ij A xhat^{j,l}`` written as an
     ``(N, m N)`` matrix on the stacked estimates,
 
     .. math::
 
-        F = (I - K H^T H) P, \\qquad G = K H^T.
+        F = (I - K H^T H) P, \qquad G = K H^T.
 
     Parameters
     ----------
@@ -172,6 +175,35 @@ def observer_step(
         xhat_in = np.where(arrived[:, None], xhat_in, 0.0)
         y_in = np.where(arrived, y_in, 0.0)
     return F @ xhat_in.reshape(-1) + G @ y_in
+
+
+def predict_then_correct(
+    local: LocalObserver,
+    xhat_in: np.ndarray,
+    y_in: np.ndarray,
+    arrived: np.ndarray | None = None,
+) -> np.ndarray:
+    r"""The observer step as the paper writes it: consensus prediction, then innovation.
+
+    The readable twin of :func:`observer_step`, with the same parameters and
+    result (equal to rounding): one line per equation, a loop per sum. Too slow
+    for an agent's every sample; the tests hold the fast path to it.
+    """
+    m, n = len(local.in_neighbors), len(local.vehicles)
+    heard = np.ones(m, dtype=bool) if arrived is None else np.asarray(arrived, dtype=bool)
+    own = local.in_neighbors.index(local.vehicle)
+    if not heard[own]:
+        raise ValueError("a vehicle always has its own estimate and measurement")
+    senders = [j for j in range(m) if heard[j]]
+    w = normalise_weights(np.where(heard[:, None], local.weights, 0.0), own)  # w^l_ij over who was heard
+    x = np.asarray(xhat_in, dtype=float).reshape(m, n, 3)  # x[j, l] = xhat^{j,l}_{k-1|k-1}: (p, v, a)
+    A = local.A_g[:3, :3]  # A_g = I_n kron A
+    # xhat^{i,l}_{k|k-1} = A sum_j w^l_ij xhat^{j,l}_{k-1|k-1}, for every vehicle l of the estimate
+    x_pred = np.concatenate([A @ sum(w[j, l] * x[j, l] for j in senders) for l in range(n)])
+    C = local.H  # row j is C_j: picks in-neighbour j's position out of the platoon's state
+    # z = sum_j C_j^T (y^j_k - C_j xhat^i_{k|k-1})
+    z = sum(C[j] * (y_in[j] - C[j] @ x_pred) for j in senders)
+    return x_pred + local.K @ z  # xhat^i_{k|k} = xhat^i_{k|k-1} + K_i z
 
 
 def normalise_weights(weights: np.ndarray, own: int) -> np.ndarray:
