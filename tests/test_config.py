@@ -18,8 +18,9 @@ def test_paper_config_is_the_papers_setup():
 
 def test_schema_and_settings_agree():
     config = load_config(PAPER).to_dict()
+    assert set(SCHEMA) <= set(config)
     for section, keys in SCHEMA.items():
-        assert set(config[section]) == set(keys) or section == "sensing"
+        assert set(config[section]) == set(keys), section
 
 
 def test_round_trip_through_to_dict():

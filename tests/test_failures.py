@@ -77,8 +77,8 @@ def _survivors_logged_everything(traffic, survivors):
         assert mine == sent, (v, mine, sent)
 
 
-@pytest.mark.parametrize("kill_at", [int(k) for k in np.random.default_rng(2024).integers(40, 160, size=3)])
-def test_killing_vehicle_3_at_a_random_step(kill_at, fast_config_path, fast_gain_book, tmp_path):
+@pytest.mark.parametrize("kill_at", [51, 68, 121])  # early, mid-transient, steady state
+def test_killing_vehicle_3_at_three_steps(kill_at, fast_config_path, fast_gain_book, tmp_path):
     steps = 500
     scenario = _scenario(tmp_path, {"step": kill_at, "action": "kill", "vehicle": 3})
     traffic, summary = _run(
