@@ -27,7 +27,7 @@ from platoon.core.model import state_indices
 from platoon.core.plant import planned_formation
 from platoon.core.plots import MsePanel, plot_mse
 from platoon.core.simulation import SimulationResult, summarize
-from platoon.deploy.wire import ANNOUNCE, Keys
+from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import Record
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic
@@ -120,7 +120,7 @@ def run_summary(
 
 def switches(traffic: RunTraffic) -> list[tuple[int, str]]:
     """One (step, scenario) mark per distinct topology switch of a run."""
-    return sorted({(event.k, event.scenario) for event in traffic.events if event.reason != ANNOUNCE})
+    return sorted({(event.k, event.scenario) for event in traffic.events if event.is_switch})
 
 
 def write_run_outputs(
@@ -213,9 +213,7 @@ def _plot_topology(traffic: RunTraffic, config: Config, path: Path) -> None:
         steps = sorted(traffic.estimates.get(vehicle, {}))
         if not steps:
             continue
-        changes = sorted(
-            (e.k, e.scenario) for e in traffic.events if e.vehicle == vehicle and e.reason != ANNOUNCE
-        )
+        changes = sorted((e.k, e.scenario) for e in traffic.events if e.vehicle == vehicle and e.is_switch)
         segments, current, start = [], "nominal", steps[0]
         for k, scenario in changes:
             segments.append((start, k, current))
@@ -257,7 +255,7 @@ def write_report(
     _plot_estimates(result, config.platoon.T, out / "estimates.png")
     _plot_topology(traffic, config, out / "topology.png")
     latency = step_latencies(keys, records)
-    used = ["nominal", *sorted({e.scenario for e in traffic.events if e.reason != ANNOUNCE} - {"nominal"})]
+    used = ["nominal", *sorted({e.scenario for e in traffic.events if e.is_switch} - {"nominal"})]
     lines = [
         f"# Run `{keys.run}`",
         "",
@@ -273,9 +271,7 @@ def write_report(
         "|---|---:|---|",
     ]
     for scenario in used:
-        runners = sorted(
-            {e.vehicle for e in traffic.events if e.scenario == scenario and e.reason != ANNOUNCE}
-        )
+        runners = sorted({e.vehicle for e in traffic.events if e.scenario == scenario and e.is_switch})
         who = "all at start" if scenario == "nominal" else ", ".join(map(str, runners))
         rho = rho_by_id.get(scenario)
         lines.append(f"| {scenario} | {'-' if rho is None else f'{rho:.4f}'} | {who} |")

@@ -27,7 +27,6 @@ from platoon.core.config import Config
 from platoon.core.errors import PlatoonError
 from platoon.core.graph import Network, surviving_network
 from platoon.core.model import state_indices
-from platoon.deploy.wire import ANNOUNCE
 from platoon_logger.traffic import RunTraffic
 
 __all__ = ["stream_recording", "write_recording"]
@@ -153,7 +152,7 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
             steps, values = series[f"mse/vehicle/{vehicle}"]
             steps.append(k)
             values.append(float(np.log10(max(np.mean((x - xhat) ** 2), _MSE_FLOOR))))
-        switches = sorted({e.k for e in traffic.events if e.vehicle == vehicle and e.reason != ANNOUNCE})
+        switches = sorted({e.k for e in traffic.events if e.vehicle == vehicle and e.is_switch})
         mse = dict(zip(*series[f"mse/vehicle/{vehicle}"], strict=True))
         last_step = max(last_step, *mse)
         marked = [k for k in switches if k in mse]
@@ -173,7 +172,7 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
             )
     for event in traffic.events:
         last_step = max(last_step, event.k)
-        if event.reason != ANNOUNCE:
+        if event.is_switch:
             _log_network(recording, network, frozenset(event.dead), frozenset(event.down), event.k, T)
         recording.set_time("step", sequence=event.k)
         recording.set_time("sim_time", duration=event.k * T)

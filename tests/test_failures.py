@@ -23,7 +23,8 @@ from platoon_logger.mcap_log import read_records
 from platoon_logger.traffic import RunTraffic
 from tests.conftest import REPO
 from tests.launch import platoon_up, run_platoon, wait_for_file
-from vehicle_agent.agent import SWITCH_DELAY, design_local_observer
+from vehicle_agent.gain_selection import design_local_observer
+from vehicle_agent.link_health import SWITCH_DELAY
 
 
 def _run(config_path, gains, out, steps, *arguments):

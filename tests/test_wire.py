@@ -2,11 +2,14 @@
 
 import math
 
+import jsonschema
 import msgpack
 import numpy as np
 import pytest
 
 from platoon.deploy.wire import (
+    JSON_SCHEMAS,
+    KEY_EXPRESSIONS,
     MAX_PAYLOAD,
     Estimate,
     Fault,
@@ -16,11 +19,13 @@ from platoon.deploy.wire import (
     Measurement,
     Stats,
     Stop,
+    SwitchReason,
     Topology,
     Truth,
     WireError,
     decode,
     encode,
+    message_kind,
     validate_run_name,
 )
 
@@ -28,20 +33,21 @@ KEYS = Keys("test")
 XHAT = np.linspace(-3.0, 8.0, 6)
 
 
-@pytest.mark.parametrize(
-    ("key", "message"),
-    [
-        (KEYS.meas(2), Measurement(3, 0.3, -12.5)),
-        (KEYS.truth, Truth(0, 0.0, (1, 2), XHAT)),
-        (KEYS.link(2, 1), LinkMessage(4, 2, 1.25, XHAT, (1, 2))),
-        (KEYS.est(1), Estimate(4, 1, (1, 2), XHAT)),
-        (KEYS.stop, Stop(300)),
-        (KEYS.stats("vehicle-1"), Stats("vehicle-1", {"sent": 3, "rejected:stale": 1})),
-        (KEYS.fault, Fault("loss", 1, 2, 0.2, 0.3, k=7)),
-        (KEYS.link(2, 1), LinkGap(5, 2)),
-        (KEYS.topology(2), Topology(9, 2, "node-3", (1, 2, 4), (3,), ((1, 2),), "gain book")),
-    ],
-)
+#: One message of every kind, on its key.
+EXAMPLES = [
+    (KEYS.meas(2), Measurement(3, 0.3, -12.5)),
+    (KEYS.truth, Truth(0, 0.0, (1, 2), XHAT)),
+    (KEYS.link(2, 1), LinkMessage(4, 2, 1.25, XHAT, (1, 2))),
+    (KEYS.est(1), Estimate(4, 1, (1, 2), XHAT)),
+    (KEYS.stop, Stop(300)),
+    (KEYS.stats("vehicle-1"), Stats("vehicle-1", {"sent": 3, "rejected:stale": 1})),
+    (KEYS.fault, Fault("loss", 1, 2, 0.2, 0.3, k=7)),
+    (KEYS.link(2, 1), LinkGap(5, 2)),
+    (KEYS.topology(2), Topology(9, 2, "node-3", (1, 2, 4), (3,), ((1, 2),), SwitchReason.BOOK)),
+]
+
+
+@pytest.mark.parametrize(("key", "message"), EXAMPLES)
 def test_round_trip_is_exact(key, message):
     decoded = decode(KEYS, key, encode(message))
     assert type(decoded) is type(message)
@@ -107,3 +113,23 @@ def test_malformed_messages_are_rejected_with_a_reason(key, payload, reason):
 def test_run_names_cannot_break_key_expressions(run):
     with pytest.raises(ValueError, match="run name"):
         validate_run_name(run)
+
+
+@pytest.mark.parametrize(("key", "message"), EXAMPLES)
+def test_every_encoded_message_is_what_its_declared_schema_says(key, message):
+    # The schema is the declaration the formats reference and the Foxglove export are made from.
+    kind = message_kind(KEYS, key)
+    jsonschema.validate(msgpack.unpackb(encode(message)), JSON_SCHEMAS[kind])
+
+
+def test_every_kind_has_a_key_expression_and_a_schema():
+    assert set(KEY_EXPRESSIONS) == set(JSON_SCHEMAS) == {message_kind(KEYS, key) for key, _ in EXAMPLES}
+    for kind, expression in KEY_EXPRESSIONS.items():
+        concrete = expression.replace("<i>", "2").replace("<src>", "1").replace("<dst>", "2")
+        assert message_kind(KEYS, f"{KEYS.root}/{concrete.replace('<role>', 'plant')}") == kind
+
+
+def test_a_topology_with_an_unknown_reason_is_refused():
+    data = msgpack.unpackb(encode(EXAMPLES[-1][1]))
+    with pytest.raises(WireError, match="'reason' must be one of"):
+        decode(KEYS, KEYS.topology(2), msgpack.packb({**data, "reason": "because I say so"}))

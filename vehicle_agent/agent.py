@@ -33,8 +33,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import Counter, defaultdict
-from concurrent.futures import Future, ThreadPoolExecutor
+from collections import defaultdict
 
 import numpy as np
 
@@ -42,47 +41,29 @@ from platoon.core.config import Config
 from platoon.core.graph import scenario_id, surviving_network
 from platoon.core.observer import LocalObserver, observer_step
 from platoon.deploy.transport import LivelinessWatch, Node
-from platoon.deploy.wire import ANNOUNCE, Estimate, Fault, LinkGap, LinkMessage, Measurement, Stop, Topology
+from platoon.deploy.wire import (
+    Estimate,
+    Fault,
+    LinkGap,
+    LinkMessage,
+    Measurement,
+    Stop,
+    SwitchReason,
+    Topology,
+)
 from vehicle_agent.faults import LinkDropper
-from vehicle_agent.topology import project_estimate, restrict_observer
+from vehicle_agent.gain_selection import GainSelection
+from vehicle_agent.link_health import LinkHealth
+from vehicle_agent.topology import project_estimate
 
-__all__ = ["POLL", "STEP_WINDOW", "SWITCH_DELAY", "VehicleAgent", "design_local_observer"]
+__all__ = ["POLL", "STEP_WINDOW", "VehicleAgent"]
 
 log = logging.getLogger("platoon")
 
 #: Messages more than this many steps ahead are refused, so no sender can fill our memory.
 STEP_WINDOW = 64
-#: A link's change takes effect this many steps after its receiver announced it, so every
-#: vehicle has heard the announcement and all switch at the same sample.
-SWITCH_DELAY = 2
 #: Seconds between two looks at the liveliness of the in-neighbours a step waits for.
 POLL = 0.05
-
-
-def design_local_observer(config: Config, vehicle: int, dead: frozenset, down: frozenset) -> LocalObserver:
-    """Gains for a failure set the gain book lacks, designed as ``platoon design`` would.
-
-    Every survivor runs this on the same inputs, so all arrive at the same gains.
-    """
-    from platoon.core.gainbook import design_scenario
-    from platoon.core.graph import Scenario
-
-    network = surviving_network(config.network, dead, down)
-    return design_scenario(config, Scenario(scenario_id(dead, down), network)).local_observer(
-        config.model, vehicle
-    )
-
-
-def _run_up_to(steps: set[int], k: int) -> int:
-    """Length of the run of consecutive ``steps`` that ends at ``k``.
-
-    Or at ``k - 1`` when ``k`` is missing: step k's message may still be on its way.
-    """
-    last = k if k in steps else k - 1
-    run = 0
-    while last - run in steps:
-        run += 1
-    return run
 
 
 class VehicleAgent:
@@ -117,14 +98,7 @@ class VehicleAgent:
         wait: float,
         gaps: bool,
     ) -> None:
-        self.node, self.config, self.book, self.watch, self.wait, self.gaps = (
-            node,
-            config,
-            book,
-            watch,
-            wait,
-            gaps,
-        )
+        self.node, self.config, self.watch, self.wait, self.gaps = node, config, watch, wait, gaps
         self.local = book["nominal"]
         self.vehicle = self.local.vehicle
         self.scenario = "nominal"
@@ -134,19 +108,14 @@ class VehicleAgent:
         self.nominal = config.network
         self._fleet = frozenset(self.nominal.vehicles)
         self.dead: frozenset[int] = frozenset()
-        # receiver -> [(from step, its in-links that are down)], as each receiver announced them
-        self._link_reports: dict[int, list[tuple[int, frozenset[tuple[int, int]]]]] = defaultdict(list)
+        self.links = LinkHealth(
+            self.vehicle, self.nominal.in_neighbors(self.vehicle), config.faults.silence_steps
+        )
+        self.gains = GainSelection(config, self.vehicle, book)
         self._measurements: dict[int, float] = {}
         self._links: dict[int, dict[int, LinkMessage | LinkGap]] = defaultdict(dict)
-        self._miss_streak: Counter[int] = Counter()
-        # Steps heard on each in-link declared down. Nobody waits for such a link, so its
-        # messages may arrive after their step; they still show that it works (see _watch_links).
-        self._heard_on_down: dict[int, set[int]] = defaultdict(set)
         self._dropper = LinkDropper(self.vehicle, config.faults.loss, config.seed)
         self._faults: list[Fault] = []  # received, not yet in force
-        self._designer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
-        self._designs: dict[str, Future] = {}
-        self._failed_designs: set[str] = set()
         self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
         self._running: tuple[int, float] | None = None  # (k, y) of the step waiting for its inputs
         self._deadline: float | None = None  # when that step goes ahead with what arrived
@@ -177,18 +146,18 @@ class VehicleAgent:
                     self.node.reject(key, "foreign", f"vehicle {src} is not an in-neighbour")
                 elif isinstance(message, LinkMessage) and not self._fleet.issuperset(message.vehicles):
                     self.node.reject(key, "foreign", f"estimate over {message.vehicles}")
-                elif k <= self.k and (src, self.vehicle) in self._own_down():
+                elif k <= self.k and self.links.is_down(src):
                     if isinstance(message, LinkMessage):
-                        self._heard_on_down[src].add(k)
+                        self.links.heard_late(src, k)
                 elif self._in_window(key, k):
                     if src in self._links[k]:
                         self.node.reject(key, "duplicate", f"second message from {src} for step {k}")
                     else:
                         self._links[k][src] = message
-            case Topology(vehicle=receiver, down=down, reason=reason, k=start):
-                if receiver != self.vehicle and reason == ANNOUNCE:  # a receiver speaks for its own in-links
-                    links = frozenset(link for link in down if link[1] == receiver)
-                    self._link_reports[receiver].append((start, links))
+            case Topology(vehicle=receiver, down=down, reason=SwitchReason.ANNOUNCE, k=start):
+                self.links.announced(receiver, start, down)  # a receiver speaks for its own in-links
+            case Topology():
+                pass  # another vehicle's switch: it follows from what this one sees itself
             case Fault():
                 self._faults.append(message)  # applied when its step comes (see _send)
             case _:
@@ -216,12 +185,13 @@ class VehicleAgent:
     def _settle_topology(self, k: int) -> None:
         """Switch to the network of the live vehicles and working links, if it changed."""
         dead = self._fleet - self._alive()
-        down = frozenset(link for link in self._down_at(k) if not set(link) & dead)
+        down = frozenset(link for link in self.links.down_at(k) if not set(link) & dead)
         wanted = scenario_id(dead, down)
-        if wanted == self.scenario and wanted in self.book:
+        if wanted == self.scenario and wanted in self.gains.book:
             return
-        local, reason = self._observer_for(wanted, dead, down)
-        if local is None or (wanted == self.scenario and reason != "designed on demand"):
+        heard = self._alive() - {src for src, dst in down if dst == self.vehicle}
+        local, reason = self.gains.select(wanted, dead, down, self.local, heard)
+        if local is None or (wanted == self.scenario and reason is not SwitchReason.DESIGNED):
             return
         if local.vehicles != self.local.vehicles:
             h, D = self.config.platoon.h, self.config.platoon.D
@@ -240,41 +210,6 @@ class VehicleAgent:
                 k, self.vehicle, wanted, local.vehicles, tuple(sorted(dead)), tuple(sorted(down)), reason
             ),
         )
-
-    def _down_at(self, k: int) -> set[tuple[int, int]]:
-        """Links down at step ``k``: each receiver's latest announcement in force by then."""
-        down: set[tuple[int, int]] = set()
-        for reports in self._link_reports.values():
-            in_force = [links for start, links in reports if start <= k]
-            if in_force:
-                down |= in_force[-1]
-        return down
-
-    def _observer_for(
-        self, wanted: str, dead: frozenset, down: frozenset
-    ) -> tuple[LocalObserver | None, str]:
-        if wanted in self.book:
-            return self.book[wanted], "gain book"
-        if wanted not in self._designs:
-            self._designs[wanted] = self._designer.submit(
-                design_local_observer, self.config, self.vehicle, dead, down
-            )
-        design = self._designs[wanted]
-        if design.done() and design.exception() is None:
-            self.book[wanted] = design.result()
-            return self.book[wanted], "designed on demand"
-        if design.done() and wanted not in self._failed_designs:
-            self._failed_designs.add(wanted)
-            log.error("vehicle %d: no gains for %s: %s", self.vehicle, wanted, design.exception())
-        # Meanwhile (or for good, if no gain exists): the current gains over the survivors and the
-        # in-links still up. It needs no design and may be poor; it keeps every sub-group tracking.
-        survivors = tuple(v for v in self.local.vehicles if v not in dead)
-        heard = self._alive() - {src for src, dst in down if dst == self.vehicle}
-        stopgap = restrict_observer(self.local, survivors, heard)
-        if stopgap.vehicles == self.local.vehicles and stopgap.in_neighbors == self.local.in_neighbors:
-            return None, ""
-        waiting = "no gain exists" if design.done() else "until the design is ready"
-        return stopgap, f"old gains over the survivors, {waiting}"
 
     # -- the loop ----------------------------------------------------------------------------
 
@@ -307,7 +242,7 @@ class VehicleAgent:
                     self._wake_at = now + POLL if self._deadline is None else min(self._deadline, now + POLL)
                     self._wakeup.wait(self._wake_at - now)
         finally:
-            self._designer.shutdown(wait=False, cancel_futures=True)
+            self.gains.close()
 
     def _advance(self) -> None:
         """Start the next step once its measurement is in; end it once its inputs are, or at its deadline."""
@@ -412,50 +347,20 @@ class VehicleAgent:
         return True
 
     def _watch_links(self, k: int, received: dict[int, LinkMessage | LinkGap]) -> None:
-        """Count silent and recovered in-links; after ``silence_steps``, announce the change.
-
-        The announcement takes effect ``SWITCH_DELAY`` steps later on every
-        vehicle, this one included, so all switch at the same sample.
-        """
-        threshold = self.config.faults.silence_steps
-        alive = self._alive()
-        before = self._own_down()
-        mine = set(before)
-        for j in self.nominal.in_neighbors(self.vehicle):
-            if j == self.vehicle or j not in alive:
-                continue
-            heard = isinstance(received.get(j), LinkMessage)
-            if (j, self.vehicle) in mine:
-                steps = self._heard_on_down[j]
-                if heard:
-                    steps.add(k)
-                if _run_up_to(steps, k) >= threshold:
-                    mine.discard((j, self.vehicle))
-                    del self._heard_on_down[j]
-                    log.warning("vehicle %d: link %d -> %d is back", self.vehicle, j, self.vehicle)
-                else:  # only the last steps can still make a run
-                    self._heard_on_down[j] = {step for step in steps if step >= k - threshold}
-            else:
-                self._miss_streak[j] = 0 if heard else self._miss_streak[j] + 1
-                if self._miss_streak[j] >= threshold:
-                    mine.add((j, self.vehicle))
-                    self._miss_streak[j] = 0
-                    log.warning("vehicle %d: link %d -> %d is silent: down", self.vehicle, j, self.vehicle)
-        if mine != before:
-            start = k + SWITCH_DELAY
-            self._link_reports[self.vehicle].append((start, frozenset(mine)))
-            wanted = scenario_id(self.dead, self._down_at(start))
-            announcement = Topology(
-                start,
-                self.vehicle,
-                wanted,
-                self.local.vehicles,
-                tuple(sorted(self.dead)),
-                tuple(sorted(mine)),
-                ANNOUNCE,
-            )
-            self.node.put(self.node.keys.topology(self.vehicle), announcement)
-
-    def _own_down(self) -> frozenset[tuple[int, int]]:
-        reports = self._link_reports.get(self.vehicle)
-        return reports[-1][1] if reports else frozenset()
+        """Judge the in-links by step ``k``'s messages; announce a change (in force two steps on)."""
+        heard = {j for j, message in received.items() if isinstance(message, LinkMessage)}
+        change = self.links.after_step(k, self._alive(), heard)
+        if change is None:
+            return
+        start, mine = change
+        wanted = scenario_id(self.dead, self.links.down_at(start))
+        announcement = Topology(
+            start,
+            self.vehicle,
+            wanted,
+            self.local.vehicles,
+            tuple(sorted(self.dead)),
+            tuple(sorted(mine)),
+            SwitchReason.ANNOUNCE,
+        )
+        self.node.put(self.node.keys.topology(self.vehicle), announcement)

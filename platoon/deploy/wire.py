@@ -1,23 +1,12 @@
 """Key expressions and the wire schema: the one module that knows what travels on Zenoh.
 
-Keys of a run ``RUN``:
-
-==============================  ==============================================================
-``platoon/RUN/plant/meas/<i>``  ``{"v", "k", "t", "y"}``: vehicle i's own position sensor
-``platoon/RUN/plant/truth``     ``{"v", "k", "t", "vehicles", "x"}``: true state (evaluation only)
-``platoon/RUN/link/<s>/<d>``    ``{"v", "k", "src", "y", "xhat", "vehicles"}``: one key per link;
-                                sender's measurement of step k and its estimate of step k - 1;
-                                or ``{"v", "k", "src", "gap": true}``: the emulated network
-                                dropped that step's message (lockstep runs only)
-``platoon/RUN/est/<i>``         ``{"v", "k", "vehicle", "vehicles", "xhat"}``: estimate after step k
-``platoon/RUN/control/stop``    ``{"v", "k"}``: the plant's last step; every process ends
-``platoon/RUN/stats/<role>``    ``{"v", "role", "counts"}``: a process's message counters at its end
-``platoon/RUN/topology/<i>``    ``{"v", "k", "vehicle", "scenario", "vehicles", "dead", "down",
-                                "reason"}``: vehicle i switched topology from step k on
-``platoon/RUN/control/fault``   ``{"v", "action", "src", "dst", "p", "p_bad", "k"}``: cut or
-                                restore a link, or set its loss, from step k (``platoon fault``)
-``platoon/RUN/alive/<role>``    liveliness token of a process (``plant``, ``logger``, ``vehicle-<i>``)
-==============================  ==============================================================
+Every kind of message is declared here once: its key expression
+(:data:`KEY_EXPRESSIONS`, under ``platoon/<run>/``), its fields with their types
+and meaning (:data:`JSON_SCHEMAS`), its Python form (the dataclasses below), and
+how it is encoded and checked (:func:`encode`, :func:`decode`). The formats
+reference, ``docs/formats.md``, is generated from these declarations
+(``python -m platoon.deploy.reference``); the tests hold encode, decode and the
+schemas to each other.
 
 Payloads are msgpack maps; arrays are msgpack arrays of float64; ``v`` is the
 format version. :func:`decode` checks everything a hostile or broken sender
@@ -30,6 +19,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
+from enum import StrEnum
 from functools import cached_property
 
 import msgpack
@@ -38,11 +28,11 @@ import numpy as np
 from platoon.core.errors import PlatoonError
 
 __all__ = [
-    "ANNOUNCE",
     "ENCODING",
     "FAULT_ACTIONS",
     "FORMAT_VERSION",
     "JSON_SCHEMAS",
+    "KEY_EXPRESSIONS",
     "Estimate",
     "Fault",
     "Keys",
@@ -51,6 +41,7 @@ __all__ = [
     "Measurement",
     "Stats",
     "Stop",
+    "SwitchReason",
     "Topology",
     "Truth",
     "WireError",
@@ -196,9 +187,28 @@ class Stats:
     counts: dict[str, int]
 
 
+class SwitchReason(StrEnum):
+    """Why a vehicle runs the gains it switched to (``reason`` of a topology message)."""
+
+    #: The gain book has the survivors' scenario.
+    BOOK = "gain book"
+    #: The vehicle designed the survivors' gains itself (a failure set the book lacks).
+    DESIGNED = "designed on demand"
+    #: Its old gains restricted to the survivors, while the design runs.
+    STOPGAP_WAITING = "old gains over the survivors, until the design is ready"
+    #: Its old gains restricted to the survivors, for good: no gain exists (the survivors are split).
+    STOPGAP_NO_GAIN = "old gains over the survivors, no gain exists"
+    #: Not a switch: a receiver announces which of its in-links are down from step ``k``.
+    ANNOUNCE = "announce"
+
+
 @dataclass(frozen=True)
 class Topology:
-    """A vehicle's switch to the network of the surviving vehicles and working links."""
+    """A vehicle's switch to the network of the surviving vehicles and working links.
+
+    Or, with reason :attr:`SwitchReason.ANNOUNCE`, a receiver's word on its own
+    in-links (``down``) from step ``k`` on.
+    """
 
     k: int
     vehicle: int
@@ -206,11 +216,13 @@ class Topology:
     vehicles: tuple[int, ...]
     dead: tuple[int, ...]
     down: tuple[tuple[int, int], ...]
-    reason: str
+    reason: SwitchReason
 
+    @property
+    def is_switch(self) -> bool:
+        """Whether the vehicle switched gains (every reason but an announcement)."""
+        return self.reason is not SwitchReason.ANNOUNCE
 
-#: ``reason`` of a topology message that announces a receiver's in-links (not a switch).
-ANNOUNCE = "announce"
 
 #: Fault actions: cut or restore a link; set its loss (``p`` Bernoulli, or Gilbert-Elliott).
 FAULT_ACTIONS = ("link-down", "link-up", "loss")
@@ -266,7 +278,7 @@ def encode(message: Message) -> bytes:
                 "vehicles": list(vehicles),
                 "dead": list(dead),
                 "down": [list(link) for link in down],
-                "reason": reason,
+                "reason": str(reason),
             }
         case Fault(action, src, dst, p, p_bad, k):
             data = {"action": action, "src": src, "dst": dst, "p": p, "p_bad": p_bad, "k": k}
@@ -274,6 +286,7 @@ def encode(message: Message) -> bytes:
 
 
 _INT_ONLY, _FLOAT_ONLY = frozenset({int}), frozenset({float})
+_REASONS = tuple(reason.value for reason in SwitchReason)
 
 
 def _int(data: dict, name: str, low: int = 0) -> int:
@@ -398,8 +411,10 @@ def decode(keys: Keys, key: str, payload: bytes) -> Message:
             if _int(data, "vehicle", 1) != vehicle_id:
                 raise WireError(f"vehicle {data.get('vehicle')!r} does not match the key's {vehicle_id}")
             scenario, reason = data.get("scenario"), data.get("reason")
-            if not isinstance(scenario, str) or not isinstance(reason, str):
-                raise WireError("'scenario' and 'reason' must be strings")
+            if not isinstance(scenario, str):
+                raise WireError("'scenario' must be a string")
+            if reason not in _REASONS:
+                raise WireError(f"'reason' must be one of {', '.join(map(repr, _REASONS))}, got {reason!r}")
             return Topology(
                 _int(data, "k"),
                 vehicle_id,
@@ -407,7 +422,7 @@ def decode(keys: Keys, key: str, payload: bytes) -> Message:
                 _vehicles(data),
                 _ids(data, "dead"),
                 _links(data),
-                reason,
+                SwitchReason(reason),
             )
         case ["control", "fault"]:
             action = data.get("action")
@@ -427,62 +442,127 @@ def decode(keys: Keys, key: str, payload: bytes) -> Message:
     raise WireError(f"unknown key {key!r}")
 
 
+#: Key expression of each kind of message, under ``platoon/<run>/`` (``<i>``: a vehicle id).
+KEY_EXPRESSIONS = {
+    "meas": "plant/meas/<i>",
+    "truth": "plant/truth",
+    "link": "link/<src>/<dst>",
+    "est": "est/<i>",
+    "stop": "control/stop",
+    "stats": "stats/<role>",
+    "topology": "topology/<i>",
+    "fault": "control/fault",
+}
+
 _NUMBER = {"type": "number"}
 _STEP = {"type": "integer", "minimum": 0}
 _ID = {"type": "integer", "minimum": 1}
 _IDS = {"type": "array", "items": _ID}
 _NUMBERS = {"type": "array", "items": _NUMBER}
 _LINKS = {"type": "array", "items": {"type": "array", "items": _ID, "minItems": 2, "maxItems": 2}}
+_PROBABILITY = {"type": "number", "minimum": 0, "maximum": 1}
 
 
-def _object(title: str, **properties: dict) -> dict:
+def _means(schema: dict, description: str) -> dict:
+    """``schema`` with what the field means."""
+    return {**schema, "description": description}
+
+
+def _object(title: str, description: str, **properties: dict) -> dict:
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": title,
+        "description": description,
         "type": "object",
-        "properties": {"v": {"const": FORMAT_VERSION}, **properties},
+        "properties": {"v": _means({"const": FORMAT_VERSION}, "format version"), **properties},
         "required": ["v", *properties],
         "additionalProperties": False,
     }
 
 
+_VEHICLES = _means(_IDS, "the vehicles the state covers, in state order")
+_XHAT = _means(_NUMBERS, "estimate of the vehicles' (p, v, a), 3 per vehicle")
+
 #: JSON schema of each kind of message (its payload as JSON), for viewers that cannot read msgpack.
 JSON_SCHEMAS = {
-    "meas": _object("platoon measurement", k=_STEP, t=_NUMBER, y=_NUMBER),
-    "truth": _object("platoon true state", k=_STEP, t=_NUMBER, vehicles=_IDS, x=_NUMBERS),
+    "meas": _object(
+        "platoon measurement",
+        "vehicle i's own position sensor",
+        k=_means(_STEP, "step"),
+        t=_means(_NUMBER, "time [s]"),
+        y=_means(_NUMBER, "measured position [m]"),
+    ),
+    "truth": _object(
+        "platoon true state",
+        "the true state, for evaluation only: no vehicle reads it",
+        k=_means(_STEP, "step"),
+        t=_means(_NUMBER, "time [s]"),
+        vehicles=_VEHICLES,
+        x=_means(_NUMBERS, "true (p, v, a) of every vehicle"),
+    ),
     "link": {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "platoon link message",
+        "description": "one key per link of the network",
         "oneOf": [
-            _object("link message", k=_ID, src=_ID, y=_NUMBER, xhat=_NUMBERS, vehicles=_IDS),
-            _object("link gap", k=_ID, src=_ID, gap={"const": True}),
+            _object(
+                "link message",
+                "the sender's measurement of step k and its estimate of step k - 1",
+                k=_means(_ID, "step"),
+                src=_means(_ID, "sender (must match the key)"),
+                y=_means(_NUMBER, "the sender's measured position [m]"),
+                xhat=_XHAT,
+                vehicles=_VEHICLES,
+            ),
+            _object(
+                "link gap",
+                "the emulated network dropped this step's message (lockstep runs only)",
+                k=_means(_ID, "step"),
+                src=_means(_ID, "sender (must match the key)"),
+                gap=_means({"const": True}, "marks a gap"),
+            ),
         ],
     },
-    "est": _object("platoon estimate", k=_ID, vehicle=_ID, vehicles=_IDS, xhat=_NUMBERS),
-    "stop": _object("platoon stop", k=_STEP),
+    "est": _object(
+        "platoon estimate",
+        "vehicle i's estimate after step k",
+        k=_means(_ID, "step"),
+        vehicle=_means(_ID, "the estimating vehicle (must match the key)"),
+        vehicles=_VEHICLES,
+        xhat=_XHAT,
+    ),
+    "stop": _object(
+        "platoon stop", "the plant's last step: every process ends", k=_means(_STEP, "last step")
+    ),
     "stats": _object(
         "platoon counters",
-        role={"type": "string"},
-        counts={"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}},
+        "a process's message counters, sent as it ends",
+        role=_means({"type": "string"}, "the process (must match the key)"),
+        counts=_means(
+            {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}},
+            "sent, received, rejected and rejected:<why>, missed and missed:<src>, dropped, switches...",
+        ),
     ),
     "topology": _object(
         "platoon topology switch",
-        k=_STEP,
-        vehicle=_ID,
-        scenario={"type": "string"},
-        vehicles=_IDS,
-        dead=_IDS,
-        down=_LINKS,
-        reason={"type": "string"},
+        "vehicle i switched gains from step k on, or announced its in-links down from step k",
+        k=_means(_STEP, "first step in force"),
+        vehicle=_means(_ID, "the vehicle (must match the key)"),
+        scenario=_means({"type": "string"}, "the gain book scenario, e.g. nominal, node-3, link-1-3"),
+        vehicles=_means(_IDS, "the vehicles its estimate covers from then on"),
+        dead=_means(_IDS, "vehicles it counts as dead"),
+        down=_means(_LINKS, "links it counts as down ([src, dst])"),
+        reason=_means({"enum": list(_REASONS)}, "why (announce: not a switch)"),
     ),
     "fault": _object(
         "platoon fault",
-        action={"enum": list(FAULT_ACTIONS)},
-        src=_ID,
-        dst=_ID,
-        p={"type": "number", "minimum": 0, "maximum": 1},
-        p_bad={"type": "number", "minimum": 0, "maximum": 1},
-        k=_STEP,
+        "cut or restore a link, or set its loss, from step k (platoon fault, scenarios)",
+        action=_means({"enum": list(FAULT_ACTIONS)}, "what to do to the link"),
+        src=_means(_ID, "the link's sender, who applies it"),
+        dst=_means(_ID, "the link's receiver"),
+        p=_means(_PROBABILITY, "loss: drop probability (Bernoulli), or good -> bad (Gilbert-Elliott)"),
+        p_bad=_means(_PROBABILITY, "loss: bad -> good (0: Bernoulli)"),
+        k=_means(_STEP, "first step in force (0: at once)"),
     ),
 }
 
