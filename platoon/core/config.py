@@ -5,8 +5,9 @@ mistake can fail raises :class:`ConfigError` with one sentence that names the
 file, the key and what is wrong; the command line prints it and exits with
 status 2, never with a traceback.
 
-The file's sections and keys, with their defaults, are in ``configs/paper.toml``
-and the README.
+Every section and key is declared once, in :data:`SCHEMA`: type, default, rule
+and meaning. ``docs/formats.md`` is generated from it (``python -m
+platoon.deploy.reference``), and a test keeps the two the same.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ CONSENSUS = ("average", "shared", "per-target")
 __all__ = [
     "CONSENSUS",
     "SCHEMA",
+    "TOP_LEVEL",
     "Config",
     "ConfigError",
     "DeploymentSettings",
@@ -38,6 +40,7 @@ __all__ = [
     "FaultSettings",
     "InitialSettings",
     "InputSettings",
+    "Key",
     "LinkLoss",
     "PlatoonSettings",
     "SimulationSettings",
@@ -57,13 +60,19 @@ _ENDPOINT = re.compile(r"(tcp|udp|tls|quic)/[^:/]+:\d{1,5}")
 
 
 @dataclass(frozen=True)
-class _Key:
-    """How one key of a section is read: its type, default and extra check."""
+class Key:
+    """How one key of a section is read: its type, default, extra check and meaning (for the docs)."""
 
     kind: type | tuple[type, ...]
     default: Any = _REQUIRED
     check: Callable[[Any], bool] | None = None
     rule: str = ""
+    doc: str = ""
+
+    @property
+    def required(self) -> bool:
+        """Whether the key has no default: a config must give it."""
+        return self.default is _REQUIRED
 
 
 def _positive(value: float) -> bool:
@@ -80,7 +89,7 @@ def _type_name(kind: type | tuple[type, ...]) -> str:
     return " or ".join(names.get(k, k.__name__) for k in kinds)
 
 
-def _read_section(source: str, table: dict[str, Any], section: str, keys: dict[str, _Key]) -> dict[str, Any]:
+def _read_section(source: str, table: dict[str, Any], section: str, keys: dict[str, Key]) -> dict[str, Any]:
     """Check one TOML table against ``keys`` and return its values with defaults filled in."""
     where = f"{source}: [{section}]" if section else f"{source}:"
     if not isinstance(table, dict):
@@ -91,7 +100,7 @@ def _read_section(source: str, table: dict[str, Any], section: str, keys: dict[s
     values = {}
     for name, key in keys.items():
         if name not in table:
-            if key.default is _REQUIRED:
+            if key.required:
                 raise ConfigError(f"{where} missing required key '{name}'")
             values[name] = key.default
             continue
@@ -291,93 +300,225 @@ class Config:
         return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
 
 
-SCHEMA: dict[str, dict[str, _Key]] = {
+SCHEMA: dict[str, dict[str, Key]] = {
     "platoon": {
-        "vehicles": _Key(int, check=lambda v: v >= 2, rule="must be at least 2"),
-        "T": _Key(float, check=_positive, rule="must be > 0"),
-        "tau": _Key(float, check=_positive, rule="must be > 0"),
-        "D": _Key(float, 5.0, _non_negative, "must be >= 0"),
-        "h": _Key(float, 1.0, _non_negative, "must be >= 0"),
+        "vehicles": Key(
+            int, check=lambda v: v >= 2, rule="must be at least 2", doc="number of vehicles, ids 1..n"
+        ),
+        "T": Key(float, check=_positive, rule="must be > 0", doc="sampling interval [s]"),
+        "tau": Key(float, check=_positive, rule="must be > 0", doc="driveline time constant [s]"),
+        "D": Key(
+            float,
+            5.0,
+            _non_negative,
+            "must be >= 0",
+            doc="static gap of the spacing policy `d = h v + D` [m]",
+        ),
+        "h": Key(float, 1.0, _non_negative, "must be >= 0", doc="time headway of the spacing policy [s]"),
     },
     "sensing": {
-        "noise_variance": _Key(float, check=_positive, rule="must be > 0"),
+        "noise_variance": Key(
+            float,
+            check=_positive,
+            rule="must be > 0",
+            doc="variance of every vehicle's own-position noise [m^2]",
+        ),
     },
     "inputs": {
-        "model": _Key(str, "nca", lambda v: v in ("nca", "cacc"), "must be 'nca' or 'cacc'"),
-        "variance": _Key(float, check=_positive, rule="must be > 0"),
-        "profile": _Key(
+        "model": Key(
+            str,
+            "nca",
+            lambda v: v in ("nca", "cacc"),
+            "must be 'nca' or 'cacc'",
+            doc=(
+                "`nca`: nearly-constant acceleration (white input); `cacc`: a leader profile and "
+                "constant-time-headway followers"
+            ),
+        ),
+        "variance": Key(
+            float,
+            check=_positive,
+            rule="must be > 0",
+            doc="variance of the white input (`nca`), and the design's input noise",
+        ),
+        "profile": Key(
             str,
             "constant",
             lambda v: v in ("constant", "sinusoid", "braking"),
             "must be constant, sinusoid or braking",
+            doc="`cacc`: the leader's speed profile",
         ),
-        "amplitude": _Key(float, 2.0, _non_negative, "must be >= 0"),
-        "period": _Key(float, 10.0, _positive, "must be > 0"),
-        "brake_at": _Key(float, 10.0, _non_negative, "must be >= 0"),
-        "brake_to": _Key(float, 10.0, _non_negative, "must be >= 0"),
-        "kp": _Key(float, 0.45, _positive, "must be > 0"),
-        "kd": _Key(float, 0.25, _positive, "must be > 0"),
+        "amplitude": Key(
+            float, 2.0, _non_negative, "must be >= 0", doc="`cacc`: amplitude of the sinusoid profile [m/s]"
+        ),
+        "period": Key(
+            float, 10.0, _positive, "must be > 0", doc="`cacc`: period of the sinusoid profile [s]"
+        ),
+        "brake_at": Key(
+            float, 10.0, _non_negative, "must be >= 0", doc="`cacc`: when the braking profile brakes [s]"
+        ),
+        "brake_to": Key(
+            float, 10.0, _non_negative, "must be >= 0", doc="`cacc`: the speed it brakes to [m/s]"
+        ),
+        "kp": Key(float, 0.45, _positive, "must be > 0", doc="`cacc`: followers' gap gain"),
+        "kd": Key(float, 0.25, _positive, "must be > 0", doc="`cacc`: followers' speed-difference gain"),
     },
     "initial": {
-        "leader_position": _Key(float, 0.0),
-        "speed": _Key(float, 20.0, _non_negative, "must be >= 0"),
-        "std": _Key(
+        "leader_position": Key(float, 0.0, doc="the leader's planned start position [m]"),
+        "speed": Key(
+            float,
+            20.0,
+            _non_negative,
+            "must be >= 0",
+            doc=(
+                "planned start speed of every vehicle [m/s]; followers start at `d = h v + D` "
+                "behind their predecessor"
+            ),
+        ),
+        "std": Key(
             list,
             [3.0, 1.0, 1.0],
             lambda v: len(v) == 3 and all(isinstance(s, int | float) and s >= 0 for s in v),
             "must be three numbers >= 0 (position, speed, acceleration)",
+            doc=(
+                "spread of the true start around that formation, per position, speed, acceleration; "
+                "estimates start on the formation"
+            ),
         ),
     },
     "network": {
-        "links": _Key(list),
+        "links": Key(
+            list, doc="directed links `[src, dst]`, 1-based: src sends to dst; must be strongly connected"
+        ),
     },
     "design": {
-        "method": _Key(str, "h2", lambda v: v in ("ccl", "h2"), "must be 'ccl' or 'h2'"),
-        "solver": _Key(str, "SCS", lambda v: v in ("SCS", "CLARABEL"), "must be 'SCS' or 'CLARABEL'"),
-        "alpha": _Key(float, 1.0, lambda v: 0 < v <= 1, "must be in (0, 1]"),
-        "bisect_steps": _Key(int, 0, _non_negative, "must be >= 0"),
-        "max_iterations": _Key(int, 30, _positive, "must be >= 1"),
-        "eps": _Key(float, 1e-3, _positive, "must be > 0"),
-        "max_rho": _Key(float, 0.0, lambda v: 0 <= v < 1, "must be in [0, 1) (0: no bound)"),
-        "consensus": _Key(
+        "method": Key(
+            str,
+            "h2",
+            lambda v: v in ("ccl", "h2"),
+            "must be 'ccl' or 'h2'",
+            doc=(
+                "`h2`: minimum error covariance (ours); `ccl`: the paper's LMI by "
+                "cone-complementarity linearisation"
+            ),
+        ),
+        "solver": Key(
+            str,
+            "SCS",
+            lambda v: v in ("SCS", "CLARABEL"),
+            "must be 'SCS' or 'CLARABEL'",
+            doc="CCL: the SDP solver",
+        ),
+        "alpha": Key(
+            float,
+            1.0,
+            lambda v: 0 < v <= 1,
+            "must be in (0, 1]",
+            doc="CCL: decay-rate target, rho(Ahat) < alpha",
+        ),
+        "bisect_steps": Key(
+            int,
+            0,
+            _non_negative,
+            "must be >= 0",
+            doc="CCL: bisection steps that push alpha further down (one full CCL each)",
+        ),
+        "max_iterations": Key(int, 30, _positive, "must be >= 1", doc="CCL: linearisation iterations"),
+        "eps": Key(float, 1e-3, _positive, "must be > 0", doc="CCL: stop when tr(XY) - N falls below this"),
+        "max_rho": Key(
+            float,
+            0.0,
+            lambda v: 0 <= v < 1,
+            "must be in [0, 1) (0: no bound)",
+            doc="h2: also keep rho(Ahat) <= max_rho (0: no bound)",
+        ),
+        "consensus": Key(
             str,
             "",
             lambda v: v in CONSENSUS,
             "must be " + ", ".join(f"'{c}'" for c in CONSENSUS) + " (default: per-target for h2)",
+            doc="h2: the consensus weights designed with the gains (CCL always averages)",
         ),
     },
     "simulation": {
-        "steps": _Key(int, 300, _positive, "must be >= 1"),
-        "steady_from": _Key(int, 100, _non_negative, "must be >= 0"),
+        "steps": Key(int, 300, _positive, "must be >= 1", doc="samples of a run"),
+        "steady_from": Key(
+            int,
+            100,
+            _non_negative,
+            "must be >= 0",
+            doc="first sample of the steady-state window the MSE is taken over",
+        ),
     },
     "zenoh": {
-        "router": _Key(
+        "router": Key(
             str,
             "tcp/127.0.0.1:0",
             lambda v: _ENDPOINT.fullmatch(v) is not None,
             "must be an endpoint like 'tcp/127.0.0.1:7447'",
+            doc="the router's endpoint (port 0: `platoon up` picks a free one)",
         ),
-        "mode": _Key(str, "client", lambda v: v in ("client", "peer"), "must be 'client' or 'peer'"),
-        "lease_ms": _Key(int, 500, lambda v: v >= 100, "must be >= 100"),
-        "router_peers": _Key(
+        "mode": Key(
+            str,
+            "client",
+            lambda v: v in ("client", "peer"),
+            "must be 'client' or 'peer'",
+            doc=(
+                "`client`: every message through the router; `peer`: the router only introduces the processes"
+            ),
+        ),
+        "lease_ms": Key(
+            int,
+            500,
+            lambda v: v >= 100,
+            "must be >= 100",
+            doc="session lease [ms]: how soon a hung process counts as dead",
+        ),
+        "router_peers": Key(
             list,
             [],
             lambda v: all(isinstance(e, str) and _ENDPOINT.fullmatch(e) for e in v),
             "must be a list of endpoints like 'tcp/10.0.0.2:7447'",
+            doc="other hosts' routers this run's router connects to",
         ),
     },
     "deployment": {
-        "step_timeout": _Key(float, 2.0, _positive, "must be > 0"),
-        "deadline": _Key(float, 0.05, _positive, "must be > 0"),
-        "startup_timeout": _Key(float, 30.0, _positive, "must be > 0"),
+        "step_timeout": Key(
+            float,
+            2.0,
+            _positive,
+            "must be > 0",
+            doc="lockstep: how long a step waits for a silent (dead) vehicle [s]",
+        ),
+        "deadline": Key(
+            float,
+            0.05,
+            _positive,
+            "must be > 0",
+            doc="real time: how long a vehicle waits for its in-neighbours after its measurement [s]",
+        ),
+        "startup_timeout": Key(
+            float,
+            30.0,
+            _positive,
+            "must be > 0",
+            doc="how long a process waits for the router and the others at start [s]",
+        ),
     },
     "faults": {
-        "silence_steps": _Key(int, 10, _positive, "must be >= 1"),
-        "loss": _Key(
+        "silence_steps": Key(
+            int,
+            10,
+            _positive,
+            "must be >= 1",
+            doc="misses in a row before a link counts as down (and steps heard before it is up again)",
+        ),
+        "loss": Key(
             list,
             [],
             lambda v: all(_is_loss_entry(entry) for entry in v),
             "must be a list of {link = [src, dst], p = P} (and optionally p_bad), probabilities in [0, 1]",
+            doc="emulated packet loss per link: Bernoulli `p`, or Gilbert-Elliott with `p_bad`",
         ),
     },
 }
@@ -399,9 +540,15 @@ def _is_loss_entry(entry: Any) -> bool:
     )
 
 
-_TOP_LEVEL = {
-    "name": _Key(str, "platoon"),
-    "seed": _Key(int, 0, _non_negative, "must be >= 0"),
+TOP_LEVEL = {
+    "name": Key(str, "platoon", doc="run name: directory names and the key prefix `platoon/<name>/`"),
+    "seed": Key(
+        int,
+        0,
+        _non_negative,
+        "must be >= 0",
+        doc="seed of the plant's noise and inputs (and of the emulated packet loss)",
+    ),
 }
 
 
@@ -438,7 +585,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
         Unknown keys, wrong types, values out of range, links naming unknown
         vehicles, duplicate links, or a network that is not strongly connected.
     """
-    top = _read_section(source, {k: v for k, v in data.items() if k not in SCHEMA}, "", _TOP_LEVEL)
+    top = _read_section(source, {k: v for k, v in data.items() if k not in SCHEMA}, "", TOP_LEVEL)
     sections = {name: _read_section(source, data.get(name, {}), name, keys) for name, keys in SCHEMA.items()}
     platoon = PlatoonSettings(**sections["platoon"])
     links = _read_links(source, sections["network"]["links"], platoon.vehicles)
