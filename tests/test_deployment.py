@@ -27,6 +27,8 @@ from platoon_logger.traffic import RunTraffic
 from tests.conftest import FAST_DESIGN, paper_data, write_toml
 from tests.launch import assert_rrd_verifies, platoon_up, run_platoon, wait_for_file
 
+pytestmark = pytest.mark.processes
+
 
 def _reference(config_path, gains, steps, seed):
     config = load_config(config_path)
@@ -56,6 +58,7 @@ def test_lockstep_run_equals_the_in_process_simulation(lockstep_run, fast_config
     np.testing.assert_array_equal(deployed.truth, reference.truth)
 
 
+@pytest.mark.slow
 def test_sixteen_vehicles_in_lockstep_leave_every_processs_counters_in_the_log(tmp_path):
     # Seventeen processes closing at once on two cores: the logger must wait for all their counters.
     links = [list(link) for link in design_network(16, 2).links]

@@ -122,6 +122,7 @@ def strongly_connected_networks(draw):
     return Network(tuple(range(1, n + 1)), tuple(sorted(ring | set(extra))))
 
 
+@pytest.mark.slow
 @settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(strongly_connected_networks())
 def test_design_stabilises_random_strongly_connected_networks(network):

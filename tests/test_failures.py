@@ -26,6 +26,8 @@ from tests.launch import platoon_up, run_platoon, wait_for_file
 from vehicle_agent.gain_selection import design_local_observer
 from vehicle_agent.link_health import SWITCH_DELAY
 
+pytestmark = pytest.mark.processes
+
 
 def _run(config_path, gains, out, steps, *arguments):
     run_platoon(config_path, out, "--steps", str(steps), "--gains", str(gains), "--run", "f", *arguments)
@@ -174,6 +176,7 @@ def test_a_hung_vehicle_is_dropped_after_the_lease(fast_config_path, fast_gain_b
     _survivors_logged_everything(traffic, vehicles)
 
 
+@pytest.mark.slow
 def test_a_restarted_vehicle_rejoins(fast_config_path, fast_gain_book, tmp_path):
     steps = 2500  # lockstep outruns a process start: leave the new vehicle time to join
     scenario = _scenario(
@@ -225,6 +228,7 @@ def test_the_shipped_scenarios_load(fast_config):
         assert load_scenario(path, fast_config)
 
 
+@pytest.mark.slow
 def test_platoon_fault_cuts_a_link_of_a_running_platoon(fast_config_path, fast_gain_book, tmp_path):
     out = tmp_path / "run"
     with platoon_up(

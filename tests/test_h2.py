@@ -147,6 +147,7 @@ def test_unknown_consensus_is_refused():
         design_h2(ErrorModel(MODEL, NETWORK), Q, R, consensus="median")
 
 
+@pytest.mark.slow
 def test_platoon_design_h2_with_a_rho_bound_for_every_scenario(tmp_path):
     command = [
         sys.executable,

@@ -21,6 +21,8 @@ from platoon.deploy.transport import zenoh_config
 from platoon_logger.mcap_log import McapLog, Record, read_records
 from tests.launch import platoon_up, wait_for_file
 
+pytestmark = pytest.mark.processes
+
 
 def _run(*arguments: str, timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run(

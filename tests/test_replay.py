@@ -28,6 +28,8 @@ from platoon_logger.viewer import grpc_url
 from tests.launch import assert_rrd_verifies, rrd_entities, run_platoon
 from tests.system import needs_viewer_window, needs_vulkan
 
+pytestmark = pytest.mark.processes
+
 
 def _cli(*arguments: str, timeout: float = 120) -> subprocess.CompletedProcess:
     command = [sys.executable, "-m", "platoon.cli", *arguments]
