@@ -67,12 +67,20 @@ def main(
             open_node(keys, "logger", config.zenoh, connect, config.deployment.startup_timeout) as node,
         ):
             recorder = Recorder()
-            node.subscribe(keys.everything, recorder)
+            stats_prefix = keys.stats("")
+            recorded_counters: set[str] = set()  # whose counters are in the recorder, for Node.close
+
+            def record(key: str, payload: bytes) -> None:
+                recorder(key, payload)  # first: a process told its counters are in may leave at once
+                if key.startswith(stats_prefix):
+                    recorded_counters.add(key[len(stats_prefix) :])
+
+            node.subscribe(keys.everything, record)
+            node.serve_recorded(recorded_counters.__contains__)
             watch = LivelinessWatch(node.session, keys)
             node.announce()
             _lower_this_threads_priority()  # after Zenoh's threads started: they keep theirs
             last_message = time.monotonic()
-            stats_prefix = keys.stats("")
             while not stop.wait(BATCH_PERIOD):
                 now, alive = time.monotonic(), watch.roles() - {"logger"}
                 end.saw_alive(alive)

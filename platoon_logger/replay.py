@@ -15,13 +15,11 @@ from pathlib import Path
 import zenoh
 
 from platoon.core.config import Config, ConfigError, load_config, parse_config
+from platoon.deploy.transport import confirm_recorded
 from platoon.deploy.wire import ENCODING, Keys
 from platoon_logger.mcap_log import Record, read_metadata, read_records
 
 __all__ = ["RecordedRun", "open_recorded_run", "republish"]
-
-#: Seconds to wait after the last put before undeclaring and closing.
-_LINGER = 0.5
 
 
 @dataclass(frozen=True)
@@ -98,7 +96,7 @@ def republish(
             if progress is not None:
                 progress(index + 1, len(records))
     finally:
-        time.sleep(_LINGER)  # closing a session can drop what is still queued: let the tail leave first
+        confirm_recorded(session, target)  # a session closed at once may drop its tail
         for publisher in publishers.values():
             publisher.undeclare()
     return len(records)

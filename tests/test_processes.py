@@ -17,7 +17,8 @@ import pytest
 import zenoh
 
 from platoon.deploy.launcher import free_loopback_port
-from platoon.deploy.transport import zenoh_config
+from platoon.deploy.transport import COUNTER_ATTEMPTS, Node, confirm_recorded, zenoh_config
+from platoon.deploy.wire import Keys, Measurement
 from platoon_logger.mcap_log import McapLog, Record, read_records
 from tests.launch import platoon_up, wait_for_file
 
@@ -222,3 +223,33 @@ def test_a_crashed_vehicle_makes_the_launcher_fail(fast_config_path, fast_gain_b
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["processes"]["vehicle-2"]["returncode"] == 1
     assert summary["scenarios"][0]["steps"] == 50  # the others ran the platoon without it
+
+
+@pytest.mark.parametrize("logger_has_them", [True, False])
+def test_a_closing_process_sends_its_counters_until_the_logger_confirms_them(logger_has_them):
+    # A router and two clients of it on loopback: a logger (recording, answering) and a plant.
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    keys = Keys("confirm")
+    received = []
+
+    def has_counters(role: str) -> bool:
+        return logger_has_them and keys.stats(role) in received
+
+    with zenoh.open(zenoh_config("router", 500, listen=[endpoint])):
+        with zenoh.open(zenoh_config("client", 500, connect=[endpoint])) as logger_session:
+            logger = Node(logger_session, keys, "logger")
+            logger.subscribe(keys.everything, lambda key, payload: received.append(key))
+            logger.serve_recorded(has_counters)
+            with zenoh.open(zenoh_config("client", 500, connect=[endpoint])) as session:
+                plant = Node(session, keys, "plant")
+                for k in range(200):
+                    plant.put(keys.meas(1), Measurement(k, 0.1 * k, 1.0))
+                plant.close()  # its counters until confirmed, then the undeclares; the session closes
+            logger.close()
+        # Confirmed at once; or each 'no' brings the counters once more, up to COUNTER_ATTEMPTS sends.
+        assert received.count(keys.stats("plant")) == (1 if logger_has_them else COUNTER_ATTEMPTS)
+        assert received.count(keys.meas(1)) == 200
+        with zenoh.open(zenoh_config("client", 500, connect=[endpoint])) as session:
+            began = time.monotonic()
+            assert confirm_recorded(session, keys, "plant", timeout=5.0) is None  # no logger: no wait
+            assert time.monotonic() - began < 2.0

@@ -29,6 +29,7 @@ __all__ = [
     "Node",
     "Recorder",
     "TransportError",
+    "confirm_recorded",
     "open_node",
     "process_session_config",
     "stop_on_signals",
@@ -36,6 +37,13 @@ __all__ = [
 ]
 
 log = logging.getLogger("platoon")
+
+#: Seconds a closing process waits for the logger to confirm it recorded its counters...
+RECORDED_TIMEOUT = 2.0
+#: ... and how many times it sends them while the logger says it lacks them.
+COUNTER_ATTEMPTS = 3
+#: Seconds the logger gives a process's counters to reach its subscriber before it says they are not in.
+COUNTER_PATIENCE = 0.5
 
 #: Zenoh's thread pools (``ZENOH_RUNTIME``, RON) of a client of the router, the plant, a vehicle
 #: or the logger: all of its session's tasks on one worker thread. By default each runtime (rx,
@@ -227,12 +235,63 @@ class Node:
             self.counts[f"rejected on {key}"] += 1
         log.warning("%s rejected a message on %s (%s): %s", self.role, key, why, detail)
 
+    def serve_recorded(self, has_counters: Callable[[str], bool]) -> None:
+        """Answer queries on ``keys.recorded`` (the logger): ``b"1"`` when it has what is asked for.
+
+        A query names a role (``?role=vehicle-2``): is that process's counters in?
+        A query without one asks only that everything sent before it has arrived,
+        which any reply says.
+        """
+
+        def answer(query: zenoh.Query) -> None:
+            role = query.parameters.get("role")
+            # The counters arrived before the query, but subscriber and queryable callbacks run
+            # on threads of their own: give the counters' callback a moment to have run.
+            deadline = time.monotonic() + COUNTER_PATIENCE
+            while role is not None and not has_counters(role) and time.monotonic() < deadline:
+                time.sleep(0.005)
+            query.reply(self.keys.recorded, b"1" if role is None or has_counters(role) else b"0")
+
+        self._declared.append(self.session.declare_queryable(self.keys.recorded, answer))
+
     def close(self) -> None:
-        """Publish the counters, then undeclare everything this node declared."""
-        self.put(self.keys.stats(self.role), Stats(self.role, dict(self.counts)))
+        """Publish the counters until the logger confirms it has them, then undeclare everything.
+
+        A closing session can drop what it sent last, and the counters are what
+        a process sends last; so they are sent again (at most ``COUNTER_ATTEMPTS``
+        times) while the logger answers that it lacks them. With no logger in the
+        run nothing is waited for.
+        """
+        stats = Stats(self.role, dict(self.counts))
+        for _ in range(COUNTER_ATTEMPTS if self.role != "logger" else 1):
+            self.put(self.keys.stats(self.role), stats)
+            if self.role == "logger" or confirm_recorded(self.session, self.keys, self.role) is not False:
+                break
+            log.warning("%s: the logger lacks this process's counters: sending them again", self.role)
         for entity in reversed(self._declared):
             entity.undeclare()
         self._declared.clear()
+
+
+def confirm_recorded(
+    session: zenoh.Session, keys: Keys, role: str | None = None, timeout: float = RECORDED_TIMEOUT
+) -> bool | None:
+    """Ask run ``keys``'s logger whether it holds what ``session`` sent: True, False, or None (no logger).
+
+    The query travels behind the session's messages, in order on the same
+    links, so the logger answers after it has received them. With ``role`` it
+    answers whether that process's counters are in; without, any answer is yes.
+    A logger that does not answer within ``timeout`` seconds counts as no.
+    """
+    selector = keys.recorded if role is None else f"{keys.recorded}?role={role}"
+    began = time.monotonic()
+    answers = [reply.ok.payload.to_bytes() for reply in session.get(selector, timeout=timeout) if reply.ok]
+    if answers:
+        return b"1" in answers
+    if time.monotonic() - began < timeout:
+        return None  # the query ended at once: nobody serves it
+    log.warning("%s: the logger did not answer within %.0f s", role or "a session", timeout)
+    return False
 
 
 class TransportError(PlatoonError, RuntimeError):

@@ -126,6 +126,11 @@ class Keys:
     def fault(self) -> str:
         return f"{self.root}/control/fault"
 
+    @property
+    def recorded(self) -> str:
+        """The logger's queryable: its reply means every message sent before the query reached it."""
+        return f"{self.root}/logger/recorded"
+
     def alive(self, role: str) -> str:
         return f"{self.root}/alive/{role}"
 
