@@ -152,6 +152,7 @@ def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dic
         sys.executable,
         "-m",
         "platoon.cli",
+        "-q",  # no progress: nothing but the platoon follows its steps
         "up",
         str(config),
         "--gains",

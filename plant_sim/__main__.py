@@ -150,7 +150,7 @@ if __name__ == "__main__":
     parser.add_argument("--seed", type=int, help="plant seed (default: the config's)")
     parser.add_argument("--scenario", type=Path, help="timed events; the plant plays the link events")
     args = parser.parse_args()
-    setup_logging("plant")
+    setup_logging("plant", args.log_level)
     config = load_process_config(args, "plant")
     steps = args.steps or config.simulation.steps
     seed = config.seed if args.seed is None else args.seed

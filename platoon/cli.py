@@ -11,12 +11,14 @@ import argparse
 import json
 import os
 import sys
+import time
 import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
 import zenoh
+from tqdm import tqdm
 
 from platoon import versions
 from platoon.core.config import CONSENSUS, Config, ConfigError, dump_toml, load_config, parse_config
@@ -41,7 +43,7 @@ from platoon.deploy.launcher import (
     free_loopback_port,
     run_processes,
 )
-from platoon.deploy.process_args import PACES, parse_loss, run_name_argument
+from platoon.deploy.process_args import LOG_LEVELS, PACES, parse_loss, run_name_argument
 from platoon.deploy.scenario import load_scenario
 from platoon.deploy.transport import LivelinessWatch, zenoh_config
 from platoon.deploy.wire import FAULT_ACTIONS, Fault, Keys, encode
@@ -100,8 +102,12 @@ def _load_with_design(args: argparse.Namespace) -> Config:
     return replace(config, design=replace(config.design, **overrides))
 
 
-def ensure_gain_book(config: Config, chosen: Path | None, workers: int) -> Path:
+def ensure_gain_book(
+    config: Config, chosen: Path | None, workers: int, progress: Callable[..., None]
+) -> Path:
     """The gain book to use: ``chosen`` as it is (``--gains``), else the default one, kept current.
+
+    A design is told to ``progress`` (see :func:`_progress`).
 
     A book the user names is never overwritten, even if it was designed for other
     settings (another method, say): that is how one runs a config with ``h2`` gains.
@@ -113,14 +119,16 @@ def ensure_gain_book(config: Config, chosen: Path | None, workers: int) -> Path:
     directory = chosen or default_gains_dir(config)
     if not is_current(config, directory):
         _say(f"designing gains for every failure scenario into {directory} ...")
-        write_gain_book(config, directory, progress=_say, workers=workers)
+        write_gain_book(config, directory, progress=progress, workers=workers)
     return directory
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
     config = _load_with_design(args)
     out = args.out or default_gains_dir(config)
-    designed = write_gain_book(config, out, progress=_say, workers=args.workers)
+    designed = write_gain_book(
+        config, out, progress=_progress("designing", args, "scenario"), workers=args.workers
+    )
     print(
         f"{'scenario':<12} {'vehicles':<10} {'rho':>7} {'MSE p/KF':>9} {'v/KF':>6} {'iter':>5} {'seconds':>8}"
         "  connectivity"
@@ -138,14 +146,16 @@ def _cmd_design(args: argparse.Namespace) -> int:
     return 0
 
 
-def _scenario_summary(config: Config, gains: Path, scenario_id: str, steps: int, seed: int, runs: int):
+def _scenario_summary(
+    config: Config, gains: Path, scenario_id: str, steps: int, seed: int, runs: int, progress=None
+):
     records = {record["id"]: record for record in read_design(gains)["scenarios"]}
     if scenario_id not in records:
         raise GainBookError(f"scenario {scenario_id!r} is not in the gain book; it has {', '.join(records)}")
     record = records[scenario_id]
     network = scenario_network(record)
     observers = {v: load_vehicle_gains(gains, v, config.model)[scenario_id] for v in network.vehicles}
-    result = simulate(config, observers, steps, seed, runs)
+    result = simulate(config, observers, steps, seed, runs, progress)
     predicted = predicted_mse(config, observers)
     steady_from = min(config.simulation.steady_from, steps // 2)
     return result, summarize(result, scenario_id, record["rho"], steady_from, predicted)
@@ -153,14 +163,15 @@ def _scenario_summary(config: Config, gains: Path, scenario_id: str, steps: int,
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     config = _load_with_design(args)
-    gains = ensure_gain_book(config, args.gains, args.workers)
+    gains = ensure_gain_book(config, args.gains, args.workers, _progress("designing", args, "scenario"))
     steps = args.steps or config.simulation.steps
     seed = config.seed if args.seed is None else args.seed
     scenario_ids = PAPER_SCENARIOS if args.scenario == "all" else (args.scenario,)
     out = Path(args.out or Path("runs") / config.name / "simulate")
     entries, panels = [], []
     for scenario_id in scenario_ids:
-        result, entry = _scenario_summary(config, gains, scenario_id, steps, seed, args.runs)
+        progress = _progress(f"simulating {scenario_id}", args, "run") if args.runs > 1 else None
+        result, entry = _scenario_summary(config, gains, scenario_id, steps, seed, args.runs, progress)
         entries.append(entry)
         panels.append(
             MsePanel(
@@ -198,7 +209,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_up(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    gains = ensure_gain_book(config, args.gains, args.workers)
+    gains = ensure_gain_book(config, args.gains, args.workers, _progress("designing", args, "scenario"))
     out = Path(args.out or Path("runs") / config.name / "up")
     out.mkdir(parents=True, exist_ok=True)
     endpoint = config.zenoh.router
@@ -221,6 +232,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         losses=tuple(f"{loss.src}:{loss.dst}:{loss.p}:{loss.p_bad}" for loss in args.loss),
         scenario=str(args.scenario) if args.scenario else None,
         router_peers=config.zenoh.router_peers,
+        log_level=args.log_level,
     )
     events = load_scenario(args.scenario, config) if args.scenario else []
     for loss in args.loss:
@@ -230,7 +242,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
         f"starting {len(plan.vehicles) + 3} processes (router on {endpoint}), "
         f"run {plan.run!r}, pace {plan.pace}"
     )
-    outcomes = run_processes(plan, out, say=_say, events=events)
+    progress = None if args.quiet else _progress("running", args, "step")
+    outcomes = run_processes(plan, out, say=_say, events=events, progress=progress)
     mcap = out / "traffic.mcap"
     if not mcap.is_file():
         _say(f"platoon: error: the logger wrote no {mcap}; see {out / 'logs' / 'logger.log'}")
@@ -294,21 +307,38 @@ def _cmd_fault(args: argparse.Namespace) -> int:
     return 0
 
 
-def _progress(label: str) -> Callable[[int, int], None]:
-    """Progress on stderr: one line redrawn at every percent on a terminal, else a line per 25%."""
-    terminal = sys.stderr.isatty()
-    step = 1 if terminal else 25
-    prefix = "\r" if terminal else ""
-    shown = [-1]
+def _progress(label: str, args: argparse.Namespace, unit: str = "it") -> Callable[..., None]:
+    """Progress with an ETA on stderr, as ``update(done, total, line=None)``; nothing with ``-q``.
 
-    def update(done: int, total: int) -> None:
-        percent = 100 * done // max(total, 1) // step * step
-        if percent != shown[0]:
-            shown[0] = percent
-            end = "\n" if done == total or not terminal else ""
-            print(f"{prefix}{label}: {percent:3d}% ({done}/{total})", end=end, file=sys.stderr)
+    On a terminal a tqdm bar, with each ``line`` printed above it; elsewhere (a
+    log file) each ``line`` and, at every quarter, tqdm's one-line summary.
+    """
+    bar: list[tqdm] = []
+    began, quarter = time.monotonic(), [-1]
 
-    return update
+    def on_terminal(done: int, total: int, line: str | None = None) -> None:
+        if not bar:
+            bar.append(tqdm(total=total, desc=label, unit=unit, file=sys.stderr))
+        if line is not None:
+            bar[0].write(line, file=sys.stderr)
+        bar[0].update(done - bar[0].n)
+        if done >= total:
+            bar[0].close()
+
+    def in_a_log(done: int, total: int, line: str | None = None) -> None:
+        if line is not None:
+            print(f"{label} [{done}/{total}] {line}", file=sys.stderr, flush=True)
+        elif 4 * done // max(total, 1) != quarter[0]:
+            quarter[0] = 4 * done // max(total, 1)
+            meter = tqdm.format_meter(done, total, time.monotonic() - began, prefix=label, unit=unit)
+            print(meter, file=sys.stderr, flush=True)
+
+    def quiet(done: int, total: int, line: str | None = None) -> None:
+        pass
+
+    if args.quiet:
+        return quiet
+    return on_terminal if sys.stderr.isatty() else in_a_log
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -343,14 +373,21 @@ def _replay_onto_zenoh(args: argparse.Namespace, recorded: RecordedRun) -> int:
                 _say(f"no {args.wait_for} in run {target.run!r} after 30 s: replaying anyway")
             watch.undeclare()
         count = republish(
-            session, recorded.records, Keys(recorded.run), target, args.speed, _progress("replay")
+            session,
+            recorded.records,
+            Keys(recorded.run),
+            target,
+            args.speed,
+            _progress("replay", args, "msg"),
         )
     print(f"replayed {count} messages of run {recorded.run!r} as run {target.run!r}")
     return 0
 
 
 def _replay_into_rerun(args: argparse.Namespace, recorded: RecordedRun) -> int:
-    traffic = RunTraffic.from_records(Keys(recorded.run), recorded.records, _progress("decoding"))
+    traffic = RunTraffic.from_records(
+        Keys(recorded.run), recorded.records, _progress("decoding", args, "msg")
+    )
     if args.save:
         write_recording(args.save, recorded.run, recorded.config, traffic)
         print(f"wrote {args.save}")
@@ -397,7 +434,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
         recorded.recovered,
         design,
         pace,
-        progress=_progress("decoding"),
+        progress=_progress("decoding", args, "msg"),
     )
     print(f"wrote {path} (with summary.json, mse.png, estimates.png, topology.png)")
     return 0
@@ -480,6 +517,20 @@ def _parser() -> argparse.ArgumentParser:
         "--version",
         action="version",
         version="%(prog)s " + ", ".join(f"{name} {number}" for name, number in versions().items()),
+    )
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="the platoon's processes log more (-v: debug lines)",
+    )
+    parser.add_argument(
+        "-q",
+        "--quiet",
+        action="count",
+        default=0,
+        help="less: no progress bars, the processes log warnings (-qq: errors) only",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     workers = {
@@ -632,6 +683,8 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default: ``sys.argv[1:]``); return the exit status."""
     args = _parser().parse_args(argv)
+    # The processes' level: INFO by default, one step down per -v, up per -q.
+    args.log_level = LOG_LEVELS[min(max(1 + args.quiet - args.verbose, 0), len(LOG_LEVELS) - 1)]
     try:
         return args.run_command(args)
     except DesignError as error:

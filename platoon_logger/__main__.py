@@ -114,7 +114,7 @@ if __name__ == "__main__":
     parser.add_argument("--mcap", type=Path, required=True, help="MCAP file to write")
     parser.add_argument("--rrd", type=Path, help="Rerun recording to write at the end")
     args = parser.parse_args()
-    setup_logging("logger")
+    setup_logging("logger", args.log_level)
     config = load_process_config(args, "logger")
     exit_with(
         "logger",

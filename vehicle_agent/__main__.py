@@ -69,7 +69,7 @@ if __name__ == "__main__":
         help="packet loss on a link, on top of the config's (repeatable)",
     )
     args = parser.parse_args()
-    setup_logging(f"vehicle-{args.id}")
+    setup_logging(f"vehicle-{args.id}", args.log_level)
     config = load_process_config(args, f"vehicle-{args.id}")
     config = replace(config, faults=replace(config.faults, loss=config.faults.loss + tuple(args.loss)))
     if args.id not in config.network.vehicles:

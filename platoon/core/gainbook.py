@@ -182,7 +182,7 @@ def _design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
 def write_gain_book(
     config: Config,
     directory: str | Path,
-    progress: Callable[[str], None] | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
     workers: int = 1,
     only: Sequence[str] | None = None,
 ) -> list[DesignedScenario]:
@@ -191,6 +191,7 @@ def write_gain_book(
     Scenarios are independent, so ``workers > 1`` designs them in that many
     spawned processes (one SDP solver each). ``only`` restricts the book to the
     named scenario ids (a benchmark that needs the nominal gains, say).
+    ``progress(done, total, line)`` is told as each scenario is designed.
     """
     directory = Path(directory)
     scenarios = [s for s in failure_scenarios(config.network) if only is None or s.id in only]
@@ -201,8 +202,10 @@ def write_gain_book(
         if progress is not None:
             record = done.record
             progress(
-                f"[{len(designed)}/{len(scenarios)}] {record['id']}: rho = {record['rho']:.4f} "
-                f"({record['iterations']} iterations, {record['seconds']:.1f} s)"
+                len(designed),
+                len(scenarios),
+                f"{record['id']}: rho = {record['rho']:.4f} "
+                f"({record['iterations']} iterations, {record['seconds']:.1f} s)",
             )
 
     if workers > 1:

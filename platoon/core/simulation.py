@@ -12,7 +12,7 @@ scenario) and the observers see the states and measurements of their vehicles.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -77,6 +77,7 @@ def simulate(
     steps: int,
     seed: int,
     runs: int = 1,
+    progress: Callable[[int, int], None] | None = None,
 ) -> SimulationResult:
     """Run the distributed observer of one scenario against the plant.
 
@@ -92,6 +93,8 @@ def simulate(
         Plant seed of the first run; run ``r`` uses ``seed + r``.
     runs : int
         Independent runs to average the MSE over.
+    progress : callable, optional
+        Told ``progress(runs done, runs)`` after every run.
     """
     vehicles = next(iter(observers.values())).vehicles
     n, N = len(vehicles), 3 * len(vehicles)
@@ -115,6 +118,8 @@ def simulate(
                 rows = [slots[j] for j in local.in_neighbors]
                 estimates[run, k, slot] = observer_step(local, previous[rows], y[rows])
             central[run, k] = kalman.step(central[run, k - 1], y)
+        if progress is not None:
+            progress(run + 1, runs)
     return SimulationResult(vehicles, truth, estimates, central)
 
 

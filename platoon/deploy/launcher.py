@@ -16,7 +16,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -82,11 +82,14 @@ class RunPlan:
     losses: tuple[str, ...] = ()  # "SRC:DST:P[:P_BAD]", on top of the config's [faults] loss
     scenario: str | None = None  # timed events; the plant plays the link events at their exact step
     router_peers: tuple[str, ...] = ()  # other hosts' routers
+    log_level: str = "INFO"  # of the plant, the vehicles and the logger
 
 
 def process_commands(plan: RunPlan) -> dict[str, list[str]]:
     """Role -> module arguments (after ``python``) of every process of a run, in start order."""
     common = ["--config", plan.config_path, "--run", plan.run, "--connect", plan.connect, "--pace", plan.pace]
+    if plan.log_level != "INFO":  # the processes' default: commands (and compose files) stay short
+        common += ["--log-level", plan.log_level]
     commands = {
         "router": [
             "-m",
@@ -159,11 +162,11 @@ def _stop(processes: dict[str, subprocess.Popen], roles: Sequence[str], timeout:
 
 
 class _EventPlayer:
-    """Plays a scenario's process events (kill, stop, cont, restart) against the running platoon.
+    """Follows the plant's step; plays a scenario's process events (kill, stop, cont, restart).
 
-    It follows the plant's step on the truth key and signals the vehicle's
-    process once an event is due: a few steps late in a fast lockstep run. (The
-    plant itself plays the link events, at their exact step.)
+    It follows the step on the truth key and signals the vehicle's process once
+    an event is due: a few steps late in a fast lockstep run. (The plant itself
+    plays the link events, at their exact step.)
     """
 
     def __init__(self, plan: RunPlan, events: Sequence[Event], say) -> None:
@@ -198,10 +201,17 @@ class _EventPlayer:
         self._session.close()
 
 
-def run_processes(plan: RunPlan, out: Path, say=print, events: Sequence[Event] = ()) -> list[ProcessOutcome]:
+def run_processes(
+    plan: RunPlan,
+    out: Path,
+    say=print,
+    events: Sequence[Event] = (),
+    progress: Callable[[int, int], None] | None = None,
+) -> list[ProcessOutcome]:
     """Start every process of ``plan``, wait for the plant, shut down; return how each ended.
 
-    ``events`` (a scenario) are played at their plant steps. SIGINT or SIGTERM
+    ``events`` (a scenario) are played at their plant steps; ``progress(step,
+    steps)`` is told the plant's step as the run goes. SIGINT or SIGTERM
     to the launcher stops the platoon cleanly (no orphans). Each process's
     stderr goes to ``out/logs/<role>.log``; a restarted vehicle's earlier
     process is reported as ``<role>#1``.
@@ -241,7 +251,7 @@ def run_processes(plan: RunPlan, out: Path, say=print, events: Sequence[Event] =
             start(role)
             if role == "router":
                 _wait_for_port(plan.listen, processes[role], timeout=15.0)
-                player = _EventPlayer(plan, events, say) if events else None
+                player = _EventPlayer(plan, events, say) if events or progress else None
         pids = {role: process.pid for role, process in processes.items()}
         (out / "processes.json").write_text(json.dumps(pids, indent=2) + "\n")
         run = {"run": plan.run, "endpoint": plan.connect, "pace": plan.pace, "steps": plan.steps}
@@ -250,6 +260,8 @@ def run_processes(plan: RunPlan, out: Path, say=print, events: Sequence[Event] =
         while processes["plant"].poll() is None and not interrupted:
             if player is not None:
                 player.play_due(processes, restart)
+                if progress is not None:
+                    progress(min(player.step, plan.steps), plan.steps)
             time.sleep(0.01)
         if interrupted:
             # Stopping the plant first ends the run as a finished one: it publishes the stop

@@ -18,6 +18,7 @@ from platoon.core.errors import PlatoonError
 from platoon.deploy.wire import validate_run_name
 
 __all__ = [
+    "LOG_LEVELS",
     "PACES",
     "exit_with",
     "load_process_config",
@@ -27,6 +28,8 @@ __all__ = [
     "setup_logging",
 ]
 
+#: Log levels a process takes (``--log-level``), most verbose first; ``platoon -v``/``-q`` picks one.
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 #: ``lockstep``: the plant waits for every live vehicle each step; ``realtime``: one step every T.
 PACES = ("lockstep", "realtime")
 
@@ -61,6 +64,12 @@ def process_parser(description: str) -> argparse.ArgumentParser:
     parser.add_argument("--run", type=run_name_argument, required=True, help="run name (part of every key)")
     parser.add_argument("--connect", help="router endpoint (default: [zenoh] router of the config)")
     parser.add_argument("--pace", choices=PACES, default="lockstep")
+    parser.add_argument(
+        "--log-level",
+        choices=LOG_LEVELS,
+        default="INFO",
+        help="least severe log lines written (default: INFO)",
+    )
     return parser
 
 
@@ -76,10 +85,10 @@ def load_process_config(args: argparse.Namespace, role: str) -> Config:
     return config
 
 
-def setup_logging(role: str) -> None:
-    """Log lines on stderr, prefixed with the time and the process's role."""
+def setup_logging(role: str, level: str = "INFO") -> None:
+    """Log lines of ``level`` and above on stderr, prefixed with the time and the process's role."""
     logging.basicConfig(
-        level=logging.INFO, format=f"%(asctime)s {role} %(levelname)s %(message)s", stream=sys.stderr
+        level=level, format=f"%(asctime)s {role} %(levelname)s %(message)s", stream=sys.stderr
     )
 
 
