@@ -680,11 +680,15 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def log_level(args: argparse.Namespace) -> str:
+    """The platoon processes' log level: INFO, one step more verbose per ``-v``, less per ``-q``."""
+    return LOG_LEVELS[min(max(1 + args.quiet - args.verbose, 0), len(LOG_LEVELS) - 1)]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default: ``sys.argv[1:]``); return the exit status."""
     args = _parser().parse_args(argv)
-    # The processes' level: INFO by default, one step down per -v, up per -q.
-    args.log_level = LOG_LEVELS[min(max(1 + args.quiet - args.verbose, 0), len(LOG_LEVELS) - 1)]
+    args.log_level = log_level(args)
     try:
         return args.run_command(args)
     except DesignError as error:

@@ -4,7 +4,11 @@ import json
 import re
 import subprocess
 import sys
+from dataclasses import replace
 
+import pytest
+
+from platoon import cli
 from platoon.core.config import load_config
 from platoon.core.threads import SINGLE_THREAD, child_environment
 from platoon.deploy.compose import compose_plan, render_compose
@@ -75,3 +79,16 @@ def test_services_run_single_threaded_like_the_launchers_processes():
         for key, value in SINGLE_THREAD.items():
             assert f'      {key}: "{value}"' in service, service.splitlines()[0]
     assert child_environment().items() >= SINGLE_THREAD.items()
+
+
+@pytest.mark.parametrize(
+    ("flags", "level"), [([], None), (["-v"], "DEBUG"), (["-q"], "WARNING"), (["-qqq"], "ERROR")]
+)
+def test_the_command_lines_log_level_reaches_every_platoon_process(flags, level, tmp_path):
+    # platoon -v/-q: the plant, the vehicles and the logger get --log-level; the default adds nothing.
+    plan = compose_plan(load_config(PAPER), "configs/paper.toml", 10)
+    args = cli._parser().parse_args([*flags, "up", "configs/paper.toml"])
+    commands = process_commands(replace(plan, log_level=cli.log_level(args)))
+    for role, arguments in commands.items():
+        given = arguments[arguments.index("--log-level") + 1] if "--log-level" in arguments else None
+        assert given == (None if role == "router" else level), role
