@@ -2,10 +2,10 @@
 # The gain book is designed at build time, so a container starts tracking at once.
 FROM python:3.11-slim
 WORKDIR /app
-COPY pyproject.toml README.md ./
+COPY pyproject.toml requirements.lock README.md ./
 COPY platoon ./platoon
 COPY vehicle_agent ./vehicle_agent
 COPY plant_sim ./plant_sim
 COPY platoon_logger ./platoon_logger
 COPY configs ./configs
-RUN pip install --no-cache-dir . && platoon design configs/paper.toml --out build/paper/gains
+RUN pip install --no-cache-dir --constraint requirements.lock . && platoon design configs/paper.toml --out build/paper/gains

@@ -43,10 +43,11 @@ if [ ! -x "$root/.venv/bin/python" ]; then
   "$python" -m venv "$root/.venv"
 fi
 install_system_packages
+# The project's own ranges (pyproject.toml), pinned to the versions it was tested with (requirements.lock).
 stamp="$root/.venv/.installed"
-if [ ! -f "$stamp" ] || [ "$root/pyproject.toml" -nt "$stamp" ]; then
+if [ ! -f "$stamp" ] || [ "$root/pyproject.toml" -nt "$stamp" ] || [ "$root/requirements.lock" -nt "$stamp" ]; then
   "$root/.venv/bin/python" -m pip install --quiet --upgrade pip
-  "$root/.venv/bin/python" -m pip install --quiet -e "$root[dev]"
+  "$root/.venv/bin/python" -m pip install --quiet --constraint "$root/requirements.lock" -e "$root[dev]"
   touch "$stamp"
 fi
 export PATH="$root/.venv/bin:$PATH"
