@@ -257,23 +257,25 @@ def _cmd_up(args: argparse.Namespace) -> int:
         return 1
     design = read_design(gains)
     (out / "design.json").write_text(json.dumps(design, indent=2) + "\n")  # the run's rho per topology
-    rho = next(r["rho"] for r in design["scenarios"] if r["id"] == "nominal")
+    rhos = {record["id"]: record["rho"] for record in design["scenarios"]}
     processes = {o.role: {"pid": o.pid, "returncode": o.returncode} for o in outcomes}
     summary = write_run_outputs(
-        out, Keys(plan.run), config, traffic, rho, plan.pace, recovered, processes, seed, recording=True
+        out, Keys(plan.run), config, traffic, rhos, plan.pace, recovered, processes, seed, recording=True
     )
     entry = summary["scenarios"][0]
-    for vehicle, ratio in entry["ratio"].items():
-        _say(
-            f"vehicle {vehicle}: position MSE {entry['mse'][vehicle]['p']:.4f} "
-            f"= {ratio['p']:.2f} x centralized"
-        )
+    for phase in entry["phases"]:
+        _say(f"{phase['scenario']}, steps {phase['first_step']}-{phase['last_step']}:")
+        for vehicle, ratio in phase["ratio"].items():
+            _say(
+                f"  vehicle {vehicle}: position MSE {phase['mse'][vehicle]['p']:.4f} "
+                f"= {ratio['p']:.2f} x centralized"
+            )
     if entry["deployment"]["counters_missing"]:
-        _say(
-            "the log lacks the counters of "
-            + ", ".join(entry["deployment"]["counters_missing"])
-            + f"; see {out / 'logs'}"
-        )
+        killed = {o.role for o in outcomes if o.returncode is not None and o.returncode < 0}
+        missing = [
+            role + (" (killed)" if role in killed else "") for role in entry["deployment"]["counters_missing"]
+        ]
+        _say(f"the log lacks the counters of {', '.join(missing)}; see {out / 'logs'}")
     crashed = [o for o in outcomes if o.crashed]
     for outcome in outcomes:
         if outcome.returncode not in (0, None):

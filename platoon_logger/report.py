@@ -8,7 +8,9 @@ more) from any run's MCAP, a killed logger's included.
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,17 +24,27 @@ import numpy as np
 
 from platoon import versions
 from platoon.core.config import Config, dump_toml
-from platoon.core.estimation import CentralizedKalman
+from platoon.core.estimation import CentralizedKalman, mse_by_state
 from platoon.core.model import state_indices
 from platoon.core.plant import planned_formation
 from platoon.core.plots import MsePanel, plot_mse
-from platoon.core.simulation import SimulationResult, summarize
+from platoon.core.simulation import PAPER_RHO, SimulationResult, by_state_kind, summarize
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import Record
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic
 
-__all__ = ["run_summary", "step_latencies", "switches", "traffic_result", "write_report", "write_run_outputs"]
+__all__ = [
+    "Phase",
+    "phase_summary",
+    "run_phases",
+    "run_summary",
+    "step_latencies",
+    "switches",
+    "traffic_result",
+    "write_report",
+    "write_run_outputs",
+]
 
 
 def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
@@ -67,10 +79,75 @@ def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
     return SimulationResult(vehicles, truth, estimates, kalman)
 
 
+@dataclass(frozen=True)
+class Phase:
+    """A stretch of a run on one topology: steps ``first..last`` on scenario ``scenario``."""
+
+    scenario: str
+    first: int
+    last: int
+    vehicles: tuple[int, ...]  # the vehicles the estimates cover (the survivors)
+
+
+def run_phases(config: Config, traffic: RunTraffic) -> list[Phase]:
+    """The topologies a run ran, in order: nominal from step 1, then one phase per switch.
+
+    Survivors that noticed a failure one sample apart (a kill mid-step) switch at
+    ``k`` and ``k + 1``: the phase starts at the first.
+    """
+    phases = [Phase("nominal", 1, traffic.steps, config.network.vehicles)]
+    for event in sorted((e for e in traffic.events if e.is_switch), key=lambda e: e.k):
+        if event.scenario != phases[-1].scenario and 1 <= event.k <= traffic.steps:
+            phases[-1] = replace(phases[-1], last=event.k - 1)
+            phases.append(Phase(event.scenario, event.k, traffic.steps, tuple(event.vehicles)))
+    return [phase for phase in phases if phase.last >= phase.first]
+
+
+def phase_summary(
+    result: SimulationResult, phase: Phase, rho: float | None, steady_from: int
+) -> dict[str, Any]:
+    """Steady-state accuracy of one phase, over its vehicles' states only.
+
+    The mean is over the phase's samples from ``first + min(steady_from, half
+    its length)`` on (after the switch's transient), of the survivors' estimates
+    of the survivors; the centralized filter is scored on the same states.
+    """
+    states = state_indices(phase.vehicles)
+    settle = min(steady_from, (phase.last - phase.first + 1) // 2)
+    window = slice(phase.first + settle, phase.last + 1)
+    slots = [result.vehicles.index(v) for v in phase.vehicles]
+    truth = result.truth[0, window][:, states]
+    squared = (result.estimates[0, window][:, slots][:, :, states] - truth[:, None, :]) ** 2
+    with warnings.catch_warnings():  # a vehicle that published nothing in the window: NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mse = mse_by_state(np.nanmean(squared, axis=0), len(phase.vehicles))
+    kalman = mse_by_state(
+        ((result.kalman[0, window][:, states] - truth) ** 2).mean(axis=0), len(phase.vehicles)
+    )
+    return {
+        "scenario": phase.scenario,
+        "first_step": phase.first,
+        "last_step": phase.last,
+        "steady_from": phase.first + settle,
+        "vehicles": list(phase.vehicles),
+        "rho": rho,
+        "paper_rho": PAPER_RHO.get(phase.scenario),
+        "mse": {str(v): by_state_kind(mse[i]) for i, v in enumerate(phase.vehicles)},
+        "kalman_mse": by_state_kind(kalman),
+        "ratio": {str(v): by_state_kind(mse[i] / kalman) for i, v in enumerate(phase.vehicles)},
+    }
+
+
 def run_summary(
-    config: Config, keys: Keys, traffic: RunTraffic, rho: float, pace: str, recovered: bool
+    config: Config, keys: Keys, traffic: RunTraffic, rhos: dict[str, float], pace: str, recovered: bool
 ) -> dict[str, Any]:
     """The ``summary.json`` of a deployed run (the schema of ``platoon simulate``, plus counters).
+
+    The entry is labelled with the topologies the run ran (``nominal -> node-3``),
+    with ``rho`` and ``paper_rho`` only when it ran one; ``phases`` gives each
+    topology's steps, rho (``rhos``, the gain book's, by scenario id) and
+    steady-state MSE over its survivors. A vehicle's whole-run MSE counts only
+    the samples it estimated: a killed vehicle's, only while it lived.
 
     ``deployment.links`` gives per link the messages delivered, those the
     emulated network dropped (gap markers, lockstep), the receiver's misses and
@@ -81,7 +158,13 @@ def run_summary(
     """
     result = traffic_result(config, traffic)
     steady_from = min(config.simulation.steady_from, (result.truth.shape[1] - 1) // 2)
-    entry = summarize(result, "nominal", rho, steady_from)
+    phases = run_phases(config, traffic)
+    label = " -> ".join(phase.scenario for phase in phases)
+    entry = summarize(result, label, rhos.get(label), steady_from)
+    entry["phases"] = [
+        phase_summary(result, phase, rhos.get(phase.scenario), config.simulation.steady_from)
+        for phase in phases
+    ]
     entry["deployment"] = {
         "pace": pace,
         "messages": dict(sorted(traffic.topics.items())),
@@ -128,7 +211,7 @@ def write_run_outputs(
     keys: Keys,
     config: Config,
     traffic: RunTraffic,
-    rho: float,
+    rhos: dict[str, float],
     pace: str,
     recovered: bool,
     processes: dict[str, Any] | None = None,
@@ -137,7 +220,7 @@ def write_run_outputs(
 ) -> dict[str, Any]:
     """``summary.json`` and ``mse.png`` of a run into ``out`` (and, if asked, ``traffic.rrd`` if missing)."""
     out.mkdir(parents=True, exist_ok=True)
-    entry = run_summary(config, keys, traffic, rho, pace, recovered)
+    entry = run_summary(config, keys, traffic, rhos, pace, recovered)
     summary = {
         "format": "platoon-summary/1",
         "config": config.name,
@@ -150,7 +233,11 @@ def write_run_outputs(
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     result = traffic_result(config, traffic)
     panel = MsePanel(
-        f"{keys.run} ({pace}): rho = {rho:.3f}",
+        f"{keys.run} ({pace}): "
+        + ", ".join(
+            f"{phase['scenario']}" + (f" (rho {phase['rho']:.3f})" if phase["rho"] is not None else "")
+            for phase in entry["phases"]
+        ),
         config.platoon.T,
         result.vehicles,
         result.mse(),
@@ -247,15 +334,12 @@ def write_report(
     """Plots, ``summary.json`` and a one-page ``report.md`` of a recorded run into ``out``."""
     traffic = RunTraffic.from_records(keys, records, progress)
     rho_by_id = {r["id"]: r["rho"] for r in design["scenarios"]} if design else {}
-    summary = write_run_outputs(
-        out, keys, config, traffic, rho_by_id.get("nominal", float("nan")), pace, recovered
-    )
+    summary = write_run_outputs(out, keys, config, traffic, rho_by_id, pace, recovered)
     entry = summary["scenarios"][0]
     result = traffic_result(config, traffic)
     _plot_estimates(result, config.platoon.T, out / "estimates.png")
     _plot_topology(traffic, config, out / "topology.png")
     latency = step_latencies(keys, records)
-    used = ["nominal", *sorted({e.scenario for e in traffic.events if e.is_switch} - {"nominal"})]
     lines = [
         f"# Run `{keys.run}`",
         "",
@@ -265,28 +349,35 @@ def write_report(
         "",
         "![MSE](mse.png)",
         "",
-        "## Topologies and their rho",
+        "## Topologies, one phase each",
         "",
-        "| scenario | rho | vehicles that ran it |",
-        "|---|---:|---|",
+        "| phase | steps | rho | paper's rho | vehicles | worst position MSE ratio to the centralized KF |",
+        "|---|---|---:|---:|---|---:|",
     ]
-    for scenario in used:
-        runners = sorted({e.vehicle for e in traffic.events if e.scenario == scenario and e.is_switch})
-        who = "all at start" if scenario == "nominal" else ", ".join(map(str, runners))
-        rho = rho_by_id.get(scenario)
-        lines.append(f"| {scenario} | {'-' if rho is None else f'{rho:.4f}'} | {who} |")
+    for phase in entry["phases"]:
+        rho = "-" if phase["rho"] is None else f"{phase['rho']:.4f}"
+        paper = "-" if phase["paper_rho"] is None else f"{phase['paper_rho']:.2f}"
+        worst = max(ratio["p"] for ratio in phase["ratio"].values())
+        lines.append(
+            f"| {phase['scenario']} | {phase['first_step']}-{phase['last_step']} | {rho} | {paper} "
+            f"| {', '.join(map(str, phase['vehicles']))} | {worst:.2f} |"
+        )
     lines += [
         "",
         "![topology](topology.png)",
         "",
-        "## Accuracy (steady state)",
+        "## Accuracy per phase (steady state, the survivors' estimates of the survivors)",
         "",
-        "| vehicle | position MSE | ratio to centralized KF (p, v, a) |",
-        "|---|---:|---|",
+        "| phase | from step | vehicle | position MSE | ratio to centralized KF (p, v, a) |",
+        "|---|---:|---|---:|---|",
     ]
-    for vehicle, ratio in entry["ratio"].items():
-        ratios = ", ".join(f"{ratio[kind]:.2f}" for kind in "pva")
-        lines.append(f"| {vehicle} | {entry['mse'][vehicle]['p']:.4f} | {ratios} |")
+    for phase in entry["phases"]:
+        for vehicle, ratio in phase["ratio"].items():
+            ratios = ", ".join(f"{ratio[kind]:.2f}" for kind in "pva")
+            lines.append(
+                f"| {phase['scenario']} | {phase['steady_from']} | {vehicle} "
+                f"| {phase['mse'][vehicle]['p']:.4f} | {ratios} |"
+            )
     lines += [
         "",
         "![estimates](estimates.png)",

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from platoon.core.config import dump_toml, load_config
-from platoon.core.gainbook import load_vehicle_gains
+from platoon.core.gainbook import load_vehicle_gains, read_design
 from platoon.core.simulation import simulate
 from platoon.deploy.scenario import load_scenario
 from platoon.deploy.wire import Keys
@@ -91,6 +91,16 @@ def test_killing_vehicle_3_at_three_steps(kill_at, fast_config_path, fast_gain_b
     assert outcomes["vehicle-3"]["returncode"] == -9
     assert all(o["returncode"] == 0 for role, o in outcomes.items() if role != "vehicle-3")
     assert summary["scenarios"][0]["deployment"]["counters_missing"] == ["vehicle-3"]  # killed: none sent
+    # The summary is per topology run: nominal until the survivors switch, node-3 after it.
+    entry = summary["scenarios"][0]
+    nominal, node_3 = entry["phases"]
+    assert entry["scenario"] == "nominal -> node-3" and entry["rho"] is None and entry["paper_rho"] is None
+    assert (nominal["scenario"], nominal["first_step"], nominal["vehicles"]) == ("nominal", 1, [1, 2, 3, 4])
+    assert (node_3["scenario"], node_3["last_step"], node_3["vehicles"]) == ("node-3", steps, [1, 2, 4])
+    assert nominal["last_step"] + 1 == node_3["first_step"] > kill_at and node_3["paper_rho"] == 0.79
+    design = {r["id"]: r["rho"] for r in read_design(fast_gain_book)["scenarios"]}
+    assert (nominal["rho"], node_3["rho"]) == (design["nominal"], design["node-3"])
+    assert set(node_3["ratio"]) == {"1", "2", "4"} and all(r["p"] < 2.0 for r in node_3["ratio"].values())
     switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
     assert sorted(e["vehicle"] for e in switches) == [1, 2, 4]
     assert {e["scenario"] for e in switches} == {"node-3"}

@@ -341,14 +341,16 @@ def test_report_of_a_run_and_of_a_killed_loggers_mcap(recorded, fast_config_path
     assert done.returncode == 0, done.stderr
     text = (tmp_path / "report" / "report.md").read_text()
     for section in (
-        "## Topologies and their rho",
-        "## Accuracy",
+        "## Topologies, one phase each",
+        "## Accuracy per phase",
         "## Messages per link",
         "Step latency",
         "```toml",
     ):
         assert section in text
-    assert "| nominal | 0." in text  # rho from the run's design.json
+    # One phase per topology run, each with its steps and the rho of the run's design.json.
+    assert re.search(r"\| nominal \| 1-\d+ \| 0\.\d{4} \| 0\.76 \| 1, 2, 3, 4 \|", text), text
+    assert re.search(r"\| link-2-3 \| \d+-80 \| 0\.\d{4} \| - \| 1, 2, 3, 4 \|", text), text
     for picture in ("mse.png", "estimates.png", "topology.png"):
         assert (tmp_path / "report" / picture).read_bytes()[:4] == b"\x89PNG"
     summary = json.loads((tmp_path / "report" / "summary.json").read_text())

@@ -25,7 +25,7 @@ from platoon.core.model import state_indices
 from platoon.core.observer import LocalObserver, observer_step
 from platoon.core.plant import Plant, planned_formation
 
-__all__ = ["PAPER_RHO", "SimulationResult", "predicted_mse", "simulate", "summarize"]
+__all__ = ["PAPER_RHO", "SimulationResult", "by_state_kind", "predicted_mse", "simulate", "summarize"]
 
 #: Spectral radii the paper reports for its three experiments.
 PAPER_RHO = {"nominal": 0.76, "link-1-3": 0.81, "node-3": 0.79}
@@ -142,7 +142,8 @@ def predicted_mse(config: Config, observers: Mapping[int, LocalObserver]) -> np.
     return error_model.steady_state_mse(gains, config.inputs.variance, config.noise_variance)
 
 
-def _by_kind(values: np.ndarray) -> dict[str, float]:
+def by_state_kind(values: np.ndarray) -> dict[str, float]:
+    """``{p, v, a, all}`` of a (4,) row of :func:`~platoon.core.estimation.mse_by_state`."""
     return {kind: float(value) for kind, value in zip(_STATE_KINDS, values, strict=True)}
 
 
@@ -172,10 +173,12 @@ def summarize(
         "runs": int(result.truth.shape[0]),
         "steps": int(result.truth.shape[1] - 1),
         "steady_from": steady_from,
-        "mse": {str(v): _by_kind(mse[slot]) for slot, v in enumerate(result.vehicles)},
-        "kalman_mse": _by_kind(kalman),
-        "ratio": {str(v): _by_kind(mse[slot] / kalman) for slot, v in enumerate(result.vehicles)},
+        "mse": {str(v): by_state_kind(mse[slot]) for slot, v in enumerate(result.vehicles)},
+        "kalman_mse": by_state_kind(kalman),
+        "ratio": {str(v): by_state_kind(mse[slot] / kalman) for slot, v in enumerate(result.vehicles)},
     }
     if predicted is not None:
-        entry["predicted_mse"] = {str(v): _by_kind(predicted[slot]) for slot, v in enumerate(result.vehicles)}
+        entry["predicted_mse"] = {
+            str(v): by_state_kind(predicted[slot]) for slot, v in enumerate(result.vehicles)
+        }
     return entry
