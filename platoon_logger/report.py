@@ -27,7 +27,7 @@ from platoon.core.config import Config, dump_toml
 from platoon.core.estimation import CentralizedKalman, mse_by_state
 from platoon.core.model import state_indices
 from platoon.core.plant import planned_formation
-from platoon.core.plots import MsePanel, plot_mse
+from platoon.core.plots import MsePanel, legend_below, plot_mse, vehicle_colour
 from platoon.core.simulation import PAPER_RHO, SimulationResult, by_state_kind, summarize
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import Record
@@ -279,20 +279,23 @@ def _plot_estimates(result: SimulationResult, T: float, path: Path) -> None:
         axis = axes[slot, 0]
         for other in range(n):
             error = result.estimates[0, :, slot, 3 * other] - result.truth[0, :, 3 * other]
-            axis.plot(t, error, label=f"p{result.vehicles[other]}", linewidth=0.8)
+            vehicle_id = result.vehicles[other]
+            axis.plot(
+                t, error, color=vehicle_colour(vehicle_id), label=f"position of {vehicle_id}", linewidth=0.8
+            )
         axis.set_ylabel(f"vehicle {vehicle}\nest - true [m]")
         axis.grid(True, alpha=0.3)
-    axes[0, 0].legend(ncol=n, fontsize="small")
     axes[-1, 0].set_xlabel("time [s]")
     figure.suptitle("each vehicle's estimate of every position, minus the truth")
-    figure.tight_layout()
+    legend_below(figure, axes[0, 0])
     figure.savefig(path, dpi=100)
     plt.close(figure)
 
 
 def _plot_topology(traffic: RunTraffic, config: Config, path: Path) -> None:
-    """Which scenario each vehicle ran, step by step."""
+    """Which scenario each vehicle ran, over time (seconds, like the other figures)."""
     vehicles = config.network.vehicles
+    T = config.platoon.T
     last = traffic.steps
     figure, axis = plt.subplots(figsize=(8, 0.5 + 0.5 * len(vehicles)))
     names: dict[str, int] = {}
@@ -308,16 +311,18 @@ def _plot_topology(traffic: RunTraffic, config: Config, path: Path) -> None:
         segments.append((start, steps[-1], current))
         for begin, end, scenario in segments:
             colour = names.setdefault(scenario, len(names))
-            axis.barh(row, max(end - begin, 1), left=begin, color=f"C{colour}", label=scenario)
+            axis.barh(row, T * max(end - begin, 1), left=T * begin, color=f"C{colour}", label=scenario)
     handles, labels = axis.get_legend_handles_labels()
     unique = dict(zip(labels, handles, strict=True))
-    axis.legend(unique.values(), unique.keys(), fontsize="small", loc="upper right")
     axis.set_yticks(range(len(vehicles)), [f"vehicle {v}" for v in vehicles])
-    axis.set_xlim(0, max(last, 1))
-    axis.set_xlabel("step")
+    axis.set_xlim(0, T * max(last, 1))
+    axis.set_xlabel("time [s]")
     axis.set_title("topology each vehicle ran (gaps: not running)")
+    figure.legend(
+        list(unique.values()), list(unique), loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize="small"
+    )
     figure.tight_layout()
-    figure.savefig(path, dpi=100)
+    figure.savefig(path, dpi=100, bbox_inches="tight")  # the legend stands right of the axes
     plt.close(figure)
 
 

@@ -29,7 +29,48 @@ from platoon.core.graph import Network, surviving_network
 from platoon.core.model import state_indices
 from platoon_logger.traffic import RunTraffic
 
-__all__ = ["stream_recording", "write_recording"]
+__all__ = ["series_style", "stream_recording", "write_recording"]
+
+#: One colour per vehicle, matplotlib's tab10 (as in the PNG figures), as RGB.
+_PALETTE = (
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
+)
+
+
+def series_style(entity: str) -> rr.SeriesLines | None:
+    """The line style of a time series: the colour of the vehicle it is about.
+
+    A vehicle's estimate of vehicle m and m's truth share m's colour (the truth
+    lighter and thinner), and so does the error; an MSE curve has the colour of
+    the vehicle whose estimate it scores. None for what is not a line.
+    """
+    parts = entity.split("/")
+    match parts:
+        case ["vehicle", _, "position", other, ("estimate" | "truth") as kind]:
+            colour = _PALETTE[(int(other) - 1) % len(_PALETTE)]
+            if kind == "truth":
+                colour = tuple(c + (255 - c) // 2 for c in colour)
+            return rr.SeriesLines(
+                colors=[colour], widths=[2.0 if kind == "estimate" else 1.0], names=f"{kind} of {other}"
+            )
+        case ["vehicle", _, "error", other]:
+            return rr.SeriesLines(
+                colors=[_PALETTE[(int(other) - 1) % len(_PALETTE)]], names=f"error on {other}"
+            )
+        case ["mse", "vehicle", vehicle]:
+            colour = _PALETTE[(int(vehicle) - 1) % len(_PALETTE)]
+            return rr.SeriesLines(colors=[colour], names=f"vehicle {vehicle}, log10 MSE")
+    return None
+
 
 #: A perfect estimate would have log10 MSE of minus infinity; plot it at this floor instead.
 _MSE_FLOOR = 1e-12
@@ -160,13 +201,18 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
             series[f"mse/switch/{vehicle}"] = (marked, [mse[k] for k in marked])
             recording.log(
                 f"mse/switch/{vehicle}",
-                rr.SeriesPoints(names=f"vehicle {vehicle} switches", markers="cross", marker_sizes=6.0),
+                rr.SeriesPoints(
+                    names=f"vehicle {vehicle} switches",
+                    markers="cross",
+                    marker_sizes=6.0,
+                    colors=[_PALETTE[(vehicle - 1) % len(_PALETTE)]],
+                ),
                 static=True,
             )
-        recording.log(
-            f"mse/vehicle/{vehicle}", rr.SeriesLines(names=f"vehicle {vehicle}, log10 MSE"), static=True
-        )
         for entity, (steps, values) in series.items():
+            style = series_style(entity)
+            if style is not None:
+                recording.log(entity, style, static=True)
             recording.send_columns(
                 entity, indexes=_columns(np.array(steps), T), columns=rr.Scalars.columns(scalars=values)
             )

@@ -13,9 +13,50 @@ matplotlib.use("Agg")  # files only: no display on our machines
 import matplotlib.pyplot as plt
 import numpy as np
 
-__all__ = ["MsePanel", "plot_mse"]
+__all__ = ["MsePanel", "legend_below", "plot_mse", "running_mean", "vehicle_colour"]
 
 _ROWS = ((0, "position MSE [m²]"), (3, "MSE, all states"))
+#: Seconds of the running mean drawn over each MSE curve: one run's squared error is too noisy to read.
+SMOOTHING = 2.0
+
+
+def vehicle_colour(vehicle: int) -> str:
+    """The colour of vehicle ``vehicle`` (1-based) in every figure: matplotlib's tab10 cycle."""
+    return f"C{(vehicle - 1) % 10}"
+
+
+def running_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over ``window`` samples (fewer at the start), NaN samples left out.
+
+    Parameters
+    ----------
+    values : (steps,) array
+    window : int
+        Samples per mean, at least 1.
+
+    Returns
+    -------
+    (steps,) array
+        ``mean(values[max(0, k - window + 1) : k + 1])`` at every ``k`` that has a sample;
+        NaN where ``values`` is.
+    """
+    present = ~np.isnan(values)
+    sums = np.cumsum(np.where(present, values, 0.0))
+    counts = np.cumsum(present)
+    # Sums over the window: the running total minus the total ``window`` samples earlier.
+    sums[window:] -= sums[:-window].copy() if window < len(values) else 0.0
+    counts[window:] -= counts[:-window].copy() if window < len(values) else 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(present, sums / counts, np.nan)  # no curve where there is no sample
+
+
+def legend_below(figure: plt.Figure, axis: plt.Axes) -> None:
+    """One legend for the figure, below the plots, so it covers no data (3 entries a row per 5 inches)."""
+    handles, labels = axis.get_legend_handles_labels()
+    columns = max(1, min(len(labels), round(3 * figure.get_figwidth() / 5)))
+    rows = -(-len(labels) // columns)
+    figure.legend(handles, labels, loc="lower center", ncol=columns, fontsize="small", frameon=False)
+    figure.tight_layout(rect=(0, (0.25 + 0.22 * rows) / figure.get_figheight(), 1, 1))
 
 
 @dataclass(frozen=True)
@@ -47,7 +88,11 @@ class MsePanel:
 
 
 def plot_mse(panels: Sequence[MsePanel], path: str | Path) -> Path:
-    """Write the panels side by side to a PNG at ``path`` (log-scale MSE)."""
+    """Write the panels side by side to a PNG at ``path`` (log-scale MSE, time in seconds).
+
+    Each curve is drawn faint as it is and, over it, as a running mean over
+    ``SMOOTHING`` seconds; the legend sits below the plots.
+    """
     figure, axes = plt.subplots(
         len(_ROWS), len(panels), figsize=(5 * len(panels), 6.4), squeeze=False, sharex="col"
     )
@@ -55,9 +100,14 @@ def plot_mse(panels: Sequence[MsePanel], path: str | Path) -> Path:
         t = panel.T * np.arange(panel.mse.shape[0])
         for row, (kind, label) in enumerate(_ROWS):
             axis = axes[row, column]
-            for slot, vehicle in enumerate(panel.vehicles):
-                axis.semilogy(t, panel.mse[:, slot, kind], label=f"vehicle {vehicle}")
-            axis.semilogy(t, panel.kalman[:, kind], "k--", label="centralized KF")
+            window = max(1, round(SMOOTHING / panel.T))
+            curves = [
+                (panel.mse[:, slot, kind], vehicle_colour(v), f"vehicle {v}")
+                for slot, v in enumerate(panel.vehicles)
+            ]
+            for values, colour, name in [*curves, (panel.kalman[:, kind], "black", "centralized KF")]:
+                axis.semilogy(t, values, color=colour, alpha=0.25, linewidth=0.6)
+                axis.semilogy(t, running_mean(values, window), color=colour, linewidth=1.6, label=name)
             for step, text in panel.events:
                 axis.axvline(step * panel.T, color="grey", linestyle=":")
                 if row == 0:
@@ -72,10 +122,9 @@ def plot_mse(panels: Sequence[MsePanel], path: str | Path) -> Path:
                     )
             axis.set_ylabel(label)
             axis.grid(True, which="both", alpha=0.3)
-        axes[0, column].set_title(panel.title)
-        axes[0, column].legend(fontsize="small")
+        axes[0, column].set_title(panel.title, fontsize="medium")
         axes[-1, column].set_xlabel("time [s]")
-    figure.tight_layout()
+    legend_below(figure, axes[0, 0])
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=110)

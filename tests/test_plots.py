@@ -1,0 +1,45 @@
+"""Figures that can be read: running means over noisy curves, one colour per vehicle everywhere."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from platoon.core.plots import MsePanel, plot_mse, running_mean, vehicle_colour
+from platoon_logger.rerun_view import series_style
+
+
+@pytest.mark.parametrize(
+    ("values", "window", "expected"),
+    [
+        ([0, 1, 2, 3, 4, 5], 3, [0, 0.5, 1, 2, 3, 4]),  # fewer samples at the start
+        ([1, 2], 5, [1, 1.5]),  # a window longer than the curve
+        ([0, 1, np.nan, 3, 4], 2, [0, 0.5, np.nan, 3, 3.5]),  # a missing sample: left out, not drawn
+        ([2, 4, 6], 1, [2, 4, 6]),
+    ],
+)
+def test_running_mean_is_the_trailing_mean_over_what_is_there(values, window, expected):
+    np.testing.assert_allclose(running_mean(np.array(values, dtype=float), window), expected)
+
+
+def test_each_vehicle_keeps_its_colour_in_every_figure():
+    assert vehicle_colour(1) == "C0" and vehicle_colour(4) == "C3" and vehicle_colour(11) == "C0"
+
+
+def test_in_rerun_an_estimate_and_its_truth_share_the_colour_of_the_vehicle_they_are_about():
+    def colour(entity):
+        return tuple(series_style(entity).colors.as_arrow_array().to_pylist()[0].to_bytes(4, "big")[:3])
+
+    estimate, truth = colour("vehicle/1/position/3/estimate"), colour("vehicle/1/position/3/truth")
+    assert estimate == colour("vehicle/2/position/3/estimate") == colour("vehicle/4/error/3")
+    assert truth != estimate and all(t >= e for t, e in zip(truth, estimate, strict=True))  # lighter
+    assert colour("mse/vehicle/3") == estimate and colour("vehicle/1/position/2/estimate") != estimate
+    assert series_style("network") is None
+
+
+def test_an_mse_figure_of_two_panels_with_a_switch_is_written(tmp_path):
+    rng = np.random.default_rng(3)
+    mse = rng.exponential(0.02, size=(301, 4, 4))
+    panel = MsePanel("nominal", 0.1, (1, 2, 3, 4), mse, mse.mean(axis=1), events=[(150, "node-3")])
+    path = plot_mse([panel, panel], tmp_path / "mse.png")
+    assert path.read_bytes()[:4] == b"\x89PNG"
