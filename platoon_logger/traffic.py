@@ -25,6 +25,7 @@ from platoon.deploy.wire import (
     Truth,
     WireError,
     decode,
+    parse_key,
 )
 from platoon_logger.mcap_log import Record
 
@@ -96,7 +97,7 @@ class RunTraffic:
             case Truth(k=k, x=x):
                 self.truth[k] = x
             case Measurement(k=k, y=y):
-                self.measurements[int(record.topic.rsplit("/", 1)[1])][k] = y
+                self.measurements[int(parse_key(keys, record.topic)[1]["i"])][k] = y
             case Estimate(k=k, vehicle=vehicle, vehicles=vehicles, xhat=xhat):
                 self.estimates[vehicle][k] = (vehicles, xhat)
             case LinkMessage():

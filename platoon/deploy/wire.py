@@ -1,12 +1,12 @@
 """Key expressions and the wire schema: the one module that knows what travels on Zenoh.
 
-Every kind of message is declared here once: its key expression
-(:data:`KEY_EXPRESSIONS`, under ``platoon/<run>/``), its fields with their types
-and meaning (:data:`JSON_SCHEMAS`), its Python form (the dataclasses below), and
-how it is encoded and checked (:func:`encode`, :func:`decode`). The formats
-reference, ``docs/formats.md``, is generated from these declarations
-(``python -m platoon.deploy.reference``); the tests hold encode, decode and the
-schemas to each other.
+Every kind of message is declared once, in :data:`KINDS`: its key expression
+under ``platoon/<run>/``, its Python form (the dataclasses below), and its
+fields, each with a kind that says how it is checked, encoded and described.
+:func:`encode`, :func:`decode`, :func:`parse_key`, the JSON schemas of the
+Foxglove export (:data:`JSON_SCHEMAS`) and the formats reference,
+``docs/formats.md`` (``python -m platoon.deploy.reference``), are all derived
+from it.
 
 Payloads are msgpack maps; arrays are msgpack arrays of float64; ``v`` is the
 format version. :func:`decode` checks everything a hostile or broken sender
@@ -16,11 +16,14 @@ and log those and carry on.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 from functools import cached_property
+from typing import ClassVar
 
 import msgpack
 import numpy as np
@@ -33,12 +36,15 @@ __all__ = [
     "FORMAT_VERSION",
     "JSON_SCHEMAS",
     "KEY_EXPRESSIONS",
+    "KINDS",
     "Estimate",
     "Fault",
+    "Field",
     "Keys",
     "LinkGap",
     "LinkMessage",
     "Measurement",
+    "MessageKind",
     "Stats",
     "Stop",
     "SwitchReason",
@@ -48,6 +54,7 @@ __all__ = [
     "decode",
     "encode",
     "message_kind",
+    "parse_key",
     "validate_run_name",
 ]
 
@@ -254,111 +261,442 @@ class Fault:
 Message = Measurement | Truth | LinkMessage | LinkGap | Estimate | Stop | Stats | Topology | Fault
 
 
-def _floats(values: np.ndarray) -> list[float]:
-    return np.asarray(values, dtype=np.float64).tolist()
+_INT_ONLY, _FLOAT_ONLY = frozenset({int}), frozenset({float})
+_REASONS = tuple(reason.value for reason in SwitchReason)
+_SCHEMA = "https://json-schema.org/draft/2020-12/schema"
+
+
+# -- field kinds: how one field is checked, encoded and described -------------------------------
+
+
+class _FieldKind:
+    """How one kind of field is read from a decoded map (with every check), written, and described."""
+
+    schema: ClassVar[dict] = {}
+
+    def load(self, data: dict, name: str, loaded: dict) -> object:
+        """The field's value from ``data``; ``loaded`` holds the fields read before it."""
+        raise NotImplementedError
+
+    def dump(self, value: object) -> object:
+        return value
+
+
+class _Integer(_FieldKind):
+    def __init__(self, low: int) -> None:
+        self.low, self.schema = low, {"type": "integer", "minimum": low}
+
+    def load(self, data, name, loaded):
+        value = data.get(name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < self.low:
+            raise WireError(f"'{name}' must be an integer >= {self.low}, got {value!r}")
+        return value
+
+
+class _Number(_FieldKind):
+    def __init__(self, low: float | None = None, high: float | None = None) -> None:
+        self.low, self.high = low, high
+        bounds = {"minimum": low, "maximum": high}
+        self.schema = {"type": "number", **{k: v for k, v in bounds.items() if v is not None}}
+
+    def load(self, data, name, loaded):
+        value = data.get(name)
+        if not isinstance(value, float | int) or isinstance(value, bool) or not math.isfinite(value):
+            raise WireError(f"'{name}' must be a finite number, got {value!r}")
+        if (self.low is not None and value < self.low) or (self.high is not None and value > self.high):
+            raise WireError(f"'{name}' must lie in [{self.low}, {self.high}], got {value!r}")
+        return float(value)
+
+    def dump(self, value):
+        return float(value)
+
+
+class _Text(_FieldKind):
+    schema: ClassVar[dict] = {"type": "string"}
+
+    def load(self, data, name, loaded):
+        value = data.get(name)
+        if not isinstance(value, str):
+            raise WireError(f"'{name}' must be a string, got {value!r}")
+        return value
+
+
+class _Choice(_FieldKind):
+    """One of a fixed set of strings; loaded as ``convert(value)`` (an enum, say)."""
+
+    def __init__(self, values: tuple[str, ...], convert=str) -> None:
+        self.values, self.convert, self.schema = values, convert, {"enum": list(values)}
+
+    def load(self, data, name, loaded):
+        value = data.get(name)
+        if value not in self.values:
+            raise WireError(f"'{name}' must be one of {', '.join(map(repr, self.values))}, got {value!r}")
+        return self.convert(value)
+
+    def dump(self, value):
+        return str(value)
+
+
+class _Vehicles(_FieldKind):
+    """The vehicles a state covers: distinct ids >= 1, in state order."""
+
+    schema: ClassVar[dict] = {"type": "array", "items": {"type": "integer", "minimum": 1}}
+
+    def load(self, data, name, loaded):
+        value = data.get(name)
+        if (
+            type(value) is not list
+            or not value
+            or set(map(type, value)) != _INT_ONLY  # bool is an int, but not its type
+            or min(value) < 1
+            or len(set(value)) != len(value)
+        ):
+            raise WireError(f"'{name}' must be a list of distinct ids >= 1, got {value!r}")
+        return tuple(value)
+
+    def dump(self, value):
+        return list(value)
+
+
+class _Ids(_FieldKind):
+    schema: ClassVar[dict] = {"type": "array", "items": {"type": "integer", "minimum": 1}}
+
+    def load(self, data, name, loaded):
+        value = data.get(name)
+        if not isinstance(value, list) or not all(
+            isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value
+        ):
+            raise WireError(f"'{name}' must be a list of vehicle ids")
+        return tuple(value)
+
+    def dump(self, value):
+        return list(value)
+
+
+class _Links(_FieldKind):
+    schema: ClassVar[dict] = {
+        "type": "array",
+        "items": {"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 2, "maxItems": 2},
+    }
+
+    def load(self, data, name, loaded):
+        value = data.get(name)
+        if not isinstance(value, list) or not all(
+            isinstance(link, list)
+            and len(link) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) for v in link)
+            for link in value
+        ):
+            raise WireError(f"'{name}' must be a list of [src, dst] links")
+        return tuple((src, dst) for src, dst in value)
+
+    def dump(self, value):
+        return [list(link) for link in value]
+
+
+class _State(_FieldKind):
+    """float64 numbers, 3 per vehicle of the field ``vehicles`` (read before it)."""
+
+    schema: ClassVar[dict] = {"type": "array", "items": {"type": "number"}}
+
+    def load(self, data, name, loaded):
+        size = 3 * len(loaded["vehicles"])
+        value = data.get(name)
+        if type(value) is not list or len(value) != size:
+            raise WireError(f"'{name}' must be a list of {size} numbers")
+        # Checked in Python: for a few dozen numbers that is faster than numpy, and numpy would
+        # take a string such as "1.5" for a number.
+        if set(map(type, value)) != _FLOAT_ONLY:
+            raise WireError(f"'{name}' must hold float64 numbers only")
+        if not all(map(math.isfinite, value)):
+            raise WireError(f"'{name}' must hold {size} finite numbers")
+        return np.array(value)
+
+    def dump(self, value):
+        return np.asarray(value, dtype=np.float64).tolist()
+
+
+class _Counts(_FieldKind):
+    schema: ClassVar[dict] = {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}}
+
+    def load(self, data, name, loaded):
+        counts = data.get(name)
+        if not isinstance(counts, dict):
+            raise WireError(f"'{name}' must be a map of counts")
+        if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts.values()):
+            raise WireError("stats counts must be integers >= 0")
+        return {str(key): count for key, count in counts.items()}
+
+    def dump(self, value):
+        return dict(value)
+
+
+_STEP, _STEP_1, _ID = _Integer(0), _Integer(1), _Integer(1)
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of a message: its name on the wire (and in the dataclass), kind and meaning."""
+
+    name: str
+    kind: _FieldKind
+    description: str
+
+
+@dataclass(frozen=True)
+class MessageKind:
+    """Everything about one kind of message, declared once.
+
+    ``key`` is its key expression under ``platoon/<run>/`` (``<name>`` a part
+    taken from the key); ``fields`` its map's fields in wire order, beside
+    ``v``; ``marker`` a field of constant value that tells this form from
+    another on the same key (a link's gap); ``check`` what must hold between
+    the payload and the key (the sender of a link is the key's, say).
+    """
+
+    name: str
+    key: str
+    type: type
+    description: str
+    fields: tuple[Field, ...]
+    marker: tuple[str, object] | None = None
+    check: Callable[[dict, dict[str, str]], None] | None = None
+
+    @cached_property
+    def loaders(self) -> tuple[tuple[str, Callable[[dict, str, dict], object]], ...]:
+        """``(name, load)`` of every field, in order: what :func:`decode` runs."""
+        return tuple((field.name, field.kind.load) for field in self.fields)
+
+    def json_schema(self, title: str) -> dict:
+        """The JSON schema of this kind's payload (``v``, the marker and every field)."""
+        properties = {"v": {"const": FORMAT_VERSION, "description": "format version"}}
+        if self.marker is not None:
+            properties[self.marker[0]] = {"const": self.marker[1], "description": "marks this form"}
+        properties |= {f.name: {**f.kind.schema, "description": f.description} for f in self.fields}
+        return {
+            "$schema": _SCHEMA,
+            "title": title,
+            "description": self.description,
+            "type": "object",
+            "properties": properties,
+            "required": list(properties),
+            "additionalProperties": False,
+        }
+
+
+def _sender_is_the_keys(part: str, field: str):
+    def check(values: dict, key: dict[str, str]) -> None:
+        if values[field] != int(key[part]):
+            what = "sender" if field == "src" else field
+            raise WireError(f"{what} {values[field]} does not match the key's {key[part]}")
+
+    return check
+
+
+_link_sender_check = _sender_is_the_keys("src", "src")
+
+
+def _link_check(values: dict, key: dict[str, str]) -> None:
+    _link_sender_check(values, key)
+    src, dst = int(key["src"]), int(key["dst"])
+    if src not in values["vehicles"] or dst not in values["vehicles"]:
+        raise WireError(f"link {src} -> {dst} is outside the estimate's vehicles {values['vehicles']}")
+
+
+def _stats_check(values: dict, key: dict[str, str]) -> None:
+    if values["role"] != key["role"]:
+        raise WireError(f"stats must name role {key['role']!r} and hold a map of counts")
+
+
+_K = Field("k", _STEP, "step")
+_VEHICLES = Field("vehicles", _Vehicles(), "the vehicles the state covers, in state order")
+_XHAT = Field("xhat", _State(), "estimate of the vehicles' (p, v, a), 3 per vehicle")
+_SRC = Field("src", _ID, "sender (must match the key)")
+
+#: Every kind of message, in the order of the formats reference. Forms that share a key (a link
+#: and its gap) stand together, the one with a marker first.
+KINDS: tuple[MessageKind, ...] = (
+    MessageKind(
+        "meas",
+        "plant/meas/<i>",
+        Measurement,
+        "vehicle i's own position sensor",
+        (_K, Field("t", _Number(), "time [s]"), Field("y", _Number(), "measured position [m]")),
+    ),
+    MessageKind(
+        "truth",
+        "plant/truth",
+        Truth,
+        "the true state, for evaluation only: no vehicle reads it",
+        (
+            _K,
+            Field("t", _Number(), "time [s]"),
+            _VEHICLES,
+            Field("x", _State(), "true (p, v, a) of every vehicle"),
+        ),
+    ),
+    MessageKind(
+        "link",
+        "link/<src>/<dst>",
+        LinkGap,
+        "the emulated network dropped this step's message (lockstep runs only)",
+        (Field("k", _STEP_1, "step"), _SRC),
+        marker=("gap", True),
+        check=_link_sender_check,
+    ),
+    MessageKind(
+        "link",
+        "link/<src>/<dst>",
+        LinkMessage,
+        "the sender's measurement of step k and its estimate of step k - 1",
+        (
+            Field("k", _STEP_1, "step"),
+            _SRC,
+            Field("y", _Number(), "the sender's measured position [m]"),
+            _VEHICLES,
+            _XHAT,
+        ),
+        check=_link_check,
+    ),
+    MessageKind(
+        "est",
+        "est/<i>",
+        Estimate,
+        "vehicle i's estimate after step k",
+        (
+            Field("k", _STEP_1, "step"),
+            Field("vehicle", _ID, "the estimating vehicle (must match the key)"),
+            _VEHICLES,
+            _XHAT,
+        ),
+        check=_sender_is_the_keys("i", "vehicle"),
+    ),
+    MessageKind(
+        "stop",
+        "control/stop",
+        Stop,
+        "the plant's last step: every process ends",
+        (Field("k", _STEP, "last step"),),
+    ),
+    MessageKind(
+        "stats",
+        "stats/<role>",
+        Stats,
+        "a process's message counters, sent as it ends",
+        (
+            Field("role", _Text(), "the process (must match the key)"),
+            Field(
+                "counts",
+                _Counts(),
+                "sent, received, rejected and rejected:<why>, missed and missed:<src>, dropped...",
+            ),
+        ),
+        check=_stats_check,
+    ),
+    MessageKind(
+        "topology",
+        "topology/<i>",
+        Topology,
+        "vehicle i switched gains from step k on, or announced its in-links down from step k",
+        (
+            Field("k", _STEP, "first step in force"),
+            Field("vehicle", _ID, "the vehicle (must match the key)"),
+            Field("scenario", _Text(), "the gain book scenario, e.g. nominal, node-3, link-1-3"),
+            Field("vehicles", _Vehicles(), "the vehicles its estimate covers from then on"),
+            Field("dead", _Ids(), "vehicles it counts as dead"),
+            Field("down", _Links(), "links it counts as down ([src, dst])"),
+            Field("reason", _Choice(_REASONS, SwitchReason), "why (announce: not a switch)"),
+        ),
+        check=_sender_is_the_keys("i", "vehicle"),
+    ),
+    MessageKind(
+        "fault",
+        "control/fault",
+        Fault,
+        "cut or restore a link, or set its loss, from step k (platoon fault, scenarios)",
+        (
+            Field("action", _Choice(FAULT_ACTIONS), "what to do to the link"),
+            Field("src", _ID, "the link's sender, who applies it"),
+            Field("dst", _ID, "the link's receiver"),
+            Field("p", _Number(0, 1), "loss: drop probability (Bernoulli), or good -> bad (Gilbert-Elliott)"),
+            Field("p_bad", _Number(0, 1), "loss: bad -> good (0: Bernoulli)"),
+            Field("k", _STEP, "first step in force (0: at once)"),
+        ),
+    ),
+)
+
+_BY_TYPE = {kind.type: kind for kind in KINDS}
+_BY_NAME: dict[str, list[MessageKind]] = {}
+for _kind in KINDS:
+    _BY_NAME.setdefault(_kind.name, []).append(_kind)
+_BY_KEY: dict[str, list[MessageKind]] = {}
+for _kind in KINDS:
+    _BY_KEY.setdefault(_kind.key, []).append(_kind)
+_KEY_PATTERNS = [(pattern.split("/"), kinds) for pattern, kinds in _BY_KEY.items()]
+
+#: Key expression of each kind of message, under ``platoon/<run>/`` (``<i>``: a vehicle id).
+KEY_EXPRESSIONS = {kind.name: kind.key for kind in KINDS}
+
+#: JSON schema of each kind of message (its payload as JSON), for viewers that cannot read msgpack.
+JSON_SCHEMAS = {
+    name: kinds[0].json_schema(f"platoon {name}")
+    if len(kinds) == 1
+    else {
+        "$schema": _SCHEMA,
+        "title": f"platoon {name}",
+        "description": " or ".join(kind.description for kind in kinds),
+        "oneOf": [kind.json_schema(kind.type.__name__) for kind in kinds],
+    }
+    for name, kinds in {kinds[0].name: kinds for kinds in _BY_KEY.values()}.items()
+}
+
+
+def parse_key(keys: Keys, key: str) -> tuple[str, dict[str, str]]:
+    """Which kind of message ``key`` carries, and the parts it names (``{"src": "2", "dst": "1"}``).
+
+    Raises
+    ------
+    WireError
+        A key outside run ``keys``, of no kind, or with a vehicle id that is not one.
+    """
+    if not key.startswith(keys.root + "/"):
+        raise WireError(f"key {key!r} is not in run {keys.run!r}")
+    name, named = _parse_in_run(key[len(keys.root) + 1 :])
+    return name, dict(named)
+
+
+@functools.lru_cache(maxsize=4096)  # a run has a few keys per vehicle, each parsed once; bounded for floods
+def _parse_in_run(rest: str) -> tuple[str, tuple[tuple[str, str], ...]]:
+    parts = rest.split("/")
+    for pattern, kinds in _KEY_PATTERNS:
+        if len(pattern) == len(parts) and all(
+            p == q or p[0] == "<" for p, q in zip(pattern, parts, strict=True)
+        ):
+            named = tuple((p[1:-1], q) for p, q in zip(pattern, parts, strict=True) if p[0] == "<")
+            for part, value in named:
+                if part != "role" and not value.isdigit():
+                    raise WireError(f"{_PART_NAMES[part]} {value!r} in the key is not a vehicle id")
+            return kinds[0].name, named
+    raise WireError(f"unknown key {rest!r}")
+
+
+_PART_NAMES = {"i": "vehicle", "src": "sender", "dst": "receiver"}
+
+
+def message_kind(keys: Keys, key: str) -> str:
+    """Which of :data:`JSON_SCHEMAS` a key carries (``meas``, ``link``, ...)."""
+    return parse_key(keys, key)[0]
 
 
 def encode(message: Message) -> bytes:
-    """msgpack bytes of ``message`` (arrays as float64 lists, plus the format version)."""
-    match message:
-        case Measurement(k, t, y):
-            data = {"k": k, "t": t, "y": float(y)}
-        case Truth(k, t, vehicles, x):
-            data = {"k": k, "t": t, "vehicles": list(vehicles), "x": _floats(x)}
-        case LinkMessage(k, src, y, xhat, vehicles):
-            data = {"k": k, "src": src, "y": float(y), "xhat": _floats(xhat), "vehicles": list(vehicles)}
-        case Estimate(k, vehicle, vehicles, xhat):
-            data = {"k": k, "vehicle": vehicle, "vehicles": list(vehicles), "xhat": _floats(xhat)}
-        case Stop(k):
-            data = {"k": k}
-        case Stats(role, counts):
-            data = {"role": role, "counts": dict(counts)}
-        case LinkGap(k, src):
-            data = {"k": k, "src": src, "gap": True}
-        case Topology(k, vehicle, scenario, vehicles, dead, down, reason):
-            data = {
-                "k": k,
-                "vehicle": vehicle,
-                "scenario": scenario,
-                "vehicles": list(vehicles),
-                "dead": list(dead),
-                "down": [list(link) for link in down],
-                "reason": str(reason),
-            }
-        case Fault(action, src, dst, p, p_bad, k):
-            data = {"action": action, "src": src, "dst": dst, "p": p, "p_bad": p_bad, "k": k}
-    return msgpack.packb({"v": FORMAT_VERSION, **data}, use_single_float=False)
-
-
-_INT_ONLY, _FLOAT_ONLY = frozenset({int}), frozenset({float})
-_REASONS = tuple(reason.value for reason in SwitchReason)
-
-
-def _int(data: dict, name: str, low: int = 0) -> int:
-    value = data.get(name)
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise WireError(f"'{name}' must be an integer >= {low}, got {value!r}")
-    return value
-
-
-def _finite(data: dict, name: str) -> float:
-    value = data.get(name)
-    if not isinstance(value, float | int) or isinstance(value, bool) or not math.isfinite(value):
-        raise WireError(f"'{name}' must be a finite number, got {value!r}")
-    return float(value)
-
-
-def _vehicles(data: dict) -> tuple[int, ...]:
-    value = data.get("vehicles")
-    if (
-        type(value) is not list
-        or not value
-        or set(map(type, value)) != _INT_ONLY  # bool is an int, but not its type
-        or min(value) < 1
-        or len(set(value)) != len(value)
-    ):
-        raise WireError(f"'vehicles' must be a list of distinct ids >= 1, got {value!r}")
-    return tuple(value)
-
-
-def _ids(data: dict, name: str) -> tuple[int, ...]:
-    value = data.get(name)
-    if not isinstance(value, list) or not all(
-        isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value
-    ):
-        raise WireError(f"'{name}' must be a list of vehicle ids")
-    return tuple(value)
-
-
-def _links(data: dict) -> tuple[tuple[int, int], ...]:
-    value = data.get("down")
-    if not isinstance(value, list) or not all(
-        isinstance(link, list)
-        and len(link) == 2
-        and all(isinstance(v, int) and not isinstance(v, bool) for v in link)
-        for link in value
-    ):
-        raise WireError("'down' must be a list of [src, dst] links")
-    return tuple((src, dst) for src, dst in value)
-
-
-def _state(data: dict, name: str, size: int) -> np.ndarray:
-    value = data.get(name)
-    if type(value) is not list or len(value) != size:
-        raise WireError(f"'{name}' must be a list of {size} numbers")
-    # Checked in Python: for a few dozen numbers that is faster than numpy, and numpy would
-    # take a string such as "1.5" for a number.
-    if set(map(type, value)) != _FLOAT_ONLY:
-        raise WireError(f"'{name}' must hold float64 numbers only")
-    if not all(map(math.isfinite, value)):
-        raise WireError(f"'{name}' must hold {size} finite numbers")
-    return np.array(value)
-
-
-def _key_int(part: str, what: str) -> int:
-    if not part.isdigit():
-        raise WireError(f"{what} {part!r} in the key is not a vehicle id")
-    return int(part)
+    """msgpack bytes of ``message``: the format version, its marker if any, then its fields."""
+    kind = _BY_TYPE[type(message)]
+    data: dict[str, object] = {"v": FORMAT_VERSION}
+    if kind.marker is not None:
+        data[kind.marker[0]] = kind.marker[1]
+    for field in kind.fields:
+        data[field.name] = field.kind.dump(getattr(message, field.name))
+    return msgpack.packb(data, use_single_float=False)
 
 
 def decode(keys: Keys, key: str, payload: bytes) -> Message:
@@ -373,7 +711,7 @@ def decode(keys: Keys, key: str, payload: bytes) -> Message:
     """
     if not key.startswith(keys.root + "/"):
         raise WireError(f"key {key!r} is not in run {keys.run!r}")
-    parts = key[len(keys.root) + 1 :].split("/")
+    name, named = _parse_in_run(key[len(keys.root) + 1 :])
     if len(payload) > MAX_PAYLOAD:
         raise WireError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
     try:
@@ -384,206 +722,12 @@ def decode(keys: Keys, key: str, payload: bytes) -> Message:
         raise WireError("payload is not a msgpack map")
     if data.get("v") != FORMAT_VERSION:
         raise WireError(f"format version {data.get('v')!r} is not {FORMAT_VERSION}")
-    match parts:
-        case ["plant", "meas", vehicle]:
-            _key_int(vehicle, "vehicle")
-            return Measurement(_int(data, "k"), _finite(data, "t"), _finite(data, "y"))
-        case ["plant", "truth"]:
-            vehicles = _vehicles(data)
-            return Truth(_int(data, "k"), _finite(data, "t"), vehicles, _state(data, "x", 3 * len(vehicles)))
-        case ["link", src, dst]:
-            src_id, dst_id = _key_int(src, "sender"), _key_int(dst, "receiver")
-            sender = _int(data, "src", 1)
-            if sender != src_id:
-                raise WireError(f"sender {sender} does not match the key's {src_id}")
-            if data.get("gap") is True:
-                return LinkGap(_int(data, "k", 1), sender)
-            vehicles = _vehicles(data)
-            if src_id not in vehicles or dst_id not in vehicles:
-                raise WireError(f"link {src_id} -> {dst_id} is outside the estimate's vehicles {vehicles}")
-            xhat = _state(data, "xhat", 3 * len(vehicles))
-            return LinkMessage(_int(data, "k", 1), sender, _finite(data, "y"), xhat, vehicles)
-        case ["est", vehicle]:
-            vehicle_id = _key_int(vehicle, "vehicle")
-            if _int(data, "vehicle", 1) != vehicle_id:
-                raise WireError(f"vehicle {data.get('vehicle')!r} does not match the key's {vehicle_id}")
-            vehicles = _vehicles(data)
-            return Estimate(_int(data, "k", 1), vehicle_id, vehicles, _state(data, "xhat", 3 * len(vehicles)))
-        case ["control", "stop"]:
-            return Stop(_int(data, "k"))
-        case ["topology", vehicle]:
-            vehicle_id = _key_int(vehicle, "vehicle")
-            if _int(data, "vehicle", 1) != vehicle_id:
-                raise WireError(f"vehicle {data.get('vehicle')!r} does not match the key's {vehicle_id}")
-            scenario, reason = data.get("scenario"), data.get("reason")
-            if not isinstance(scenario, str):
-                raise WireError("'scenario' must be a string")
-            if reason not in _REASONS:
-                raise WireError(f"'reason' must be one of {', '.join(map(repr, _REASONS))}, got {reason!r}")
-            return Topology(
-                _int(data, "k"),
-                vehicle_id,
-                scenario,
-                _vehicles(data),
-                _ids(data, "dead"),
-                _links(data),
-                SwitchReason(reason),
-            )
-        case ["control", "fault"]:
-            action = data.get("action")
-            if action not in FAULT_ACTIONS:
-                raise WireError(f"'action' must be one of {', '.join(FAULT_ACTIONS)}, got {action!r}")
-            p, p_bad = _finite(data, "p"), _finite(data, "p_bad")
-            if not (0 <= p <= 1 and 0 <= p_bad <= 1):
-                raise WireError("loss probabilities must lie in [0, 1]")
-            return Fault(action, _int(data, "src", 1), _int(data, "dst", 1), p, p_bad, _int(data, "k"))
-        case ["stats", role]:
-            counts = data.get("counts")
-            if data.get("role") != role or not isinstance(counts, dict):
-                raise WireError(f"stats must name role {role!r} and hold a map of counts")
-            if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts.values()):
-                raise WireError("stats counts must be integers >= 0")
-            return Stats(role, {str(name): count for name, count in counts.items()})
-    raise WireError(f"unknown key {key!r}")
-
-
-#: Key expression of each kind of message, under ``platoon/<run>/`` (``<i>``: a vehicle id).
-KEY_EXPRESSIONS = {
-    "meas": "plant/meas/<i>",
-    "truth": "plant/truth",
-    "link": "link/<src>/<dst>",
-    "est": "est/<i>",
-    "stop": "control/stop",
-    "stats": "stats/<role>",
-    "topology": "topology/<i>",
-    "fault": "control/fault",
-}
-
-_NUMBER = {"type": "number"}
-_STEP = {"type": "integer", "minimum": 0}
-_ID = {"type": "integer", "minimum": 1}
-_IDS = {"type": "array", "items": _ID}
-_NUMBERS = {"type": "array", "items": _NUMBER}
-_LINKS = {"type": "array", "items": {"type": "array", "items": _ID, "minItems": 2, "maxItems": 2}}
-_PROBABILITY = {"type": "number", "minimum": 0, "maximum": 1}
-
-
-def _means(schema: dict, description: str) -> dict:
-    """``schema`` with what the field means."""
-    return {**schema, "description": description}
-
-
-def _object(title: str, description: str, **properties: dict) -> dict:
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": title,
-        "description": description,
-        "type": "object",
-        "properties": {"v": _means({"const": FORMAT_VERSION}, "format version"), **properties},
-        "required": ["v", *properties],
-        "additionalProperties": False,
-    }
-
-
-_VEHICLES = _means(_IDS, "the vehicles the state covers, in state order")
-_XHAT = _means(_NUMBERS, "estimate of the vehicles' (p, v, a), 3 per vehicle")
-
-#: JSON schema of each kind of message (its payload as JSON), for viewers that cannot read msgpack.
-JSON_SCHEMAS = {
-    "meas": _object(
-        "platoon measurement",
-        "vehicle i's own position sensor",
-        k=_means(_STEP, "step"),
-        t=_means(_NUMBER, "time [s]"),
-        y=_means(_NUMBER, "measured position [m]"),
-    ),
-    "truth": _object(
-        "platoon true state",
-        "the true state, for evaluation only: no vehicle reads it",
-        k=_means(_STEP, "step"),
-        t=_means(_NUMBER, "time [s]"),
-        vehicles=_VEHICLES,
-        x=_means(_NUMBERS, "true (p, v, a) of every vehicle"),
-    ),
-    "link": {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": "platoon link message",
-        "description": "one key per link of the network",
-        "oneOf": [
-            _object(
-                "link message",
-                "the sender's measurement of step k and its estimate of step k - 1",
-                k=_means(_ID, "step"),
-                src=_means(_ID, "sender (must match the key)"),
-                y=_means(_NUMBER, "the sender's measured position [m]"),
-                xhat=_XHAT,
-                vehicles=_VEHICLES,
-            ),
-            _object(
-                "link gap",
-                "the emulated network dropped this step's message (lockstep runs only)",
-                k=_means(_ID, "step"),
-                src=_means(_ID, "sender (must match the key)"),
-                gap=_means({"const": True}, "marks a gap"),
-            ),
-        ],
-    },
-    "est": _object(
-        "platoon estimate",
-        "vehicle i's estimate after step k",
-        k=_means(_ID, "step"),
-        vehicle=_means(_ID, "the estimating vehicle (must match the key)"),
-        vehicles=_VEHICLES,
-        xhat=_XHAT,
-    ),
-    "stop": _object(
-        "platoon stop", "the plant's last step: every process ends", k=_means(_STEP, "last step")
-    ),
-    "stats": _object(
-        "platoon counters",
-        "a process's message counters, sent as it ends",
-        role=_means({"type": "string"}, "the process (must match the key)"),
-        counts=_means(
-            {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}},
-            "sent, received, rejected and rejected:<why>, missed and missed:<src>, dropped, switches...",
-        ),
-    ),
-    "topology": _object(
-        "platoon topology switch",
-        "vehicle i switched gains from step k on, or announced its in-links down from step k",
-        k=_means(_STEP, "first step in force"),
-        vehicle=_means(_ID, "the vehicle (must match the key)"),
-        scenario=_means({"type": "string"}, "the gain book scenario, e.g. nominal, node-3, link-1-3"),
-        vehicles=_means(_IDS, "the vehicles its estimate covers from then on"),
-        dead=_means(_IDS, "vehicles it counts as dead"),
-        down=_means(_LINKS, "links it counts as down ([src, dst])"),
-        reason=_means({"enum": list(_REASONS)}, "why (announce: not a switch)"),
-    ),
-    "fault": _object(
-        "platoon fault",
-        "cut or restore a link, or set its loss, from step k (platoon fault, scenarios)",
-        action=_means({"enum": list(FAULT_ACTIONS)}, "what to do to the link"),
-        src=_means(_ID, "the link's sender, who applies it"),
-        dst=_means(_ID, "the link's receiver"),
-        p=_means(_PROBABILITY, "loss: drop probability (Bernoulli), or good -> bad (Gilbert-Elliott)"),
-        p_bad=_means(_PROBABILITY, "loss: bad -> good (0: Bernoulli)"),
-        k=_means(_STEP, "first step in force (0: at once)"),
-    ),
-}
-
-
-def message_kind(keys: Keys, key: str) -> str:
-    """Which of :data:`JSON_SCHEMAS` a key carries (``meas``, ``link``, ...)."""
-    parts = key[len(keys.root) + 1 :].split("/") if key.startswith(keys.root + "/") else []
-    match parts:
-        case ["plant", "meas", _]:
-            return "meas"
-        case ["plant", "truth"]:
-            return "truth"
-        case ["control", "stop"]:
-            return "stop"
-        case ["control", "fault"]:
-            return "fault"
-        case [("link" | "est" | "stats" | "topology") as kind, *_]:
-            return kind
-    raise WireError(f"unknown key {key!r}")
+    for kind in _BY_NAME[name]:  # the form with a marker first (a link's gap)
+        if kind.marker is None or data.get(kind.marker[0]) == kind.marker[1]:
+            break
+    values: dict[str, object] = {}
+    for field, load in kind.loaders:
+        values[field] = load(data, field, values)
+    if kind.check is not None:
+        kind.check(values, dict(named))
+    return kind.type(**values)
