@@ -12,13 +12,13 @@ from platoon_logger.rerun_view import series_style
 @pytest.mark.parametrize(
     ("values", "window", "expected"),
     [
-        ([0, 1, 2, 3, 4, 5], 3, [0, 0.5, 1, 2, 3, 4]),  # fewer samples at the start
-        ([1, 2], 5, [1, 1.5]),  # a window longer than the curve
-        ([0, 1, np.nan, 3, 4], 2, [0, 0.5, np.nan, 3, 3.5]),  # a missing sample: left out, not drawn
+        ([0, 1, 2, 3, 4, 5], 3, [0.5, 1, 2, 3, 4, 4.5]),  # centred; fewer samples at the ends
+        ([1, 2], 5, [1.5, 1.5]),  # a window longer than the curve
+        ([0, 1, np.nan, 3, 4], 3, [0.5, 0.5, np.nan, 3.5, 3.5]),  # a missing sample: left out, not drawn
         ([2, 4, 6], 1, [2, 4, 6]),
     ],
 )
-def test_running_mean_is_the_trailing_mean_over_what_is_there(values, window, expected):
+def test_running_mean_is_the_centred_mean_over_what_is_there(values, window, expected):
     np.testing.assert_allclose(running_mean(np.array(values, dtype=float), window), expected)
 
 

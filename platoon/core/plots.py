@@ -26,28 +26,31 @@ def vehicle_colour(vehicle: int) -> str:
 
 
 def running_mean(values: np.ndarray, window: int) -> np.ndarray:
-    """Trailing mean over ``window`` samples (fewer at the start), NaN samples left out.
+    """Centred mean over ``window`` samples (fewer at the ends), NaN samples left out.
+
+    Centred, so a fast decay at the start is not dragged along for a window.
 
     Parameters
     ----------
     values : (steps,) array
     window : int
-        Samples per mean, at least 1.
+        Samples per mean, at least 1 (an even one is widened by one).
 
     Returns
     -------
     (steps,) array
-        ``mean(values[max(0, k - window + 1) : k + 1])`` at every ``k`` that has a sample;
-        NaN where ``values`` is.
+        ``mean(values[max(0, k - h) : k + h + 1])`` with ``h = window // 2`` at every ``k``
+        that has a sample; NaN where ``values`` is.
     """
+    h = window // 2
     present = ~np.isnan(values)
-    sums = np.cumsum(np.where(present, values, 0.0))
-    counts = np.cumsum(present)
-    # Sums over the window: the running total minus the total ``window`` samples earlier.
-    sums[window:] -= sums[:-window].copy() if window < len(values) else 0.0
-    counts[window:] -= counts[:-window].copy() if window < len(values) else 0
+    # Cumulative sums with a leading 0: the sum over [a, b) is total[b] - total[a].
+    total = np.concatenate([[0.0], np.cumsum(np.where(present, values, 0.0))])
+    count = np.concatenate([[0], np.cumsum(present)])
+    k = np.arange(len(values))
+    low, high = np.maximum(k - h, 0), np.minimum(k + h + 1, len(values))
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(present, sums / counts, np.nan)  # no curve where there is no sample
+        return np.where(present, (total[high] - total[low]) / (count[high] - count[low]), np.nan)
 
 
 def legend_below(figure: plt.Figure, axis: plt.Axes) -> None:
@@ -91,7 +94,7 @@ def plot_mse(panels: Sequence[MsePanel], path: str | Path) -> Path:
     """Write the panels side by side to a PNG at ``path`` (log-scale MSE, time in seconds).
 
     Each curve is drawn faint as it is and, over it, as a running mean over
-    ``SMOOTHING`` seconds; the legend sits below the plots.
+    ``SMOOTHING`` seconds (centred); the legend sits below the plots.
     """
     figure, axes = plt.subplots(
         len(_ROWS), len(panels), figsize=(5 * len(panels), 6.4), squeeze=False, sharex="col"
