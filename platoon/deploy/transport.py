@@ -262,15 +262,26 @@ class Node:
         times) while the logger answers that it lacks them. With no logger in the
         run nothing is waited for.
         """
-        stats = Stats(self.role, dict(self.counts))
-        for _ in range(COUNTER_ATTEMPTS if self.role != "logger" else 1):
-            self.put(self.keys.stats(self.role), stats)
-            if self.role == "logger" or confirm_recorded(self.session, self.keys, self.role) is not False:
-                break
-            log.warning("%s: the logger lacks this process's counters: sending them again", self.role)
+        key, stats = self.keys.stats(self.role), Stats(self.role, dict(self.counts))
+        self.put(key, stats)
+        if self.role != "logger":  # the logger's own counters are its last word: nobody records them
+            self._resend_until_recorded(key, stats)
         for entity in reversed(self._declared):
             entity.undeclare()
         self._declared.clear()
+
+    def _resend_until_recorded(self, key: str, stats: Stats) -> None:
+        """Send the counters again while the logger says it lacks them: ``COUNTER_ATTEMPTS`` sends in all."""
+        for sent in range(1, COUNTER_ATTEMPTS + 1):
+            if confirm_recorded(self.session, self.keys, self.role) is not False:
+                return
+            if sent == COUNTER_ATTEMPTS:
+                log.error(
+                    "%s: the logger still lacks this process's counters after %d sends", self.role, sent
+                )
+                return
+            log.warning("%s: the logger lacks this process's counters: sending them again", self.role)
+            self.put(key, stats)
 
 
 def confirm_recorded(
