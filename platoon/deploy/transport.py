@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
 import threading
@@ -28,6 +29,7 @@ __all__ = [
     "LivelinessWatch",
     "Node",
     "Recorder",
+    "ThrottledLog",
     "TransportError",
     "confirm_recorded",
     "open_node",
@@ -44,6 +46,9 @@ RECORDED_TIMEOUT = 2.0
 COUNTER_ATTEMPTS = 3
 #: Seconds the logger gives a process's counters to reach its subscriber before it says they are not in.
 COUNTER_PATIENCE = 0.5
+
+#: Seconds between two logged rejections on one key (the counters count every one).
+REJECTION_LOG_PERIOD = 1.0
 
 #: Zenoh's thread pools (``ZENOH_RUNTIME``, RON) of a client of the router, the plant, a vehicle
 #: or the logger: all of its session's tasks on one worker thread. By default each runtime (rx,
@@ -163,6 +168,41 @@ class LivelinessWatch:
         self._subscriber.undeclare()
 
 
+class ThrottledLog:
+    """Warnings about a key, at most one per ``period`` seconds per key, saying how many were held back.
+
+    A flood of bad messages must not fill the disk with one line each. At most
+    ``MAX_KEYS`` keys are told apart (a sender chooses the keys); beyond them,
+    all share one budget.
+    """
+
+    MAX_KEYS = 1024
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self._since: dict[str, tuple[float, int]] = {}  # key -> (when last logged, held back since)
+
+    def warn(self, key: str, message: str) -> None:
+        """Log ``message`` unless one about ``key`` was logged less than ``period`` seconds ago."""
+        if key not in self._since and len(self._since) >= self.MAX_KEYS:
+            key = "(other keys)"
+        now = time.monotonic()
+        last, held = self._since.get(key, (-math.inf, 0))
+        if now - last < self.period:
+            self._since[key] = (last, held + 1)
+            return
+        more = f" (and {held} more on this key in the last {now - last:.1f} s)" if held else ""
+        log.warning("%s%s", message, more)
+        self._since[key] = (now, 0)
+
+    def flush(self, what: str) -> None:
+        """Say, per key, how many ``what`` were held back since its last line (at a process's end)."""
+        for key, (_, held) in self._since.items():
+            if held:
+                log.warning("%d more %s on %s, not logged one by one", held, what, key)
+        self._since.clear()
+
+
 class Node:
     """One process's presence on the platoon network: publishers, subscriptions, counters.
 
@@ -179,6 +219,7 @@ class Node:
         self._declared: list = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._keys_counted: frozenset[str] = frozenset()
+        self._rejections = ThrottledLog(REJECTION_LOG_PERIOD)
 
     def count_rejections_on(self, keys: frozenset[str]) -> None:
         """Also count rejections per key for these keys (a vehicle's in-links, say)."""
@@ -233,7 +274,7 @@ class Node:
         self.counts[f"rejected:{why}"] += 1
         if key in self._keys_counted:
             self.counts[f"rejected on {key}"] += 1
-        log.warning("%s rejected a message on %s (%s): %s", self.role, key, why, detail)
+        self._rejections.warn(key, f"{self.role} rejected a message on {key} ({why}): {detail}")
 
     def serve_recorded(self, has_counters: Callable[[str], bool]) -> None:
         """Answer queries on ``keys.recorded`` (the logger): ``b"1"`` when it has what is asked for.
@@ -262,6 +303,7 @@ class Node:
         times) while the logger answers that it lacks them. With no logger in the
         run nothing is waited for.
         """
+        self._rejections.flush(f"messages {self.role} rejected")
         key, stats = self.keys.stats(self.role), Stats(self.role, dict(self.counts))
         self.put(key, stats)
         if self.role != "logger":  # the logger's own counters are its last word: nobody records them
