@@ -23,7 +23,7 @@ from platoon import versions
 from platoon.core.config import Config
 from platoon.deploy.process_args import exit_with, load_process_config, process_parser, setup_logging
 from platoon.deploy.transport import LivelinessWatch, Recorder, open_node, stop_on_signals
-from platoon.deploy.wire import Keys
+from platoon.deploy.wire import Keys, Stop, WireError, decode
 from platoon_logger.ending import RunEnd
 from platoon_logger.mcap_log import McapLog, Record
 from platoon_logger.rerun_view import write_recording
@@ -44,6 +44,14 @@ WRITER_NICENESS = 5
 def _lower_this_threads_priority() -> None:
     if sys.platform == "linux":  # where a thread id names one thread, not the process
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICENESS)
+
+
+def _is_stop(keys: Keys, record: Record) -> bool:
+    """Whether ``record`` is a well-formed stop message: garbage on the stop key is not one."""
+    try:
+        return isinstance(decode(keys, record.topic, record.data), Stop)
+    except WireError:
+        return False
 
 
 def main(
@@ -90,7 +98,7 @@ def main(
                     mcap_log.write(record)
                     if record.topic.startswith(stats_prefix):
                         end.saw_counters(record.topic[len(stats_prefix) :])
-                    elif record.topic == keys.stop:
+                    elif record.topic == keys.stop and _is_stop(keys, record):
                         end.saw_stop(now)
                 records += batch
                 node.counts["received"] += len(batch)

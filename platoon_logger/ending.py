@@ -7,6 +7,10 @@ process's counters may overtake its leaving, or trail it), or until a grace
 period that grows with the number of processes has run out: seventeen
 processes closing at once on two cores take longer than six. Whatever is
 still missing then is said, never silently dropped.
+
+No single message ends a run: a stop counts only once the plant has also
+finished (its counters are in, or it is gone). A stop from anyone else while
+the plant runs changes nothing, however long it waits.
 """
 
 from __future__ import annotations
@@ -16,7 +20,9 @@ from dataclasses import dataclass, field
 
 __all__ = ["GRACE_BASE", "GRACE_PER_PROCESS", "QUIET", "RunEnd"]
 
-#: Seconds after the stop message the logger waits at most, for a run of no processes...
+#: The role whose stop ends a run.
+PLANT = "plant"
+#: Seconds after the plant finished that the logger waits at most, for a run of no processes...
 GRACE_BASE = 2.0
 #: ... and this much more for each process seen during the run.
 GRACE_PER_PROCESS = 0.25
@@ -36,6 +42,7 @@ class RunEnd:
     seen: set[str] = field(default_factory=set)
     counted: set[str] = field(default_factory=set)
     stopped_at: float | None = None
+    plant_done_at: float | None = None  # when, after the stop, the plant was first seen finished
 
     def saw_alive(self, roles: Set[str]) -> None:
         """Note the roles alive now."""
@@ -64,10 +71,15 @@ class RunEnd:
         return sorted(self.seen - self.counted)
 
     def is_over(self, now: float, alive: Set[str], last_message: float) -> bool:
-        """Whether the run is over: stopped, and either nobody alive is awaited and all is quiet, or
-        the grace has run out."""
+        """Whether the run is over: stopped and the plant finished, then either nobody alive is
+        awaited and all is quiet, or the grace (counted from the plant's finish) has run out."""
         if self.stopped_at is None:
             return False
-        if now - self.stopped_at > self.grace:
+        if PLANT in alive and PLANT not in self.counted:  # it still runs: that stop was not its
+            self.plant_done_at = None
+            return False
+        if self.plant_done_at is None:
+            self.plant_done_at = now
+        if now - self.plant_done_at > self.grace:
             return True
         return not self.awaited(alive) and now - last_message > QUIET

@@ -205,6 +205,7 @@ def _hostile_messages(keys: Keys) -> list[tuple[str, bytes]]:
         (keys.meas(1), msgpack.packb({"v": 1, "k": -4, "t": 0.0, "y": 1.0})),
         (keys.meas(2), b"\x00" * (2 << 20)),
         (keys.est(3), msgpack.packb({"v": 1, "k": 2, "vehicle": 1, "vehicles": [1], "xhat": [0.0] * 3})),
+        (keys.stop, b"\xc1 garbage"),  # once ended the logger's recording, as it went by topic only
     ]
 
 
@@ -252,3 +253,10 @@ def test_hostile_messages_are_rejected_and_change_nothing(fast_config_path, fast
     assert traffic.stats["vehicle-2"].get("rejected:malformed", 0) > 0  # the oversized measurement
     assert traffic.stats["plant"].get("rejected:malformed", 0) > 0  # the forged estimate of vehicle 3
     assert traffic.rejected  # the logger keeps even what it cannot decode
+    assert traffic.last_step == steps  # the garbage stops ended nothing: the plant's stop did
+    # Thousands of rejections, but a line a second per key in the log, each saying how many it held back.
+    assert vehicle_1["rejected"] > 1000
+    lines = [
+        line for line in (tmp_path / "logs" / "vehicle-1.log").read_text().splitlines() if "rejected" in line
+    ]
+    assert 0 < len(lines) < 200 and any("not logged one by one" in line for line in lines), lines

@@ -54,6 +54,7 @@ def test_the_grace_grows_with_the_number_of_processes(processes):
     end.saw_stop(0.0)
     grace = GRACE_BASE + GRACE_PER_PROCESS * processes
     assert end.grace == pytest.approx(grace)
+    assert not end.is_over(now=0.0, alive=end.seen, last_message=0.0)  # no plant here: done at once
     assert not end.is_over(now=grace - 0.01, alive=end.seen, last_message=0.0)
     assert end.is_over(now=grace + 0.01, alive=end.seen, last_message=grace)
     assert len(end.missing()) == processes
@@ -64,3 +65,21 @@ def test_only_the_first_stop_counts():
     end.saw_stop(1.0)
     end.saw_stop(5.0)
     assert end.stopped_at == 1.0
+
+
+def test_a_stop_while_the_plant_runs_ends_nothing_however_long_it_waits():
+    end = _run_end(counted={"vehicle-1", "vehicle-2"})  # a forged stop: the plant has not finished
+    end.saw_stop(10.0)
+    for now in (10.5, 20.0, 1000.0):
+        assert not end.is_over(now=now, alive=ROLES, last_message=0.0)
+    # Then the plant finishes: its counters arrive, and the run ends after a moment of quiet.
+    end.saw_counters("plant")
+    assert not end.is_over(now=1000.1, alive=ROLES, last_message=1000.1)
+    assert end.is_over(now=1000.1 + 2 * QUIET, alive=ROLES, last_message=1000.1)
+
+
+def test_a_plant_that_left_without_its_counters_has_finished_too():
+    end = _run_end(counted={"vehicle-1", "vehicle-2"})
+    end.saw_stop(10.0)
+    assert end.is_over(now=10.0 + 2 * QUIET, alive={"vehicle-1", "vehicle-2"}, last_message=10.0)
+    assert end.missing() == ["plant"]
