@@ -103,7 +103,7 @@ def _load_with_design(args: argparse.Namespace) -> Config:
 
 
 def ensure_gain_book(
-    config: Config, chosen: Path | None, workers: int, progress: Callable[..., None]
+    config: Config, chosen: Path | None, workers: int, progress: Callable[..., None] | None
 ) -> Path:
     """The gain book to use: ``chosen`` as it is (``--gains``), else the default one, kept current.
 
@@ -242,8 +242,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         f"starting {len(plan.vehicles) + 3} processes (router on {endpoint}), "
         f"run {plan.run!r}, pace {plan.pace}"
     )
-    progress = None if args.quiet else _progress("running", args, "step")
-    outcomes = run_processes(plan, out, say=_say, events=events, progress=progress)
+    outcomes = run_processes(plan, out, say=_say, events=events, progress=_progress("running", args, "step"))
     mcap = out / "traffic.mcap"
     if not mcap.is_file():
         _say(f"platoon: error: the logger wrote no {mcap}; see {out / 'logs' / 'logger.log'}")
@@ -309,8 +308,8 @@ def _cmd_fault(args: argparse.Namespace) -> int:
     return 0
 
 
-def _progress(label: str, args: argparse.Namespace, unit: str = "it") -> Callable[..., None]:
-    """Progress with an ETA on stderr, as ``update(done, total, line=None)``; nothing with ``-q``.
+def _progress(label: str, args: argparse.Namespace, unit: str = "it") -> Callable[..., None] | None:
+    """Progress with an ETA on stderr, as ``update(done, total, line=None)``; None with ``-q``.
 
     On a terminal a tqdm bar, with each ``line`` printed above it; elsewhere (a
     log file) each ``line`` and, at every quarter, tqdm's one-line summary.
@@ -335,11 +334,8 @@ def _progress(label: str, args: argparse.Namespace, unit: str = "it") -> Callabl
             meter = tqdm.format_meter(done, total, time.monotonic() - began, prefix=label, unit=unit)
             print(meter, file=sys.stderr, flush=True)
 
-    def quiet(done: int, total: int, line: str | None = None) -> None:
-        pass
-
     if args.quiet:
-        return quiet
+        return None  # and with no one to tell, nothing follows the work for it (platoon up's steps)
     return on_terminal if sys.stderr.isatty() else in_a_log
 
 

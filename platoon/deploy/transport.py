@@ -331,10 +331,11 @@ def confirm_recorded(
 ) -> bool | None:
     """Ask run ``keys``'s logger whether it holds what ``session`` sent: True, False, or None (no logger).
 
-    The query travels behind the session's messages, in order on the same
-    links, so the logger answers after it has received them. With ``role`` it
-    answers whether that process's counters are in; without, any answer is yes.
-    A logger that does not answer within ``timeout`` seconds counts as no.
+    The query leaves after the session's messages. They reach the logger first,
+    but its subscriber callbacks run on threads of their own, so for a role the
+    logger waits a moment (``COUNTER_PATIENCE``) for that role's counters
+    before it says no; a query without a role is answered yes at once. A logger
+    that does not answer within ``timeout`` seconds counts as no.
     """
     selector = keys.recorded if role is None else f"{keys.recorded}?role={role}"
     began = time.monotonic()
