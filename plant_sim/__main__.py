@@ -22,7 +22,7 @@ from platoon.core.config import Config, ConfigError
 from platoon.core.plant import Plant
 from platoon.deploy.process_args import exit_with, load_process_config, process_parser, setup_logging
 from platoon.deploy.scenario import Event, load_scenario
-from platoon.deploy.transport import LivelinessWatch, Node, open_node, stop_on_signals
+from platoon.deploy.transport import NO_FILES, LivelinessWatch, Node, SessionFiles, open_node, stop_on_signals
 from platoon.deploy.wire import Estimate, Fault, Keys, Measurement, Stop, Truth
 
 __all__ = ["main"]
@@ -79,7 +79,14 @@ class EstimateWatch:
 
 
 def main(
-    config: Config, run: str, connect: str, steps: int, pace: str, seed: int, events: Sequence[Event] = ()
+    config: Config,
+    run: str,
+    connect: Sequence[str],
+    steps: int,
+    pace: str,
+    seed: int,
+    events: Sequence[Event] = (),
+    files: SessionFiles = NO_FILES,
 ) -> int:
     """Run the plant for ``steps`` samples; returns the exit status.
 
@@ -98,7 +105,7 @@ def main(
     T = config.platoon.T
     with (
         stop_on_signals() as stop,
-        open_node(keys, "plant", config.zenoh, connect, config.deployment.startup_timeout) as node,
+        open_node(keys, "plant", config.zenoh, connect, config.deployment.startup_timeout, files) as node,
     ):
         watch = LivelinessWatch(node.session, keys)
         estimates = EstimateWatch(node, watch)
@@ -159,4 +166,7 @@ if __name__ == "__main__":
     except ConfigError as error:
         print(f"plant: error: {error}", file=sys.stderr)
         sys.exit(2)
-    exit_with("plant", lambda: main(config, args.run, args.connect, steps, args.pace, seed, events))
+    exit_with(
+        "plant",
+        lambda: main(config, args.run, args.connect, steps, args.pace, seed, events, args.session_files),
+    )

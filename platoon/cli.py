@@ -17,11 +17,18 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
-import zenoh
 from tqdm import tqdm
 
 from platoon import versions
-from platoon.core.config import CONSENSUS, Config, ConfigError, dump_toml, load_config, parse_config
+from platoon.core.config import (
+    CONSENSUS,
+    SECURITY_MODES,
+    Config,
+    ConfigError,
+    dump_toml,
+    load_config,
+    parse_config,
+)
 from platoon.core.errors import PlatoonError
 from platoon.core.estimation import DesignError
 from platoon.core.gainbook import (
@@ -38,14 +45,20 @@ from platoon.core.simulation import PAPER_RHO, predicted_mse, simulate, summariz
 from platoon.core.survivable import check_network, design_network
 from platoon.deploy.compose import render_compose
 from platoon.deploy.launcher import (
-    LaunchError,
     RunPlan,
     free_loopback_port,
     run_processes,
 )
 from platoon.deploy.process_args import LOG_LEVELS, PACES, parse_loss, run_name_argument
 from platoon.deploy.scenario import load_scenario
-from platoon.deploy.transport import LivelinessWatch, zenoh_config
+from platoon.deploy.security import credentials_path, read_manifest, write_secrets
+from platoon.deploy.transport import (
+    LivelinessWatch,
+    SessionFiles,
+    check_endpoints,
+    open_session,
+    zenoh_config,
+)
 from platoon.deploy.wire import FAULT_ACTIONS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import read_metadata, read_records
@@ -209,17 +222,34 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_up(args: argparse.Namespace) -> int:
     config = load_config(args.config)
+    if args.security is not None:
+        config = parse_config({**config.to_dict(), "security": {"mode": args.security}}, str(args.config))
+    check_endpoints(config)
     gains = ensure_gain_book(config, args.gains, args.workers, _progress("designing", args, "scenario"))
     out = Path(args.out or Path("runs") / config.name / "up")
     out.mkdir(parents=True, exist_ok=True)
+    # The processes read the config as run, --security included; the file also documents the run.
+    config_path = out / "config.toml"
+    config_path.write_text(dump_toml(config.to_dict()))
+    run = args.run or config.name
+    mode = config.security.mode
     endpoint = config.zenoh.router
+    if mode == "tls" and endpoint.startswith("tcp/"):
+        endpoint = "tls/" + endpoint.removeprefix("tcp/")  # the same address, over TLS
     head, port = endpoint.rsplit(":", 1)
     if port == "0":  # pick a free loopback port so parallel runs cannot collide
         endpoint = f"{head}:{free_loopback_port()}"
+    secrets = None
+    if mode != "open":
+        secrets = args.secrets or out / "secrets"
+        if args.secrets is not None:
+            read_manifest(args.secrets, config, run, mode)
+        else:
+            write_secrets(secrets, config, run, tls=mode == "tls")
     seed = config.seed if args.seed is None else args.seed
     plan = RunPlan(
-        config_path=str(args.config),
-        run=args.run or config.name,
+        config_path=str(config_path),
+        run=run,
         vehicles=config.network.vehicles,
         listen=endpoint,
         connect=endpoint,
@@ -233,13 +263,15 @@ def _cmd_up(args: argparse.Namespace) -> int:
         scenario=str(args.scenario) if args.scenario else None,
         router_peers=config.zenoh.router_peers,
         log_level=args.log_level,
+        secrets=None if secrets is None else str(secrets),
     )
     events = load_scenario(args.scenario, config) if args.scenario else []
     for loss in args.loss:
         if (loss.src, loss.dst) not in config.links:
             raise ConfigError(f"--loss {loss.src}:{loss.dst}: there is no link {loss.src} -> {loss.dst}")
+    security = "open to anyone who reaches it" if secrets is None else f"{mode}, secrets in {secrets}"
     _say(
-        f"starting {len(plan.vehicles) + 3} processes (router on {endpoint}), "
+        f"starting {len(plan.vehicles) + 3} processes (router on {endpoint}, {security}), "
         f"run {plan.run!r}, pace {plan.pace}"
     )
     outcomes = run_processes(plan, out, say=_say, events=events, progress=_progress("running", args, "step"))
@@ -283,6 +315,16 @@ def _cmd_up(args: argparse.Namespace) -> int:
     return 1 if crashed else 0
 
 
+def _cmd_secrets(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    mode = args.mode or ("auth" if config.security.mode == "open" else config.security.mode)
+    run = args.run or config.name
+    write_secrets(args.out, config, run, tls=mode == "tls")
+    roles = len(config.network.vehicles) + 5
+    print(f"wrote {mode} secrets of run {run!r} for {roles} roles into {args.out}")
+    return 0
+
+
 def _cmd_fault(args: argparse.Namespace) -> int:
     if args.run_dir is not None:
         try:
@@ -290,6 +332,8 @@ def _cmd_fault(args: argparse.Namespace) -> int:
         except (OSError, json.JSONDecodeError):
             raise GainBookError(f"{args.run_dir}: no run.json of a running platoon here") from None
         run_name, endpoint = run["run"], run["endpoint"]
+        if args.credentials is None and "secrets" in run:
+            args.credentials = credentials_path(run["secrets"], "operator")
     elif args.run and args.connect:
         run_name, endpoint = args.run, args.connect
     else:
@@ -297,13 +341,12 @@ def _cmd_fault(args: argparse.Namespace) -> int:
     if not (0 <= args.p <= 1 and 0 <= args.p_bad <= 1):
         raise ConfigError("--p and --p-bad must lie in [0, 1]")
     keys = Keys(run_name)
-    try:
-        with zenoh.open(zenoh_config("client", 500, connect=[endpoint], connect_timeout_ms=3000)) as session:
-            publisher = session.declare_publisher(keys.fault)
-            publisher.put(encode(Fault(args.action, args.src, args.dst, args.p, args.p_bad)))
-            publisher.undeclare()
-    except zenoh.ZError:
-        raise LaunchError(f"no router answers at {endpoint}: is the run still going?") from None
+    files = SessionFiles(credentials=args.credentials)
+    config = zenoh_config("client", 500, connect=[endpoint], connect_timeout_ms=3000, files=files)
+    with open_session(config, [endpoint]) as session:
+        publisher = session.declare_publisher(keys.fault)
+        publisher.put(encode(Fault(args.action, args.src, args.dst, args.p, args.p_bad)))
+        publisher.undeclare()
     print(f"{args.action} {args.src} -> {args.dst} sent to run {run_name!r}")
     return 0
 
@@ -360,11 +403,9 @@ def _replay_onto_zenoh(args: argparse.Namespace, recorded: RecordedRun) -> int:
     if not args.connect:
         raise ConfigError("--zenoh needs --connect ENDPOINT (the router of the live platoon or logger)")
     target = Keys(args.run or recorded.run)
-    try:
-        session = zenoh.open(zenoh_config("client", 500, connect=[args.connect], connect_timeout_ms=5000))
-    except zenoh.ZError:
-        raise LaunchError(f"no router answers at {args.connect}") from None
-    with session:
+    files = SessionFiles(credentials=args.credentials)
+    config = zenoh_config("client", 500, connect=[args.connect], connect_timeout_ms=5000, files=files)
+    with open_session(config, [args.connect]) as session:
         if args.wait_for:
             watch = LivelinessWatch(session, target)
             if not watch.wait_for({args.wait_for}, timeout=30):
@@ -586,8 +627,31 @@ def _parser() -> argparse.ArgumentParser:
         metavar="SRC:DST:P[:P_BAD]",
         help="packet loss on a link: Bernoulli P, or Gilbert-Elliott with P_BAD (repeatable)",
     )
+    up.add_argument(
+        "--security",
+        choices=SECURITY_MODES,
+        help="override [security] mode (default auth: a password per role, access control per key)",
+    )
+    up.add_argument(
+        "--secrets",
+        type=Path,
+        help="use these secrets (platoon secrets) instead of new ones in <out>/secrets",
+    )
     up.add_argument("--workers", **workers)
     up.set_defaults(run_command=_cmd_up)
+
+    secrets = sub.add_parser(
+        "secrets", help="write a run's credentials: a password per role, access control, TLS certificates"
+    )
+    secrets.add_argument("config", help="TOML config file")
+    secrets.add_argument("--out", type=Path, required=True, help="directory to write (replaced: rotation)")
+    secrets.add_argument("--run", type=run_name_argument, help="run name (default: the config's name)")
+    secrets.add_argument(
+        "--mode",
+        choices=SECURITY_MODES[1:],
+        help="auth, or tls for certificates too (default: the config's [security] mode, auth if open)",
+    )
+    secrets.set_defaults(run_command=_cmd_secrets)
 
     fault = sub.add_parser("fault", help="cut or restore a link of a running platoon, or set its packet loss")
     fault.add_argument("action", choices=FAULT_ACTIONS)
@@ -604,6 +668,9 @@ def _parser() -> argparse.ArgumentParser:
         "--run", type=run_name_argument, help="run name (with --connect, instead of --run-dir)"
     )
     fault.add_argument("--connect", help="router endpoint of the run")
+    fault.add_argument(
+        "--credentials", type=Path, help="the operator's file from platoon secrets (default: the run's)"
+    )
     fault.set_defaults(run_command=_cmd_fault)
 
     compose = sub.add_parser("compose", help="print or write the docker-compose.yml of a config")
@@ -645,6 +712,9 @@ def _parser() -> argparse.ArgumentParser:
         "--speed", type=float, default=1.0, help="--zenoh: time scale (0: as fast as possible)"
     )
     replay.add_argument("--wait-for", help="--zenoh: wait for this role's liveliness (e.g. logger) first")
+    replay.add_argument(
+        "--credentials", type=Path, help="--zenoh: the replay role's file from platoon secrets (replay.json5)"
+    )
     replay.set_defaults(run_command=_cmd_replay)
 
     report = sub.add_parser("report", help="plots, summary.json and a one-page report.md of a recorded run")

@@ -17,12 +17,20 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from platoon import versions
 from platoon.core.config import Config
 from platoon.deploy.process_args import exit_with, load_process_config, process_parser, setup_logging
-from platoon.deploy.transport import LivelinessWatch, Recorder, open_node, stop_on_signals
+from platoon.deploy.transport import (
+    NO_FILES,
+    LivelinessWatch,
+    Recorder,
+    SessionFiles,
+    open_node,
+    stop_on_signals,
+)
 from platoon.deploy.wire import Keys, Stop, WireError, decode
 from platoon_logger.ending import RunEnd
 from platoon_logger.mcap_log import McapLog, Record
@@ -58,10 +66,11 @@ def main(
     config: Config,
     config_text: str,
     run: str,
-    connect: str,
+    connect: Sequence[str],
     mcap: Path,
     rrd: Path | None,
     pace: str = "lockstep",
+    files: SessionFiles = NO_FILES,
 ) -> int:
     """Record run ``run`` until it stops; returns the exit status."""
     keys = Keys(run)
@@ -72,7 +81,9 @@ def main(
     try:
         with (
             stop_on_signals() as stop,
-            open_node(keys, "logger", config.zenoh, connect, config.deployment.startup_timeout) as node,
+            open_node(
+                keys, "logger", config.zenoh, connect, config.deployment.startup_timeout, files
+            ) as node,
         ):
             recorder = Recorder()
             stats_prefix = keys.stats("")
@@ -126,5 +137,14 @@ if __name__ == "__main__":
     config = load_process_config(args, "logger")
     exit_with(
         "logger",
-        lambda: main(config, args.config.read_text(), args.run, args.connect, args.mcap, args.rrd, args.pace),
+        lambda: main(
+            config,
+            args.config.read_text(),
+            args.run,
+            args.connect,
+            args.mcap,
+            args.rrd,
+            args.pace,
+            args.session_files,
+        ),
     )

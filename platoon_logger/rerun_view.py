@@ -195,7 +195,7 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
             values.append(float(np.log10(max(np.mean((x - xhat) ** 2), _MSE_FLOOR))))
         switches = sorted({e.k for e in traffic.events if e.vehicle == vehicle and e.is_switch})
         mse = dict(zip(*series[f"mse/vehicle/{vehicle}"], strict=True))
-        last_step = max(last_step, *mse)
+        last_step = max([last_step, *mse])
         marked = [k for k in switches if k in mse]
         if marked:
             series[f"mse/switch/{vehicle}"] = (marked, [mse[k] for k in marked])

@@ -9,6 +9,7 @@ and ends on the plant's stop message, SIGINT or SIGTERM.
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -22,14 +23,22 @@ from platoon.deploy.process_args import (
     process_parser,
     setup_logging,
 )
-from platoon.deploy.transport import LivelinessWatch, open_node, stop_on_signals
+from platoon.deploy.transport import NO_FILES, LivelinessWatch, SessionFiles, open_node, stop_on_signals
 from platoon.deploy.wire import Keys
 from vehicle_agent.agent import VehicleAgent
 
 __all__ = ["main"]
 
 
-def main(config: Config, run: str, vehicle: int, gains: Path, connect: str, pace: str) -> int:
+def main(
+    config: Config,
+    run: str,
+    vehicle: int,
+    gains: Path,
+    connect: Sequence[str],
+    pace: str,
+    files: SessionFiles = NO_FILES,
+) -> int:
     """Run vehicle ``vehicle`` until the plant stops; returns the exit status."""
     book = load_vehicle_gains(gains, vehicle, config.model)
     prior = planned_formation(config)
@@ -38,7 +47,7 @@ def main(config: Config, run: str, vehicle: int, gains: Path, connect: str, pace
     with (
         stop_on_signals() as stop,
         open_node(
-            keys, f"vehicle-{vehicle}", config.zenoh, connect, config.deployment.startup_timeout
+            keys, f"vehicle-{vehicle}", config.zenoh, connect, config.deployment.startup_timeout, files
         ) as node,
     ):
         node.count_rejections_on(
@@ -76,5 +85,6 @@ if __name__ == "__main__":
         print(f"vehicle-{args.id}: error: no vehicle {args.id} in {args.config}", file=sys.stderr)
         sys.exit(2)
     exit_with(
-        f"vehicle-{args.id}", lambda: main(config, args.run, args.id, args.gains, args.connect, args.pace)
+        f"vehicle-{args.id}",
+        lambda: main(config, args.run, args.id, args.gains, args.connect, args.pace, args.session_files),
     )

@@ -25,7 +25,7 @@ survivors. A rejoining vehicle starts from its neighbours' estimates.
 
 Messages it cannot use are counted and logged, never fatal: malformed ones, ones
 from a vehicle that is not a neighbour, steps already done or too far ahead,
-duplicates.
+duplicates. A stop ends the vehicle's run only once the plant has gone too.
 """
 
 from __future__ import annotations
@@ -104,7 +104,7 @@ class VehicleAgent:
         self.scenario = "nominal"
         self.xhat = np.asarray(prior, dtype=float)
         self.k = 0  # last completed step
-        self.stopped = False
+        self._stop_heard = False
         self.nominal = config.network
         self._fleet = frozenset(self.nominal.vehicles)
         self.dead: frozenset[int] = frozenset()
@@ -133,7 +133,7 @@ class VehicleAgent:
             case None:
                 return
             case Stop():
-                self.stopped = True
+                self._stop_heard = True  # in force once the plant has gone (see stopped)
             case Measurement(k=k, y=y):
                 if self._fresh and self.k == 0 and not self._measurements:
                     self.k = k - 1  # joining a running platoon: its first step is ours
@@ -162,6 +162,11 @@ class VehicleAgent:
                 self._faults.append(message)  # applied when its step comes (see _send)
             case _:
                 self.node.reject(key, "unexpected", type(message).__name__)
+
+    @property
+    def stopped(self) -> bool:
+        """The plant said stop and has finished: no single message, from anyone, ends a vehicle's run."""
+        return self._stop_heard and "plant" not in self.watch.roles()
 
     def _in_window(self, key: str, k: int) -> bool:
         if k <= self.k:

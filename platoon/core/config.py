@@ -28,10 +28,14 @@ from platoon.core.model import VehicleModel
 #: Consensus weights a design may use: the network's average, one optimised W for all
 #: targets, one per target (see platoon.core.h2).
 CONSENSUS = ("average", "shared", "per-target")
+#: How closed the bus is: ``open`` (anyone who reaches the router), ``auth`` (a password per
+#: role and access control per key), ``tls`` (auth over mutual TLS, certificate per role).
+SECURITY_MODES = ("open", "auth", "tls")
 
 __all__ = [
     "CONSENSUS",
     "SCHEMA",
+    "SECURITY_MODES",
     "TOP_LEVEL",
     "Config",
     "ConfigError",
@@ -43,6 +47,7 @@ __all__ = [
     "Key",
     "LinkLoss",
     "PlatoonSettings",
+    "SecuritySettings",
     "SimulationSettings",
     "ZenohSettings",
     "dump_toml",
@@ -56,7 +61,10 @@ class ConfigError(PlatoonError, ValueError):
 
 
 _REQUIRED = object()
-_ENDPOINT = re.compile(r"(tcp|udp|tls|quic)/[^:/]+:\d{1,5}")
+#: Only the shape ``<protocol>/<address>``: Zenoh itself validates an endpoint when a session
+#: is configured with it (platoon.deploy.transport.check_endpoints), so every protocol it
+#: supports (``tcp/[::1]:7447``, ``unixsock-stream//tmp/r.sock``...) works.
+_ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/\S+")
 
 
 @dataclass(frozen=True)
@@ -213,6 +221,14 @@ class ZenohSettings:
     mode: str
     lease_ms: int
     router_peers: tuple[str, ...]
+    config: str  # a Zenoh JSON5 config file the platoon's own keys are laid over ("" for none)
+
+
+@dataclass(frozen=True)
+class SecuritySettings:
+    """How closed the bus is (one of :data:`SECURITY_MODES`); see platoon.deploy.security."""
+
+    mode: str
 
 
 @dataclass(frozen=True)
@@ -260,6 +276,7 @@ class Config:
     design: DesignSettings
     simulation: SimulationSettings
     zenoh: ZenohSettings
+    security: SecuritySettings
     deployment: DeploymentSettings
     faults: FaultSettings
 
@@ -286,6 +303,7 @@ class Config:
             "design": asdict(self.design),
             "simulation": asdict(self.simulation),
             "zenoh": {**asdict(self.zenoh), "router_peers": list(self.zenoh.router_peers)},
+            "security": asdict(self.security),
             "deployment": asdict(self.deployment),
             "faults": {
                 "silence_steps": self.faults.silence_steps,
@@ -455,7 +473,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
             str,
             "tcp/127.0.0.1:0",
             lambda v: _ENDPOINT.fullmatch(v) is not None,
-            "must be an endpoint like 'tcp/127.0.0.1:7447'",
+            "must be a Zenoh endpoint like 'tcp/127.0.0.1:7447'",
             doc="the router's endpoint (port 0: `platoon up` picks a free one)",
         ),
         "mode": Key(
@@ -478,8 +496,28 @@ SCHEMA: dict[str, dict[str, Key]] = {
             list,
             [],
             lambda v: all(isinstance(e, str) and _ENDPOINT.fullmatch(e) for e in v),
-            "must be a list of endpoints like 'tcp/10.0.0.2:7447'",
+            "must be a list of Zenoh endpoints like 'tcp/10.0.0.2:7447'",
             doc="other hosts' routers this run's router connects to",
+        ),
+        "config": Key(
+            str,
+            "",
+            doc=(
+                "a Zenoh JSON5 config file every process starts from (`--zenoh-config` or `ZENOH_CONFIG`"
+                " take precedence); mode, endpoints, scouting and lease are the platoon's"
+            ),
+        ),
+    },
+    "security": {
+        "mode": Key(
+            str,
+            "auth",
+            lambda v: v in SECURITY_MODES,
+            "must be 'open', 'auth' or 'tls'",
+            doc=(
+                "`auth`: a password per role and per-key access control at the router; `tls`: the same"
+                " over mutual TLS; `open`: anyone who reaches the router takes part"
+            ),
         ),
     },
     "deployment": {
@@ -609,6 +647,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
         zenoh=ZenohSettings(
             **{**sections["zenoh"], "router_peers": tuple(sections["zenoh"]["router_peers"])}
         ),
+        security=SecuritySettings(**sections["security"]),
         deployment=DeploymentSettings(**sections["deployment"]),
         faults=FaultSettings(
             silence_steps=sections["faults"]["silence_steps"],
@@ -620,6 +659,11 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
             ),
         ),
     )
+    if config.security.mode != "open" and config.zenoh.mode == "peer":
+        raise ConfigError(
+            f"{source}: [security] mode '{config.security.mode}' needs [zenoh] mode 'client': peers talk"
+            " to each other directly, past the router's access control"
+        )
     for loss in config.faults.loss:
         if (loss.src, loss.dst) not in links:
             raise ConfigError(f"{source}: [faults] loss on {loss.src} -> {loss.dst}, which is not a link")

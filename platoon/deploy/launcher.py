@@ -27,7 +27,8 @@ import zenoh
 from platoon.core.errors import PlatoonError
 from platoon.core.threads import child_environment
 from platoon.deploy.scenario import Event
-from platoon.deploy.transport import zenoh_config
+from platoon.deploy.security import credentials_path
+from platoon.deploy.transport import SessionFiles, open_session, zenoh_config
 from platoon.deploy.wire import Keys
 
 __all__ = [
@@ -83,6 +84,17 @@ class RunPlan:
     scenario: str | None = None  # timed events; the plant plays the link events at their exact step
     router_peers: tuple[str, ...] = ()  # other hosts' routers
     log_level: str = "INFO"  # of the plant, the vehicles and the logger
+    secrets: str | None = None  # directory of the roles' credentials (platoon secrets); None: open
+
+    def credentials(self, role: str) -> list[str]:
+        """``--credentials FILE`` for ``role``'s command, when the run has secrets."""
+        return [] if self.secrets is None else ["--credentials", str(credentials_path(self.secrets, role))]
+
+    def session_files(self, role: str) -> SessionFiles:
+        """What a session of the launcher itself opens with (as ``role``)."""
+        return SessionFiles(
+            credentials=None if self.secrets is None else credentials_path(self.secrets, role)
+        )
 
 
 def process_commands(plan: RunPlan) -> dict[str, list[str]]:
@@ -99,6 +111,7 @@ def process_commands(plan: RunPlan) -> dict[str, list[str]]:
             "--lease-ms",
             str(plan.lease_ms),
             *[argument for peer in plan.router_peers for argument in ("--connect", peer)],
+            *plan.credentials("router"),
         ],
         "logger": [
             "-m",
@@ -108,13 +121,16 @@ def process_commands(plan: RunPlan) -> dict[str, list[str]]:
             f"{plan.out}/traffic.mcap",
             "--rrd",
             f"{plan.out}/traffic.rrd",
+            *plan.credentials("logger"),
         ],
     }
     losses = [argument for loss in plan.losses for argument in ("--loss", loss)]
     for vehicle in plan.vehicles:
         vehicle_arguments = ["--id", str(vehicle), "--gains", plan.gains, *losses]
+        vehicle_arguments += plan.credentials(f"vehicle-{vehicle}")
         commands[f"vehicle-{vehicle}"] = ["-m", "vehicle_agent", *common, *vehicle_arguments]
     commands["plant"] = ["-m", "plant_sim", *common, "--steps", str(plan.steps), "--seed", str(plan.seed)]
+    commands["plant"] += plan.credentials("plant")
     if plan.scenario is not None:
         commands["plant"] += ["--scenario", plan.scenario]
     return commands
@@ -173,7 +189,10 @@ class _EventPlayer:
         self._events = [event for event in events if event.vehicle is not None]
         self._say = say
         self._keys = Keys(plan.run)
-        self._session = zenoh.open(zenoh_config("client", plan.lease_ms, connect=[plan.connect]))
+        config = zenoh_config(
+            "client", plan.lease_ms, connect=[plan.connect], files=plan.session_files("operator")
+        )
+        self._session = open_session(config, [plan.connect])
         self.step = 0
         self._truth = self._session.declare_subscriber(self._keys.truth, self._on_truth)
         self.hung: set[str] = set()  # roles this player stopped and did not continue
@@ -255,6 +274,8 @@ def run_processes(
         pids = {role: process.pid for role, process in processes.items()}
         (out / "processes.json").write_text(json.dumps(pids, indent=2) + "\n")
         run = {"run": plan.run, "endpoint": plan.connect, "pace": plan.pace, "steps": plan.steps}
+        if plan.secrets is not None:  # for `platoon fault --run-dir`, which speaks as the operator
+            run["secrets"] = str(Path(plan.secrets).resolve())
         (out / "run.json").write_text(json.dumps(run, indent=2) + "\n")
         say("processes: " + ", ".join(f"{role}={pid}" for role, pid in pids.items()))
         while processes["plant"].poll() is None and not interrupted:

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
 
 from platoon.core.config import Config, ConfigError, LinkLoss, load_config
 from platoon.core.errors import PlatoonError
+from platoon.deploy.transport import SessionFiles, check_endpoints
 from platoon.deploy.wire import validate_run_name
 
 __all__ = [
@@ -25,6 +27,8 @@ __all__ = [
     "parse_loss",
     "process_parser",
     "run_name_argument",
+    "session_arguments",
+    "session_files",
     "setup_logging",
 ]
 
@@ -57,13 +61,31 @@ def parse_loss(text: str) -> LinkLoss:
     return LinkLoss(src, dst, p, p_bad)
 
 
+def session_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--zenoh-config FILE`` and ``--credentials FILE``, as every process and the router take them."""
+    parser.add_argument(
+        "--zenoh-config",
+        type=Path,
+        help="Zenoh JSON5 config to start from (default: $ZENOH_CONFIG, else [zenoh] config)",
+    )
+    parser.add_argument(
+        "--credentials", type=Path, help="this role's file from `platoon secrets` (auth and tls modes)"
+    )
+
+
 def process_parser(description: str) -> argparse.ArgumentParser:
-    """A parser with ``--config``, ``--run``, ``--connect`` and ``--pace``."""
+    """A parser with ``--config``, ``--run``, ``--connect``, ``--pace`` and the session's files."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--config", type=Path, required=True, help="TOML config file")
     parser.add_argument("--run", type=run_name_argument, required=True, help="run name (part of every key)")
-    parser.add_argument("--connect", help="router endpoint (default: [zenoh] router of the config)")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="router endpoint (repeatable; default: [zenoh] router of the config)",
+    )
     parser.add_argument("--pace", choices=PACES, default="lockstep")
+    session_arguments(parser)
     parser.add_argument(
         "--log-level",
         choices=LOG_LEVELS,
@@ -74,15 +96,38 @@ def process_parser(description: str) -> argparse.ArgumentParser:
 
 
 def load_process_config(args: argparse.Namespace, role: str) -> Config:
-    """Load ``args.config`` or exit with status 2 and one line naming the mistake."""
+    """Load ``args.config`` (and check its endpoints and security) or exit with status 2 and one line.
+
+    Sets ``args.connect`` to the config's router when none was given, and
+    ``args.session_files`` to the process's :class:`SessionFiles`.
+    """
     try:
         config = load_config(args.config)
+        check_endpoints(config)
+        args.session_files = session_files(args, config, role)
     except ConfigError as error:
         print(f"{role}: error: {error}", file=sys.stderr)
         sys.exit(2)
     if args.connect is None:
-        args.connect = config.zenoh.router
+        args.connect = [config.zenoh.router]
     return config
+
+
+def session_files(args: argparse.Namespace, config: Config, role: str) -> SessionFiles:
+    """The Zenoh config (``--zenoh-config``, else ``$ZENOH_CONFIG``, else ``[zenoh] config``) and credentials.
+
+    Raises
+    ------
+    ConfigError
+        The config's security mode asks for credentials and none were given.
+    """
+    base = args.zenoh_config or os.environ.get("ZENOH_CONFIG") or config.zenoh.config or None
+    if config.security.mode != "open" and args.credentials is None:
+        raise ConfigError(
+            f"[security] mode is '{config.security.mode}': {role} needs --credentials FILE (its file from"
+            " `platoon secrets CONFIG --out DIR`), or set mode = 'open'"
+        )
+    return SessionFiles(Path(base) if base else None, args.credentials)
 
 
 def setup_logging(role: str, level: str = "INFO") -> None:

@@ -17,22 +17,28 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
-from platoon.core.config import ZenohSettings
+from platoon.core.config import Config, ConfigError, ZenohSettings
 from platoon.core.errors import PlatoonError
 from platoon.deploy.wire import ENCODING, Keys, Message, Stats, WireError, decode, encode
 
 __all__ = [
     "CLIENT_RUNTIME",
+    "NO_FILES",
     "LivelinessWatch",
     "Node",
     "Recorder",
+    "SessionFiles",
     "ThrottledLog",
     "TransportError",
+    "check_endpoints",
     "confirm_recorded",
     "open_node",
+    "open_session",
     "process_session_config",
     "stop_on_signals",
     "zenoh_config",
@@ -64,41 +70,167 @@ CLIENT_RUNTIME = (
 )
 
 
+@dataclass(frozen=True)
+class SessionFiles:
+    """The files a session's Zenoh config is read from, beside the platoon's own keys.
+
+    ``zenoh_config`` is a Zenoh JSON5 config file to start from (tuning,
+    buffers, interceptors: anything Zenoh takes); ``credentials`` is a role's
+    file from ``platoon secrets`` (JSON), whose keys are laid over it. The
+    platoon's own keys (mode, endpoints, scouting, lease) are laid over both.
+    """
+
+    zenoh_config: Path | None = None
+    credentials: Path | None = None
+
+
+#: A session configured by the platoon's own keys alone.
+NO_FILES = SessionFiles()
+
+#: Keys of a credentials file that name other files: a relative path is taken from the file's
+#: directory, so a secrets directory works wherever it is mounted (a container's /run/secrets).
+_FILE_KEYS = frozenset(
+    {
+        "dictionary_file",
+        "root_ca_certificate",
+        "listen_private_key",
+        "listen_certificate",
+        "connect_private_key",
+        "connect_certificate",
+    }
+)
+
+
 def zenoh_config(
     mode: str,
     lease_ms: int,
-    listen: list[str] | None = None,
-    connect: list[str] | None = None,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
     connect_timeout_ms: int = 0,
+    files: SessionFiles = NO_FILES,
 ) -> zenoh.Config:
     """A Zenoh config with explicit endpoints, no multicast scouting and the given lease.
 
-    ``connect_timeout_ms`` keeps retrying the connect endpoints that long (a
-    container may start before its router listens); 0 tries once.
+    It starts from ``files`` (see :class:`SessionFiles`). ``connect_timeout_ms``
+    keeps retrying the connect endpoints that long (a container may start
+    before its router listens); 0 tries once.
+
+    Raises
+    ------
+    ConfigError
+        A file that cannot be read or that Zenoh refuses, or an endpoint Zenoh refuses.
     """
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("listen/endpoints", json.dumps(listen or []))
-    config.insert_json5("connect/endpoints", json.dumps(connect or []))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("transport/link/tx/lease", str(lease_ms))
+    config = _read_zenoh_file(files.zenoh_config) if files.zenoh_config else zenoh.Config()
+    if files.credentials is not None:
+        _lay_over(config, _read_credentials(files.credentials), files.credentials)
+    _insert(config, "mode", mode)
+    _insert(config, "listen/endpoints", list(listen))
+    _insert(config, "connect/endpoints", list(connect))
+    _insert(config, "scouting/multicast/enabled", False)
+    _insert(config, "transport/link/tx/lease", lease_ms)
     if connect and connect_timeout_ms:
-        config.insert_json5("connect/timeout_ms", str(connect_timeout_ms))
+        _insert(config, "connect/timeout_ms", connect_timeout_ms)
     return config
 
 
+def check_endpoints(config: Config) -> None:
+    """Let Zenoh validate the config's router endpoints (any protocol Zenoh supports).
+
+    Raises
+    ------
+    ConfigError
+        Naming the endpoint and Zenoh's reason.
+    """
+    for endpoint in (config.zenoh.router, *config.zenoh.router_peers):
+        try:
+            zenoh.Config().insert_json5("connect/endpoints", json.dumps([endpoint]))
+        except zenoh.ZError as error:
+            reason = _zenoh_reason(error)
+            raise ConfigError(f"[zenoh] {endpoint!r} is not a Zenoh endpoint: {reason}") from None
+
+
+def _zenoh_reason(error: zenoh.ZError) -> str:
+    """Zenoh's message without the Rust source location it appends."""
+    text = str(error)
+    if 'msg: "' in text:
+        text = text.split('msg: "', 1)[1].split('"', 1)[0]
+    return text.split(" at /", 1)[0].strip()
+
+
+def _insert(config: zenoh.Config, key: str, value: object) -> None:
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as error:
+        raise ConfigError(f"Zenoh refuses {key} = {json.dumps(value)[:80]}: {_zenoh_reason(error)}") from None
+
+
+def _read_zenoh_file(path: Path) -> zenoh.Config:
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as error:
+        raise ConfigError(f"{path}: not a Zenoh config: {_zenoh_reason(error)}") from None
+
+
+def _read_credentials(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except OSError as error:
+        raise ConfigError(f"{path}: cannot read the credentials: {error.strerror}") from None
+    except json.JSONDecodeError as error:
+        raise ConfigError(
+            f"{path}: credentials must be JSON, as `platoon secrets` writes them: {error}"
+        ) from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: credentials must be a JSON object")
+    return data
+
+
+def _lay_over(config: zenoh.Config, data: dict, source: Path, prefix: str = "") -> None:
+    """Insert every leaf of ``data`` into ``config`` (lists whole), at its path of keys."""
+    for key, value in data.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict):
+            _lay_over(config, value, source, path + "/")
+            continue
+        if key in _FILE_KEYS and isinstance(value, str) and not Path(value).is_absolute():
+            value = str(source.parent / value)
+        try:
+            config.insert_json5(path, json.dumps(value))
+        except zenoh.ZError as error:
+            raise ConfigError(f"{source}: Zenoh refuses {path}: {_zenoh_reason(error)}") from None
+
+
 def process_session_config(
-    mode: str, lease_ms: int, router: str, connect_timeout_ms: int = 0
+    mode: str,
+    lease_ms: int,
+    routers: Sequence[str],
+    connect_timeout_ms: int = 0,
+    files: SessionFiles = NO_FILES,
 ) -> zenoh.Config:
-    """The session of a platoon process: a client of the router at ``router``, or a peer.
+    """The session of a platoon process: a client of the router at ``routers``, or a peer.
 
     A peer listens on a free loopback port too, so the others can reach it
     directly instead of through the router.
     """
-    listen = ["tcp/127.0.0.1:0"] if mode == "peer" else None
-    return zenoh_config(
-        mode, lease_ms, listen=listen, connect=[router], connect_timeout_ms=connect_timeout_ms
-    )
+    listen = ["tcp/127.0.0.1:0"] if mode == "peer" else []
+    return zenoh_config(mode, lease_ms, listen, routers, connect_timeout_ms, files)
+
+
+def open_session(config: zenoh.Config, routers: Sequence[str]) -> zenoh.Session:
+    """Open a session, or say in one line why the router at ``routers`` would not have it.
+
+    Raises
+    ------
+    TransportError
+        No router answered, or the router refused the session (credentials, certificate).
+    """
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError:
+        raise TransportError(
+            f"cannot open a session with the router at {', '.join(routers)}: it is not there, or it"
+            " refused this session's credentials or certificate (see its log)"
+        ) from None
 
 
 class Recorder:
@@ -353,7 +485,14 @@ class TransportError(PlatoonError, RuntimeError):
 
 
 @contextmanager
-def open_node(keys: Keys, role: str, settings: ZenohSettings, connect: str, timeout: float) -> Iterator[Node]:
+def open_node(
+    keys: Keys,
+    role: str,
+    settings: ZenohSettings,
+    connect: Sequence[str],
+    timeout: float,
+    files: SessionFiles = NO_FILES,
+) -> Iterator[Node]:
     """Open a session to the router at ``connect`` for ``role``; publish stats and clean up after.
 
     The session is opened here, inside the running process: Zenoh does not
@@ -366,16 +505,12 @@ def open_node(keys: Keys, role: str, settings: ZenohSettings, connect: str, time
     Raises
     ------
     TransportError
-        No router answered at ``connect`` in time.
+        No router answered at ``connect`` in time, or it refused the session.
     """
     if settings.mode == "client":
         os.environ.setdefault("ZENOH_RUNTIME", CLIENT_RUNTIME)
-    config = process_session_config(settings.mode, settings.lease_ms, connect, int(timeout * 1000))
-    try:
-        session = zenoh.open(config)
-    except zenoh.ZError as error:
-        raise TransportError(f"cannot reach the router at {connect}: {str(error).split(' at ')[0]}") from None
-    with session:
+    config = process_session_config(settings.mode, settings.lease_ms, connect, int(timeout * 1000), files)
+    with open_session(config, connect) as session:
         node = Node(session, keys, role)
         try:
             yield node
