@@ -57,7 +57,10 @@ class RunTraffic:
     events : list of Topology
         Every topology switch, in the order logged.
     last_step : int or None
-        Step of the plant's stop message, if it was recorded.
+        Step of the plant's stop message, if it was recorded: the last stop
+        before the plant's counters (the plant sends them right after its stop;
+        a stop from anyone else, before or after, does not move it), or the
+        last stop of all when the plant's counters are not in the log.
     """
 
     truth: dict[int, np.ndarray] = field(default_factory=dict)
@@ -72,6 +75,7 @@ class RunTraffic:
     gaps: Counter = field(default_factory=Counter)
     events: list[Topology] = field(default_factory=list)
     last_step: int | None = None
+    _plant_finished: bool = field(default=False, repr=False)
 
     @classmethod
     def from_records(
@@ -106,7 +110,8 @@ class RunTraffic:
                 self.gaps[record.topic] += 1
             case Stats(role=role, counts=counts):
                 self.stats[role] = counts
-            case Stop(k=k):
+                self._plant_finished |= role == "plant"
+            case Stop(k=k) if not self._plant_finished:
                 self.last_step = k
             case Topology():
                 self.events.append(message)

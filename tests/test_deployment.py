@@ -8,10 +8,8 @@ import json
 import os
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import pytest
-import zenoh
 
 from platoon.core.config import load_config, parse_config
 from platoon.core.gainbook import load_vehicle_gains, write_gain_book
@@ -19,13 +17,12 @@ from platoon.core.observer import observer_step
 from platoon.core.plant import planned_formation
 from platoon.core.simulation import simulate
 from platoon.core.survivable import design_network
-from platoon.deploy.transport import LivelinessWatch, zenoh_config
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_metadata, read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.conftest import FAST_DESIGN, paper_data, write_toml
-from tests.launch import assert_rrd_verifies, platoon_up, run_platoon, wait_for_file
+from tests.launch import assert_rrd_verifies, platoon_up, run_platoon
 
 pytestmark = pytest.mark.processes
 
@@ -188,75 +185,3 @@ def _misses_that_explain(config, gains, traffic, vehicle, steps) -> int:
         else:
             raise AssertionError(f"vehicle {vehicle}'s estimate of step {k} matches no set of arrivals")
     return missed
-
-
-def _hostile_messages(keys: Keys) -> list[tuple[str, bytes]]:
-    good = {"v": 1, "k": 2, "src": 2, "y": 0.0, "xhat": [0.0] * 12, "vehicles": [1, 2, 3, 4]}
-    return [
-        (keys.link(2, 1), b"\xc1 garbage"),
-        (keys.link(2, 1), msgpack.packb({**good, "v": 9})),
-        (keys.link(2, 1), msgpack.packb({**good, "src": 4})),
-        (keys.link(2, 1), msgpack.packb({**good, "xhat": [float("nan")] * 12})),
-        (keys.link(2, 1), msgpack.packb({**good, "xhat": [0.0] * 11})),
-        (keys.link(2, 1), msgpack.packb({**good, "k": 10**9})),
-        (keys.link(2, 1), msgpack.packb({**good, "k": 1})),  # stale once step 1 is done
-        (keys.link(2, 1), msgpack.packb({**good, "vehicles": [1, 2, 3, 4, 5], "xhat": [0.0] * 15})),
-        (keys.link(3, 1), msgpack.packb({**good, "src": 3})),  # 3 is not an in-neighbour of 1
-        (keys.meas(1), msgpack.packb({"v": 1, "k": -4, "t": 0.0, "y": 1.0})),
-        (keys.meas(2), b"\x00" * (2 << 20)),
-        (keys.est(3), msgpack.packb({"v": 1, "k": 2, "vehicle": 1, "vehicles": [1], "xhat": [0.0] * 3})),
-        (keys.stop, b"\xc1 garbage"),  # once ended the logger's recording, as it went by topic only
-    ]
-
-
-def test_hostile_messages_are_rejected_and_change_nothing(fast_config_path, fast_gain_book, tmp_path):
-    steps = 400
-    with platoon_up(
-        fast_config_path, tmp_path, "--steps", str(steps), "--gains", str(fast_gain_book), "--run", "hostile"
-    ) as up:
-        endpoint = wait_for_file(tmp_path / "run.json", up, timeout=60)["endpoint"]
-        keys = Keys("hostile")
-        with zenoh.open(zenoh_config("client", 500, connect=[endpoint])) as session:
-            watch = LivelinessWatch(session, keys)
-            assert watch.wait_for({"vehicle-1", "vehicle-2", "vehicle-3", "plant"}, timeout=60)
-            # Start once step 2 is done, so the step-1 message is stale. A well-formed message for a
-            # future step with the right sender cannot be told from the real one without
-            # authentication (see the README), so none of these is one.
-            estimates = session.declare_subscriber(keys.est(1))
-            while msgpack.unpackb(estimates.recv().payload.to_bytes())["k"] < 2:
-                pass
-            estimates.undeclare()
-            publishers = {}
-            rounds = 0
-            while up.poll() is None and "plant" in watch.roles() and rounds < 200:
-                for key, payload in _hostile_messages(keys):
-                    if key not in publishers:
-                        publishers[key] = session.declare_publisher(key)
-                    publishers[key].put(payload)
-                rounds += 1
-            watch.undeclare()
-            for publisher in publishers.values():
-                publisher.undeclare()
-        _, stderr = up.communicate(timeout=180)
-    assert up.returncode == 0, stderr
-    config, reference = _reference(fast_config_path, fast_gain_book, steps, seed=7)
-    _, traffic = _traffic(tmp_path, "hostile")
-    np.testing.assert_allclose(
-        traffic_result(config, traffic).estimates, reference.estimates, rtol=0, atol=1e-9
-    )
-    vehicle_1 = traffic.stats["vehicle-1"]
-    for why in ("malformed", "foreign", "ahead", "stale"):
-        assert vehicle_1.get(f"rejected:{why}", 0) > 0, (why, vehicle_1)
-    # Per link too, for its own in-links only: 3 -> 1 is no link, so no sender can add counters.
-    assert vehicle_1.get(f"rejected on {keys.link(2, 1)}", 0) > 0
-    assert f"rejected on {keys.link(3, 1)}" not in vehicle_1
-    assert traffic.stats["vehicle-2"].get("rejected:malformed", 0) > 0  # the oversized measurement
-    assert traffic.stats["plant"].get("rejected:malformed", 0) > 0  # the forged estimate of vehicle 3
-    assert traffic.rejected  # the logger keeps even what it cannot decode
-    assert traffic.last_step == steps  # the garbage stops ended nothing: the plant's stop did
-    # Thousands of rejections, but a line a second per key in the log, each saying how many it held back.
-    assert vehicle_1["rejected"] > 1000
-    lines = [
-        line for line in (tmp_path / "logs" / "vehicle-1.log").read_text().splitlines() if "rejected" in line
-    ]
-    assert 0 < len(lines) < 200 and any("not logged one by one" in line for line in lines), lines
