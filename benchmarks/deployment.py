@@ -6,7 +6,11 @@ Every row runs in both Zenoh modes of ``[zenoh] mode``: ``client`` (every
 message through the router, the default) and ``peer`` (processes on one host
 talk directly, the router only introduces them). Everything runs on loopback in
 this one run, so the ratios between the rows are what to read on a shared
-machine: medians over ``--repeats`` runs.
+machine: medians over ``--repeats`` runs. Those rows run an ``open`` bus; the
+4-vehicle client run also runs with ``[security] mode`` ``auth`` (a password
+per role, access control at the router) and ``tls`` (the same over mutual
+TLS), and the table ends with their steps/s over the open run's: the cost of
+security.
 Step latency is, per step, the time from the logger receiving the step's first
 measurement to it receiving the last vehicle's estimate of that step. The raw
 round trip runs on Zenoh's default thread pools; the platoon's clients run
@@ -45,6 +49,9 @@ from platoon.deploy.launcher import free_loopback_port  # noqa: E402
 from platoon.deploy.transport import process_session_config, zenoh_config  # noqa: E402
 from platoon_logger.mcap_log import read_records  # noqa: E402
 from tests.conftest import write_toml  # noqa: E402
+
+#: The secured modes measured beside ``open``.
+SECURED = ("auth", "tls")
 
 
 def _echo(connection: Connection, core: int, round_trips: int) -> None:
@@ -123,17 +130,18 @@ def zenoh_ping_pong(mode: str, round_trips: int = 2000, payload: int = 505) -> d
     return {"p50_us": float(np.percentile(times, 50)), "p99_us": float(np.percentile(times, 99))}
 
 
-def make_config(directory: Path, n: int, mode: str = "client") -> Path:
-    """The paper's config with ``n`` vehicles and Zenoh ``mode`` (client: through the router)."""
+def make_config(directory: Path, n: int, mode: str = "client", security: str = "open") -> Path:
+    """The paper's config with ``n`` vehicles, Zenoh ``mode`` (client: via the router), ``security``."""
     data = load_config(REPO / "configs" / "paper.toml").to_dict()
     data["name"] = f"bench{n}"
     data["zenoh"]["mode"] = mode
+    data["security"]["mode"] = security
     data["platoon"]["vehicles"] = n
     data["network"]["links"] = ring_with_chords(n) if n > 4 else data["network"]["links"]
     data["design"].update(method="h2")  # the default design, fast at any size
-    path = write_toml(directory / f"bench{n}-{mode}.toml", data)
+    path = write_toml(directory / f"bench{n}-{mode}-{security}.toml", data)
     config, gains = parse_config(data), directory / f"gains{n}"
-    if not is_current(config, gains):  # shared by both modes
+    if not is_current(config, gains):  # shared by every mode
         write_gain_book(config, gains, only=["nominal"])
     return path
 
@@ -202,19 +210,30 @@ def main(steps: int, repeats: int, out: Path) -> dict:
     }
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
-        configs = {(n, mode): make_config(scratch, n, mode) for n in (4, 8) for mode in modes}
+        # Row name -> (config, vehicles, Zenoh mode): open rows in both modes, then the secured ones.
+        configs = {
+            f"lockstep-{n}-{mode}": (make_config(scratch, n, mode), n, mode) for n in (4, 8) for mode in modes
+        }
+        for security in SECURED:
+            configs[f"lockstep-4-client-{security}"] = (
+                make_config(scratch, 4, "client", security),
+                4,
+                "client",
+            )
         for _ in range(repeats):
             for cores, across in (("one_core", False), ("two_cores", True)):
                 results["wake_round_trip_us"][cores].append(wake_round_trip(across))
             for mode in modes:
                 results["zenoh_round_trip"][mode].append(zenoh_ping_pong(mode))
-            for (n, mode), config in configs.items():
+            for name, (config, n, mode) in configs.items():
                 run = run_once(config, scratch / f"gains{n}", scratch / f"run{n}", steps, "lockstep")
-                results["runs"].setdefault(f"lockstep-{n}-{mode}", []).append(run)
-            realtime = run_once(configs[4, "client"], scratch / "gains4", scratch / "rt4", 100, "realtime")
+                results["runs"].setdefault(name, []).append({**run, "zenoh_mode": mode})
+            realtime = run_once(
+                configs["lockstep-4-client"][0], scratch / "gains4", scratch / "rt4", 100, "realtime"
+            )
             results["runs"].setdefault("realtime-4-client", []).append(realtime)
     median = {
-        name: {key: statistics.median(r[key] for r in runs) for key in runs[0]}
+        name: {key: statistics.median(r[key] for r in runs) for key in runs[0] if key != "zenoh_mode"}
         for name, runs in results["runs"].items()
     }
     ping = {
@@ -242,12 +261,22 @@ def main(steps: int, repeats: int, out: Path) -> dict:
     for name, row in median.items():
         # A lockstep step's duration in raw round trips of its mode: what carries over between
         # machines (a realtime step lasts T whatever the machine).
-        ratio = 1e6 / row["steps_per_s"] / ping[name.rsplit("-", 1)[1]]["p50_us"]
+        mode = results["runs"][name][0].get("zenoh_mode", "client")
+        ratio = 1e6 / row["steps_per_s"] / ping[mode]["p50_us"]
         print(
             f"{name:<18} {row['steps_per_s']:8.0f} {row['latency_p50_ms']:8.2f} {row['latency_p99_ms']:8.2f} "
             f"{row['missed']:7.0f} {row['late']:5.0f} {row['stolen_percent']:6.1f}%  "
             + (f"{ratio:6.1f}" if name.startswith("lockstep") else "")
         )
+    open_rate = median["lockstep-4-client"]["steps_per_s"]
+    cost = {
+        security: median[f"lockstep-4-client-{security}"]["steps_per_s"] / open_rate for security in SECURED
+    }
+    results["security_over_open"] = cost
+    print(
+        "security, 4 vehicles lockstep, steps/s over open: "
+        + ", ".join(f"{security} {ratio:.2f}" for security, ratio in cost.items())
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {out}")

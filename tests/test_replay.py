@@ -21,6 +21,7 @@ import rerun
 from mcap.reader import make_reader
 
 from platoon.deploy.launcher import free_loopback_port, listens
+from platoon.deploy.security import credentials_path, write_secrets
 from platoon.deploy.wire import Keys
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import Record, read_records
@@ -65,10 +66,17 @@ def _streams(path: Path, run: str) -> dict[str, list[bytes]]:
     return dict(streams)
 
 
-def test_replay_onto_zenoh_and_record_again_gives_the_same_streams(recorded, fast_config_path, tmp_path):
+def test_replay_onto_zenoh_and_record_again_gives_the_same_streams(
+    recorded, fast_config, fast_config_path, tmp_path
+):
+    # A closed bus for run "copy": the replay role may put the run's keys, the logger hears them.
+    secrets = write_secrets(tmp_path / "secrets", fast_config, "copy", tls=False)
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     again = tmp_path / "again.mcap"
-    router = subprocess.Popen([sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint])
+    router_credentials = ["--credentials", str(credentials_path(secrets, "router"))]
+    router = subprocess.Popen(
+        [sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint, *router_credentials]
+    )
     logger = None
     try:
         logger = subprocess.Popen(
@@ -84,6 +92,8 @@ def test_replay_onto_zenoh_and_record_again_gives_the_same_streams(recorded, fas
                 endpoint,
                 "--mcap",
                 str(again),
+                "--credentials",
+                str(credentials_path(secrets, "logger")),
             ]
         )
         done = _cli(
@@ -98,6 +108,8 @@ def test_replay_onto_zenoh_and_record_again_gives_the_same_streams(recorded, fas
             "0",
             "--wait-for",
             "logger",
+            "--credentials",
+            str(credentials_path(secrets, "replay")),
         )
         assert done.returncode == 0, done.stderr
         assert logger.wait(timeout=60) == 0  # the replayed stop message ends it

@@ -47,6 +47,7 @@ from platoon.deploy.wire import Keys
 __all__ = [
     "CERTIFICATE_DAYS",
     "MANIFEST",
+    "USERS",
     "Grant",
     "SecretsError",
     "access_control",
