@@ -261,7 +261,7 @@ def test_platoon_fault_cuts_a_link_of_a_running_platoon(fast_config_path, fast_g
     ("arguments", "message"),
     [
         (["link-down", "1", "3"], "say which run"),
-        (["link-down", "1", "3", "--run", "x", "--connect", "tcp/127.0.0.1:1"], "no router answers"),
+        (["link-down", "1", "3", "--run", "x", "--connect", "tcp/127.0.0.1:1"], "cannot open a session"),
         (["loss", "1", "3", "--run", "x", "--connect", "tcp/127.0.0.1:1", "--p", "2"], "must lie in"),
     ],
 )

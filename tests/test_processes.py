@@ -17,6 +17,7 @@ import pytest
 import zenoh
 
 from platoon.deploy.launcher import free_loopback_port
+from platoon.deploy.security import credentials_path, write_secrets
 from platoon.deploy.transport import COUNTER_ATTEMPTS, Node, confirm_recorded, zenoh_config
 from platoon.deploy.wire import Keys, Measurement
 from platoon_logger.mcap_log import McapLog, Record, read_records
@@ -55,8 +56,10 @@ def test_a_bad_config_is_one_line_and_status_2(module, tmp_path):
 
 
 def test_a_missing_gain_file_and_an_unreachable_router_are_clear_errors(
-    fast_config_path, fast_gain_book, tmp_path
+    fast_config, fast_config_path, fast_gain_book, tmp_path
 ):
+    secrets = write_secrets(tmp_path / "secrets", fast_config, "r", tls=False)
+    credentials = ("--credentials", str(credentials_path(secrets, "vehicle-2")))
     done = _run(
         "-m",
         "vehicle_agent",
@@ -68,6 +71,7 @@ def test_a_missing_gain_file_and_an_unreachable_router_are_clear_errors(
         "2",
         "--gains",
         str(tmp_path),
+        *credentials,
     )
     assert (
         done.returncode == 1
@@ -94,9 +98,10 @@ def test_a_missing_gain_file_and_an_unreachable_router_are_clear_errors(
         str(fast_gain_book),
         "--connect",
         endpoint,
+        *credentials,
     )
     assert done.returncode == 1 and "Traceback" not in done.stderr
-    assert f"cannot reach the router at {endpoint}" in done.stderr
+    assert f"cannot open a session with the router at {endpoint}: it is not there" in done.stderr
 
 
 def test_a_killed_writer_leaves_a_recoverable_mcap(tmp_path):

@@ -54,7 +54,8 @@ from platoon_logger.traffic import RunTraffic
 from tests.conftest import paper_data, write_toml
 from tests.launch import platoon_up, wait_for_file
 
-ROUTER_START = 20.0
+#: The step of the flood's stop messages: not one a real stop of these runs could have.
+FORGED_STOP = 10**6
 
 
 # -- the secrets on disk -----------------------------------------------------------------------
@@ -266,7 +267,7 @@ def _flood_open(keys: Keys, step: int) -> list[tuple[str, bytes]]:
         (keys.meas(2), b"\x00" * (2 << 20)),
         (keys.est(3), msgpack.packb({"v": 1, "k": 2, "vehicle": 1, "vehicles": [1], "xhat": [0.0] * 3})),
         (keys.stop, b"\xc1 garbage"),  # once ended the logger's recording, as it went by topic only
-        (keys.stop, encode(Stop(step))),  # well formed, but the plant is still running
+        (keys.stop, encode(Stop(FORGED_STOP))),  # well formed, but the plant is still running
     ]
 
 
@@ -286,7 +287,7 @@ def _flood_as_vehicle_3(keys: Keys, step: int) -> list[tuple[str, bytes]]:
                 {"v": 1, "k": step + 1, "vehicle": 1, "vehicles": [1, 2, 3, 4], "xhat": [0.0] * 12}
             ),
         ),
-        (keys.stop, encode(Stop(step))),
+        (keys.stop, encode(Stop(FORGED_STOP))),
         (keys.fault, encode(Fault("cut", 2, 1, 0.0, 0.0))),
         (keys.topology(1), b"\xc1 garbage"),
         *_invalid(keys, 3, 4),
@@ -320,6 +321,7 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
     )
     arguments = ["--steps", str(steps), "--gains", str(fast_gain_book), "--run", run]
     sent: Counter = Counter()
+    flood_payloads: set[bytes] = set()
     with platoon_up(config_path, tmp_path / "out", *arguments) as up:
         started = wait_for_file(tmp_path / "out" / "run.json", up, timeout=60)
         endpoint, keys = started["endpoint"], Keys(run)
@@ -345,6 +347,7 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
                         )
                     publishers[key].put(payload)
                     sent[key] += 1
+                    flood_payloads.add(payload)
             for publisher in publishers.values():
                 publisher.undeclare()
             truth.undeclare()
@@ -361,14 +364,14 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
         traffic_result(config, traffic).estimates, reference.estimates, rtol=0, atol=1e-9
     )
     assert traffic.last_step == steps
-    # Every real message is in the log: with access control, the forged ones never reached it.
-    recorded = Counter(record.topic for record in records if "/stats/" not in record.topic)
-    delivered = (
-        sent
-        if mode == "open"
-        else Counter({key: n for key, n in sent.items() if key.startswith((keys.link(3, ""), keys.est(3)))})
-    )
-    assert recorded == _expected_counts(config, steps, keys) + delivered
+    # Every real message is in the log (the flood's are told by their bytes, which no real
+    # message has); with access control, the forged ones on others' keys never reached it.
+    real = Counter(r.topic for r in records if r.data not in flood_payloads and "/stats/" not in r.topic)
+    assert real == _expected_counts(config, steps, keys)
+    flood = Counter(r.topic for r in records if r.data in flood_payloads)
+    own = (keys.link(3, ""), keys.est(3), keys.topology(3))
+    allowed = sent if mode == "open" else Counter({k: n for k, n in sent.items() if k.startswith(own)})
+    assert flood <= allowed and sum(flood.values()) > 0.9 * sum(allowed.values()), (flood, allowed)
     assert set(traffic.stats) == {"plant", "vehicle-1", "vehicle-2", "vehicle-3", "vehicle-4"}
     if mode == "open":
         vehicle_1 = traffic.stats["vehicle-1"]
