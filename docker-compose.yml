@@ -34,7 +34,7 @@ services:
         target: logger.json5
     depends_on:
       - router
-    restart: "no"
+    restart: "on-failure"
   vehicle-1:
     build: .
     image: platoon-observer

@@ -78,6 +78,24 @@ class EstimateWatch:
                 self._heard_all.wait(min(remaining, 0.05))  # wake up to notice a vanished vehicle
 
 
+def _logger_back(watch: LivelinessWatch, k: int, timeout: float, stop: threading.Event) -> bool:
+    """Whether the logger is there for step ``k``, after waiting up to ``timeout`` s for one that left.
+
+    In lockstep nothing hurries the run, so it waits for the launcher (or compose) to have started
+    another logger rather than run steps nobody records; without one it goes on unrecorded.
+    """
+    if "logger" in watch.roles():
+        return True
+    log.warning("step %d: the logger is gone: waiting up to %.0f s for another", k, timeout)
+    deadline = time.monotonic() + timeout
+    while not stop.is_set() and time.monotonic() < deadline:
+        if watch.wait_for({"logger"}, 0.1):
+            log.warning("step %d: a logger is back", k)
+            return True
+    log.error("step %d: no logger came back: the rest of the run goes unrecorded", k)
+    return False
+
+
 def main(
     config: Config,
     run: str,
@@ -116,6 +134,7 @@ def main(
             if time.monotonic() > startup_ends:
                 log.warning("starting without %s", sorted(expected - watch.roles()))
                 break
+        logged = "logger" in watch.roles()  # in lockstep, the run waits for a restarted logger
         plant = Plant(config, seed)
         node.put(keys.truth, Truth(0, 0.0, vehicles, plant.x))
         for fault in faults.get(0, []):  # due at step 1: sent now, before its measurements
@@ -133,6 +152,7 @@ def main(
                 )
                 node.put(keys.fault, fault)
             if pace == "lockstep":
+                logged = logged and _logger_back(watch, k, config.deployment.startup_timeout, stop)
                 estimates.expect(k)
             for slot, vehicle in enumerate(vehicles):
                 node.put(keys.meas(vehicle), Measurement(k, t, float(y[slot])))

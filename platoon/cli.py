@@ -61,9 +61,9 @@ from platoon.deploy.transport import (
 )
 from platoon.deploy.wire import FAULT_ACTIONS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
-from platoon_logger.mcap_log import read_metadata, read_records
+from platoon_logger.mcap_log import read_metadata, read_run_records, segments
 from platoon_logger.replay import RecordedRun, open_recorded_run, republish
-from platoon_logger.report import write_report, write_run_outputs
+from platoon_logger.report import logger_gaps, write_report, write_run_outputs
 from platoon_logger.rerun_view import stream_recording, write_recording
 from platoon_logger.traffic import RunTraffic
 from platoon_logger.viewer import require_display, require_viewer_at, spawn_viewer
@@ -274,15 +274,23 @@ def _cmd_up(args: argparse.Namespace) -> int:
         f"starting {len(plan.vehicles) + 3} processes (router on {endpoint}, {security}), "
         f"run {plan.run!r}, pace {plan.pace}"
     )
-    outcomes = run_processes(plan, out, say=_say, events=events, progress=_progress("running", args, "step"))
     mcap = out / "traffic.mcap"
+    for old in segments(mcap):  # a logger writes the first segment not yet written: none of them
+        old.unlink()
+    outcomes = run_processes(plan, out, say=_say, events=events, progress=_progress("running", args, "step"))
     if not mcap.is_file():
         _say(f"platoon: error: the logger wrote no {mcap}; see {out / 'logs' / 'logger.log'}")
         return 1
-    records, recovered = read_records(mcap)
+    records, recovered, gaps = read_run_records(mcap)
     traffic = RunTraffic.from_records(Keys(plan.run), records)
     if recovered:
         _say(f"{mcap} was not finished (logger killed?): recovered {len(records)} messages")
+    gaps = logger_gaps(Keys(plan.run), records, gaps)
+    for gap in gaps:
+        _say(
+            f"the log has a gap of {gap['seconds']:.2f} s (the logger was restarted) between steps "
+            f"{gap['last_step_before']} and {gap['first_step_after']}"
+        )
     if 0 not in traffic.truth:
         _say(f"platoon: error: {mcap} holds no step of the run; see the logs in {out / 'logs'}")
         return 1
@@ -291,7 +299,17 @@ def _cmd_up(args: argparse.Namespace) -> int:
     rhos = {record["id"]: record["rho"] for record in design["scenarios"]}
     processes = {o.role: {"pid": o.pid, "returncode": o.returncode} for o in outcomes}
     summary = write_run_outputs(
-        out, Keys(plan.run), config, traffic, rhos, plan.pace, recovered, processes, seed, recording=True
+        out,
+        Keys(plan.run),
+        config,
+        traffic,
+        rhos,
+        plan.pace,
+        recovered,
+        processes,
+        seed,
+        recording=True,
+        gaps=gaps,
     )
     entry = summary["scenarios"][0]
     for phase in entry["phases"]:

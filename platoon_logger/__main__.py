@@ -8,6 +8,10 @@ followed by the counters of every live process and a moment of quiet, or by a
 grace period that grows with the run's size (:mod:`platoon_logger.ending`; the
 processes whose counters are missing then are logged), then writes the Rerun
 recording. SIGINT or SIGTERM end it cleanly too.
+
+A logger started while ``FILE`` already holds a segment of the run (the one
+before it died) records into the next segment, ``FILE-2.mcap`` and so on, and
+its Rerun recording covers all of them.
 """
 
 from __future__ import annotations
@@ -33,8 +37,7 @@ from platoon.deploy.transport import (
 )
 from platoon.deploy.wire import Keys, Stop, WireError, decode
 from platoon_logger.ending import RunEnd
-from platoon_logger.mcap_log import McapLog, Record
-from platoon_logger.rerun_view import write_recording
+from platoon_logger.mcap_log import McapLog, Record, next_segment, read_run_records
 from platoon_logger.traffic import RunTraffic
 
 __all__ = ["main"]
@@ -77,7 +80,10 @@ def main(
     records: list[Record] = []
     end = RunEnd()
     metadata = {"config": {"toml": config_text, "run": run, "pace": pace}, "versions": versions()}
-    mcap_log = McapLog(mcap, metadata)
+    segment = next_segment(mcap)
+    if segment != mcap:
+        log.warning("%s holds the run's earlier segments: recording into %s", mcap, segment.name)
+    mcap_log = McapLog(segment, metadata)
     try:
         with (
             stop_on_signals() as stop,
@@ -124,6 +130,12 @@ def main(
         missing = ", ".join(end.missing())
         log.warning("the counters of %s did not arrive (waited up to %.1f s)", missing, end.grace)
     if rrd is not None:
+        # Imported here, not at the top: Rerun takes half a second to import, and a logger
+        # restarted during a run must be recording again before then.
+        from platoon_logger.rerun_view import write_recording
+
+        if segment != mcap:  # a later segment: the recording covers the run so far
+            records = read_run_records(mcap)[0]
         write_recording(rrd, run, config, RunTraffic.from_records(keys, records))
     return 0
 

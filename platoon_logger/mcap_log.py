@@ -3,6 +3,11 @@
 Chunks are small and the file is flushed often, so a logger killed before it
 could finish still leaves a file from which :func:`read_records` recovers
 nearly every message (with the non-seeking reader, in file order).
+
+A logger restarted during a run (the launcher restarts one that died) records
+into the next segment of the run: ``traffic.mcap``, ``traffic-2.mcap``, ...
+(:func:`next_segment`); :func:`read_run_records` reads them as one run, and
+says where the gaps between them are.
 """
 
 from __future__ import annotations
@@ -18,7 +23,18 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
-__all__ = ["MESSAGE_ENCODING", "McapLog", "Record", "read_metadata", "read_records"]
+__all__ = [
+    "MESSAGE_ENCODING",
+    "LogGap",
+    "McapLog",
+    "Record",
+    "next_segment",
+    "read_metadata",
+    "read_records",
+    "read_run_records",
+    "segment_path",
+    "segments",
+]
 
 MESSAGE_ENCODING = "msgpack"
 #: What the mcap reader raises on a file whose writer died mid-record (a torn tail).
@@ -106,3 +122,52 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
             return {m.name: dict(m.metadata) for m in make_reader(stream).iter_metadata()}
         except _TORN:
             return {}
+
+
+def segment_path(first: str | Path, index: int) -> Path:
+    """Segment ``index`` (1-based) of the run whose first segment is ``first``."""
+    first = Path(first)
+    return first if index == 1 else first.with_name(f"{first.stem}-{index}{first.suffix}")
+
+
+def segments(first: str | Path) -> list[Path]:
+    """The run's segments that exist, in order (stopping at the first one missing)."""
+    found = []
+    while (path := segment_path(first, len(found) + 1)).is_file():
+        found.append(path)
+    return found
+
+
+def next_segment(first: str | Path) -> Path:
+    """Where a logger of the run starting now writes: the first segment not yet written.
+
+    Nothing is ever overwritten; ``platoon up`` clears a directory's old
+    segments before it starts a run.
+    """
+    return segment_path(first, len(segments(first)) + 1)
+
+
+@dataclass(frozen=True)
+class LogGap:
+    """Time no logger recorded: between the last message of a segment and the first of the next [ns]."""
+
+    after: int
+    before: int
+
+    @property
+    def seconds(self) -> float:
+        return (self.before - self.after) / 1e9
+
+
+def read_run_records(first: str | Path) -> tuple[list[Record], bool, list[LogGap]]:
+    """Every message of a run's segments as one log; whether any was recovered; the gaps between them."""
+    records: list[Record] = []
+    recovered, gaps = False, []
+    for path in segments(first):
+        part, torn = read_records(path)
+        recovered |= torn
+        if records and part:
+            gaps.append(LogGap(records[-1].log_time, part[0].log_time))
+        records += part
+    records.sort(key=lambda r: r.log_time)  # a segment's tail may overlap the next one's head
+    return records, recovered, gaps

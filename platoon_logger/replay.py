@@ -17,7 +17,7 @@ import zenoh
 from platoon.core.config import Config, ConfigError, load_config, parse_config
 from platoon.deploy.transport import confirm_recorded
 from platoon.deploy.wire import ENCODING, Keys
-from platoon_logger.mcap_log import Record, read_metadata, read_records
+from platoon_logger.mcap_log import Record, read_metadata, read_run_records, segments
 
 __all__ = ["RecordedRun", "open_recorded_run", "republish"]
 
@@ -45,10 +45,11 @@ def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such MCAP file")
-    records, recovered = read_records(path)
+    records, recovered, _ = read_run_records(path)
     if not records:
         raise ConfigError(f"{path}: holds no messages")
-    metadata = read_metadata(path).get("config", {})
+    # The first segment a logger finished holds the config (a killed logger's has none).
+    metadata = next((m for m in map(read_metadata, segments(path)) if "config" in m), {}).get("config", {})
     if config_path is not None:
         config = load_config(config_path)
     elif "toml" in metadata:

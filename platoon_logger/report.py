@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -29,13 +29,14 @@ from platoon.core.model import state_indices
 from platoon.core.plant import planned_formation
 from platoon.core.plots import MsePanel, legend_below, plot_mse, vehicle_colour
 from platoon.core.simulation import PAPER_RHO, SimulationResult, by_state_kind, summarize
-from platoon.deploy.wire import Keys
-from platoon_logger.mcap_log import Record
+from platoon.deploy.wire import Keys, WireError, decode
+from platoon_logger.mcap_log import LogGap, Record
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic
 
 __all__ = [
     "Phase",
+    "logger_gaps",
     "phase_summary",
     "run_phases",
     "run_summary",
@@ -64,7 +65,8 @@ def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
     estimates = np.full((1, steps + 1, n, 3 * n), np.nan)
     kalman = np.full((1, steps + 1, 3 * n), np.nan)
     for k in range(steps + 1):
-        truth[0, k] = traffic.truth[k][states]
+        if k in traffic.truth:  # not in a gap of the log (a logger restarted)
+            truth[0, k] = traffic.truth[k][states]
     prior = planned_formation(config)[states]
     estimates[0, 0, :] = prior
     for slot, vehicle in enumerate(vehicles):
@@ -75,7 +77,9 @@ def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
     kalman[0, 0] = prior
     for k in range(1, steps + 1):
         y = np.array([traffic.measurements.get(v, {}).get(k, np.nan) for v in vehicles])
-        kalman[0, k] = filter_.step(kalman[0, k - 1], y)
+        # A step missing from the log (a logger restarted): the centralized filter predicts only.
+        missing = np.isnan(y).any()
+        kalman[0, k] = filter_.A @ kalman[0, k - 1] if missing else filter_.step(kalman[0, k - 1], y)
     return SimulationResult(vehicles, truth, estimates, kalman)
 
 
@@ -217,8 +221,12 @@ def write_run_outputs(
     processes: dict[str, Any] | None = None,
     seed: int | None = None,
     recording: bool = False,
+    gaps: Sequence[dict[str, Any]] = (),
 ) -> dict[str, Any]:
-    """``summary.json`` and ``mse.png`` of a run into ``out`` (and, if asked, ``traffic.rrd`` if missing)."""
+    """``summary.json`` and ``mse.png`` of a run into ``out`` (and, if asked, ``traffic.rrd`` if missing).
+
+    ``gaps`` (from :func:`logger_gaps`) are the times no logger recorded.
+    """
     out.mkdir(parents=True, exist_ok=True)
     entry = run_summary(config, keys, traffic, rhos, pace, recovered)
     summary = {
@@ -226,6 +234,7 @@ def write_run_outputs(
         "config": config.name,
         "seed": config.seed if seed is None else seed,
         "scenarios": [entry],
+        "logger_gaps": list(gaps),
         "versions": versions(),
     }
     if processes is not None:
@@ -248,6 +257,32 @@ def write_run_outputs(
     if recording and not (out / "traffic.rrd").is_file():  # the logger writes it; not if it was killed
         write_recording(out / "traffic.rrd", keys.run, config, traffic)
     return summary
+
+
+def logger_gaps(keys: Keys, records: Sequence[Record], gaps: Sequence[LogGap]) -> list[dict[str, Any]]:
+    """Each gap between two segments of the log: how long, and the last step before and the first after.
+
+    The steps are the plant's true states recorded on either side (None where none was).
+    """
+    truth_times = []
+    for record in records:
+        if record.topic == keys.truth:
+            try:
+                truth_times.append((record.log_time, decode(keys, record.topic, record.data).k))
+            except WireError:
+                continue
+    entries = []
+    for gap in gaps:
+        before = [k for t, k in truth_times if t <= gap.after]
+        after = [k for t, k in truth_times if t >= gap.before]
+        entries.append(
+            {
+                "seconds": gap.seconds,
+                "last_step_before": max(before, default=None),
+                "first_step_after": min(after, default=None),
+            }
+        )
+    return entries
 
 
 def step_latencies(keys: Keys, records: list[Record]) -> np.ndarray:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import base64
 import json
+import os
+import signal
 import stat
 import subprocess
 import sys
@@ -48,7 +50,7 @@ from platoon.deploy.transport import (
     zenoh_config,
 )
 from platoon.deploy.wire import Fault, Keys, LinkMessage, Measurement, Stop, encode
-from platoon_logger.mcap_log import read_records
+from platoon_logger.mcap_log import read_records, read_run_records, segments
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.conftest import paper_data, write_toml
@@ -391,3 +393,50 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
         # Vehicle 1 heard none of it; vehicle 4 refused what vehicle 3 may send but should not.
         assert traffic.stats["vehicle-1"].get("rejected", 0) == 0, traffic.stats["vehicle-1"]
         assert traffic.stats["vehicle-4"].get("rejected:malformed", 0) > 0
+
+
+# -- a dead logger -----------------------------------------------------------------------------
+
+
+@pytest.mark.processes
+@pytest.mark.slow
+def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_one(
+    fast_config_path, fast_gain_book, tmp_path
+):
+    steps, run, out = 300, "relog", tmp_path / "out"
+    arguments = ["--steps", str(steps), "--gains", str(fast_gain_book), "--run", run]
+    with platoon_up(fast_config_path, out, *arguments) as up:
+        started = wait_for_file(out / "run.json", up, timeout=60)
+        keys = Keys(run)
+        with _client(started["endpoint"], credentials_path(started["secrets"], "operator")) as session:
+            step = [0]
+            truth = session.declare_subscriber(
+                keys.truth, lambda s: step.__setitem__(0, msgpack.unpackb(s.payload.to_bytes())["k"])
+            )
+            while step[0] < 100 and up.poll() is None:
+                time.sleep(0.005)
+            os.kill(json.loads((out / "processes.json").read_text())["logger"], signal.SIGKILL)
+            killed_at = step[0]
+            truth.undeclare()
+        _, stderr = up.communicate(timeout=240)
+    assert up.returncode == 0, stderr
+    assert "the logger (pid" in stderr and "starting another" in stderr
+    assert [path.name for path in segments(out / "traffic.mcap")] == ["traffic.mcap", "traffic-2.mcap"]
+    records, recovered, gaps = read_run_records(out / "traffic.mcap")
+    assert recovered and len(gaps) == 1  # the killed logger's segment was not finished
+    config, reference = _reference(fast_config_path, fast_gain_book, steps)
+    traffic = RunTraffic.from_records(keys, records)
+    # In lockstep the plant waits for the new logger: at most a second of the run (10 steps) is missing.
+    missing = [k for k in range(1, steps + 1) if any(k not in traffic.estimates[v] for v in (1, 2, 3, 4))]
+    assert len(missing) <= 10 and all(abs(k - killed_at) <= 10 for k in missing), (killed_at, missing)
+    deployed = traffic_result(config, traffic).estimates
+    recorded = ~np.isnan(deployed).any(axis=(0, 2, 3))  # (runs, steps + 1, n, N): the steps logged
+    assert recorded.sum() >= steps + 1 - 10
+    np.testing.assert_allclose(deployed[:, recorded], reference.estimates[:, recorded], rtol=0, atol=1e-9)
+    assert traffic.last_step == steps
+    summary = json.loads((out / "summary.json").read_text())
+    (gap,) = summary["logger_gaps"]
+    assert (
+        gap["last_step_before"] <= gap["first_step_after"] and abs(gap["last_step_before"] - killed_at) <= 10
+    )
+    assert summary["processes"]["logger#1"]["returncode"] == -signal.SIGKILL

@@ -85,7 +85,8 @@ def render_compose(config: Config, config_path: str, steps: int) -> str:
             lines += [
                 f"      - {other}" for other in process_commands(plan) if other not in ("router", "plant")
             ]
-        lines.append('    restart: "no"')
+        # A logger that dies is started again and records into the next segment (as platoon up does).
+        lines.append('    restart: "on-failure"' if role == "logger" else '    restart: "no"')
     if secrets:
         lines.append("secrets:")
         for name, file in secrets.items():

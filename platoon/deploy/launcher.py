@@ -43,6 +43,8 @@ __all__ = [
 
 #: How long the other processes may take to finish after the plant has.
 _SHUTDOWN_GRACE = 15.0
+#: How many times a run's logger that died is started again (each into a new segment of the log).
+LOGGER_RESTARTS = 3
 
 
 class LaunchError(PlatoonError, RuntimeError):
@@ -231,9 +233,11 @@ def run_processes(
 
     ``events`` (a scenario) are played at their plant steps; ``progress(step,
     steps)`` is told the plant's step as the run goes. SIGINT or SIGTERM
-    to the launcher stops the platoon cleanly (no orphans). Each process's
-    stderr goes to ``out/logs/<role>.log``; a restarted vehicle's earlier
-    process is reported as ``<role>#1``.
+    to the launcher stops the platoon cleanly (no orphans). A logger that dies
+    while the plant runs is started again (``LOGGER_RESTARTS`` times at most),
+    and records into the next segment of the log. Each process's stderr goes to
+    ``out/logs/<role>.log``; a restarted process's earlier one is reported as
+    ``<role>#1``.
     """
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -252,6 +256,11 @@ def run_processes(
                 env=child_environment(),
             )
 
+    def write_pids() -> dict[str, int]:
+        pids = {role: process.pid for role, process in processes.items()}
+        (out / "processes.json").write_text(json.dumps(pids, indent=2) + "\n")
+        return pids
+
     def restart(role: str) -> None:
         old = processes[role]
         if old.poll() is None:
@@ -259,6 +268,7 @@ def run_processes(
             return
         retired.append(ProcessOutcome(f"{role}#{len(retired) + 1}", old.pid, old.returncode))
         start(role, "ab")
+        write_pids()  # what runs now, for whoever must end it (a test's cleanup, say)
 
     def on_signal(signum: int, _frame: Any) -> None:
         interrupted.append(signum)
@@ -271,14 +281,21 @@ def run_processes(
             if role == "router":
                 _wait_for_port(plan.listen, processes[role], timeout=15.0)
                 player = _EventPlayer(plan, events, say) if events or progress else None
-        pids = {role: process.pid for role, process in processes.items()}
-        (out / "processes.json").write_text(json.dumps(pids, indent=2) + "\n")
+        pids = write_pids()
         run = {"run": plan.run, "endpoint": plan.connect, "pace": plan.pace, "steps": plan.steps}
         if plan.secrets is not None:  # for `platoon fault --run-dir`, which speaks as the operator
             run["secrets"] = str(Path(plan.secrets).resolve())
         (out / "run.json").write_text(json.dumps(run, indent=2) + "\n")
         say("processes: " + ", ".join(f"{role}={pid}" for role, pid in pids.items()))
         while processes["plant"].poll() is None and not interrupted:
+            logger = processes["logger"]
+            if (
+                logger.poll() is not None
+                and sum(o.role.startswith("logger#") for o in retired) < LOGGER_RESTARTS
+            ):
+                # The record of the run is what the run is for: a second without one, not the rest.
+                say(f"the logger (pid {logger.pid}) exited with {logger.returncode}: starting another")
+                restart("logger")
             if player is not None:
                 player.play_due(processes, restart)
                 if progress is not None:
