@@ -91,7 +91,7 @@ def wake_round_trip(across_cores: bool, round_trips: int = 5000) -> float | None
 
 
 def _pong(endpoint: str, mode: str, ready) -> None:
-    with zenoh.open(process_session_config(mode, 500, endpoint)) as session:
+    with zenoh.open(process_session_config(mode, 500, [endpoint])) as session:
         publisher = session.declare_publisher("bench/pong")
         subscriber = session.declare_subscriber("bench/ping", lambda sample: publisher.put(sample.payload))
         ready.set()
@@ -110,7 +110,7 @@ def zenoh_ping_pong(mode: str, round_trips: int = 2000, payload: int = 505) -> d
     pong.start()
     try:
         ready.wait(30)
-        with zenoh.open(process_session_config(mode, 500, endpoint)) as session:
+        with zenoh.open(process_session_config(mode, 500, [endpoint])) as session:
             replies = session.declare_subscriber("bench/pong")
             ping = session.declare_publisher("bench/ping")
             time.sleep(0.5)

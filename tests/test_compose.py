@@ -73,7 +73,8 @@ def test_docker_compose_validates_the_file():
 
 def test_services_run_single_threaded_like_the_launchers_processes():
     text = (REPO / "docker-compose.yml").read_text()
-    services = re.split(r"^  (?=[a-z0-9-]+:$)", text.split("services:\n", 1)[1], flags=re.M)[1:]
+    section = text.split("services:\n", 1)[1].split("\nsecrets:\n", 1)[0]  # the secrets come after
+    services = re.split(r"^  (?=[a-z0-9-]+:$)", section, flags=re.M)[1:]
     assert len(services) == 7
     for service in services:
         for key, value in SINGLE_THREAD.items():
@@ -92,3 +93,17 @@ def test_the_command_lines_log_level_reaches_every_platoon_process(flags, level,
     for role, arguments in commands.items():
         given = arguments[arguments.index("--log-level") + 1] if "--log-level" in arguments else None
         assert given == (None if role == "router" else level), role
+
+
+def test_each_service_is_given_its_own_credentials_only():
+    text = (REPO / "docker-compose.yml").read_text()
+    section = text.split("services:\n", 1)[1].split("\nsecrets:\n", 1)[0]
+    for service in re.split(r"^  (?=[a-z0-9-]+:$)", section, flags=re.M)[1:]:
+        role = service.split(":", 1)[0]
+        mounted = re.findall(r"^      - source: (\S+)$", service, flags=re.M)
+        assert mounted == ([role, "router-users"] if role == "router" else [role]), role
+        assert f'"--credentials", "/run/secrets/{role}.json5"' in service, role
+    declared = re.findall(
+        r"^  (\S+):\n    file: \./secrets/(\S+)$", text.split("\nsecrets:\n", 1)[1], flags=re.M
+    )
+    assert ("vehicle-3", "vehicle-3.json5") in declared and ("router-users", "users.txt") in declared

@@ -49,7 +49,7 @@ from platoon.deploy.transport import (
     open_session,
     zenoh_config,
 )
-from platoon.deploy.wire import Fault, Keys, LinkMessage, Measurement, Stop, encode
+from platoon.deploy.wire import MAX_PAYLOAD, Fault, Keys, LinkMessage, Measurement, Stop, encode
 from platoon_logger.mcap_log import read_records, read_run_records, segments
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
@@ -323,6 +323,7 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
     )
     arguments = ["--steps", str(steps), "--gains", str(fast_gain_book), "--run", run]
     sent: Counter = Counter()
+    sent_small: Counter = Counter()  # what the router lets through at all: no larger than MAX_PAYLOAD
     flood_payloads: set[bytes] = set()
     with platoon_up(config_path, tmp_path / "out", *arguments) as up:
         started = wait_for_file(tmp_path / "out" / "run.json", up, timeout=60)
@@ -349,6 +350,7 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
                         )
                     publishers[key].put(payload)
                     sent[key] += 1
+                    sent_small[key] += len(payload) <= MAX_PAYLOAD
                     flood_payloads.add(payload)
             for publisher in publishers.values():
                 publisher.undeclare()
@@ -371,8 +373,11 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
     real = Counter(r.topic for r in records if r.data not in flood_payloads and "/stats/" not in r.topic)
     assert real == _expected_counts(config, steps, keys)
     flood = Counter(r.topic for r in records if r.data in flood_payloads)
+    assert not any(len(r.data) > MAX_PAYLOAD for r in records)  # the router's size filter took them
     own = (keys.link(3, ""), keys.est(3), keys.topology(3))
-    allowed = sent if mode == "open" else Counter({k: n for k, n in sent.items() if k.startswith(own)})
+    allowed = (
+        sent_small if mode == "open" else Counter({k: n for k, n in sent_small.items() if k.startswith(own)})
+    )
     assert flood <= allowed and sum(flood.values()) > 0.9 * sum(allowed.values()), (flood, allowed)
     assert set(traffic.stats) == {"plant", "vehicle-1", "vehicle-2", "vehicle-3", "vehicle-4"}
     if mode == "open":

@@ -5,12 +5,16 @@
 
 It routes for every client of the run, and to the routers of other hosts given
 with ``--connect``; with the router's file from ``platoon secrets`` it admits
-only the run's roles, each to its own keys. It exits on SIGINT or SIGTERM.
+only the run's roles, each to its own keys. It drops, with Zenoh's low-pass
+filter, every message on a platoon key larger than any the platoon sends
+(:data:`platoon.deploy.wire.MAX_PAYLOAD`), so no flood of huge payloads
+reaches a process. It exits on SIGINT or SIGTERM.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from collections.abc import Sequence
@@ -24,13 +28,25 @@ from platoon.deploy.transport import (
     stop_on_signals,
     zenoh_config,
 )
+from platoon.deploy.wire import MAX_PAYLOAD
 
-__all__ = ["main"]
+__all__ = ["SIZE_FILTER", "main"]
+
+#: Zenoh's low-pass filter at the router: what it takes in on the platoon's keys is at most
+#: ``MAX_PAYLOAD`` bytes (payload and attachment), the limit every receiver checks anyway.
+SIZE_FILTER = {
+    "id": "platoon-message-size",
+    "flows": ["ingress"],
+    "messages": ["put", "delete", "query", "reply"],
+    "key_exprs": ["platoon/**"],
+    "size_limit": MAX_PAYLOAD,
+}
 
 
 def main(listen: Sequence[str], lease_ms: int, peers: Sequence[str], files: SessionFiles = NO_FILES) -> int:
     """Route on ``listen`` (and to the routers at ``peers``) until a signal asks to stop."""
     config = zenoh_config("router", lease_ms, listen=listen, connect=peers, files=files)
+    config.insert_json5("low_pass_filter", json.dumps([SIZE_FILTER]))
     with stop_on_signals() as stop, open_session(config, listen):
         print(f"router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
         stop.wait()
