@@ -46,8 +46,8 @@ from platoon.core.survivable import check_network, design_network
 from platoon.deploy.compose import render_compose
 from platoon.deploy.launcher import (
     RunPlan,
-    free_loopback_port,
     run_processes,
+    with_free_port,
 )
 from platoon.deploy.process_args import LOG_LEVELS, PACES, parse_loss, run_name_argument
 from platoon.deploy.scenario import load_scenario
@@ -236,9 +236,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     endpoint = config.zenoh.router
     if mode == "tls" and endpoint.startswith("tcp/"):
         endpoint = "tls/" + endpoint.removeprefix("tcp/")  # the same address, over TLS
-    head, port = endpoint.rsplit(":", 1)
-    if port == "0":  # pick a free loopback port so parallel runs cannot collide
-        endpoint = f"{head}:{free_loopback_port()}"
+    endpoint = with_free_port(endpoint)
     secrets = None
     if mode != "open":
         secrets = args.secrets or out / "secrets"

@@ -445,3 +445,21 @@ def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_
         gap["last_step_before"] <= gap["first_step_after"] and abs(gap["last_step_before"] - killed_at) <= 10
     )
     assert summary["processes"]["logger#1"]["returncode"] == -signal.SIGKILL
+
+
+@pytest.mark.processes
+@pytest.mark.parametrize("endpoint", ["tcp/[::1]:0", "unixsock-stream/{tmp}/router.sock"])
+def test_the_platoon_runs_over_any_endpoint_zenoh_supports(endpoint, fast_gain_book, tmp_path):
+    endpoint = endpoint.format(tmp=tmp_path)
+    config_path = write_toml(
+        tmp_path / "ep.toml", paper_data(design={"method": "h2"}, name="fast", zenoh={"router": endpoint})
+    )
+    out = tmp_path / "out"
+    with platoon_up(config_path, out, "--steps", "40", "--gains", str(fast_gain_book), "--run", "ep") as up:
+        _, stderr = up.communicate(timeout=120)
+    assert up.returncode == 0, stderr
+    assert json.loads((out / "run.json").read_text())["endpoint"].startswith(endpoint.split(":0")[0])
+    config, reference = _reference(config_path, fast_gain_book, 40)
+    records, _ = read_records(out / "traffic.mcap")
+    estimates = traffic_result(config, RunTraffic.from_records(Keys("ep"), records)).estimates
+    np.testing.assert_allclose(estimates, reference.estimates, rtol=0, atol=1e-9)

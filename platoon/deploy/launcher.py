@@ -39,6 +39,7 @@ __all__ = [
     "listens",
     "process_commands",
     "run_processes",
+    "with_free_port",
 ]
 
 #: How long the other processes may take to finish after the plant has.
@@ -152,16 +153,36 @@ class ProcessOutcome:
         return self.returncode is not None and self.returncode > 0
 
 
+def _listening(endpoint: str) -> bool:
+    """Whether the router accepts connections at ``endpoint`` (IPv4, ``[IPv6]`` or a unix socket)."""
+    protocol, address = endpoint.split("/", 1)
+    address = address.split("#", 1)[0].split("?", 1)[0]
+    if protocol.startswith("unixsock"):
+        return Path(address).exists()  # the socket file appears once it listens
+    host, port = address.rsplit(":", 1)
+    return listens(host.strip("[]"), int(port))
+
+
 def _wait_for_port(endpoint: str, router: subprocess.Popen, timeout: float) -> None:
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if router.poll() is not None:
             raise LaunchError(f"the router exited with status {router.returncode} before listening")
-        if listens(host, int(port)):
+        if _listening(endpoint):
             return
         time.sleep(0.05)
     raise LaunchError(f"the router did not listen on {endpoint} within {timeout:.0f} s")
+
+
+def with_free_port(endpoint: str) -> str:
+    """``endpoint`` with a free loopback port in place of port 0 (parallel runs cannot collide).
+
+    An endpoint without a port (a unix socket) is returned as it is.
+    """
+    head, separator, port = endpoint.rpartition(":")
+    if not separator or port != "0":
+        return endpoint
+    return f"{head}:{free_loopback_port()}"
 
 
 def _stop(processes: dict[str, subprocess.Popen], roles: Sequence[str], timeout: float) -> None:
