@@ -58,9 +58,10 @@ class RunTraffic:
         Every topology switch, in the order logged.
     last_step : int or None
         Step of the plant's stop message, if it was recorded: the last stop
-        before the plant's counters (the plant sends them right after its stop;
-        a stop from anyone else, before or after, does not move it), or the
-        last stop of all when the plant's counters are not in the log.
+        before the plant's counters (the plant sends them right after its stop)
+        that names the last step with a true state (the plant stops at the
+        step it published last). A stop from anyone else that breaks either
+        rule does not move it.
     """
 
     truth: dict[int, np.ndarray] = field(default_factory=dict)
@@ -111,8 +112,8 @@ class RunTraffic:
             case Stats(role=role, counts=counts):
                 self.stats[role] = counts
                 self._plant_finished |= role == "plant"
-            case Stop(k=k) if not self._plant_finished:
-                self.last_step = k
+            case Stop(k=k) if not self._plant_finished and k == self.steps:
+                self.last_step = k  # the plant stops at the last step it published
             case Topology():
                 self.events.append(message)
 
