@@ -63,7 +63,7 @@ from platoon.deploy.wire import FAULT_ACTIONS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import read_metadata, read_run_records, segments
 from platoon_logger.replay import RecordedRun, open_recorded_run, republish
-from platoon_logger.report import logger_gaps, write_report, write_run_outputs
+from platoon_logger.report import write_report, write_run_outputs
 from platoon_logger.rerun_view import stream_recording, write_recording
 from platoon_logger.traffic import RunTraffic
 from platoon_logger.viewer import require_display, require_viewer_at, spawn_viewer
@@ -280,11 +280,10 @@ def _cmd_up(args: argparse.Namespace) -> int:
         _say(f"platoon: error: the logger wrote no {mcap}; see {out / 'logs' / 'logger.log'}")
         return 1
     records, recovered, gaps = read_run_records(mcap)
-    traffic = RunTraffic.from_records(Keys(plan.run), records)
+    traffic = RunTraffic.from_records(Keys(plan.run), records, gaps=gaps)
     if recovered:
         _say(f"{mcap} was not finished (logger killed?): recovered {len(records)} messages")
-    gaps = logger_gaps(Keys(plan.run), records, gaps)
-    for gap in gaps:
+    for gap in traffic.logger_gaps:
         _say(
             f"the log has a gap of {gap['seconds']:.2f} s (the logger was restarted) between steps "
             f"{gap['last_step_before']} and {gap['first_step_after']}"
@@ -307,7 +306,6 @@ def _cmd_up(args: argparse.Namespace) -> int:
         processes,
         seed,
         recording=True,
-        gaps=gaps,
     )
     entry = summary["scenarios"][0]
     for phase in entry["phases"]:
@@ -441,7 +439,7 @@ def _replay_onto_zenoh(args: argparse.Namespace, recorded: RecordedRun) -> int:
 
 def _replay_into_rerun(args: argparse.Namespace, recorded: RecordedRun) -> int:
     traffic = RunTraffic.from_records(
-        Keys(recorded.run), recorded.records, _progress("decoding", args, "msg")
+        Keys(recorded.run), recorded.records, _progress("decoding", args, "msg"), recorded.gaps
     )
     if args.save:
         write_recording(args.save, recorded.run, recorded.config, traffic)
@@ -490,6 +488,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
         design,
         pace,
         progress=_progress("decoding", args, "msg"),
+        gaps=recorded.gaps,
     )
     print(f"wrote {path} (with summary.json, mse.png, estimates.png, topology.png)")
     return 0

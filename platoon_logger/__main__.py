@@ -134,9 +134,10 @@ def main(
         # restarted during a run must be recording again before then.
         from platoon_logger.rerun_view import write_recording
 
+        gaps = []
         if segment != mcap:  # a later segment: the recording covers the run so far
-            records = read_run_records(mcap)[0]
-        write_recording(rrd, run, config, RunTraffic.from_records(keys, records))
+            records, _, gaps = read_run_records(mcap)
+        write_recording(rrd, run, config, RunTraffic.from_records(keys, records, gaps=gaps))
     return 0
 
 

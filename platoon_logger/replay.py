@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 import tomllib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
@@ -17,7 +17,7 @@ import zenoh
 from platoon.core.config import Config, ConfigError, load_config, parse_config
 from platoon.deploy.transport import confirm_recorded
 from platoon.deploy.wire import ENCODING, Keys
-from platoon_logger.mcap_log import Record, read_metadata, read_run_records, segments
+from platoon_logger.mcap_log import LogGap, Record, read_metadata, read_run_records, segments
 
 __all__ = ["RecordedRun", "open_recorded_run", "republish"]
 
@@ -30,6 +30,7 @@ class RecordedRun:
     config: Config
     records: list[Record]
     recovered: bool
+    gaps: list[LogGap] = field(default_factory=list)  # between the log's segments (a logger restarted)
 
 
 def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -> RecordedRun:
@@ -45,7 +46,7 @@ def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such MCAP file")
-    records, recovered, _ = read_run_records(path)
+    records, recovered, gaps = read_run_records(path)
     if not records:
         raise ConfigError(f"{path}: holds no messages")
     # The first segment a logger finished holds the config (a killed logger's has none).
@@ -60,7 +61,7 @@ def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -
     run = metadata.get("run") or (parts[1] if len(parts) > 1 and parts[0] == "platoon" else "")
     if not run:
         raise ConfigError(f"{path}: cannot tell the run name from {records[0].topic!r}")
-    return RecordedRun(run, config, records, recovered)
+    return RecordedRun(run, config, records, recovered, gaps)
 
 
 def republish(

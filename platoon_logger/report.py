@@ -29,14 +29,13 @@ from platoon.core.model import state_indices
 from platoon.core.plant import planned_formation
 from platoon.core.plots import MsePanel, legend_below, plot_mse, vehicle_colour
 from platoon.core.simulation import PAPER_RHO, SimulationResult, by_state_kind, summarize
-from platoon.deploy.wire import Keys, WireError, decode
+from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import LogGap, Record
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic
 
 __all__ = [
     "Phase",
-    "logger_gaps",
     "phase_summary",
     "run_phases",
     "run_summary",
@@ -221,12 +220,8 @@ def write_run_outputs(
     processes: dict[str, Any] | None = None,
     seed: int | None = None,
     recording: bool = False,
-    gaps: Sequence[dict[str, Any]] = (),
 ) -> dict[str, Any]:
-    """``summary.json`` and ``mse.png`` of a run into ``out`` (and, if asked, ``traffic.rrd`` if missing).
-
-    ``gaps`` (from :func:`logger_gaps`) are the times no logger recorded.
-    """
+    """``summary.json`` and ``mse.png`` of a run into ``out`` (and, if asked, ``traffic.rrd`` if missing)."""
     out.mkdir(parents=True, exist_ok=True)
     entry = run_summary(config, keys, traffic, rhos, pace, recovered)
     summary = {
@@ -234,7 +229,7 @@ def write_run_outputs(
         "config": config.name,
         "seed": config.seed if seed is None else seed,
         "scenarios": [entry],
-        "logger_gaps": list(gaps),
+        "logger_gaps": traffic.logger_gaps,
         "versions": versions(),
     }
     if processes is not None:
@@ -257,32 +252,6 @@ def write_run_outputs(
     if recording and not (out / "traffic.rrd").is_file():  # the logger writes it; not if it was killed
         write_recording(out / "traffic.rrd", keys.run, config, traffic)
     return summary
-
-
-def logger_gaps(keys: Keys, records: Sequence[Record], gaps: Sequence[LogGap]) -> list[dict[str, Any]]:
-    """Each gap between two segments of the log: how long, and the last step before and the first after.
-
-    The steps are the plant's true states recorded on either side (None where none was).
-    """
-    truth_times = []
-    for record in records:
-        if record.topic == keys.truth:
-            try:
-                truth_times.append((record.log_time, decode(keys, record.topic, record.data).k))
-            except WireError:
-                continue
-    entries = []
-    for gap in gaps:
-        before = [k for t, k in truth_times if t <= gap.after]
-        after = [k for t, k in truth_times if t >= gap.before]
-        entries.append(
-            {
-                "seconds": gap.seconds,
-                "last_step_before": max(before, default=None),
-                "first_step_after": min(after, default=None),
-            }
-        )
-    return entries
 
 
 def step_latencies(keys: Keys, records: list[Record]) -> np.ndarray:
@@ -370,9 +339,13 @@ def write_report(
     design: dict[str, Any] | None,
     pace: str,
     progress: Callable[[int, int], None] | None = None,
+    gaps: Sequence[LogGap] = (),
 ) -> Path:
-    """Plots, ``summary.json`` and a one-page ``report.md`` of a recorded run into ``out``."""
-    traffic = RunTraffic.from_records(keys, records, progress)
+    """Plots, ``summary.json`` and a one-page ``report.md`` of a recorded run into ``out``.
+
+    ``gaps`` are those between the log's segments (a logger restarted).
+    """
+    traffic = RunTraffic.from_records(keys, records, progress, gaps)
     rho_by_id = {r["id"]: r["rho"] for r in design["scenarios"]} if design else {}
     summary = write_run_outputs(out, keys, config, traffic, rho_by_id, pace, recovered)
     entry = summary["scenarios"][0]
@@ -385,6 +358,11 @@ def write_report(
         "",
         f"{traffic.steps} steps, pace {pace}, {len(records)} messages"
         + (" (recovered from an unfinished MCAP: the logger was killed)" if recovered else "")
+        + "".join(
+            f"; no logger recorded for {gap['seconds']:.2f} s between steps {gap['last_step_before']}"
+            f" and {gap['first_step_after']}"
+            for gap in traffic.logger_gaps
+        )
         + ".",
         "",
         "![MSE](mse.png)",

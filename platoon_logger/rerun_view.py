@@ -8,7 +8,8 @@ Entities (timelines ``step`` and ``sim_time``):
   estimate, mean over its entries (Rerun's plots have no log axis, so the values are);
 - ``mse/switch/<i>``: a marker on that curve at each of vehicle i's topology switches;
 - ``network``: the communication graph over time: dead vehicles red, working links only;
-- ``events/vehicle/<i>``: vehicle i's topology switches, as text at their step.
+- ``events/vehicle/<i>``: vehicle i's topology switches, as text at their step;
+- ``events/logger``: each gap in the log (a logger died, another took over), at its last step.
 
 A default blueprint lays out one panel per vehicle, then MSE, network and events.
 """
@@ -226,6 +227,17 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
             f"events/vehicle/{event.vehicle}",
             rr.TextLog(
                 f"vehicle {event.vehicle} -> {event.scenario} ({event.reason})", level=rr.TextLogLevel.WARN
+            ),
+        )
+    for gap in traffic.logger_gaps:
+        k = gap["last_step_before"] or 0
+        recording.set_time("step", sequence=k)
+        recording.set_time("sim_time", duration=k * T)
+        recording.log(
+            "events/logger",
+            rr.TextLog(
+                f"no logger recorded for {gap['seconds']:.2f} s, until step {gap['first_step_after']}",
+                level=rr.TextLogLevel.ERROR,
             ),
         )
     recording.send_blueprint(_blueprint(network.vehicles))

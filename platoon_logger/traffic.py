@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections import Counter, defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -19,6 +20,7 @@ from platoon.deploy.wire import (
     LinkGap,
     LinkMessage,
     Measurement,
+    Message,
     Stats,
     Stop,
     Topology,
@@ -27,7 +29,7 @@ from platoon.deploy.wire import (
     decode,
     parse_key,
 )
-from platoon_logger.mcap_log import Record
+from platoon_logger.mcap_log import LogGap, Record
 
 __all__ = ["RunTraffic"]
 
@@ -56,6 +58,10 @@ class RunTraffic:
         Gap markers (messages the emulated network dropped) per link key.
     events : list of Topology
         Every topology switch, in the order logged.
+    logger_gaps : list of dict
+        Each time no logger recorded (one died, another took over), between two
+        segments of the log: ``seconds``, ``last_step_before``, ``first_step_after``
+        (the true states recorded on either side; None where there was none).
     last_step : int or None
         Step of the plant's stop message, if it was recorded: the last stop
         before the plant's counters (the plant sends them right after its stop)
@@ -76,28 +82,48 @@ class RunTraffic:
     gaps: Counter = field(default_factory=Counter)
     events: list[Topology] = field(default_factory=list)
     last_step: int | None = None
+    logger_gaps: list[dict[str, Any]] = field(default_factory=list)
     _plant_finished: bool = field(default=False, repr=False)
 
     @classmethod
     def from_records(
-        cls, keys: Keys, records: Sequence[Record], progress: Callable[[int, int], None] | None = None
+        cls,
+        keys: Keys,
+        records: Sequence[Record],
+        progress: Callable[[int, int], None] | None = None,
+        gaps: Sequence[LogGap] = (),
     ) -> RunTraffic:
-        """Decode ``records`` in order; ``progress(done, total)`` is told as it goes, if given."""
+        """Decode ``records`` in order; ``progress(done, total)`` is told as it goes, if given.
+
+        ``gaps`` are the gaps between the log's segments (:func:`read_run_records`).
+        """
         traffic = cls()
+        truth_times: list[tuple[int, int]] = []  # (receive time, step) of each true state
         for index, record in enumerate(records):
-            traffic.add(keys, record)
+            if isinstance(message := traffic.add(keys, record), Truth):
+                truth_times.append((record.log_time, message.k))
             if progress is not None:
                 progress(index + 1, len(records))
+        for gap in gaps:
+            before = [k for t, k in truth_times if t <= gap.after]
+            after = [k for t, k in truth_times if t >= gap.before]
+            traffic.logger_gaps.append(
+                {
+                    "seconds": gap.seconds,
+                    "last_step_before": max(before, default=None),
+                    "first_step_after": min(after, default=None),
+                }
+            )
         return traffic
 
-    def add(self, keys: Keys, record: Record) -> None:
-        """Decode one record into the arrays (a record that fails to decode is counted)."""
+    def add(self, keys: Keys, record: Record) -> Message | None:
+        """Decode one record into the arrays; the message, or None for one that fails to decode (counted)."""
         self.topics[record.topic] += 1
         try:
             message = decode(keys, record.topic, record.data)
         except WireError:
             self.rejected[record.topic] += 1
-            return
+            return None
         match message:
             case Truth(k=k, x=x):
                 self.truth[k] = x
@@ -116,6 +142,7 @@ class RunTraffic:
                 self.last_step = k  # the plant stops at the last step it published
             case Topology():
                 self.events.append(message)
+        return message
 
     @property
     def steps(self) -> int:

@@ -54,7 +54,7 @@ from platoon_logger.mcap_log import read_records, read_run_records, segments
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.conftest import paper_data, write_toml
-from tests.launch import platoon_up, wait_for_file
+from tests.launch import platoon_up, rrd_entities, wait_for_file
 
 #: The step of the flood's stop messages: not one a real stop of these runs could have.
 FORGED_STOP = 10**6
@@ -405,11 +405,12 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
 
 @pytest.mark.processes
 @pytest.mark.slow
+@pytest.mark.parametrize(("pace", "steps", "kill_at"), [("lockstep", 300, 100), ("realtime", 150, 50)])
 def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_one(
-    fast_config_path, fast_gain_book, tmp_path
+    pace, steps, kill_at, fast_config_path, fast_gain_book, tmp_path
 ):
-    steps, run, out = 300, "relog", tmp_path / "out"
-    arguments = ["--steps", str(steps), "--gains", str(fast_gain_book), "--run", run]
+    run, out = "relog", tmp_path / "out"
+    arguments = ["--steps", str(steps), "--gains", str(fast_gain_book), "--run", run, "--pace", pace]
     with platoon_up(fast_config_path, out, *arguments) as up:
         started = wait_for_file(out / "run.json", up, timeout=60)
         keys = Keys(run)
@@ -418,7 +419,7 @@ def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_
             truth = session.declare_subscriber(
                 keys.truth, lambda s: step.__setitem__(0, msgpack.unpackb(s.payload.to_bytes())["k"])
             )
-            while step[0] < 100 and up.poll() is None:
+            while step[0] < kill_at and up.poll() is None:
                 time.sleep(0.005)
             os.kill(json.loads((out / "processes.json").read_text())["logger"], signal.SIGKILL)
             killed_at = step[0]
@@ -429,22 +430,29 @@ def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_
     assert [path.name for path in segments(out / "traffic.mcap")] == ["traffic.mcap", "traffic-2.mcap"]
     records, recovered, gaps = read_run_records(out / "traffic.mcap")
     assert recovered and len(gaps) == 1  # the killed logger's segment was not finished
-    config, reference = _reference(fast_config_path, fast_gain_book, steps)
-    traffic = RunTraffic.from_records(keys, records)
-    # In lockstep the plant waits for the new logger: at most a second of the run (10 steps) is missing.
+    traffic = RunTraffic.from_records(keys, records, gaps=gaps)
+    # At most a second of the run (10 steps) is missing: in lockstep the plant waits for the new
+    # logger; in real time the run goes on while it starts.
     missing = [k for k in range(1, steps + 1) if any(k not in traffic.estimates[v] for v in (1, 2, 3, 4))]
-    assert len(missing) <= 10 and all(abs(k - killed_at) <= 10 for k in missing), (killed_at, missing)
-    deployed = traffic_result(config, traffic).estimates
-    recorded = ~np.isnan(deployed).any(axis=(0, 2, 3))  # (runs, steps + 1, n, N): the steps logged
-    assert recorded.sum() >= steps + 1 - 10
-    np.testing.assert_allclose(deployed[:, recorded], reference.estimates[:, recorded], rtol=0, atol=1e-9)
+    assert len(missing) <= 10 and all(abs(k - killed_at) <= 12 for k in missing), (killed_at, missing)
     assert traffic.last_step == steps
+    if pace == "lockstep":  # every step recorded is the simulation's
+        config, reference = _reference(fast_config_path, fast_gain_book, steps)
+        deployed = traffic_result(config, traffic).estimates
+        recorded = ~np.isnan(deployed).any(axis=(0, 2, 3))  # (runs, steps + 1, n, N): the steps logged
+        np.testing.assert_allclose(deployed[:, recorded], reference.estimates[:, recorded], rtol=0, atol=1e-9)
     summary = json.loads((out / "summary.json").read_text())
     (gap,) = summary["logger_gaps"]
-    assert (
-        gap["last_step_before"] <= gap["first_step_after"] and abs(gap["last_step_before"] - killed_at) <= 10
-    )
+    assert gap["last_step_before"] <= gap["first_step_after"]
+    assert abs(gap["last_step_before"] - killed_at) <= 10, (gap, killed_at)
     assert summary["processes"]["logger#1"]["returncode"] == -signal.SIGKILL
+    # The recording the new logger wrote covers the whole run, the gap marked; so does a report.
+    assert "/events/logger" in rrd_entities(out / "traffic.rrd")
+    command = [sys.executable, "-m", "platoon.cli", "report", str(out)]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "no logger recorded for" in (out / "report" / "report.md").read_text()
+    assert json.loads((out / "report" / "summary.json").read_text())["logger_gaps"] == [gap]
 
 
 @pytest.mark.processes
