@@ -7,12 +7,15 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "platoon.deploy.router", "--listen", "tcp/0.0.0.0:7447", "--lease-ms", "500", "--credentials", "/run/secrets/router.json5"]
+    user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
       OMP_NUM_THREADS: "1"
       MKL_NUM_THREADS: "1"
     volumes:
       - ./runs:/app/runs
+    ports:
+      - "127.0.0.1:${PLATOON_PORT:-7447}:7447"
     secrets:
       - source: router
         target: router.json5
@@ -23,6 +26,7 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "platoon_logger", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--mcap", "runs/paper/compose/traffic.mcap", "--rrd", "runs/paper/compose/traffic.rrd", "--credentials", "/run/secrets/logger.json5"]
+    user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
       OMP_NUM_THREADS: "1"
@@ -39,6 +43,7 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "1", "--gains", "build/paper/gains", "--credentials", "/run/secrets/vehicle-1.json5"]
+    user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
       OMP_NUM_THREADS: "1"
@@ -55,6 +60,7 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "2", "--gains", "build/paper/gains", "--credentials", "/run/secrets/vehicle-2.json5"]
+    user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
       OMP_NUM_THREADS: "1"
@@ -71,6 +77,7 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "3", "--gains", "build/paper/gains", "--credentials", "/run/secrets/vehicle-3.json5"]
+    user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
       OMP_NUM_THREADS: "1"
@@ -87,6 +94,7 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "4", "--gains", "build/paper/gains", "--credentials", "/run/secrets/vehicle-4.json5"]
+    user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
       OMP_NUM_THREADS: "1"
@@ -103,6 +111,7 @@ services:
     build: .
     image: platoon-observer
     command: ["python", "-m", "plant_sim", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--steps", "300", "--seed", "7", "--credentials", "/run/secrets/plant.json5"]
+    user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
       OMP_NUM_THREADS: "1"

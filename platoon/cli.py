@@ -496,7 +496,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 def _cmd_compose(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    text = render_compose(config, str(args.config), args.steps or config.simulation.steps)
+    text = render_compose(config, str(args.config), args.steps or config.simulation.steps, args.pace)
     if args.out is None:
         sys.stdout.write(text)
     else:
@@ -694,6 +694,9 @@ def _parser() -> argparse.ArgumentParser:
         "--steps", type=_positive_int, help="samples the plant runs (default: from the config)"
     )
     compose.add_argument("--out", type=Path, help="file to write (default: standard output)")
+    compose.add_argument(
+        "--pace", choices=PACES, default="lockstep", help="the plant's pace (default: lockstep)"
+    )
     compose.set_defaults(run_command=_cmd_compose)
 
     replay = sub.add_parser(

@@ -13,13 +13,15 @@ fi
 # Debian packages, each with how to tell it is there: docker-compose validates docker-compose.yml
 # offline; mesa-vulkan-drivers is the software Vulkan driver the Rerun viewer renders with; xvfb is
 # the screen a viewer window opens on in the tests, and the X client libraries are what the
-# viewer's window loads. Only what is missing is installed, only as root with apt
+# viewer's window loads; podman, runc and mmdebstrap run the compose file in containers
+# (scripts/compose-local.sh). Only what is missing is installed, only as root with apt
 # (PLATOON_SYSTEM_PACKAGES=0 leaves the system alone); elsewhere the tests that need a package are
 # skipped and name it. tests/system.py holds the same checks.
 has_library() { { ldconfig -p 2>/dev/null || /sbin/ldconfig -p; } | grep -q "$1"; }
 install_system_packages() {
   local missing=() library
   command -v docker-compose >/dev/null || missing+=(docker-compose)
+  for tool in podman runc mmdebstrap; do command -v "$tool" >/dev/null || missing+=("$tool"); done
   compgen -G "/usr/share/vulkan/icd.d/*.json" >/dev/null || compgen -G "/etc/vulkan/icd.d/*.json" >/dev/null \
     || missing+=(mesa-vulkan-drivers)
   command -v Xvfb >/dev/null || missing+=(xvfb)

@@ -7,6 +7,7 @@ apt; elsewhere the tests that need them are skipped with the package's name.
 from __future__ import annotations
 
 import ctypes.util
+import os
 import shutil
 from collections.abc import Iterable
 from pathlib import Path
@@ -17,6 +18,7 @@ __all__ = [
     "VULKAN_ICD_DIRECTORIES",
     "WINDOW_LIBRARIES",
     "missing_window_libraries",
+    "needs_containers",
     "needs_docker_compose",
     "needs_viewer_window",
     "needs_vulkan",
@@ -58,4 +60,12 @@ needs_viewer_window = pytest.mark.skipif(
 )
 needs_docker_compose = pytest.mark.skipif(
     shutil.which("docker-compose") is None, reason="no docker-compose (Debian: docker-compose)"
+)
+
+#: What scripts/compose-local.sh runs the compose file with, where no registry or Docker engine is.
+CONTAINER_TOOLS = ("podman", "runc", "mmdebstrap", "docker-compose")
+needs_containers = pytest.mark.skipif(
+    os.geteuid() != 0 or any(shutil.which(tool) is None for tool in CONTAINER_TOOLS),
+    reason="running containers here needs root and podman, runc, mmdebstrap, docker-compose "
+    "(Debian: podman runc mmdebstrap docker-compose)",
 )
