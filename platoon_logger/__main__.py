@@ -81,16 +81,16 @@ def main(
     end = RunEnd()
     metadata = {"config": {"toml": config_text, "run": run, "pace": pace}, "versions": versions()}
     segment = next_segment(mcap)
-    if segment != mcap:
-        log.warning("%s holds the run's earlier segments: recording into %s", mcap, segment.name)
-    mcap_log = McapLog(segment, metadata)
-    try:
-        with (
-            stop_on_signals() as stop,
-            open_node(
-                keys, "logger", config.zenoh, connect, config.deployment.startup_timeout, files
-            ) as node,
-        ):
+    with (
+        stop_on_signals() as stop,
+        open_node(keys, "logger", config.zenoh, connect, config.deployment.startup_timeout, files) as node,
+    ):
+        # The segment is begun once the session is open: a logger that cannot reach the router
+        # leaves no empty one behind.
+        if segment != mcap:
+            log.warning("%s holds the run's earlier segments: recording into %s", mcap, segment.name)
+        mcap_log = McapLog(segment, metadata)
+        try:
             recorder = Recorder()
             stats_prefix = keys.stats("")
             recorded_counters: set[str] = set()  # whose counters are in the recorder, for Node.close
@@ -124,8 +124,8 @@ def main(
                 if end.is_over(now, alive, last_message):
                     break
             watch.undeclare()
-    finally:
-        mcap_log.close()
+        finally:
+            mcap_log.close()
     if end.stopped_at is not None and end.missing():
         missing = ", ".join(end.missing())
         log.warning("the counters of %s did not arrive (waited up to %.1f s)", missing, end.grace)

@@ -26,15 +26,16 @@ if [ "$(id -u)" != 0 ]; then
   echo "compose-local.sh: podman needs root here (run it with sudo, or use docker compose)" >&2
   exit 2
 fi
-for tool in podman runc mmdebstrap docker-compose; do
+for tool in podman runc mmdebstrap docker-compose /usr/lib/podman/netavark /usr/lib/podman/aardvark-dns; do
   command -v "$tool" >/dev/null || {
-    echo "compose-local.sh: needs $tool (apt-get install podman runc mmdebstrap docker-compose)" >&2
+    echo "compose-local.sh: needs $tool (apt-get install podman runc mmdebstrap docker-compose netavark aardvark-dns)" >&2
     exit 2
   }
 done
 
 # This machine's podman: runc and cgroupfs (crun refuses a cgroup v1 hybrid layout), no default
-# ulimits (refused here too); `podman system service` reads the same file.
+# ulimits (refused here too), netavark networks (with aardvark-dns a service finds another by its
+# name; the CNI plugins podman falls back to have no DNS); `podman system service` reads it too.
 mkdir -p "$state"
 cat > "$state/containers.conf" <<'EOF'
 [containers]
@@ -44,6 +45,9 @@ default_ulimits = []
 runtime = "runc"
 cgroup_manager = "cgroupfs"
 events_logger = "file"
+
+[network]
+network_backend = "netavark"
 EOF
 export CONTAINERS_CONF="$state/containers.conf"
 
@@ -95,4 +99,4 @@ if [ "$command" = up ]; then
   echo "outputs: $project_dir/$out (traffic.mcap, traffic.rrd, report/ with summary.json and mse.png)" >&2
   exit "$status"
 fi
-exec docker-compose -f "$compose_file" "$@"
+docker-compose -f "$compose_file" "$@"  # not exec: the trap must end the podman service

@@ -22,6 +22,7 @@ install_system_packages() {
   local missing=() library
   command -v docker-compose >/dev/null || missing+=(docker-compose)
   for tool in podman runc mmdebstrap; do command -v "$tool" >/dev/null || missing+=("$tool"); done
+  for tool in netavark aardvark-dns; do [ -x "/usr/lib/podman/$tool" ] || missing+=("$tool"); done
   compgen -G "/usr/share/vulkan/icd.d/*.json" >/dev/null || compgen -G "/etc/vulkan/icd.d/*.json" >/dev/null \
     || missing+=(mesa-vulkan-drivers)
   command -v Xvfb >/dev/null || missing+=(xvfb)

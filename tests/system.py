@@ -64,8 +64,12 @@ needs_docker_compose = pytest.mark.skipif(
 
 #: What scripts/compose-local.sh runs the compose file with, where no registry or Docker engine is.
 CONTAINER_TOOLS = ("podman", "runc", "mmdebstrap", "docker-compose")
+#: podman's network backend with DNS between containers (the CNI plugins it falls back to have none).
+NETWORK_TOOLS = ("/usr/lib/podman/netavark", "/usr/lib/podman/aardvark-dns")
 needs_containers = pytest.mark.skipif(
-    os.geteuid() != 0 or any(shutil.which(tool) is None for tool in CONTAINER_TOOLS),
-    reason="running containers here needs root and podman, runc, mmdebstrap, docker-compose "
-    "(Debian: podman runc mmdebstrap docker-compose)",
+    os.geteuid() != 0
+    or any(shutil.which(tool) is None for tool in CONTAINER_TOOLS)
+    or not all(os.access(tool, os.X_OK) for tool in NETWORK_TOOLS),
+    reason="running containers here needs root and podman, runc, mmdebstrap, docker-compose, netavark, "
+    "aardvark-dns (Debian: podman runc mmdebstrap docker-compose netavark aardvark-dns)",
 )
