@@ -22,14 +22,20 @@ COPY pyproject.toml requirements.lock ./
 RUN python3 -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > dependencies.txt \
  && pip install --no-cache-dir ${PIP_CERT:+--cert "$PIP_CERT"} --requirement dependencies.txt --constraint requirements.lock
 
+# The gain book depends on the numerical core and the config only: designed in a layer of its own,
+# so an edit to the processes does not design it again (a few minutes).
+COPY configs ./configs
+COPY platoon/__init__.py ./platoon/
+COPY platoon/core ./platoon/core
+RUN PYTHONPATH=/app python3 -c "from platoon.core.config import load_config; \
+from platoon.core.gainbook import write_gain_book; \
+write_gain_book(load_config('configs/paper.toml'), 'build/paper/gains', workers=2)"
+
 COPY README.md ./
 COPY platoon ./platoon
 COPY vehicle_agent ./vehicle_agent
 COPY plant_sim ./plant_sim
 COPY platoon_logger ./platoon_logger
-COPY configs ./configs
-RUN pip install --no-cache-dir ${PIP_CERT:+--cert "$PIP_CERT"} --no-deps . \
- && platoon -q design configs/paper.toml --out build/paper/gains \
- && mkdir -p runs && chown platoon runs
+RUN pip install --no-cache-dir ${PIP_CERT:+--cert "$PIP_CERT"} --no-deps . && mkdir -p runs && chown platoon runs
 
 USER platoon

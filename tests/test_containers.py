@@ -1,4 +1,5 @@
-"""The paper platoon in containers, as a user runs it: built, brought up with compose, a container killed.
+"""The paper platoon in containers, as a user runs it: built, brought up with compose, a container killed,
+started again and stopped.
 
 Through scripts/compose-local.sh (podman behind Debian's docker-compose, a local base image); the
 logger's MCAP is read back from the host's bind mount. Everything the test brings up is brought
@@ -29,7 +30,10 @@ from tests.system import needs_containers
 pytestmark = [pytest.mark.processes, pytest.mark.slow, needs_containers]
 
 COMPOSE_LOCAL = REPO / "scripts" / "compose-local.sh"
-STEPS, KILL_AT = 400, 120  # real time at 10 Hz: 40 s, vehicle 3 killed 12 s in
+#: Real time at 10 Hz, 50 s: vehicle 3 killed (SIGKILL) 12 s in, started again 20 s in, stopped
+#: (SIGTERM: a clean leave) 30 s in, each through the compose command line.
+STEPS = 500
+EVENTS = ((120, "kill"), (200, "start"), (300, "stop"))
 
 
 def _compose_local(environment: dict, *arguments: str, timeout: float) -> subprocess.CompletedProcess:
@@ -43,7 +47,7 @@ def _compose_local(environment: dict, *arguments: str, timeout: float) -> subpro
     )
 
 
-def test_compose_runs_the_paper_platoon_and_a_killed_container_is_a_node_failure(tmp_path):
+def test_compose_runs_the_paper_platoon_and_a_killed_or_stopped_container_is_a_node_failure(tmp_path):
     project = tmp_path / f"platoon{os.getpid()}"  # compose names the project after the directory
     project.mkdir()
     compose_file = project / "docker-compose.yml"
@@ -91,11 +95,12 @@ def test_compose_runs_the_paper_platoon_and_a_killed_container_is_a_node_failure
             truth = session.declare_subscriber(
                 keys.truth, lambda s: step.__setitem__(0, msgpack.unpackb(s.payload.to_bytes())["k"])
             )
-            while step[0] < KILL_AT:
-                assert up.poll() is None and time.monotonic() < deadline, up.communicate()
-                time.sleep(0.05)
-            killed = _compose_local(environment, "kill", "vehicle-3", timeout=120)
-            assert killed.returncode == 0, killed.stderr
+            for due, action in EVENTS:
+                while step[0] < due:
+                    assert up.poll() is None and time.monotonic() < deadline, up.communicate()
+                    time.sleep(0.05)
+                done = _compose_local(environment, action, "vehicle-3", timeout=120)
+                assert done.returncode == 0, (action, done.stderr)
             truth.undeclare()
         _, stderr = up.communicate(timeout=600)
         assert up.returncode == 0, stderr
@@ -107,11 +112,15 @@ def test_compose_runs_the_paper_platoon_and_a_killed_container_is_a_node_failure
     out = project / "runs" / "paper" / "compose"
     records, _, _ = read_run_records(out / "traffic.mcap")
     traffic = RunTraffic.from_records(keys, records)
+    kill_at = EVENTS[0][0]
     for vehicle in (1, 2, 3, 4):  # everyone estimated until the kill
-        assert all(k in traffic.estimates[vehicle] for k in range(1, KILL_AT)), vehicle
-    switches = [e for e in traffic.events if e.is_switch]
-    assert sorted(e.vehicle for e in switches) == [1, 2, 4] and {e.scenario for e in switches} == {"node-3"}
-    assert all(e.k >= KILL_AT for e in switches)
+        assert all(k in traffic.estimates[vehicle] for k in range(1, kill_at)), vehicle
+    # Killed, back, gone again: each survivor switched to node-3, to nominal, to node-3.
+    for vehicle in (1, 2, 4):
+        switches = [e for e in traffic.events if e.is_switch and e.vehicle == vehicle]
+        assert [e.scenario for e in switches] == ["node-3", "nominal", "node-3"], (vehicle, switches)
+        assert switches[0].k >= kill_at
+    assert traffic.stats["vehicle-3"].get("rejoined") == 1  # the started one left cleanly: its counters
     summary = json.loads((out / "report" / "summary.json").read_text())
     node_3 = summary["scenarios"][0]["phases"][-1]
     assert node_3["scenario"] == "node-3" and node_3["vehicles"] == [1, 2, 4]
