@@ -9,6 +9,7 @@ from __future__ import annotations
 import ctypes.util
 import os
 import shutil
+import subprocess
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -66,10 +67,27 @@ needs_docker_compose = pytest.mark.skipif(
 CONTAINER_TOOLS = ("podman", "runc", "mmdebstrap", "docker-compose")
 #: podman's network backend with DNS between containers (the CNI plugins it falls back to have none).
 NETWORK_TOOLS = ("/usr/lib/podman/netavark", "/usr/lib/podman/aardvark-dns")
+
+
+def podman_works() -> bool:
+    """Whether podman, set up as compose-local.sh sets it up, works here (not in a bare chroot, say)."""
+    try:
+        done = subprocess.run(
+            ["podman", "--runtime", "runc", "--cgroup-manager", "cgroupfs", "info"],
+            capture_output=True,
+            timeout=60,
+            check=False,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
+
+
 needs_containers = pytest.mark.skipif(
     os.geteuid() != 0
     or any(shutil.which(tool) is None for tool in CONTAINER_TOOLS)
-    or not all(os.access(tool, os.X_OK) for tool in NETWORK_TOOLS),
-    reason="running containers here needs root and podman, runc, mmdebstrap, docker-compose, netavark, "
-    "aardvark-dns (Debian: podman runc mmdebstrap docker-compose netavark aardvark-dns)",
+    or not all(os.access(tool, os.X_OK) for tool in NETWORK_TOOLS)
+    or not podman_works(),
+    reason="running containers here needs root, a working podman, and runc, mmdebstrap, docker-compose, "
+    "netavark, aardvark-dns (Debian: podman runc mmdebstrap docker-compose netavark aardvark-dns)",
 )
