@@ -39,8 +39,11 @@ __all__ = [
 MESSAGE_ENCODING = "msgpack"
 #: What the mcap reader raises on a file whose writer died mid-record (a torn tail).
 _TORN = (McapError, EOFError, ValueError, KeyError, struct.error, zstandard.ZstdError)
-_CHUNK_SIZE = 32 * 1024
-_FLUSH_EVERY = 100
+#: A killed writer loses its open chunk and what the file buffer holds: 4 KiB is about 30 of the
+#: platoon's messages (two steps of the paper's platoon, a fraction of one at 16 vehicles), where
+#: 32 KiB lost 16 steps' worth when a test killed the logger.
+_CHUNK_SIZE = 4 * 1024
+_FLUSH_EVERY = 20
 
 
 @dataclass(frozen=True)

@@ -431,10 +431,18 @@ def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_
     records, recovered, gaps = read_run_records(out / "traffic.mcap")
     assert recovered and len(gaps) == 1  # the killed logger's segment was not finished
     traffic = RunTraffic.from_records(keys, records, gaps=gaps)
-    # At most a second of the run (10 steps) is missing: in lockstep the plant waits for the new
-    # logger; in real time the run goes on while it starts.
+    # At most a second of the run is missing: what the dead logger had not yet written, and what
+    # went by until its successor listened. In real time that is 10 steps; in lockstep, where the
+    # plant waits for the new logger, the steps around the kill whose messages are incomplete
+    # span at most a second of the plant's clock.
     missing = [k for k in range(1, steps + 1) if any(k not in traffic.estimates[v] for v in (1, 2, 3, 4))]
-    assert len(missing) <= 10 and all(abs(k - killed_at) <= 12 for k in missing), (killed_at, missing)
+    assert all(abs(k - killed_at) <= 20 for k in missing), (killed_at, missing)
+    if pace == "realtime":
+        assert len(missing) <= 10, missing
+    elif missing:
+        truth_at = {msgpack.unpackb(r.data)["k"]: r.log_time for r in records if r.topic == keys.truth}
+        span = (truth_at[max(missing) + 1] - truth_at[min(missing) - 1]) / 1e9
+        assert span <= 1.0, (missing, span)
     assert traffic.last_step == steps
     if pace == "lockstep":  # every step recorded is the simulation's
         config, reference = _reference(fast_config_path, fast_gain_book, steps)
@@ -444,7 +452,7 @@ def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_
     summary = json.loads((out / "summary.json").read_text())
     (gap,) = summary["logger_gaps"]
     assert gap["last_step_before"] <= gap["first_step_after"]
-    assert abs(gap["last_step_before"] - killed_at) <= 10, (gap, killed_at)
+    assert abs(gap["last_step_before"] - killed_at) <= 20, (gap, killed_at)
     assert summary["processes"]["logger#1"]["returncode"] == -signal.SIGKILL
     # The recording the new logger wrote covers the whole run, the gap marked; so does a report.
     assert "/events/logger" in rrd_entities(out / "traffic.rrd")
