@@ -54,7 +54,7 @@ export CONTAINERS_CONF="$state/containers.conf"
 if ! podman image exists "$base"; then
   if [ ! -s "$state/base.tar" ]; then
     echo "making the base image (mmdebstrap, about a minute)..." >&2
-    mmdebstrap --quiet --variant=minbase --include=python3,python3-venv,python3-pip,ca-certificates \
+    mmdebstrap --quiet --format=tar --variant=minbase --include=python3,python3-venv,python3-pip,ca-certificates \
       bookworm "$state/base.tar.partial"
     mv "$state/base.tar.partial" "$state/base.tar"
   fi

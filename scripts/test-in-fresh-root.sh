@@ -27,7 +27,7 @@ cache="${PLATOON_ROOT_CACHE:-/var/cache/platoon-fresh-root}"
 tarball="$cache/bookworm-minbase.tar"
 if [ ! -f "$tarball" ]; then
   mkdir -p "$cache"
-  mmdebstrap --quiet --variant=minbase --include=python3,python3-venv,python3-pip,ca-certificates,git \
+  mmdebstrap --quiet --format=tar --variant=minbase --include=python3,python3-venv,python3-pip,ca-certificates,git \
     bookworm "$tarball.partial"
   mv "$tarball.partial" "$tarball"
 fi
