@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from platoon.core.config import Config, dump_toml, parse_config
-from platoon.core.gainbook import write_gain_book
+from platoon.core.config import Config, dump_toml, load_config, parse_config
+from platoon.core.gainbook import load_vehicle_gains, write_gain_book
+from platoon.core.simulation import SimulationResult, simulate
 
 REPO = Path(__file__).resolve().parent.parent
 PAPER = REPO / "configs" / "paper.toml"
@@ -29,6 +30,16 @@ def write_toml(path: Path, data: dict) -> Path:
     """Write config data as a TOML file."""
     path.write_text(dump_toml(data))
     return path
+
+
+def simulated_reference(
+    config_path: Path, gains: Path, steps: int, seed: int = 7
+) -> tuple[Config, SimulationResult]:
+    """The config at ``config_path`` and the in-process simulation of its nominal gains: what a
+    lockstep run of the processes must reproduce."""
+    config = load_config(config_path)
+    observers = {v: load_vehicle_gains(gains, v, config.model)["nominal"] for v in config.network.vehicles}
+    return config, simulate(config, observers, steps, seed)
 
 
 #: The paper setup with the default design (h2, per-target weights): a fraction of a second.

@@ -13,6 +13,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import msgpack
+
 
 def _ours(pid: int, marker: str) -> bool:
     """True if ``pid`` is still a process whose command line names ``marker`` (our output dir)."""
@@ -89,3 +91,17 @@ def rrd_entities(path: Path) -> set[str]:
     done = _rerun_rrd("print", str(path))
     assert done.returncode == 0, done.stderr
     return set(re.findall(r" - (/\S+) - ", done.stdout))
+
+
+class PlantStep:
+    """The plant's step as a run goes, followed on its truth key: a test's clock for timed actions."""
+
+    def __init__(self, session, keys) -> None:
+        self.k = 0
+        self._subscriber = session.declare_subscriber(keys.truth, self._on_truth)
+
+    def _on_truth(self, sample) -> None:
+        self.k = msgpack.unpackb(sample.payload.to_bytes())["k"]
+
+    def undeclare(self) -> None:
+        self._subscriber.undeclare()

@@ -14,7 +14,6 @@ import subprocess
 import sys
 import time
 
-import msgpack
 import pytest
 
 from platoon.deploy.launcher import free_loopback_port
@@ -24,7 +23,7 @@ from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_run_records
 from platoon_logger.traffic import RunTraffic
 from tests.conftest import PAPER, REPO
-from tests.launch import assert_rrd_verifies
+from tests.launch import PlantStep, assert_rrd_verifies
 from tests.system import needs_containers
 
 pytestmark = [pytest.mark.processes, pytest.mark.slow, needs_containers]
@@ -83,7 +82,7 @@ def test_compose_runs_the_paper_platoon_and_a_killed_or_stopped_container_is_a_n
     )
     try:
         # Follow the run from the host, through the router's port on loopback, as the operator.
-        keys, step = Keys("paper"), [0]
+        keys = Keys("paper")
         deadline = time.monotonic() + 300
         while not (project / "secrets" / "operator.json5").is_file():
             assert up.poll() is None and time.monotonic() < deadline, up.communicate()
@@ -92,16 +91,14 @@ def test_compose_runs_the_paper_platoon_and_a_killed_or_stopped_container_is_a_n
         endpoint = f"tcp/127.0.0.1:{port}"
         config = zenoh_config("client", 500, connect=[endpoint], connect_timeout_ms=120_000, files=files)
         with open_session(config, [endpoint]) as session:
-            truth = session.declare_subscriber(
-                keys.truth, lambda s: step.__setitem__(0, msgpack.unpackb(s.payload.to_bytes())["k"])
-            )
+            plant = PlantStep(session, keys)
             for due, action in EVENTS:
-                while step[0] < due:
+                while plant.k < due:
                     assert up.poll() is None and time.monotonic() < deadline, up.communicate()
                     time.sleep(0.05)
                 done = _compose_local(environment, action, "vehicle-3", timeout=120)
                 assert done.returncode == 0, (action, done.stderr)
-            truth.undeclare()
+            plant.undeclare()
         _, stderr = up.communicate(timeout=600)
         assert up.returncode == 0, stderr
     finally:

@@ -11,26 +11,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from platoon.core.config import load_config, parse_config
+from platoon.core.config import parse_config
 from platoon.core.gainbook import load_vehicle_gains, write_gain_book
 from platoon.core.observer import observer_step
 from platoon.core.plant import planned_formation
-from platoon.core.simulation import simulate
 from platoon.core.survivable import design_network
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_metadata, read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
-from tests.conftest import FAST_DESIGN, paper_data, write_toml
+from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
 from tests.launch import assert_rrd_verifies, platoon_up, run_platoon
 
 pytestmark = pytest.mark.processes
-
-
-def _reference(config_path, gains, steps, seed):
-    config = load_config(config_path)
-    observers = {v: load_vehicle_gains(gains, v, config.model)["nominal"] for v in config.network.vehicles}
-    return config, simulate(config, observers, steps, seed)
 
 
 def _traffic(out, run):
@@ -47,7 +40,7 @@ def lockstep_run(fast_config_path, fast_gain_book, tmp_path_factory):
 
 
 def test_lockstep_run_equals_the_in_process_simulation(lockstep_run, fast_config_path, fast_gain_book):
-    config, reference = _reference(fast_config_path, fast_gain_book, 120, seed=7)
+    config, reference = simulated_reference(fast_config_path, fast_gain_book, 120, seed=7)
     _, traffic = _traffic(lockstep_run, "lock")
     deployed = traffic_result(config, traffic)
     assert not np.isnan(deployed.estimates).any()
@@ -138,7 +131,7 @@ def test_realtime_pace_tracks_like_the_simulation(fast_config_path, fast_gain_bo
     ) as up:
         _, stderr = up.communicate(timeout=120)
     assert up.returncode == 0, stderr
-    config, reference = _reference(fast_config_path, fast_gain_book, steps, seed=7)
+    config, reference = simulated_reference(fast_config_path, fast_gain_book, steps, seed=7)
     _, traffic = _traffic(tmp_path, "rt")
     deployed = traffic_result(config, traffic)
     assert not np.isnan(deployed.estimates).any()

@@ -28,9 +28,7 @@ import zenoh
 from cryptography import x509
 from cryptography.hazmat.primitives.asymmetric import ec
 
-from platoon.core.config import ConfigError, load_config
-from platoon.core.gainbook import load_vehicle_gains
-from platoon.core.simulation import simulate
+from platoon.core.config import ConfigError
 from platoon.deploy.launcher import free_loopback_port
 from platoon.deploy.security import (
     SecretsError,
@@ -53,8 +51,8 @@ from platoon.deploy.wire import MAX_PAYLOAD, Fault, Keys, LinkMessage, Measureme
 from platoon_logger.mcap_log import read_records, read_run_records, segments
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
-from tests.conftest import paper_data, write_toml
-from tests.launch import platoon_up, rrd_entities, wait_for_file
+from tests.conftest import paper_data, simulated_reference, write_toml
+from tests.launch import PlantStep, platoon_up, rrd_entities, wait_for_file
 
 #: The step of the flood's stop messages: not one a real stop of these runs could have.
 FORGED_STOP = 10**6
@@ -307,12 +305,6 @@ def _expected_counts(config, steps: int, keys: Keys) -> Counter:
     return counts
 
 
-def _reference(config_path: Path, gains: Path, steps: int):
-    config = load_config(config_path)
-    observers = {v: load_vehicle_gains(gains, v, config.model)["nominal"] for v in config.network.vehicles}
-    return config, simulate(config, observers, steps, seed=7)
-
-
 @pytest.mark.processes
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["open", "auth"])
@@ -332,18 +324,15 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
         follower = credentials_path(secrets, "operator") if secrets else None
         attacker = credentials_path(secrets, "vehicle-3") if secrets else None
         with _client(endpoint, follower) as watching, _client(endpoint, attacker) as flooding:
-            step = [0]
-            truth = watching.declare_subscriber(
-                keys.truth, lambda s: step.__setitem__(0, msgpack.unpackb(s.payload.to_bytes())["k"])
-            )
+            plant = PlantStep(watching, keys)
             watch = LivelinessWatch(watching, keys)
             assert watch.wait_for({"plant"}, timeout=60)
-            while step[0] < 2 and up.poll() is None:  # from step 2 on, step-1 messages are stale
+            while plant.k < 2 and up.poll() is None:  # from step 2 on, step-1 messages are stale
                 time.sleep(0.01)
             flood = _flood_open if mode == "open" else _flood_as_vehicle_3
             publishers = {}
             while up.poll() is None and "plant" in watch.roles() and sum(sent.values()) < 4000:
-                for key, payload in flood(keys, step[0]):
+                for key, payload in flood(keys, plant.k):
                     if key not in publishers:
                         publishers[key] = flooding.declare_publisher(
                             key, congestion_control=zenoh.CongestionControl.BLOCK
@@ -354,12 +343,12 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
                     flood_payloads.add(payload)
             for publisher in publishers.values():
                 publisher.undeclare()
-            truth.undeclare()
+            plant.undeclare()
             watch.undeclare()
         _, stderr = up.communicate(timeout=240)
     assert up.returncode == 0, stderr
     assert sum(sent.values()) >= 1000, sent  # the flood went on for much of the run
-    config, reference = _reference(config_path, fast_gain_book, steps)
+    config, reference = simulated_reference(config_path, fast_gain_book, steps)
     records, recovered = read_records(tmp_path / "out" / "traffic.mcap")
     assert not recovered
     traffic = RunTraffic.from_records(keys, records)
@@ -415,15 +404,12 @@ def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_
         started = wait_for_file(out / "run.json", up, timeout=60)
         keys = Keys(run)
         with _client(started["endpoint"], credentials_path(started["secrets"], "operator")) as session:
-            step = [0]
-            truth = session.declare_subscriber(
-                keys.truth, lambda s: step.__setitem__(0, msgpack.unpackb(s.payload.to_bytes())["k"])
-            )
-            while step[0] < kill_at and up.poll() is None:
+            plant = PlantStep(session, keys)
+            while plant.k < kill_at and up.poll() is None:
                 time.sleep(0.005)
             os.kill(json.loads((out / "processes.json").read_text())["logger"], signal.SIGKILL)
-            killed_at = step[0]
-            truth.undeclare()
+            killed_at = plant.k
+            plant.undeclare()
         _, stderr = up.communicate(timeout=240)
     assert up.returncode == 0, stderr
     assert "the logger (pid" in stderr and "starting another" in stderr
@@ -445,7 +431,7 @@ def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_
         assert span <= 1.0, (missing, span)
     assert traffic.last_step == steps
     if pace == "lockstep":  # every step recorded is the simulation's
-        config, reference = _reference(fast_config_path, fast_gain_book, steps)
+        config, reference = simulated_reference(fast_config_path, fast_gain_book, steps)
         deployed = traffic_result(config, traffic).estimates
         recorded = ~np.isnan(deployed).any(axis=(0, 2, 3))  # (runs, steps + 1, n, N): the steps logged
         np.testing.assert_allclose(deployed[:, recorded], reference.estimates[:, recorded], rtol=0, atol=1e-9)
@@ -475,7 +461,7 @@ def test_the_platoon_runs_over_any_endpoint_zenoh_supports(endpoint, fast_gain_b
         _, stderr = up.communicate(timeout=120)
     assert up.returncode == 0, stderr
     assert json.loads((out / "run.json").read_text())["endpoint"].startswith(endpoint.split(":0")[0])
-    config, reference = _reference(config_path, fast_gain_book, 40)
+    config, reference = simulated_reference(config_path, fast_gain_book, 40)
     records, _ = read_records(out / "traffic.mcap")
     estimates = traffic_result(config, RunTraffic.from_records(Keys("ep"), records)).estimates
     np.testing.assert_allclose(estimates, reference.estimates, rtol=0, atol=1e-9)
