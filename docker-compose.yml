@@ -25,7 +25,7 @@ services:
   logger:
     build: .
     image: platoon-observer
-    command: ["python", "-m", "platoon_logger", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--mcap", "runs/paper/compose/traffic.mcap", "--rrd", "runs/paper/compose/traffic.rrd", "--credentials", "/run/secrets/logger.json5"]
+    command: ["python", "-m", "platoon_logger", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--credentials", "/run/secrets/logger.json5", "--mcap", "runs/paper/compose/traffic.mcap", "--rrd", "runs/paper/compose/traffic.rrd"]
     user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
@@ -42,7 +42,7 @@ services:
   vehicle-1:
     build: .
     image: platoon-observer
-    command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "1", "--gains", "build/paper/gains", "--credentials", "/run/secrets/vehicle-1.json5"]
+    command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--credentials", "/run/secrets/vehicle-1.json5", "--id", "1", "--gains", "build/paper/gains"]
     user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
@@ -59,7 +59,7 @@ services:
   vehicle-2:
     build: .
     image: platoon-observer
-    command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "2", "--gains", "build/paper/gains", "--credentials", "/run/secrets/vehicle-2.json5"]
+    command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--credentials", "/run/secrets/vehicle-2.json5", "--id", "2", "--gains", "build/paper/gains"]
     user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
@@ -76,7 +76,7 @@ services:
   vehicle-3:
     build: .
     image: platoon-observer
-    command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "3", "--gains", "build/paper/gains", "--credentials", "/run/secrets/vehicle-3.json5"]
+    command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--credentials", "/run/secrets/vehicle-3.json5", "--id", "3", "--gains", "build/paper/gains"]
     user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
@@ -93,7 +93,7 @@ services:
   vehicle-4:
     build: .
     image: platoon-observer
-    command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--id", "4", "--gains", "build/paper/gains", "--credentials", "/run/secrets/vehicle-4.json5"]
+    command: ["python", "-m", "vehicle_agent", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--credentials", "/run/secrets/vehicle-4.json5", "--id", "4", "--gains", "build/paper/gains"]
     user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"
@@ -110,7 +110,7 @@ services:
   plant:
     build: .
     image: platoon-observer
-    command: ["python", "-m", "plant_sim", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--steps", "300", "--seed", "7", "--credentials", "/run/secrets/plant.json5"]
+    command: ["python", "-m", "plant_sim", "--config", "configs/paper.toml", "--run", "paper", "--connect", "tcp/router:7447", "--pace", "lockstep", "--credentials", "/run/secrets/plant.json5", "--steps", "300", "--seed", "7"]
     user: "${PLATOON_UID:-1000}:${PLATOON_GID:-1000}"
     environment:
       OPENBLAS_NUM_THREADS: "1"

@@ -3,7 +3,9 @@
     python -m plant_sim --config C --run RUN [--steps N] [--seed S] [--connect EP] [--pace P]
 
 At each step it advances the truth, publishes every vehicle's noisy position and
-the true state (for evaluation only; no vehicle reads it). ``lockstep`` starts
+the true state (for evaluation only; no vehicle reads it). Over several hosts it
+publishes the positions of its own host's vehicles only; each other host's
+sensors process (:mod:`plant_sim.sensors`) publishes those of its vehicles. ``lockstep`` starts
 step k + 1 once every live vehicle has published its estimate of step k (or
 ``step_timeout`` passed); ``realtime`` steps every T seconds.
 """
@@ -20,6 +22,7 @@ from pathlib import Path
 
 from platoon.core.config import Config, ConfigError
 from platoon.core.plant import Plant
+from platoon.deploy.layout import measured_vehicles, sensor_roles
 from platoon.deploy.process_args import exit_with, load_process_config, process_parser, setup_logging
 from platoon.deploy.scenario import Event, load_scenario
 from platoon.deploy.transport import NO_FILES, LivelinessWatch, Node, SessionFiles, open_node, stop_on_signals
@@ -115,11 +118,14 @@ def main(
     faults: dict[int, list[Fault]] = defaultdict(list)
     for event in events:
         if event.link is not None:
-            fault = Fault(event.action, *event.link, event.p, event.p_bad, k=event.step)
+            fault = Fault(
+                event.action, *event.link, event.p, event.p_bad, event.step, event.ms, event.jitter_ms
+            )
             faults[max(event.step - 1, 0)].append(fault)
     keys = Keys(run)
     vehicles = config.network.vehicles
-    expected = {f"vehicle-{v}" for v in vehicles} | {"logger"}
+    measured = set(measured_vehicles(config))
+    expected = {f"vehicle-{v}" for v in vehicles} | {"logger"} | set(sensor_roles(config))
     T = config.platoon.T
     with (
         stop_on_signals() as stop,
@@ -155,7 +161,8 @@ def main(
                 logged = logged and _logger_back(watch, k, config.deployment.startup_timeout, stop)
                 estimates.expect(k)
             for slot, vehicle in enumerate(vehicles):
-                node.put(keys.meas(vehicle), Measurement(k, t, float(y[slot])))
+                if vehicle in measured:
+                    node.put(keys.meas(vehicle), Measurement(k, t, float(y[slot])))
             node.put(keys.truth, Truth(k, t, vehicles, plant.x))  # last: no vehicle waits for it
             published = k
             if k < steps:

@@ -14,6 +14,7 @@ import sys
 import time
 import tomllib
 from collections.abc import Callable, Sequence
+from contextlib import nullcontext
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from platoon.core.config import (
     SECURITY_MODES,
     Config,
     ConfigError,
+    HostSettings,
     dump_toml,
     load_config,
     parse_config,
@@ -46,12 +48,22 @@ from platoon.core.survivable import check_network, design_network
 from platoon.deploy.compose import render_compose
 from platoon.deploy.launcher import (
     RunPlan,
+    free_loopback_port,
+    process_commands,
     run_processes,
     with_free_port,
 )
+from platoon.deploy.layout import HostPlan, host_plans, mesh_protocol
+from platoon.deploy.netns import (
+    EmulatedHosts,
+    can_emulate_hosts,
+    enter_private_network,
+    in_private_network,
+    run_ip,
+)
 from platoon.deploy.process_args import LOG_LEVELS, PACES, parse_loss, run_name_argument
-from platoon.deploy.scenario import load_scenario
-from platoon.deploy.security import credentials_path, read_manifest, write_secrets
+from platoon.deploy.scenario import HOST_ACTIONS, load_scenario
+from platoon.deploy.security import client_roles, credentials_path, read_manifest, write_secrets
 from platoon.deploy.transport import (
     LivelinessWatch,
     SessionFiles,
@@ -59,7 +71,7 @@ from platoon.deploy.transport import (
     open_session,
     zenoh_config,
 )
-from platoon.deploy.wire import FAULT_ACTIONS, Fault, Keys, encode
+from platoon.deploy.wire import FAULT_ACTIONS, MAX_DELAY_MS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import read_metadata, read_run_records, segments
 from platoon_logger.replay import RecordedRun, open_recorded_run, republish
@@ -220,10 +232,44 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_hosts(config: Config, why_not_emulated: str | None) -> tuple[tuple[HostPlan, ...], bool]:
+    """The run's hosts, their routers' endpoints, and whether they are emulated (network namespaces).
+
+    Without ``[hosts]`` one router on the config's endpoint (port 0: a free
+    one); with them, each host's router on its address, or, when the hosts
+    cannot be emulated, on a free loopback port each.
+    """
+    protocol = "tls" if config.security.mode == "tls" else "tcp"
+    endpoint = config.zenoh.router
+    if protocol == "tls" and endpoint.startswith("tcp/"):
+        endpoint = "tls/" + endpoint.removeprefix("tcp/")  # the same address, over TLS
+    endpoint = with_free_port(endpoint)
+    emulated = bool(config.hosts) and why_not_emulated is None
+    mesh = mesh_protocol(config)
+
+    def endpoints(host: HostSettings) -> tuple[tuple[str, ...], str, str]:
+        if emulated:
+            local, public = (
+                f"{protocol}/{host.address}:{host.port}",
+                f"{mesh}/{host.address}:{host.mesh_port}",
+            )
+        else:
+            local, public = (f"{p}/127.0.0.1:{free_loopback_port()}" for p in (protocol, mesh))
+        return (local, public), local, public
+
+    hosts = host_plans(config, endpoints, (endpoint, endpoint), config.zenoh.router_peers)
+    return hosts, emulated
+
+
 def _cmd_up(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     if args.security is not None:
         config = parse_config({**config.to_dict(), "security": {"mode": args.security}}, str(args.config))
+    why_not_emulated = can_emulate_hosts() if config.hosts else None
+    if config.hosts and args.loopback:
+        why_not_emulated = "--loopback"
+    if config.hosts and why_not_emulated is None and not in_private_network():
+        enter_private_network(args.argv)  # from here on nothing of the run can reach another machine
     check_endpoints(config)
     gains = ensure_gain_book(config, args.gains, args.workers, _progress("designing", args, "scenario"))
     out = Path(args.out or Path("runs") / config.name / "up")
@@ -233,10 +279,6 @@ def _cmd_up(args: argparse.Namespace) -> int:
     config_path.write_text(dump_toml(config.to_dict()))
     run = args.run or config.name
     mode = config.security.mode
-    endpoint = config.zenoh.router
-    if mode == "tls" and endpoint.startswith("tcp/"):
-        endpoint = "tls/" + endpoint.removeprefix("tcp/")  # the same address, over TLS
-    endpoint = with_free_port(endpoint)
     secrets = None
     if mode != "open":
         secrets = args.secrets or out / "secrets"
@@ -244,13 +286,13 @@ def _cmd_up(args: argparse.Namespace) -> int:
             read_manifest(args.secrets, config, run, mode)
         else:
             write_secrets(secrets, config, run, tls=mode == "tls")
+    hosts, emulated = _run_hosts(config, why_not_emulated)
     seed = config.seed if args.seed is None else args.seed
     plan = RunPlan(
         config_path=str(config_path),
         run=run,
         vehicles=config.network.vehicles,
-        listen=endpoint,
-        connect=endpoint,
+        hosts=hosts,
         pace=args.pace,
         steps=args.steps or config.simulation.steps,
         seed=seed,
@@ -259,7 +301,6 @@ def _cmd_up(args: argparse.Namespace) -> int:
         lease_ms=config.zenoh.lease_ms,
         losses=tuple(f"{loss.src}:{loss.dst}:{loss.p}:{loss.p_bad}" for loss in args.loss),
         scenario=str(args.scenario) if args.scenario else None,
-        router_peers=config.zenoh.router_peers,
         log_level=args.log_level,
         secrets=None if secrets is None else str(secrets),
     )
@@ -268,14 +309,22 @@ def _cmd_up(args: argparse.Namespace) -> int:
         if (loss.src, loss.dst) not in config.links:
             raise ConfigError(f"--loss {loss.src}:{loss.dst}: there is no link {loss.src} -> {loss.dst}")
     security = "open to anyone who reaches it" if secrets is None else f"{mode}, secrets in {secrets}"
+    routers = ", ".join(f"{host.router} on {host.local}" for host in hosts)
     _say(
-        f"starting {len(plan.vehicles) + 3} processes (router on {endpoint}, {security}), "
+        f"starting {len(process_commands(plan))} processes ({routers}; {security}), "
         f"run {plan.run!r}, pace {plan.pace}"
     )
+    if config.hosts and not emulated:
+        _say(f"not emulating the {len(hosts)} hosts ({why_not_emulated}): each host's router on loopback")
+    if emulated:
+        _say(f"emulating {len(hosts)} hosts, each its own network namespace (private to pid {os.getpid()})")
     mcap = out / "traffic.mcap"
     for old in segments(mcap):  # a logger writes the first segment not yet written: none of them
         old.unlink()
-    outcomes = run_processes(plan, out, say=_say, events=events, progress=_progress("running", args, "step"))
+    with EmulatedHosts(config.hosts) if emulated else nullcontext() as emulation:
+        outcomes = run_processes(
+            plan, out, say=_say, events=events, progress=_progress("running", args, "step"), hosts=emulation
+        )
     if not mcap.is_file():
         _say(f"platoon: error: the logger wrote no {mcap}; see {out / 'logs' / 'logger.log'}")
         return 1
@@ -334,7 +383,7 @@ def _cmd_secrets(args: argparse.Namespace) -> int:
     mode = args.mode or ("auth" if config.security.mode == "open" else config.security.mode)
     run = args.run or config.name
     write_secrets(args.out, config, run, tls=mode == "tls")
-    roles = len(config.network.vehicles) + 5
+    roles = len(client_roles(config)) + 1  # and the router's
     print(f"wrote {mode} secrets of run {run!r} for {roles} roles into {args.out}")
     return 0
 
@@ -348,20 +397,58 @@ def _cmd_fault(args: argparse.Namespace) -> int:
         run_name, endpoint = run["run"], run["endpoint"]
         if args.credentials is None and "secrets" in run:
             args.credentials = credentials_path(run["secrets"], "operator")
+        namespace = run.get("network_namespace")
+        if namespace is not None and not _in_network_of(namespace):
+            # The run's routers and devices are in the launcher's private network namespace.
+            command = [sys.executable, "-m", "platoon.cli", *args.argv]
+            os.execvp("nsenter", ["nsenter", f"--net=/proc/{namespace}/ns/net", "--", *command])
     elif args.run and args.connect:
-        run_name, endpoint = args.run, args.connect
+        run, run_name, endpoint = {}, args.run, args.connect
     else:
         raise ConfigError("say which run: --run-dir DIR, or --run NAME --connect ENDPOINT")
+    if args.action in HOST_ACTIONS:
+        return _host_fault(args, run)
+    if len(args.target) != 2 or not all(part.isdigit() and int(part) > 0 for part in args.target):
+        raise ConfigError(f"{args.action} takes a link: SRC DST, two vehicle ids")
+    src, dst = (int(part) for part in args.target)
     if not (0 <= args.p <= 1 and 0 <= args.p_bad <= 1):
         raise ConfigError("--p and --p-bad must lie in [0, 1]")
+    if not (0 <= args.ms <= MAX_DELAY_MS and 0 <= args.jitter_ms <= MAX_DELAY_MS):
+        raise ConfigError(f"--ms and --jitter-ms must lie in [0, {MAX_DELAY_MS:.0f}]")
     keys = Keys(run_name)
     files = SessionFiles(credentials=args.credentials)
     config = zenoh_config("client", 500, connect=[endpoint], connect_timeout_ms=3000, files=files)
+    fault = Fault(args.action, src, dst, args.p, args.p_bad, ms=args.ms, jitter_ms=args.jitter_ms)
     with open_session(config, [endpoint]) as session:
         publisher = session.declare_publisher(keys.fault)
-        publisher.put(encode(Fault(args.action, args.src, args.dst, args.p, args.p_bad)))
+        publisher.put(encode(fault))
         publisher.undeclare()
-    print(f"{args.action} {args.src} -> {args.dst} sent to run {run_name!r}")
+    print(f"{args.action} {src} -> {dst} sent to run {run_name!r}")
+    return 0
+
+
+def _in_network_of(pid: int) -> bool:
+    """Whether this process is in the network namespace of process ``pid``."""
+    try:
+        return os.readlink("/proc/self/ns/net") == os.readlink(f"/proc/{pid}/ns/net")
+    except OSError:
+        raise ConfigError(f"the run's launcher (pid {pid}) is gone") from None
+
+
+def _host_fault(args: argparse.Namespace, run: dict) -> int:
+    """``host-down NAME`` / ``host-up NAME``: set the emulated host's network device down or up."""
+    if len(args.target) != 1:
+        raise ConfigError(f"{args.action} takes one host's name")
+    host = args.target[0]
+    if "network_namespace" not in run:
+        raise ConfigError(
+            "this run does not emulate its hosts (`platoon up` of a [hosts] layout as root does): to take"
+            " a host down, kill its processes (their pids are in processes.json)"
+        )
+    if host not in run["hosts"]:
+        raise ConfigError(f"no host {host!r} in the run; its hosts are {', '.join(run['hosts'])}")
+    run_ip("link", "set", EmulatedHosts.device(host), "down" if args.action == "host-down" else "up")
+    print(f"{args.action} {host}: done in run {run['run']!r}")
     return 0
 
 
@@ -496,7 +583,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 def _cmd_compose(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    text = render_compose(config, str(args.config), args.steps or config.simulation.steps, args.pace)
+    steps = args.steps or config.simulation.steps
+    text = render_compose(config, str(args.config), steps, args.pace, args.host)
     if args.out is None:
         sys.stdout.write(text)
     else:
@@ -648,6 +736,11 @@ def _parser() -> argparse.ArgumentParser:
         help="override [security] mode (default auth: a password per role, access control per key)",
     )
     up.add_argument(
+        "--loopback",
+        action="store_true",
+        help="run a [hosts] layout on loopback, a router per host, even as root (no emulated hosts)",
+    )
+    up.add_argument(
         "--secrets",
         type=Path,
         help="use these secrets (platoon secrets) instead of new ones in <out>/secrets",
@@ -668,16 +761,20 @@ def _parser() -> argparse.ArgumentParser:
     )
     secrets.set_defaults(run_command=_cmd_secrets)
 
-    fault = sub.add_parser("fault", help="cut or restore a link of a running platoon, or set its packet loss")
-    fault.add_argument("action", choices=FAULT_ACTIONS)
-    fault.add_argument("src", type=_positive_int)
-    fault.add_argument("dst", type=_positive_int)
+    fault = sub.add_parser(
+        "fault",
+        help="cut or restore a link of a running platoon, set its loss or delay, or cut a host off",
+    )
+    fault.add_argument("action", choices=FAULT_ACTIONS + HOST_ACTIONS)
+    fault.add_argument("target", nargs="+", help="a link (SRC DST), or a host's name (host-down, host-up)")
     fault.add_argument(
         "--p", type=float, default=0.0, help="loss: Bernoulli drop (or good -> bad) probability"
     )
     fault.add_argument(
         "--p-bad", type=float, default=0.0, help="loss: Gilbert-Elliott bad -> good probability"
     )
+    fault.add_argument("--ms", type=float, default=0.0, help="delay: one-way delay [ms]")
+    fault.add_argument("--jitter-ms", type=float, default=0.0, help="delay: jitter's standard deviation [ms]")
     fault.add_argument("--run-dir", type=Path, help="output directory of the run (reads its run.json)")
     fault.add_argument(
         "--run", type=run_name_argument, help="run name (with --connect, instead of --run-dir)"
@@ -697,6 +794,7 @@ def _parser() -> argparse.ArgumentParser:
     compose.add_argument(
         "--pace", choices=PACES, default="lockstep", help="the plant's pace (default: lockstep)"
     )
+    compose.add_argument("--host", help="over several hosts ([hosts]): the host whose compose file to write")
     compose.set_defaults(run_command=_cmd_compose)
 
     replay = sub.add_parser(
@@ -774,6 +872,7 @@ def log_level(args: argparse.Namespace) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default: ``sys.argv[1:]``); return the exit status."""
     args = _parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # for a launcher that starts itself anew
     args.log_level = log_level(args)
     try:
         return args.run_command(args)

@@ -35,8 +35,9 @@ from platoon.deploy.transport import (
     open_node,
     stop_on_signals,
 )
-from platoon.deploy.wire import Keys, Stop, WireError, decode
+from platoon.deploy.wire import Keys, Stop, Truth, WireError, decode
 from platoon_logger.ending import RunEnd
+from platoon_logger.hosts import HostWatch
 from platoon_logger.mcap_log import McapLog, Record, next_segment, read_run_records
 from platoon_logger.traffic import RunTraffic
 
@@ -57,12 +58,12 @@ def _lower_this_threads_priority() -> None:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICENESS)
 
 
-def _is_stop(keys: Keys, record: Record) -> bool:
-    """Whether ``record`` is a well-formed stop message: garbage on the stop key is not one."""
+def _decoded(keys: Keys, record: Record) -> object:
+    """The message ``record`` holds, or None for garbage (a forged stop is not a stop)."""
     try:
-        return isinstance(decode(keys, record.topic, record.data), Stop)
+        return decode(keys, record.topic, record.data)
     except WireError:
-        return False
+        return None
 
 
 def main(
@@ -102,23 +103,34 @@ def main(
 
             node.subscribe(keys.everything, record)
             node.serve_recorded(recorded_counters.__contains__)
-            watch = LivelinessWatch(node.session, keys)
+            watch, hosts = LivelinessWatch(node.session, keys), HostWatch(config)
             node.announce()
             _lower_this_threads_priority()  # after Zenoh's threads started: they keep theirs
-            last_message = time.monotonic()
+            last_message, step = time.monotonic(), 0
             while not stop.wait(BATCH_PERIOD):
                 now, alive = time.monotonic(), watch.roles() - {"logger"}
                 end.saw_alive(alive)
-                # Decoding waits for the end: during the run the logger only stores bytes.
+                # Decoding waits for the end: during the run the logger only stores bytes (and
+                # follows the plant's step and stop).
                 batch = [Record(*sample) for sample in recorder.drain()]
                 for record in batch:
                     mcap_log.write(record)
                     if record.topic.startswith(stats_prefix):
                         end.saw_counters(record.topic[len(stats_prefix) :])
-                    elif record.topic == keys.stop and _is_stop(keys, record):
-                        end.saw_stop(now)
-                records += batch
+                    elif record.topic in (keys.stop, keys.truth):
+                        message = _decoded(keys, record)
+                        if isinstance(message, Stop):
+                            end.saw_stop(now)
+                        elif isinstance(message, Truth):
+                            step = max(step, message.k)
                 node.counts["received"] += len(batch)
+                if end.stopped_at is None:  # at the end every host's processes leave: no partition
+                    marks = hosts.marks(alive, step)
+                    for mark in marks:
+                        log.warning("hosts: %s", mark.data.decode())
+                        mcap_log.write(mark)
+                    batch += marks
+                records += batch
                 if batch:
                     last_message = now
                 if end.is_over(now, alive, last_message):

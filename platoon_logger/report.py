@@ -29,6 +29,7 @@ from platoon.core.model import state_indices
 from platoon.core.plant import planned_formation
 from platoon.core.plots import MsePanel, legend_below, plot_mse, vehicle_colour
 from platoon.core.simulation import PAPER_RHO, SimulationResult, by_state_kind, summarize
+from platoon.deploy.layout import sensor_roles
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import LogGap, Record
 from platoon_logger.rerun_view import write_recording
@@ -75,10 +76,10 @@ def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
     filter_ = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
     kalman[0, 0] = prior
     for k in range(1, steps + 1):
+        # A measurement missing from the log (a logger restarted, a host cut off from the logger's):
+        # the centralized filter predicts that vehicle only.
         y = np.array([traffic.measurements.get(v, {}).get(k, np.nan) for v in vehicles])
-        # A step missing from the log (a logger restarted): the centralized filter predicts only.
-        missing = np.isnan(y).any()
-        kalman[0, k] = filter_.A @ kalman[0, k - 1] if missing else filter_.step(kalman[0, k - 1], y)
+        kalman[0, k] = filter_.step(kalman[0, k - 1], y)
     return SimulationResult(vehicles, truth, estimates, kalman)
 
 
@@ -153,9 +154,12 @@ def run_summary(
     the samples it estimated: a killed vehicle's, only while it lived.
 
     ``deployment.links`` gives per link the messages delivered, those the
-    emulated network dropped (gap markers, lockstep), the receiver's misses and
+    emulated network dropped (gap markers, lockstep), the receiver's misses,
+    the messages that came after their step went ahead without them (late) and
     the messages on it the receiver rejected (malformed, stale, duplicate...);
-    ``deployment.events`` every topology switch; ``deployment.counters_missing``
+    ``deployment.events`` every topology switch; ``deployment.partitions`` each
+    time the logger's side lost a host (:func:`host_outages`);
+    ``deployment.counters_missing``
     the processes of the config (plant, vehicles) whose counters the log lacks: a
     killed process's, or those the logger stopped waiting for.
     """
@@ -174,7 +178,8 @@ def run_summary(
         "rejected_in_log": dict(traffic.rejected),
         "stats": traffic.stats,
         "counters_missing": sorted(
-            {"plant", *(f"vehicle-{v}" for v in config.network.vehicles)} - set(traffic.stats)
+            {"plant", *(f"vehicle-{v}" for v in config.network.vehicles), *sensor_roles(config)}
+            - set(traffic.stats)
         ),
         "recovered_log": recovered,
         "links": {
@@ -182,6 +187,7 @@ def run_summary(
                 "delivered": traffic.links[keys.link(src, dst)],
                 "dropped": traffic.gaps[keys.link(src, dst)],
                 "missed_by_receiver": traffic.stats.get(f"vehicle-{dst}", {}).get(f"missed:{src}", 0),
+                "late_at_receiver": traffic.stats.get(f"vehicle-{dst}", {}).get(f"late:{src}", 0),
                 "rejected_by_receiver": traffic.stats.get(f"vehicle-{dst}", {}).get(
                     f"rejected on {keys.link(src, dst)}", 0
                 ),
@@ -200,8 +206,25 @@ def run_summary(
             }
             for e in traffic.events
         ],
+        "partitions": host_outages(traffic),
     }
     return entry
+
+
+def host_outages(traffic: RunTraffic) -> list[dict[str, Any]]:
+    """Each stretch the logger's side could not reach a host: ``host``, ``after_step``, ``until_step``.
+
+    ``until_step`` is None for a host that never came back.
+    """
+    outages: list[dict[str, Any]] = []
+    for mark in traffic.hosts:
+        if not mark.reachable:
+            outages.append({"host": mark.host, "after_step": mark.k, "until_step": None})
+        else:
+            for outage in outages:
+                if outage["host"] == mark.host and outage["until_step"] is None:
+                    outage["until_step"] = mark.k
+    return outages
 
 
 def switches(traffic: RunTraffic) -> list[tuple[int, str]]:
@@ -363,6 +386,11 @@ def write_report(
             f" and {gap['first_step_after']}"
             for gap in traffic.logger_gaps
         )
+        + "".join(
+            f"; host {outage['host']} was cut off from the logger's side after step {outage['after_step']}"
+            + ("" if outage["until_step"] is None else f" until step {outage['until_step']}")
+            for outage in entry["deployment"]["partitions"]
+        )
         + ".",
         "",
         "![MSE](mse.png)",
@@ -402,13 +430,13 @@ def write_report(
         "",
         "## Messages per link",
         "",
-        "| link | delivered | dropped (emulated) | missed by receiver | rejected by receiver |",
-        "|---|---:|---:|---:|---:|",
+        "| link | delivered | dropped (emulated) | missed by receiver | late | rejected by receiver |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     for link, counts in entry["deployment"]["links"].items():
         lines.append(
             f"| {link} | {counts['delivered']} | {counts['dropped']} | {counts['missed_by_receiver']} "
-            f"| {counts['rejected_by_receiver']} |"
+            f"| {counts['late_at_receiver']} | {counts['rejected_by_receiver']} |"
         )
     lines += ["", "| process | sent | received | rejected |", "|---|---:|---:|---:|"]
     for role, counts in sorted(entry["deployment"]["stats"].items()):

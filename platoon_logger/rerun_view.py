@@ -240,6 +240,16 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
                 level=rr.TextLogLevel.ERROR,
             ),
         )
+    for mark in traffic.hosts:
+        recording.set_time("step", sequence=mark.k)
+        recording.set_time("sim_time", duration=mark.k * T)
+        recording.log(
+            f"events/hosts/{mark.host}",
+            rr.TextLog(
+                f"host {mark.host} " + ("reachable again" if mark.reachable else "cut off from the logger"),
+                level=rr.TextLogLevel.INFO if mark.reachable else rr.TextLogLevel.ERROR,
+            ),
+        )
     recording.send_blueprint(_blueprint(network.vehicles))
     recording.flush()
     return last_step

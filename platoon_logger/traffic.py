@@ -29,6 +29,7 @@ from platoon.deploy.wire import (
     decode,
     parse_key,
 )
+from platoon_logger.hosts import HOSTS_TOPIC, HostMark, decode_mark
 from platoon_logger.mcap_log import LogGap, Record
 
 __all__ = ["RunTraffic"]
@@ -62,6 +63,9 @@ class RunTraffic:
         Each time no logger recorded (one died, another took over), between two
         segments of the log: ``seconds``, ``last_step_before``, ``first_step_after``
         (the true states recorded on either side; None where there was none).
+    hosts : list of HostMark
+        Each time the logger's side lost or regained a host (a partition, a
+        host that died), as the logger marked it.
     last_step : int or None
         Step of the plant's stop message, if it was recorded: the last stop
         before the plant's counters (the plant sends them right after its stop)
@@ -83,6 +87,7 @@ class RunTraffic:
     events: list[Topology] = field(default_factory=list)
     last_step: int | None = None
     logger_gaps: list[dict[str, Any]] = field(default_factory=list)
+    hosts: list[HostMark] = field(default_factory=list)
     _plant_finished: bool = field(default=False, repr=False)
 
     @classmethod
@@ -117,7 +122,13 @@ class RunTraffic:
         return traffic
 
     def add(self, keys: Keys, record: Record) -> Message | None:
-        """Decode one record into the arrays; the message, or None for one that fails to decode (counted)."""
+        """Decode one record into the arrays; the message, or None for one that fails to decode (counted).
+
+        The logger's own marks (:data:`HOSTS_TOPIC`) are not messages: they go to ``hosts``.
+        """
+        if record.topic == HOSTS_TOPIC:
+            self.hosts.append(decode_mark(record))
+            return None
         self.topics[record.topic] += 1
         try:
             message = decode(keys, record.topic, record.data)

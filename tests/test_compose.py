@@ -12,7 +12,7 @@ from platoon import cli
 from platoon.core.config import load_config
 from platoon.core.threads import SINGLE_THREAD, child_environment
 from platoon.deploy.compose import compose_plan, render_compose
-from platoon.deploy.launcher import RunPlan, process_commands
+from platoon.deploy.launcher import process_commands
 from tests.conftest import PAPER, REPO
 from tests.system import needs_docker_compose
 
@@ -34,7 +34,8 @@ def test_services_run_the_launchers_commands():
     config = load_config(PAPER)
     compose = _commands((REPO / "docker-compose.yml").read_text())
     plan = compose_plan(config, "configs/paper.toml", config.simulation.steps)
-    native = RunPlan(**{**plan.__dict__, "listen": "tcp/127.0.0.1:7447", "connect": "tcp/127.0.0.1:7447"})
+    loopback = "tcp/127.0.0.1:7447"
+    native = replace(plan, hosts=(replace(plan.hosts[0], listen=(loopback,), local=loopback),))
     launcher = process_commands(native)
     assert (
         list(compose)

@@ -65,7 +65,7 @@ def test_secrets_are_private_files_one_per_role(fast_config, tmp_path):
     write_secrets(tmp_path / "secrets", fast_config, "run-a", tls=False)
     directory = tmp_path / "secrets"
     assert stat.S_IMODE(directory.stat().st_mode) == 0o700
-    roles = ["router", *client_roles(fast_config.network.vehicles)]
+    roles = ["router", *client_roles(fast_config)]
     assert roles == [
         "router",
         "plant",

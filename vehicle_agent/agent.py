@@ -25,7 +25,9 @@ survivors. A rejoining vehicle starts from its neighbours' estimates.
 
 Messages it cannot use are counted and logged, never fatal: malformed ones, ones
 from a vehicle that is not a neighbour, steps already done or too far ahead,
-duplicates. A stop ends the vehicle's run only once the plant has gone too.
+duplicates. A neighbour's message that comes after its step went ahead without
+it is counted as late (``late:<src>``), not logged: on a slow link that is the
+weather, not an attack. A stop ends the vehicle's run only once the plant has gone too.
 """
 
 from __future__ import annotations
@@ -50,8 +52,9 @@ from platoon.deploy.wire import (
     Stop,
     SwitchReason,
     Topology,
+    encode,
 )
-from vehicle_agent.faults import LinkDropper
+from vehicle_agent.faults import DelayLine, LinkDropper
 from vehicle_agent.gain_selection import GainSelection
 from vehicle_agent.link_health import LinkHealth
 from vehicle_agent.topology import project_estimate
@@ -60,7 +63,8 @@ __all__ = ["POLL", "STEP_WINDOW", "VehicleAgent"]
 
 log = logging.getLogger("platoon")
 
-#: Messages more than this many steps ahead are refused, so no sender can fill our memory.
+#: Messages more than this many steps ahead are refused, so no sender can fill our memory; a
+#: neighbour's message up to this many steps behind counts as late, older ones as stale.
 STEP_WINDOW = 64
 #: Seconds between two looks at the liveliness of the in-neighbours a step waits for.
 POLL = 0.05
@@ -114,7 +118,8 @@ class VehicleAgent:
         self.gains = GainSelection(config, self.vehicle, book)
         self._measurements: dict[int, float] = {}
         self._links: dict[int, dict[int, LinkMessage | LinkGap]] = defaultdict(dict)
-        self._dropper = LinkDropper(self.vehicle, config.faults.loss, config.seed)
+        self._dropper = LinkDropper(self.vehicle, config.faults.loss, config.seed, config.faults.delay)
+        self._delay_line = DelayLine()
         self._faults: list[Fault] = []  # received, not yet in force
         self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
         self._running: tuple[int, float] | None = None  # (k, y) of the step waiting for its inputs
@@ -146,8 +151,12 @@ class VehicleAgent:
                     self.node.reject(key, "foreign", f"vehicle {src} is not an in-neighbour")
                 elif isinstance(message, LinkMessage) and not self._fleet.issuperset(message.vehicles):
                     self.node.reject(key, "foreign", f"estimate over {message.vehicles}")
-                elif k <= self.k and self.links.is_down(src):
-                    if isinstance(message, LinkMessage):
+                elif self.k - STEP_WINDOW < k <= self.k and isinstance(message, LinkMessage):
+                    # Too late for its step, which went ahead without it: a deadline miss of the
+                    # link, counted per sender (the run's summary shows them per link).
+                    self.node.counts["late"] += 1
+                    self.node.counts[f"late:{src}"] += 1
+                    if self.links.is_down(src):
                         self.links.heard_late(src, k)
                 elif self._in_window(key, k):
                     if src in self._links[k]:
@@ -247,6 +256,7 @@ class VehicleAgent:
                     self._wake_at = now + POLL if self._deadline is None else min(self._deadline, now + POLL)
                     self._wakeup.wait(self._wake_at - now)
         finally:
+            self._delay_line.close()  # what is still on a delayed link goes out before the counters
             self.gains.close()
 
     def _advance(self) -> None:
@@ -272,13 +282,19 @@ class VehicleAgent:
         for fault in due:
             self._dropper.apply(fault)
         alive = self._alive()
-        delivered, dropped = [], []
-        for dst in self.nominal.out_neighbors(self.vehicle):
-            if dst in alive:
-                key = self.node.keys.link(self.vehicle, dst)
-                (dropped if self._dropper.drops(dst) else delivered).append(key)
         # Every out-link carries the same message: it is encoded once.
-        self.node.put_on_each(delivered, LinkMessage(k, self.vehicle, y, self.xhat, self.local.vehicles))
+        payload = encode(LinkMessage(k, self.vehicle, y, self.xhat, self.local.vehicles))
+        dropped = []
+        for dst in self.nominal.out_neighbors(self.vehicle):
+            if dst not in alive:
+                continue
+            key = self.node.keys.link(self.vehicle, dst)
+            if self._dropper.drops(dst):
+                dropped.append(key)
+            elif delay := self._dropper.delay(dst):
+                self._delay_line.send(delay, lambda key=key: self.node.put_payload(key, payload))
+            else:
+                self.node.put_payload(key, payload)
         if dropped:
             self.node.counts["dropped"] += len(dropped)
             if self.gaps:
@@ -319,6 +335,7 @@ class VehicleAgent:
             arrived = np.array([j not in missed for j in self.local.in_neighbors])
         self.xhat = observer_step(self.local, np.array(rows), np.array(ys), arrived)
         self.k = k
+        self.node.counts["estimated"] += 1  # also the steps no logger hears (a host cut off)
         self.node.put(
             self.node.keys.est(self.vehicle), Estimate(k, self.vehicle, self.local.vehicles, self.xhat)
         )

@@ -34,6 +34,7 @@ SECURITY_MODES = ("open", "auth", "tls")
 
 __all__ = [
     "CONSENSUS",
+    "HOST_KEYS",
     "SCHEMA",
     "SECURITY_MODES",
     "TOP_LEVEL",
@@ -42,9 +43,11 @@ __all__ = [
     "DeploymentSettings",
     "DesignSettings",
     "FaultSettings",
+    "HostSettings",
     "InitialSettings",
     "InputSettings",
     "Key",
+    "LinkDelay",
     "LinkLoss",
     "PlatoonSettings",
     "SecuritySettings",
@@ -255,11 +258,41 @@ class LinkLoss:
 
 
 @dataclass(frozen=True)
+class LinkDelay:
+    """One-way delay on one link: ``ms`` plus Gaussian jitter of standard deviation ``jitter_ms``.
+
+    The sender holds each message back that long (never less than 0), so a
+    message may overtake the one before it, as on a radio link.
+    """
+
+    src: int
+    dst: int
+    ms: float
+    jitter_ms: float = 0.0
+
+
+@dataclass(frozen=True)
 class FaultSettings:
     """Emulated network faults and how they are detected."""
 
     silence_steps: int
     loss: tuple[LinkLoss, ...]
+    delay: tuple[LinkDelay, ...] = ()
+
+
+@dataclass(frozen=True)
+class HostSettings:
+    """One computer of a platoon spread over several: its address and the processes it runs.
+
+    It runs a Zenoh router of its own, which its processes reach on
+    ``address:port`` and the other hosts' routers on ``address:mesh_port``.
+    """
+
+    name: str
+    address: str
+    roles: tuple[str, ...]
+    port: int = 7447
+    mesh_port: int = 7448
 
 
 @dataclass(frozen=True)
@@ -279,6 +312,7 @@ class Config:
     security: SecuritySettings
     deployment: DeploymentSettings
     faults: FaultSettings
+    hosts: tuple[HostSettings, ...] = ()  # empty: every process on one machine, one router
 
     @property
     def model(self) -> VehicleModel:
@@ -308,7 +342,11 @@ class Config:
             "faults": {
                 "silence_steps": self.faults.silence_steps,
                 "loss": [{"link": [l.src, l.dst], "p": l.p, "p_bad": l.p_bad} for l in self.faults.loss],
+                "delay": [
+                    {"link": [d.src, d.dst], "ms": d.ms, "jitter_ms": d.jitter_ms} for d in self.faults.delay
+                ],
             },
+            **({"hosts": {h.name: _host_dict(h) for h in self.hosts}} if self.hosts else {}),
         }
 
     def design_fingerprint(self) -> str:
@@ -558,21 +596,123 @@ SCHEMA: dict[str, dict[str, Key]] = {
             "must be a list of {link = [src, dst], p = P} (and optionally p_bad), probabilities in [0, 1]",
             doc="emulated packet loss per link: Bernoulli `p`, or Gilbert-Elliott with `p_bad`",
         ),
+        "delay": Key(
+            list,
+            [],
+            lambda v: all(_is_delay_entry(entry) for entry in v),
+            "must be a list of {link = [src, dst], ms = D} (and optionally jitter_ms), delays >= 0",
+            doc="emulated one-way delay per link [ms], with Gaussian jitter (standard deviation `jitter_ms`)",
+        ),
     },
 }
+
+#: The keys of one ``[hosts.<name>]`` table (a platoon spread over several computers).
+HOST_KEYS = {
+    "address": Key(
+        str,
+        doc="the host's IPv4 address (or DNS name): its router listens there, the others dial it",
+    ),
+    "roles": Key(
+        list,
+        check=lambda v: all(isinstance(role, str) for role in v),
+        rule="must be a list of role names like 'plant', 'logger', 'vehicle-2'",
+        doc="the processes it runs: every `plant`, `logger` and `vehicle-<i>` on exactly one host",
+    ),
+    "port": Key(
+        int,
+        7447,
+        lambda v: 1 <= v <= 65535,
+        "must be a TCP port, 1..65535",
+        doc="the port of its router for the host's own processes",
+    ),
+    "mesh_port": Key(
+        int,
+        7448,
+        lambda v: 1 <= v <= 65535,
+        "must be a TCP port, 1..65535",
+        doc="the port of its router for the other hosts' routers (mutual TLS when the bus is closed)",
+    ),
+}
+#: A host's name: it names containers, network devices and roles (``sensors-<name>``).
+_HOST_NAME = re.compile(r"[a-z][a-z0-9]{0,9}")
+
+
+def _host_dict(host: HostSettings) -> dict[str, Any]:
+    return {
+        "address": host.address,
+        "roles": list(host.roles),
+        "port": host.port,
+        "mesh_port": host.mesh_port,
+    }
+
+
+def _read_hosts(source: str, raw: Any, vehicles: int) -> tuple[HostSettings, ...]:
+    """Check ``[hosts]``: every process of the run placed on exactly one host, addresses distinct."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: [hosts] must hold one table per host, like [hosts.a]")
+    wanted = ["plant", "logger", *(f"vehicle-{v}" for v in range(1, vehicles + 1))]
+    hosts, placed, endpoints = [], {}, set()
+    for name, table in raw.items():
+        if not _HOST_NAME.fullmatch(name):
+            raise ConfigError(
+                f"{source}: [hosts.{name}] a host's name is a lower-case letter, then up to 9 letters or"
+                " digits"
+            )
+        values = _read_section(source, table, f"hosts.{name}", HOST_KEYS)
+        for role in values["roles"]:
+            if role not in wanted:
+                raise ConfigError(
+                    f"{source}: [hosts.{name}] unknown role {role!r}; the roles are {', '.join(wanted)}"
+                )
+            if role in placed:
+                raise ConfigError(f"{source}: [hosts] {role} is on two hosts, {placed[role]} and {name}")
+            placed[role] = name
+        ports = {(values["address"], values["port"]), (values["address"], values["mesh_port"])}
+        if len(ports) < 2 or ports & endpoints:
+            raise ConfigError(
+                f"{source}: [hosts.{name}] 'port' and 'mesh_port' must differ, and from every other"
+                f" router's at {values['address']}"
+            )
+        endpoints |= ports
+        hosts.append(
+            HostSettings(name, values["address"], tuple(values["roles"]), values["port"], values["mesh_port"])
+        )
+    missing = [role for role in wanted if role not in placed]
+    if hosts and missing:
+        raise ConfigError(f"{source}: [hosts] no host runs {', '.join(missing)}")
+    return tuple(hosts)
 
 
 def _is_probability(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and 0 <= value <= 1
 
 
+def _is_link(value: Any) -> bool:
+    return (
+        isinstance(value, list)
+        and len(value) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+    )
+
+
+def _is_delay_entry(entry: Any) -> bool:
+    def milliseconds(value: Any) -> bool:
+        return isinstance(value, int | float) and not isinstance(value, bool) and 0 <= value <= 60_000
+
+    return (
+        isinstance(entry, dict)
+        and set(entry) <= {"link", "ms", "jitter_ms"}
+        and _is_link(entry.get("link"))
+        and milliseconds(entry.get("ms"))
+        and milliseconds(entry.get("jitter_ms", 0.0))
+    )
+
+
 def _is_loss_entry(entry: Any) -> bool:
     return (
         isinstance(entry, dict)
         and set(entry) <= {"link", "p", "p_bad"}
-        and isinstance(entry.get("link"), list)
-        and len(entry["link"]) == 2
-        and all(isinstance(v, int) and not isinstance(v, bool) for v in entry["link"])
+        and _is_link(entry.get("link"))
         and _is_probability(entry.get("p"))
         and _is_probability(entry.get("p_bad", 0.0))
     )
@@ -623,7 +763,8 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
         Unknown keys, wrong types, values out of range, links naming unknown
         vehicles, duplicate links, or a network that is not strongly connected.
     """
-    top = _read_section(source, {k: v for k, v in data.items() if k not in SCHEMA}, "", TOP_LEVEL)
+    sections_given = {*SCHEMA, "hosts"}
+    top = _read_section(source, {k: v for k, v in data.items() if k not in sections_given}, "", TOP_LEVEL)
     sections = {name: _read_section(source, data.get(name, {}), name, keys) for name, keys in SCHEMA.items()}
     platoon = PlatoonSettings(**sections["platoon"])
     links = _read_links(source, sections["network"]["links"], platoon.vehicles)
@@ -657,16 +798,24 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
                 )
                 for entry in sections["faults"]["loss"]
             ),
+            delay=tuple(
+                LinkDelay(
+                    entry["link"][0], entry["link"][1], float(entry["ms"]), float(entry.get("jitter_ms", 0))
+                )
+                for entry in sections["faults"]["delay"]
+            ),
         ),
+        hosts=_read_hosts(source, data.get("hosts", {}), platoon.vehicles),
     )
     if config.security.mode != "open" and config.zenoh.mode == "peer":
         raise ConfigError(
             f"{source}: [security] mode '{config.security.mode}' needs [zenoh] mode 'client': peers talk"
             " to each other directly, past the router's access control"
         )
-    for loss in config.faults.loss:
-        if (loss.src, loss.dst) not in links:
-            raise ConfigError(f"{source}: [faults] loss on {loss.src} -> {loss.dst}, which is not a link")
+    for fault in (*config.faults.loss, *config.faults.delay):
+        if (fault.src, fault.dst) not in links:
+            what = "loss" if isinstance(fault, LinkLoss) else "delay"
+            raise ConfigError(f"{source}: [faults] {what} on {fault.src} -> {fault.dst}, which is not a link")
     try:
         config.network.require_strongly_connected()
     except NetworkError as error:

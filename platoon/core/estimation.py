@@ -383,9 +383,16 @@ class CentralizedKalman:
         return cls(A=A, C=C, K=K, P=(P + P.T) / 2)
 
     def step(self, xhat: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """One predict-update step: (3n,) estimate and (n,) measurements in, (3n,) out."""
+        """One predict-update step: (3n,) estimate and (n,) measurements in, (3n,) out.
+
+        A NaN measurement (one not heard: a gap in a log, a host cut off) adds
+        no innovation, so that vehicle's states are predicted only: the
+        vehicles are independent, so ``K`` is block diagonal and the others'
+        updates are those of the full step.
+        """
         x_pred = self.A @ xhat  # prediction
-        return x_pred + self.K @ (y - self.C @ x_pred)  # innovation
+        innovation = y - self.C @ x_pred
+        return x_pred + self.K @ np.where(np.isnan(innovation), 0.0, innovation)
 
     def steady_state_mse(self) -> np.ndarray:
         """(4,) MSE of ``p``, ``v``, ``a`` and all entries."""

@@ -11,6 +11,7 @@ summary is then made from its MCAP log (:mod:`platoon_logger.report`).
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -26,7 +27,9 @@ import zenoh
 
 from platoon.core.errors import PlatoonError
 from platoon.core.threads import child_environment
-from platoon.deploy.scenario import Event
+from platoon.deploy.layout import HostPlan
+from platoon.deploy.netns import EmulatedHosts
+from platoon.deploy.scenario import HOST_ACTIONS, Event
 from platoon.deploy.security import credentials_path
 from platoon.deploy.transport import SessionFiles, open_session, zenoh_config
 from platoon.deploy.wire import Keys
@@ -75,8 +78,7 @@ class RunPlan:
     config_path: str
     run: str
     vehicles: tuple[int, ...]
-    listen: str  # the router's endpoint
-    connect: str  # the endpoint every client dials
+    hosts: tuple[HostPlan, ...]  # where each process runs and the routers' endpoints
     pace: str
     steps: int
     seed: int
@@ -85,13 +87,24 @@ class RunPlan:
     lease_ms: int
     losses: tuple[str, ...] = ()  # "SRC:DST:P[:P_BAD]", on top of the config's [faults] loss
     scenario: str | None = None  # timed events; the plant plays the link events at their exact step
-    router_peers: tuple[str, ...] = ()  # other hosts' routers
     log_level: str = "INFO"  # of the plant, the vehicles and the logger
     secrets: str | None = None  # directory of the roles' credentials (platoon secrets); None: open
 
+    def host_of(self, role: str) -> HostPlan:
+        """The host that runs ``role`` (a router, or a process)."""
+        return next(host for host in self.hosts if role == host.router or role in host.roles)
+
+    @property
+    def connect(self) -> str:
+        """Where the launcher and an operator dial: the router of the plant's host."""
+        return self.host_of("plant").local
+
     def credentials(self, role: str) -> list[str]:
-        """``--credentials FILE`` for ``role``'s command, when the run has secrets."""
-        return [] if self.secrets is None else ["--credentials", str(credentials_path(self.secrets, role))]
+        """``--credentials FILE`` for ``role``'s command, when the run has secrets (one for all routers)."""
+        if self.secrets is None:
+            return []
+        own = "router" if role.startswith("router") else role
+        return ["--credentials", str(credentials_path(self.secrets, own))]
 
     def session_files(self, role: str) -> SessionFiles:
         """What a session of the launcher itself opens with (as ``role``)."""
@@ -101,39 +114,58 @@ class RunPlan:
 
 
 def process_commands(plan: RunPlan) -> dict[str, list[str]]:
-    """Role -> module arguments (after ``python``) of every process of a run, in start order."""
-    common = ["--config", plan.config_path, "--run", plan.run, "--connect", plan.connect, "--pace", plan.pace]
-    if plan.log_level != "INFO":  # the processes' default: commands (and compose files) stay short
-        common += ["--log-level", plan.log_level]
+    """Role -> module arguments (after ``python``) of every process of a run, in start order.
+
+    The routers first, then the logger, the vehicles, the sensors and the plant,
+    each connected to the router of its host.
+    """
     commands = {
-        "router": [
+        host.router: [
             "-m",
             "platoon.deploy.router",
-            "--listen",
-            plan.listen,
+            *[argument for endpoint in host.listen for argument in ("--listen", endpoint)],
             "--lease-ms",
             str(plan.lease_ms),
-            *[argument for peer in plan.router_peers for argument in ("--connect", peer)],
-            *plan.credentials("router"),
-        ],
-        "logger": [
-            "-m",
-            "platoon_logger",
-            *common,
-            "--mcap",
-            f"{plan.out}/traffic.mcap",
-            "--rrd",
-            f"{plan.out}/traffic.rrd",
-            *plan.credentials("logger"),
-        ],
+            *[argument for peer in host.dial for argument in ("--connect", peer)],
+            *plan.credentials(host.router),
+        ]
+        for host in plan.hosts
     }
+
+    def common(role: str) -> list[str]:
+        arguments = ["--config", plan.config_path, "--run", plan.run, "--connect", plan.host_of(role).local]
+        arguments += ["--pace", plan.pace]
+        if plan.log_level != "INFO":  # the processes' default: commands (and compose files) stay short
+            arguments += ["--log-level", plan.log_level]
+        return arguments + plan.credentials(role)
+
+    commands["logger"] = [
+        "-m",
+        "platoon_logger",
+        *common("logger"),
+        "--mcap",
+        f"{plan.out}/traffic.mcap",
+        "--rrd",
+        f"{plan.out}/traffic.rrd",
+    ]
     losses = [argument for loss in plan.losses for argument in ("--loss", loss)]
     for vehicle in plan.vehicles:
-        vehicle_arguments = ["--id", str(vehicle), "--gains", plan.gains, *losses]
-        vehicle_arguments += plan.credentials(f"vehicle-{vehicle}")
-        commands[f"vehicle-{vehicle}"] = ["-m", "vehicle_agent", *common, *vehicle_arguments]
-    commands["plant"] = ["-m", "plant_sim", *common, "--steps", str(plan.steps), "--seed", str(plan.seed)]
-    commands["plant"] += plan.credentials("plant")
+        role = f"vehicle-{vehicle}"
+        commands[role] = ["-m", "vehicle_agent", *common(role), "--id", str(vehicle), "--gains", plan.gains]
+        commands[role] += losses
+    run_identity = ["--steps", str(plan.steps), "--seed", str(plan.seed)]
+    for host in plan.hosts:
+        for role in host.roles:
+            if role.startswith("sensors-"):
+                commands[role] = [
+                    "-m",
+                    "plant_sim.sensors",
+                    *common(role),
+                    "--host",
+                    host.name,
+                    *run_identity,
+                ]
+    commands["plant"] = ["-m", "plant_sim", *common("plant"), *run_identity]
     if plan.scenario is not None:
         commands["plant"] += ["--scenario", plan.scenario]
     return commands
@@ -201,16 +233,17 @@ def _stop(processes: dict[str, subprocess.Popen], roles: Sequence[str], timeout:
 
 
 class _EventPlayer:
-    """Follows the plant's step; plays a scenario's process events (kill, stop, cont, restart).
+    """Follows the plant's step; plays a scenario's process and host events.
 
-    It follows the step on the truth key and signals the vehicle's process once
-    an event is due: a few steps late in a fast lockstep run. (The plant itself
-    plays the link events, at their exact step.)
+    It follows the step on the truth key and, once an event is due, signals
+    the vehicle's process or cuts (heals) the emulated host: a few steps late
+    in a fast lockstep run. (The plant itself plays the link events, at their
+    exact step.)
     """
 
-    def __init__(self, plan: RunPlan, events: Sequence[Event], say) -> None:
-        self._events = [event for event in events if event.vehicle is not None]
-        self._say = say
+    def __init__(self, plan: RunPlan, events: Sequence[Event], say, hosts: EmulatedHosts | None) -> None:
+        self._events = [event for event in events if event.vehicle is not None or event.host is not None]
+        self._say, self._hosts = say, hosts
         self._keys = Keys(plan.run)
         config = zenoh_config(
             "client", plan.lease_ms, connect=[plan.connect], files=plan.session_files("operator")
@@ -227,6 +260,9 @@ class _EventPlayer:
         while self._events and self._events[0].step <= self.step:
             event = self._events.pop(0)
             self._say(f"scenario at step {self.step}: {event.describe()}")
+            if event.action in HOST_ACTIONS:
+                (self._hosts.cut if event.action == "host-down" else self._hosts.heal)(event.host)
+                continue
             role = f"vehicle-{event.vehicle}"
             signals = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}
             if event.action == "restart":
@@ -249,11 +285,13 @@ def run_processes(
     say=print,
     events: Sequence[Event] = (),
     progress: Callable[[int, int], None] | None = None,
+    hosts: EmulatedHosts | None = None,
 ) -> list[ProcessOutcome]:
     """Start every process of ``plan``, wait for the plant, shut down; return how each ended.
 
     ``events`` (a scenario) are played at their plant steps; ``progress(step,
-    steps)`` is told the plant's step as the run goes. SIGINT or SIGTERM
+    steps)`` is told the plant's step as the run goes. With ``hosts`` every
+    process runs in its emulated host's network namespace (host events need them). SIGINT or SIGTERM
     to the launcher stops the platoon cleanly (no orphans). A logger that dies
     while the plant runs is started again (``LOGGER_RESTARTS`` times at most),
     and records into the next segment of the log. Each process's stderr goes to
@@ -267,10 +305,14 @@ def run_processes(
     retired: list[ProcessOutcome] = []
     interrupted = []
 
+    if hosts is None and any(event.host is not None for event in events):
+        raise LaunchError("host events need the emulated hosts of a [hosts] layout (platoon up as root)")
+
     def start(role: str, mode: str = "wb") -> None:
+        prefix = [] if hosts is None else hosts.prefix(plan.host_of(role).name)
         with open(logs / f"{role}.log", mode) as log_file:  # a restart appends to the role's log
             processes[role] = subprocess.Popen(
-                [sys.executable, *commands[role]],
+                [*prefix, sys.executable, *commands[role]],
                 stdin=subprocess.DEVNULL,
                 stdout=log_file,
                 stderr=log_file,
@@ -297,13 +339,19 @@ def run_processes(
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     player = None
     try:
+        routers = {host.router: host for host in plan.hosts}
         for role in commands:
             start(role)
-            if role == "router":
-                _wait_for_port(plan.listen, processes[role], timeout=15.0)
-                player = _EventPlayer(plan, events, say) if events or progress else None
+            if role in routers:
+                for endpoint in routers[role].listen:
+                    _wait_for_port(endpoint, processes[role], timeout=15.0)
+                if len(processes) == len(routers):  # every router is up
+                    player = _EventPlayer(plan, events, say, hosts) if events or progress else None
         pids = write_pids()
         run = {"run": plan.run, "endpoint": plan.connect, "pace": plan.pace, "steps": plan.steps}
+        run["hosts"] = {host.name: host.local for host in plan.hosts}
+        if hosts is not None:  # for `platoon fault host-down`: the namespace the hosts' devices are in
+            run["network_namespace"] = os.getpid()
         if plan.secrets is not None:  # for `platoon fault --run-dir`, which speaks as the operator
             run["secrets"] = str(Path(plan.secrets).resolve())
         (out / "run.json").write_text(json.dumps(run, indent=2) + "\n")
@@ -332,7 +380,7 @@ def run_processes(
             _stop(processes, sorted(player.hung), timeout=5.0)
         deadline = time.monotonic() + _SHUTDOWN_GRACE
         for role, process in processes.items():
-            if role != "router" and process.poll() is None:
+            if role not in routers and process.poll() is None:
                 try:
                     process.wait(timeout=max(0.0, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:

@@ -17,7 +17,7 @@ import json
 import re
 from collections.abc import Callable
 
-from platoon.core.config import SCHEMA, TOP_LEVEL
+from platoon.core.config import HOST_KEYS, SCHEMA, TOP_LEVEL
 from platoon.deploy.wire import JSON_SCHEMAS, KEY_EXPRESSIONS
 
 __all__ = ["TABLES", "config_table", "render", "wire_table"]
@@ -30,7 +30,8 @@ def _cell(text: str) -> str:
 def config_table() -> str:
     """One row per config key: section, key, type, default, rule, meaning."""
     rows = ["| section | key | type | default | rule | meaning |", "|---|---|---|---|---|---|"]
-    for section, keys in [("(top)", TOP_LEVEL), *((f"[{name}]", keys) for name, keys in SCHEMA.items())]:
+    sections = [("(top)", TOP_LEVEL), *((f"[{name}]", keys) for name, keys in SCHEMA.items())]
+    for section, keys in [*sections, ("[hosts.<name>]", HOST_KEYS)]:
         for name, key in keys.items():
             shown = "required" if key.required else f"`{json.dumps(key.default)}`"
             kinds = key.kind if isinstance(key.kind, tuple) else (key.kind,)
@@ -64,7 +65,8 @@ def wire_table() -> str:
         for form in schema.get("oneOf", [schema]):
             rows.append(f"| `{expression}` | {_cell(form['description'])} | {_fields(form)} |")
     rows.append(
-        "| `alive/<role>` | liveliness token of a process (`plant`, `logger`, `vehicle-<i>`) | none |"
+        "| `alive/<role>` | liveliness token of a process (`plant`, `logger`, `vehicle-<i>`,"
+        " `sensors-<host>`) | none |"
     )
     return "\n".join(rows)
 

@@ -18,9 +18,23 @@ A scenario is a list of events, each at a plant step::
     link = [1, 2]
     p = 0.2
 
+    [[event]]
+    step = 60
+    action = "delay"       # one-way delay on a link [ms], with Gaussian jitter (0: none)
+    link = [2, 3]
+    ms = 20
+    jitter_ms = 5
+
+    [[event]]
+    step = 300
+    action = "host-down"   # cut a host off the others (its network device down); "host-up" heals
+    host = "c"
+
 Actions on processes: ``kill`` (SIGKILL), ``stop`` (SIGSTOP: a hung vehicle),
 ``cont`` (SIGCONT), ``restart`` (start the vehicle's process again: a rejoin).
-Actions on links travel as fault messages to the sender.
+Actions on links travel as fault messages to the sender. Actions on hosts need
+the emulated hosts of a ``[hosts]`` layout (``platoon up`` as root); the launcher
+plays them, like the process events, when the plant reaches their step.
 """
 
 from __future__ import annotations
@@ -32,15 +46,24 @@ from typing import Any
 
 from platoon.core.config import Config, ConfigError
 
-__all__ = ["LINK_ACTIONS", "PROCESS_ACTIONS", "Event", "load_scenario"]
+__all__ = ["HOST_ACTIONS", "LINK_ACTIONS", "PROCESS_ACTIONS", "Event", "load_scenario"]
 
 PROCESS_ACTIONS = ("kill", "stop", "cont", "restart")
-LINK_ACTIONS = ("link-down", "link-up", "loss")
+LINK_ACTIONS = ("link-down", "link-up", "loss", "delay")
+HOST_ACTIONS = ("host-down", "host-up")
+#: The keys an event of each kind of action may have.
+_EVENT_KEYS = {
+    **{action: {"step", "action", "vehicle"} for action in PROCESS_ACTIONS},
+    **{action: {"step", "action", "link"} for action in ("link-down", "link-up")},
+    "loss": {"step", "action", "link", "p", "p_bad"},
+    "delay": {"step", "action", "link", "ms", "jitter_ms"},
+    **{action: {"step", "action", "host"} for action in HOST_ACTIONS},
+}
 
 
 @dataclass(frozen=True)
 class Event:
-    """One timed event: at plant step ``step``, do ``action`` to a vehicle or a link."""
+    """One timed event: at plant step ``step``, do ``action`` to a vehicle, a link or a host."""
 
     step: int
     action: str
@@ -48,15 +71,22 @@ class Event:
     link: tuple[int, int] | None = None
     p: float = 0.0
     p_bad: float = 0.0
+    ms: float = 0.0
+    jitter_ms: float = 0.0
+    host: str | None = None
 
     def describe(self) -> str:
-        target = (
-            f"vehicle {self.vehicle}"
-            if self.vehicle is not None
-            else f"link {self.link[0]} -> {self.link[1]}"
-        )
-        loss = f" (p = {self.p}, p_bad = {self.p_bad})" if self.action == "loss" else ""
-        return f"step {self.step}: {self.action} {target}{loss}"
+        if self.vehicle is not None:
+            target = f"vehicle {self.vehicle}"
+        elif self.host is not None:
+            target = f"host {self.host}"
+        else:
+            target = f"link {self.link[0]} -> {self.link[1]}"
+        details = {
+            "loss": f" (p = {self.p}, p_bad = {self.p_bad})",
+            "delay": f" ({self.ms} ms, jitter {self.jitter_ms} ms)",
+        }
+        return f"step {self.step}: {self.action} {target}{details.get(self.action, '')}"
 
 
 def _event(source: str, index: int, raw: Any, config: Config) -> Event:
@@ -64,15 +94,11 @@ def _event(source: str, index: int, raw: Any, config: Config) -> Event:
     if not isinstance(raw, dict):
         raise ConfigError(f"{where} must be a table")
     action, step = raw.get("action"), raw.get("step")
-    allowed = (
-        {"step", "action", "vehicle"}
-        if action in PROCESS_ACTIONS
-        else {"step", "action", "link", "p", "p_bad"}
-    )
-    if action not in PROCESS_ACTIONS + LINK_ACTIONS:
-        raise ConfigError(f"{where}: 'action' must be one of {', '.join(PROCESS_ACTIONS + LINK_ACTIONS)}")
-    if sorted(set(raw) - allowed):
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(set(raw) - allowed))} for {action!r}")
+    if action not in _EVENT_KEYS:
+        raise ConfigError(f"{where}: 'action' must be one of {', '.join(_EVENT_KEYS)}")
+    unknown = sorted(set(raw) - _EVENT_KEYS[action])
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)} for {action!r}")
     if not isinstance(step, int) or isinstance(step, bool) or step < 1:
         raise ConfigError(f"{where}: 'step' must be an integer >= 1")
     if action in PROCESS_ACTIONS:
@@ -80,14 +106,24 @@ def _event(source: str, index: int, raw: Any, config: Config) -> Event:
         if vehicle not in config.network.vehicles:
             raise ConfigError(f"{where}: 'vehicle' must be one of {list(config.network.vehicles)}")
         return Event(step, action, vehicle=vehicle)
+    if action in HOST_ACTIONS:
+        hosts = [host.name for host in config.hosts]
+        if raw.get("host") not in hosts:
+            named = (
+                f"one of {', '.join(hosts)}" if hosts else "a host of the config's [hosts], which has none"
+            )
+            raise ConfigError(f"{where}: 'host' must be {named}")
+        return Event(step, action, host=raw["host"])
     link = raw.get("link")
     if not isinstance(link, list) or tuple(link) not in config.links:
         raise ConfigError(f"{where}: 'link' must be a link of the network, got {link!r}")
-    p, p_bad = raw.get("p", 0.0), raw.get("p_bad", 0.0)
-    for name, value in (("p", p), ("p_bad", p_bad)):
-        if not isinstance(value, int | float) or isinstance(value, bool) or not 0 <= value <= 1:
-            raise ConfigError(f"{where}: '{name}' must be a probability in [0, 1]")
-    return Event(step, action, link=(link[0], link[1]), p=float(p), p_bad=float(p_bad))
+    numbers = {}
+    for name, low, high in (("p", 0, 1), ("p_bad", 0, 1), ("ms", 0, 60_000), ("jitter_ms", 0, 60_000)):
+        value = raw.get(name, 0.0)
+        if not isinstance(value, int | float) or isinstance(value, bool) or not low <= value <= high:
+            raise ConfigError(f"{where}: '{name}' must be a number in [{low}, {high}]")
+        numbers[name] = float(value)
+    return Event(step, action, link=(link[0], link[1]), **numbers)
 
 
 def load_scenario(path: str | Path, config: Config) -> list[Event]:

@@ -12,7 +12,8 @@ into the run directory) calls :func:`write_secrets`. It writes
 * ``router.json5``: the router's user dictionary (``users.txt`` beside it) and
   access-control rules and, with TLS, its certificate (mutual TLS: every client
   must show one from the run's CA);
-* ``ca.pem`` (TLS only: the CA's certificate; its key is not kept, rotating
+* ``ca.pem`` (with TLS, or routers on several hosts, which link over mutual
+  TLS whatever the mode: the CA's certificate; its key is not kept, rotating
   means writing the whole directory anew) and ``secrets.json``, which says
   for which run, vehicles and mode the directory was written.
 
@@ -31,9 +32,10 @@ import ipaddress
 import json
 import os
 import secrets
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
 from pathlib import Path
+from types import MappingProxyType
 
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
@@ -42,6 +44,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from platoon.core.config import SECURITY_MODES, Config
 from platoon.core.errors import PlatoonError
+from platoon.deploy.layout import sensor_roles
 from platoon.deploy.wire import Keys
 
 __all__ = [
@@ -93,12 +96,18 @@ class Grant:
     answer: tuple[str, ...] = ()
 
 
-def client_roles(vehicles: Iterable[int]) -> list[str]:
-    """Every role but the router's, in the order their files are written."""
-    return ["plant", "logger", *(f"vehicle-{v}" for v in vehicles), "operator", "replay"]
+def client_roles(config: Config) -> list[str]:
+    """Every role but the routers', in the order their files are written."""
+    vehicles = (f"vehicle-{v}" for v in config.network.vehicles)
+    return ["plant", "logger", *vehicles, *sensor_roles(config), "operator", "replay"]
 
 
-def grants(keys: Keys, vehicles: Sequence[int]) -> dict[str, Grant]:
+def grants(
+    keys: Keys,
+    vehicles: Sequence[int],
+    sensors: Mapping[str, Sequence[int]] = MappingProxyType({}),
+    routers: bool = False,
+) -> dict[str, Grant]:
     """Role -> :class:`Grant`: exactly the keys each process of run ``keys`` uses.
 
     Vehicle ``i`` publishes its out-links, estimate, topology and counters and
@@ -109,6 +118,11 @@ def grants(keys: Keys, vehicles: Sequence[int]) -> dict[str, Grant]:
     follows the plant's step; the replay puts whatever was recorded, as data
     only (no liveliness token). Everyone may follow the run's liveliness and
     ask the logger whether its messages are in; only the logger answers.
+
+    Over several hosts, ``sensors`` maps each host's sensors role to its
+    vehicles, whose measurements it alone publishes (it follows the plant's
+    truth and stop); with ``routers`` the routers of the hosts, one user for
+    all, may carry everything of the run between each other.
     """
     alive, recorded = keys.all_alive, keys.recorded
     common = {"watch": (alive,), "ask": (recorded,), "listeners": (keys.everything,)}
@@ -138,6 +152,15 @@ def grants(keys: Keys, vehicles: Sequence[int]) -> dict[str, Grant]:
             token=(keys.alive(role),),
             **common,
         )
+    for role, measured in sensors.items():
+        roles[role] = Grant(
+            publish=(*(keys.meas(v) for v in measured), keys.stats(role)),
+            receive=(keys.truth, keys.stop),
+            token=(keys.alive(role),),
+            **common,
+        )
+    if routers:
+        roles["router"] = Grant(**{field.name: (keys.everything,) for field in fields(Grant)})
     return roles
 
 
@@ -166,7 +189,8 @@ def access_control(role_grants: dict[str, Grant], tls: bool) -> dict:
     """The router's ``access_control`` section: deny by default, allow each role its grant.
 
     A role's subject is its user name (usrpwd) and, with ``tls``, also its
-    certificate's common name: both must match.
+    certificate's common name: both must match. The routers of a run over
+    several hosts (role ``router``) are known by their certificate.
     """
     rules, subjects, policies = [], [], []
     for role, grant in role_grants.items():
@@ -184,9 +208,15 @@ def access_control(role_grants: dict[str, Grant], tls: bool) -> dict:
                         "key_exprs": key_exprs,
                     }
                 )
-        subject = {"id": role, "usernames": [role]}
-        if tls:
-            subject["cert_common_names"] = [role]
+        if role == "router":
+            # The other hosts' routers, over the mesh's mutual TLS. Zenoh's password check only
+            # lets the dialed router check the dialer, so a router that dials knows the one it
+            # reached by its certificate alone (and the dialed one checks the password too).
+            subject = {"id": role, "cert_common_names": [role]}
+        else:
+            subject = {"id": role, "usernames": [role]}
+            if tls:
+                subject["cert_common_names"] = [role]
         subjects.append(subject)
         policies.append({"id": role, "rules": ids, "subjects": [role]})
     return {
@@ -208,30 +238,38 @@ def write_secrets(directory: Path, config: Config, run: str, tls: bool) -> Path:
 
     Writing into a directory that holds secrets replaces them all: that is how
     they are rotated. The router's certificate is valid for loopback, the
-    compose service name and the host of the config's ``[zenoh] router``.
+    compose service name, the host of the config's ``[zenoh] router`` and the
+    address of every host of ``[hosts]``; over several hosts the routers share
+    one user, certificate and key, which they show each other too (mutual TLS).
     """
     keys = Keys(run)
-    roles = client_roles(config.network.vehicles)
+    roles = client_roles(config)
     directory.mkdir(parents=True, exist_ok=True)
     directory.chmod(0o700)
     passwords = {role: secrets.token_urlsafe(24) for role in ["router", *roles]}
     _write_private(directory / USERS, "".join(f"{role}:{pw}\n" for role, pw in passwords.items()))
-    authority = _Authority.create() if tls else None
+    mesh = len(config.hosts) > 1  # routers that link to each other, over mutual TLS
+    authority = _Authority.create() if tls or mesh else None
     router = {
         "transport": {
             "auth": {"usrpwd": {"user": "router", "password": passwords["router"], "dictionary_file": USERS}}
         },
-        "access_control": access_control(grants(keys, config.network.vehicles), tls),
+        "access_control": access_control(
+            grants(keys, config.network.vehicles, sensor_roles(config), routers=mesh), tls
+        ),
     }
     if authority is not None:
-        host = _endpoint_host(config.zenoh.router)
-        names = ROUTER_NAMES + ((host,) if host and host not in (*ROUTER_NAMES, "0.0.0.0", "::") else ())
+        hosts = [_endpoint_host(config.zenoh.router), *(host.address for host in config.hosts)]
+        names = list(ROUTER_NAMES)
+        names += [h for h in dict.fromkeys(hosts) if h and h not in (*ROUTER_NAMES, "0.0.0.0", "::")]
         key, certificate = authority.issue("router", names)
         router["transport"]["link"] = {
             "tls": {
                 "root_ca_certificate_base64": authority.certificate_base64,
                 "listen_private_key_base64": key,
                 "listen_certificate_base64": certificate,
+                "connect_private_key_base64": key,  # what it shows the routers it dials
+                "connect_certificate_base64": certificate,
                 "enable_mtls": True,
             }
         }
@@ -241,7 +279,7 @@ def write_secrets(directory: Path, config: Config, run: str, tls: bool) -> Path:
     _write_private(credentials_path(directory, "router"), json.dumps(router, indent=2) + "\n")
     for role in roles:
         transport: dict = {"auth": {"usrpwd": {"user": role, "password": passwords[role]}}}
-        if authority is not None:
+        if tls:
             key, certificate = authority.issue(role, (role,))
             transport["link"] = {
                 "tls": {

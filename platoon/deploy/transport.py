@@ -350,6 +350,7 @@ class Node:
         self.counts: Counter[str] = Counter()
         self._declared: list = []
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishing = threading.Lock()  # publishers and the sent counter, for several threads
         self._keys_counted: frozenset[str] = frozenset()
         self._rejections = ThrottledLog(REJECTION_LOG_PERIOD)
 
@@ -367,13 +368,19 @@ class Node:
             return
         payload = encode(message)
         for key in keys:
+            self.put_payload(key, payload)
+
+    def put_payload(self, key: str, payload: bytes) -> None:
+        """Publish an encoded message on ``key``; safe from any thread (a delayed link's, say)."""
+        with self._publishing:
             if key not in self._publishers:
                 self._publishers[key] = self.session.declare_publisher(
                     key, encoding=zenoh.Encoding(ENCODING), congestion_control=zenoh.CongestionControl.BLOCK
                 )
                 self._declared.append(self._publishers[key])
-            self._publishers[key].put(payload)
             self.counts["sent"] += 1
+            publisher = self._publishers[key]
+        publisher.put(payload)
 
     def subscribe(self, key: str, on_message: Callable[[str, bytes], None]) -> None:
         """Call ``on_message(key, payload)`` for every sample on ``key`` (a key expression).

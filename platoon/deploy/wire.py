@@ -63,6 +63,8 @@ ENCODING = "application/msgpack"
 _RUN_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 #: Largest payload a receiver unpacks (a 32-vehicle estimate is ~900 B).
 MAX_PAYLOAD = 1 << 20
+#: Longest one-way delay a fault may set [ms]: a message held longer is a lost one.
+MAX_DELAY_MS = 60_000.0
 
 
 class WireError(PlatoonError, ValueError):
@@ -236,8 +238,9 @@ class Topology:
         return self.reason is not SwitchReason.ANNOUNCE
 
 
-#: Fault actions: cut or restore a link; set its loss (``p`` Bernoulli, or Gilbert-Elliott).
-FAULT_ACTIONS = ("link-down", "link-up", "loss")
+#: Fault actions: cut or restore a link; set its loss (``p`` Bernoulli, or Gilbert-Elliott) or
+#: its one-way delay (``ms``, with Gaussian jitter ``jitter_ms``).
+FAULT_ACTIONS = ("link-down", "link-up", "loss", "delay")
 
 
 @dataclass(frozen=True)
@@ -246,8 +249,10 @@ class Fault:
 
     ``loss`` is Bernoulli with drop probability ``p`` when ``p_bad`` is 0, else
     Gilbert-Elliott: good -> bad with ``p``, bad -> good with ``p_bad``, dropping
-    every message in the bad state. The sender applies it from its step ``k``
-    on (0: at once), so a scenario's fault hits the same sample in every run.
+    every message in the bad state. ``delay`` holds every message back ``ms``
+    plus Gaussian jitter of standard deviation ``jitter_ms``. The sender
+    applies it from its step ``k`` on (0: at once), so a scenario's fault hits
+    the same sample in every run.
     """
 
     action: str
@@ -256,6 +261,8 @@ class Fault:
     p: float = 0.0
     p_bad: float = 0.0
     k: int = 0
+    ms: float = 0.0
+    jitter_ms: float = 0.0
 
 
 Message = Measurement | Truth | LinkMessage | LinkGap | Estimate | Stop | Stats | Topology | Fault
@@ -441,6 +448,9 @@ class Field:
     name: str
     kind: _FieldKind
     description: str
+    #: What a payload without the field means (a field added after logs were recorded without
+    #: it); ``None``: the field is required.
+    default: object = None
 
 
 @dataclass(frozen=True)
@@ -465,7 +475,7 @@ class MessageKind:
     @cached_property
     def loaders(self) -> tuple[tuple[str, Callable[[dict, str, dict], object]], ...]:
         """``(name, load)`` of every field, in order: what :func:`decode` runs."""
-        return tuple((field.name, field.kind.load) for field in self.fields)
+        return tuple((field.name, _loader(field)) for field in self.fields)
 
     def json_schema(self, title: str) -> dict:
         """The JSON schema of this kind's payload (``v``, the marker and every field)."""
@@ -479,9 +489,21 @@ class MessageKind:
             "description": self.description,
             "type": "object",
             "properties": properties,
-            "required": list(properties),
+            "required": [name for name in properties if name not in self._optional],
             "additionalProperties": False,
         }
+
+    @cached_property
+    def _optional(self) -> frozenset[str]:
+        return frozenset(field.name for field in self.fields if field.default is not None)
+
+
+def _loader(field: Field) -> Callable[[dict, str, dict], object]:
+    """The field's kind's ``load``, or, for a field with a default, one that takes its absence too."""
+    if field.default is None:
+        return field.kind.load
+    load, default = field.kind.load, field.default
+    return lambda data, name, loaded: load(data, name, loaded) if name in data else default
 
 
 def _sender_is_the_keys(part: str, field: str):
@@ -613,7 +635,7 @@ KINDS: tuple[MessageKind, ...] = (
         "fault",
         "control/fault",
         Fault,
-        "cut or restore a link, or set its loss, from step k (platoon fault, scenarios)",
+        "cut or restore a link, or set its loss or delay, from step k (platoon fault, scenarios)",
         (
             Field("action", _Choice(FAULT_ACTIONS), "what to do to the link"),
             Field("src", _ID, "the link's sender, who applies it"),
@@ -621,6 +643,8 @@ KINDS: tuple[MessageKind, ...] = (
             Field("p", _Number(0, 1), "loss: drop probability (Bernoulli), or good -> bad (Gilbert-Elliott)"),
             Field("p_bad", _Number(0, 1), "loss: bad -> good (0: Bernoulli)"),
             Field("k", _STEP, "first step in force (0: at once)"),
+            Field("ms", _Number(0, MAX_DELAY_MS), "delay: one-way delay [ms] (absent: 0)", 0.0),
+            Field("jitter_ms", _Number(0, MAX_DELAY_MS), "delay: its jitter's standard deviation [ms]", 0.0),
         ),
     ),
 )
