@@ -10,7 +10,11 @@ machine: medians over ``--repeats`` runs. Those rows run an ``open`` bus; the
 4-vehicle client run also runs with ``[security] mode`` ``auth`` (a password
 per role, access control at the router) and ``tls`` (the same over mutual
 TLS), and the table ends with their steps/s over the open run's: the cost of
-security.
+security. The ``hosts`` rows spread the 4 vehicles over 2 and 3 hosts (a Zenoh
+router each, in a mesh; the issue's layouts): emulated hosts (network
+namespaces on a bridge) when run as root, else each host's router on loopback;
+the row's name says which. A message between vehicles on two hosts crosses two
+routers, so their step lasts more raw (one-router) round trips.
 Step latency is, per step, the time from the logger receiving the step's first
 measurement to it receiving the last vehicle's estimate of that step. The raw
 round trip runs on Zenoh's default thread pools; the platoon's clients run
@@ -46,12 +50,25 @@ from platoon.core.config import load_config, parse_config  # noqa: E402
 from platoon.core.gainbook import is_current, write_gain_book  # noqa: E402
 from platoon.core.survivable import ring_with_chords  # noqa: E402
 from platoon.deploy.launcher import free_loopback_port  # noqa: E402
+from platoon.deploy.netns import can_emulate_hosts  # noqa: E402
 from platoon.deploy.transport import process_session_config, zenoh_config  # noqa: E402
 from platoon_logger.mcap_log import read_records  # noqa: E402
 from tests.conftest import write_toml  # noqa: E402
 
 #: The secured modes measured beside ``open``.
 SECURED = ("auth", "tls")
+#: The layouts of the multi-host rows: host -> the processes it runs (the tests' layouts).
+LAYOUTS = {
+    2: {
+        "a": ["plant", "logger", "vehicle-1", "vehicle-2"],
+        "b": ["vehicle-3", "vehicle-4"],
+    },
+    3: {
+        "a": ["plant", "logger", "vehicle-1"],
+        "b": ["vehicle-2", "vehicle-3"],
+        "c": ["vehicle-4"],
+    },
+}
 
 
 def _echo(connection: Connection, core: int, round_trips: int) -> None:
@@ -130,16 +147,24 @@ def zenoh_ping_pong(mode: str, round_trips: int = 2000, payload: int = 505) -> d
     return {"p50_us": float(np.percentile(times, 50)), "p99_us": float(np.percentile(times, 99))}
 
 
-def make_config(directory: Path, n: int, mode: str = "client", security: str = "open") -> Path:
-    """The paper's config with ``n`` vehicles, Zenoh ``mode`` (client: via the router), ``security``."""
+def make_config(
+    directory: Path, n: int, mode: str = "client", security: str = "open", hosts: int = 1
+) -> Path:
+    """The paper's config with ``n`` vehicles, Zenoh ``mode`` (client: via the router), ``security``,
+    on ``hosts`` hosts (:data:`LAYOUTS`)."""
     data = load_config(REPO / "configs" / "paper.toml").to_dict()
+    if hosts > 1:
+        data["hosts"] = {
+            name: {"address": f"10.77.0.{i + 1}", "roles": roles}
+            for i, (name, roles) in enumerate(LAYOUTS[hosts].items())
+        }
     data["name"] = f"bench{n}"
     data["zenoh"]["mode"] = mode
     data["security"]["mode"] = security
     data["platoon"]["vehicles"] = n
     data["network"]["links"] = ring_with_chords(n) if n > 4 else data["network"]["links"]
     data["design"].update(method="h2")  # the default design, fast at any size
-    path = write_toml(directory / f"bench{n}-{mode}-{security}.toml", data)
+    path = write_toml(directory / f"bench{n}-{mode}-{security}-{hosts}.toml", data)
     config, gains = parse_config(data), directory / f"gains{n}"
     if not is_current(config, gains):  # shared by every mode
         write_gain_book(config, gains, only=["nominal"])
@@ -220,6 +245,13 @@ def main(steps: int, repeats: int, out: Path) -> dict:
                 4,
                 "client",
             )
+        hosts_kind = "emulated" if can_emulate_hosts() is None else "loopback"
+        for hosts in LAYOUTS:
+            configs[f"lockstep-4-{hosts}-hosts-{hosts_kind}"] = (
+                make_config(scratch, 4, hosts=hosts),
+                4,
+                "client",
+            )
         for _ in range(repeats):
             for cores, across in (("one_core", False), ("two_cores", True)):
                 results["wake_round_trip_us"][cores].append(wake_round_trip(across))
@@ -232,6 +264,9 @@ def main(steps: int, repeats: int, out: Path) -> dict:
                 configs["lockstep-4-client"][0], scratch / "gains4", scratch / "rt4", 100, "realtime"
             )
             results["runs"].setdefault("realtime-4-client", []).append(realtime)
+            three_hosts = configs[f"lockstep-4-3-hosts-{hosts_kind}"][0]
+            realtime = run_once(three_hosts, scratch / "gains4", scratch / "rt4h", 100, "realtime")
+            results["runs"].setdefault(f"realtime-4-3-hosts-{hosts_kind}", []).append(realtime)
     median = {
         name: {key: statistics.median(r[key] for r in runs) for key in runs[0] if key != "zenoh_mode"}
         for name, runs in results["runs"].items()
@@ -255,7 +290,7 @@ def main(steps: int, repeats: int, out: Path) -> dict:
     for mode, row in ping.items():
         print(f"raw Zenoh round trip, {mode}: p50 {row['p50_us']:.0f} us, p99 {row['p99_us']:.0f} us")
     print(
-        f"{'run':<18} {'steps/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'missed':>7} {'late':>5} {'stolen':>7}"
+        f"{'run':<28} {'steps/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'missed':>7} {'late':>5} {'stolen':>7}"
         "  step / round trip"
     )
     for name, row in median.items():
@@ -264,7 +299,7 @@ def main(steps: int, repeats: int, out: Path) -> dict:
         mode = results["runs"][name][0].get("zenoh_mode", "client")
         ratio = 1e6 / row["steps_per_s"] / ping[mode]["p50_us"]
         print(
-            f"{name:<18} {row['steps_per_s']:8.0f} {row['latency_p50_ms']:8.2f} {row['latency_p99_ms']:8.2f} "
+            f"{name:<28} {row['steps_per_s']:8.0f} {row['latency_p50_ms']:8.2f} {row['latency_p99_ms']:8.2f} "
             f"{row['missed']:7.0f} {row['late']:5.0f} {row['stolen_percent']:6.1f}%  "
             + (f"{ratio:6.1f}" if name.startswith("lockstep") else "")
         )

@@ -29,7 +29,7 @@ from platoon.core.model import state_indices
 from platoon.core.plant import planned_formation
 from platoon.core.plots import MsePanel, legend_below, plot_mse, vehicle_colour
 from platoon.core.simulation import PAPER_RHO, SimulationResult, by_state_kind, summarize
-from platoon.deploy.layout import sensor_roles
+from platoon.deploy.layout import host_plans, sensor_roles
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import LogGap, Record
 from platoon_logger.rerun_view import write_recording
@@ -270,6 +270,10 @@ def write_run_outputs(
         result.mse(),
         result.kalman_mse(),
         switches(traffic),
+        [
+            (o["after_step"], o["until_step"] or traffic.steps, f"host {o['host']} cut off")
+            for o in entry["deployment"]["partitions"]
+        ],
     )
     plot_mse([panel], out / "mse.png")
     if recording and not (out / "traffic.rrd").is_file():  # the logger writes it; not if it was killed
@@ -353,6 +357,48 @@ def _plot_topology(traffic: RunTraffic, config: Config, path: Path) -> None:
     plt.close(figure)
 
 
+def plot_hosts(config: Config, outages: Sequence[dict[str, Any]], path: Path) -> None:
+    """The hosts of a ``[hosts]`` layout: their routers, the mesh between them, the processes on each.
+
+    An arrow goes from a router to one it dials; a host the logger's side lost
+    is drawn hatched, with the steps it was cut off.
+    """
+    plans = host_plans(config, lambda host: ((), host.address, host.address), ("", ""))
+    figure, axis = plt.subplots(figsize=(2.6 * len(plans) + 0.6, 3.8))
+    width, gap, router_y = 2.2, 0.4, 2.4
+    boxed = {"boxstyle": "round", "fc": "white"}
+    centre = {}
+    for index, plan in enumerate(plans):
+        left, x = index * (width + gap), index * (width + gap) + width / 2
+        lost = [o for o in outages if o["host"] == plan.name]
+        fill = matplotlib.colors.to_rgba(f"C{index}", 0.12)
+        hatch = {"hatch": "//", "edgecolor": (0.8, 0.1, 0.1, 0.3), "linewidth": 0} if lost else {}
+        axis.add_patch(plt.Rectangle((left, 0), width, 2.8, facecolor=fill, **hatch))
+        address = next(h.address for h in config.hosts if h.name == plan.name)
+        axis.text(left + 0.1, 0.1, f"host {plan.name}  {address}", fontweight="bold")
+        centre[plan.public] = (x, router_y)
+        axis.text(x, router_y, plan.router, ha="center", va="center", bbox=boxed)
+        for row, role in enumerate(plan.roles):
+            dashed = {**boxed, "ls": "--" if role.startswith("sensors-") else "-"}
+            axis.text(x, 1.9 - 0.32 * row, role, ha="center", va="center", fontsize="small", bbox=dashed)
+        for outage in lost:
+            until = "" if outage["until_step"] is None else f" to {outage['until_step']}"
+            text = f"cut off, steps {outage['after_step']}{until}"
+            axis.text(x, 0.5, text, ha="center", color="tab:red", fontsize="small")
+    for plan in plans:
+        for dialed in plan.dial:
+            (x0, y0), (x1, y1) = centre[plan.public], centre[dialed]
+            arc = {"arrowstyle": "->", "connectionstyle": "arc3,rad=0.2", "shrinkA": 12, "shrinkB": 12}
+            axis.annotate("", (x1, y1), (x0, y0), arrowprops=arc)
+    axis.set_xlim(-0.2, len(plans) * (width + gap) - gap + 0.2)
+    axis.set_ylim(-0.05, 3.6)
+    axis.set_axis_off()
+    axis.set_title("a router per host, each dialing the routers of the hosts before it", fontsize="medium")
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+
+
 def write_report(
     out: Path,
     keys: Keys,
@@ -375,6 +421,8 @@ def write_report(
     result = traffic_result(config, traffic)
     _plot_estimates(result, config.platoon.T, out / "estimates.png")
     _plot_topology(traffic, config, out / "topology.png")
+    if config.hosts:
+        plot_hosts(config, entry["deployment"]["partitions"], out / "hosts.png")
     latency = step_latencies(keys, records)
     lines = [
         f"# Run `{keys.run}`",
@@ -395,6 +443,7 @@ def write_report(
         "",
         "![MSE](mse.png)",
         "",
+        *(["![hosts](hosts.png)", ""] if config.hosts else []),
         "## Topologies, one phase each",
         "",
         "| phase | steps | rho | paper's rho | vehicles | worst position MSE ratio to the centralized KF |",

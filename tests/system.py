@@ -15,12 +15,15 @@ from pathlib import Path
 
 import pytest
 
+from platoon.deploy.netns import can_emulate_hosts
+
 __all__ = [
     "VULKAN_ICD_DIRECTORIES",
     "WINDOW_LIBRARIES",
     "missing_window_libraries",
     "needs_containers",
     "needs_docker_compose",
+    "needs_network_namespaces",
     "needs_viewer_window",
     "needs_vulkan",
     "vulkan_driver",
@@ -90,4 +93,18 @@ needs_containers = pytest.mark.skipif(
     or not podman_works(),
     reason="running containers here needs root, a working podman, and runc, mmdebstrap, docker-compose, "
     "netavark, aardvark-dns (Debian: podman runc mmdebstrap docker-compose netavark aardvark-dns)",
+)
+
+
+def _network_namespaces_work() -> bool:
+    """Whether this process may make network namespaces (root, ip, unshare, and a kernel that lets it)."""
+    if can_emulate_hosts() is not None:
+        return False
+    done = subprocess.run(["unshare", "--net", "ip", "link"], capture_output=True, check=False)
+    return done.returncode == 0
+
+
+needs_network_namespaces = pytest.mark.skipif(
+    not _network_namespaces_work(),
+    reason="emulated hosts need root and network namespaces (Debian: iproute2, util-linux)",
 )

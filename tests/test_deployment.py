@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.metadata
-import itertools
 import json
 import os
 from pathlib import Path
@@ -12,14 +11,13 @@ import numpy as np
 import pytest
 
 from platoon.core.config import parse_config
-from platoon.core.gainbook import load_vehicle_gains, write_gain_book
-from platoon.core.observer import observer_step
-from platoon.core.plant import planned_formation
+from platoon.core.gainbook import write_gain_book
 from platoon.core.survivable import design_network
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_metadata, read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
+from tests.checks import misses_that_explain
 from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
 from tests.launch import assert_rrd_verifies, platoon_up, run_platoon
 
@@ -138,7 +136,7 @@ def test_realtime_pace_tracks_like_the_simulation(fast_config_path, fast_gain_bo
     # Every estimate is the observer step over the neighbours that made the deadline: the full set,
     # or (where the vehicle counted misses) a subset. Nothing else may explain a recorded estimate.
     for v in config.network.vehicles:
-        assert _misses_that_explain(config, fast_gain_book, traffic, v, steps) == traffic.stats[
+        assert misses_that_explain(config, fast_gain_book, traffic, v, steps) == traffic.stats[
             f"vehicle-{v}"
         ].get("missed", 0), v
     if not any(c.get("missed", 0) for c in traffic.stats.values()):
@@ -146,35 +144,3 @@ def test_realtime_pace_tracks_like_the_simulation(fast_config_path, fast_gain_bo
     deployed_mse = deployed.mse()[10:, :, 0].mean()
     reference_mse = reference.mse()[10:, :, 0].mean()
     assert deployed_mse < 1.5 * reference_mse
-
-
-def _misses_that_explain(config, gains, traffic, vehicle, steps) -> int:
-    """How many in-neighbour messages vehicle ``vehicle`` must have missed for its recorded estimates.
-
-    Each step's estimate is recomputed from the recorded inputs, trying the fewest missing
-    neighbours first; a step that no set of arrivals explains fails the test.
-    """
-    local = load_vehicle_gains(gains, vehicle, config.model)["nominal"]
-    prior = planned_formation(config)
-    others = [j for j in local.in_neighbors if j != vehicle]
-    missed = 0
-    for k in range(1, steps + 1):
-        rows = np.array([traffic.estimates[j][k - 1][1] if k > 1 else prior for j in local.in_neighbors])
-        ys = np.array([traffic.measurements[j][k] for j in local.in_neighbors])
-        recorded = traffic.estimates[vehicle][k][1]
-        for count in range(len(others) + 1):
-            explained = any(
-                np.allclose(
-                    observer_step(local, rows, ys, np.array([j not in lost for j in local.in_neighbors])),
-                    recorded,
-                    rtol=0,
-                    atol=1e-9,
-                )
-                for lost in itertools.combinations(others, count)
-            )
-            if explained:
-                missed += count
-                break
-        else:
-            raise AssertionError(f"vehicle {vehicle}'s estimate of step {k} matches no set of arrivals")
-    return missed

@@ -13,8 +13,9 @@ Per sample ``k`` the vehicle
 Failures. A vehicle is dead while its liveliness token is absent (a kill is seen
 in milliseconds, a hang after the session lease). A link ``j -> i`` is down once
 ``i`` has missed ``silence_steps`` messages in a row from a live ``j``, and up
-again once messages of as many consecutive steps have arrived (late ones count,
-as ``i`` no longer waits for them); ``i`` announces its in-links' state in a
+again once messages of as many consecutive steps have arrived within their
+step's deadline (late ones count, as ``i`` no longer waits for them; a link
+whose messages all come after the deadline stays down); ``i`` announces its in-links' state in a
 topology message, in force ``SWITCH_DELAY`` steps later, and every vehicle takes
 the receiver's word for its own in-links. On any change the vehicle switches,
 from the next sample, to the gain book's scenario for the survivors
@@ -124,6 +125,7 @@ class VehicleAgent:
         self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
         self._running: tuple[int, float] | None = None  # (k, y) of the step waiting for its inputs
         self._deadline: float | None = None  # when that step goes ahead with what arrived
+        self._deadlines: dict[int, float] = {}  # of the recent steps: was a late message within it?
         self._wakeup = threading.Condition()  # guards all of the above against the Zenoh callbacks
         self._wake_at = 0.0  # when run() will look again by itself
         self._roles_seen: frozenset[str] | None = None
@@ -156,7 +158,10 @@ class VehicleAgent:
                     # link, counted per sender (the run's summary shows them per link).
                     self.node.counts["late"] += 1
                     self.node.counts[f"late:{src}"] += 1
-                    if self.links.is_down(src):
+                    # A down link is not waited for, so its messages come after their step even
+                    # when the link works again: one within the step's deadline counts for its
+                    # recovery; a link whose messages all miss it (a slow one) stays down.
+                    if self.links.is_down(src) and time.monotonic() <= self._deadlines.get(k, 0.0):
                         self.links.heard_late(src, k)
                 elif self._in_window(key, k):
                     if src in self._links[k]:
@@ -269,7 +274,7 @@ class VehicleAgent:
                 self._running = (k, self._measurements.pop(k))
                 self._settle_topology(k)
                 self._send(k, self._running[1])
-                self._deadline = time.monotonic() + self.wait
+                self._deadline = self._deadlines[k] = time.monotonic() + self.wait
             k, y = self._running
             if not (self.stopped or self._inputs_in(k) or time.monotonic() >= self._deadline):
                 return
@@ -345,6 +350,8 @@ class VehicleAgent:
             del self._links[old]
         for old in [s for s in self._measurements if s <= k]:
             del self._measurements[old]
+        for old in [s for s in self._deadlines if s <= k - STEP_WINDOW]:
+            del self._deadlines[old]
 
     def _project(self, message: LinkMessage) -> np.ndarray:
         """A neighbour's estimate carried over to this vehicle's current set of vehicles."""

@@ -2,8 +2,9 @@
 
 A link ``j -> i`` is down once ``i`` has missed ``silence_steps`` messages in a
 row from a live ``j``, and up again once messages of as many consecutive steps
-have arrived (late ones count: ``i`` no longer waits for them). Only the
-receiver judges its in-links; it announces their state in force
+have arrived within their step's deadline (late ones count: ``i`` no longer
+waits for them; but a link whose every message misses the deadline stays
+down). Only the receiver judges its in-links; it announces their state in force
 ``SWITCH_DELAY`` steps later, so every vehicle, itself included, switches at
 the same sample. Pure bookkeeping: the agent feeds it what arrived and
 publishes what it announces.

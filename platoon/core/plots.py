@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,6 +81,8 @@ class MsePanel:
         The same for the centralized Kalman filter.
     events : sequence of (step, label)
         Topology changes to mark with a vertical line.
+    spans : sequence of (first step, last step, label)
+        Stretches to shade (a host cut off, say).
     """
 
     title: str
@@ -88,6 +91,7 @@ class MsePanel:
     mse: np.ndarray
     kalman: np.ndarray
     events: Sequence[tuple[int, str]] = ()
+    spans: Sequence[tuple[int, int, str]] = ()
 
 
 def plot_mse(panels: Sequence[MsePanel], path: str | Path) -> Path:
@@ -111,6 +115,8 @@ def plot_mse(panels: Sequence[MsePanel], path: str | Path) -> Path:
             for values, colour, name in [*curves, (panel.kalman[:, kind], "black", "centralized KF")]:
                 axis.semilogy(t, values, color=colour, alpha=0.25, linewidth=0.6)
                 axis.semilogy(t, running_mean(values, window), color=colour, linewidth=1.6, label=name)
+            for first, last, text in panel.spans:
+                axis.axvspan(first * panel.T, last * panel.T, color="tab:red", alpha=0.08, label=text)
             for step, text in panel.events:
                 axis.axvline(step * panel.T, color="grey", linestyle=":")
                 if row == 0:
@@ -125,7 +131,7 @@ def plot_mse(panels: Sequence[MsePanel], path: str | Path) -> Path:
                     )
             axis.set_ylabel(label)
             axis.grid(True, which="both", alpha=0.3)
-        axes[0, column].set_title(panel.title, fontsize="medium")
+        axes[0, column].set_title("\n".join(textwrap.wrap(panel.title, 60)), fontsize="medium")
         axes[-1, column].set_xlabel("time [s]")
     legend_below(figure, axes[0, 0])
     path = Path(path)

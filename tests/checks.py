@@ -1,0 +1,43 @@
+"""Checks of a run's recorded estimates that several test modules share."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from platoon.core.gainbook import load_vehicle_gains
+from platoon.core.observer import observer_step
+from platoon.core.plant import planned_formation
+
+
+def misses_that_explain(config, gains, traffic, vehicle, steps) -> int:
+    """How many in-neighbour messages vehicle ``vehicle`` must have missed for its recorded estimates.
+
+    Each step's estimate is recomputed from the recorded inputs, trying the fewest missing
+    neighbours first; a step that no set of arrivals explains fails the test.
+    """
+    local = load_vehicle_gains(gains, vehicle, config.model)["nominal"]
+    prior = planned_formation(config)
+    others = [j for j in local.in_neighbors if j != vehicle]
+    missed = 0
+    for k in range(1, steps + 1):
+        rows = np.array([traffic.estimates[j][k - 1][1] if k > 1 else prior for j in local.in_neighbors])
+        ys = np.array([traffic.measurements[j][k] for j in local.in_neighbors])
+        recorded = traffic.estimates[vehicle][k][1]
+        for count in range(len(others) + 1):
+            explained = any(
+                np.allclose(
+                    observer_step(local, rows, ys, np.array([j not in lost for j in local.in_neighbors])),
+                    recorded,
+                    rtol=0,
+                    atol=1e-9,
+                )
+                for lost in itertools.combinations(others, count)
+            )
+            if explained:
+                missed += count
+                break
+        else:
+            raise AssertionError(f"vehicle {vehicle}'s estimate of step {k} matches no set of arrivals")
+    return missed

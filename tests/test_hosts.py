@@ -1,0 +1,405 @@
+"""A platoon over several hosts: the layout, the routers' mesh, delayed links, a host cut off.
+
+The hosts are network namespaces on a bridge inside the launcher's private namespace
+(as root), or routers on loopback ports; either way every router, process and message is
+real. The first host runs the plant, the logger and vehicle 1; the second vehicles 2 and 3;
+the third vehicle 4, as in the issue that asked for them.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from platoon.core.config import ConfigError, parse_config
+from platoon.deploy.compose import render_compose
+from platoon.deploy.layout import host_plans, measured_vehicles, sensor_roles
+from platoon.deploy.scenario import load_scenario
+from platoon.deploy.security import access_control, grants, write_secrets
+from platoon.deploy.wire import Fault, Keys, decode
+from platoon_logger.mcap_log import read_records
+from platoon_logger.report import traffic_result
+from platoon_logger.traffic import RunTraffic
+from tests.checks import misses_that_explain
+from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
+from tests.launch import platoon_up, run_platoon, wait_for_file
+from tests.system import needs_network_namespaces
+
+THREE_HOSTS = {
+    "a": {"address": "10.77.0.1", "roles": ["plant", "logger", "vehicle-1"]},
+    "b": {"address": "10.77.0.2", "roles": ["vehicle-2", "vehicle-3"]},
+    "c": {"address": "10.77.0.3", "roles": ["vehicle-4"]},
+}
+TWO_HOSTS = {
+    "a": {"address": "10.77.0.1", "roles": ["plant", "logger", "vehicle-1", "vehicle-2"]},
+    "b": {"address": "10.77.0.2", "roles": ["vehicle-3", "vehicle-4"]},
+}
+
+
+def _hosts_data(hosts=THREE_HOSTS, **overrides) -> dict:
+    return paper_data(design=FAST_DESIGN, name="fast", hosts=hosts, **overrides)
+
+
+# -- the layout: config, plans, secrets, compose ----------------------------------------------
+
+
+def test_a_layout_places_every_process_and_adds_sensors_where_the_plant_is_not():
+    config = parse_config(_hosts_data(), "hosts.toml")
+    assert [h.name for h in config.hosts] == ["a", "b", "c"]
+    assert (config.hosts[2].port, config.hosts[2].mesh_port) == (7447, 7448)
+    assert sensor_roles(config) == {"sensors-b": (2, 3), "sensors-c": (4,)}
+    assert measured_vehicles(config) == (1,)
+    assert parse_config(config.to_dict()) == config  # [hosts] survives the effective config file
+
+    def endpoints(host):
+        return (
+            (f"tcp/{host.address}:1", f"tls/{host.address}:2"),
+            f"tcp/{host.address}:1",
+            f"tls/{host.address}:2",
+        )
+
+    plans = host_plans(config, endpoints, ("unused", "unused"))
+    assert [p.router for p in plans] == ["router-a", "router-b", "router-c"]
+    # A full mesh, one link per pair: each router dials those of the hosts before it.
+    assert [p.dial for p in plans] == [(), ("tls/10.77.0.1:2",), ("tls/10.77.0.1:2", "tls/10.77.0.2:2")]
+    assert plans[1].roles == ("vehicle-2", "vehicle-3", "sensors-b")
+
+
+def _placed(*roles_per_host, **extra):
+    return {
+        name: {"address": f"10.0.0.{i + 1}", "roles": list(roles), **extra}
+        for i, (name, roles) in enumerate(zip("abc", roles_per_host, strict=False))
+    }
+
+
+EVERYONE = ["plant", "logger", "vehicle-1", "vehicle-2", "vehicle-3", "vehicle-4"]
+
+
+@pytest.mark.parametrize(
+    ("hosts", "message"),
+    [
+        (_placed(EVERYONE, ["vehicle-5"]), r"unknown role 'vehicle-5'"),
+        (_placed(EVERYONE, ["vehicle-2"]), r"vehicle-2 is on two hosts, a and b"),
+        (_placed(EVERYONE[:-1]), r"no host runs vehicle-4"),
+        ({"A": {"address": "10.0.0.1", "roles": EVERYONE}}, r"\[hosts.A\] a host's name is a lower-case"),
+        (_placed(EVERYONE, port=7000, mesh_port=7000), r"'port' and 'mesh_port' must differ"),
+        (
+            {"a": {"address": "10.0.0.1", "roles": EVERYONE}, "b": {"address": "10.0.0.1", "roles": []}},
+            r"\[hosts.b\] 'port' and 'mesh_port' must differ, and from every other router's",
+        ),
+        ({"a": {"roles": EVERYONE}}, r"\[hosts.a\] missing required key 'address'"),
+        ({"a": ["plant"]}, r"\[hosts.a\] must be a table"),
+    ],
+)
+def test_each_bad_layout_names_its_mistake(hosts, message):
+    with pytest.raises(ConfigError, match=message):
+        parse_config(paper_data(hosts=hosts), "hosts.toml")
+
+
+@pytest.mark.parametrize(
+    ("event", "hosts", "message"),
+    [
+        (
+            {"step": 5, "action": "host-down", "host": "c"},
+            None,
+            r"a host of the config's \[hosts\], which has none",
+        ),
+        ({"step": 5, "action": "host-up", "host": "d"}, THREE_HOSTS, r"'host' must be one of a, b, c"),
+        ({"step": 5, "action": "host-down", "link": [1, 2]}, THREE_HOSTS, r"unknown key\(s\) link"),
+        (
+            {"step": 5, "action": "delay", "link": [1, 2], "ms": -1},
+            None,
+            r"'ms' must be a number in \[0, 60000\]",
+        ),
+    ],
+)
+def test_bad_host_and_delay_events_are_refused(event, hosts, message, tmp_path):
+    config = parse_config(paper_data(**({"hosts": hosts} if hosts else {})), "c.toml")
+    path = tmp_path / "scenario.toml"
+    path.write_text("[[event]]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in event.items()) + "\n")
+    with pytest.raises(ConfigError, match=message):
+        load_scenario(path, config)
+
+
+def test_the_routers_know_each_other_by_certificate_and_the_sensors_publish_only_their_vehicles(tmp_path):
+    config = parse_config(_hosts_data(security={"mode": "auth"}), "hosts.toml")
+    keys = Keys("fast")
+    role_grants = grants(keys, config.network.vehicles, sensor_roles(config), routers=True)
+    assert role_grants["sensors-c"].publish == (keys.meas(4), keys.stats("sensors-c"))
+    assert role_grants["sensors-b"].receive == (keys.truth, keys.stop)
+    subjects = {s["id"]: s for s in access_control(role_grants, tls=False)["subjects"]}
+    assert subjects["router"] == {"id": "router", "cert_common_names": ["router"]}
+    assert subjects["vehicle-4"] == {"id": "vehicle-4", "usernames": ["vehicle-4"]}
+    directory = write_secrets(tmp_path / "secrets", config, "fast", tls=False)
+    router = json.loads((directory / "router.json5").read_text())["transport"]["link"]["tls"]
+    assert (
+        router["enable_mtls"] and router["connect_certificate_base64"] == router["listen_certificate_base64"]
+    )
+    assert (directory / "ca.pem").is_file()  # the mesh's CA, even in auth mode
+    vehicle = json.loads((directory / "vehicle-4.json5").read_text())["transport"]
+    assert "link" not in vehicle  # auth mode: the processes need no certificate
+    assert json.loads((directory / "secrets.json").read_text())["roles"][-4:] == [
+        "sensors-b",
+        "sensors-c",
+        "operator",
+        "replay",
+    ]
+
+
+def test_one_hosts_compose_file_runs_its_processes_and_publishes_its_mesh_port():
+    config = parse_config(_hosts_data(), "configs/hosts.toml")
+    text = render_compose(config, "configs/hosts.toml", 300, host="b")
+    services = re.findall(r"^  ([a-z0-9-]+):\n    build: ", text, flags=re.M)
+    assert services == ["router", "vehicle-2", "vehicle-3", "sensors-b"]
+    assert (
+        '      - "10.77.0.2:7448:7448"' in text and '      - "127.0.0.1:${PLATOON_PORT:-7447}:7447"' in text
+    )
+    router = next(line for line in text.splitlines() if "platoon.deploy.router" in line)
+    assert json.loads(router.split("command: ", 1)[1])[2:] == [
+        "platoon.deploy.router",
+        "--listen",
+        "tcp/0.0.0.0:7447",
+        "--listen",
+        "tls/0.0.0.0:7448",
+        "--lease-ms",
+        "500",
+        "--connect",
+        "tls/10.77.0.1:7448",
+        "--credentials",
+        "/run/secrets/router.json5",
+    ]
+    assert '"--connect", "tcp/router:7447"' in text and "--host" in text
+    with pytest.raises(ConfigError, match=r"write each host's compose file with --host NAME, one of a, b, c"):
+        render_compose(config, "configs/hosts.toml", 300)
+
+
+# -- runs ------------------------------------------------------------------------------------
+
+
+def _expected_counts(config, steps: int, keys: Keys) -> Counter:
+    """Messages a nominal lockstep run of ``steps`` sends, per key (counters aside)."""
+    counts = Counter({keys.truth: steps + 1, keys.stop: 1})
+    for v in config.network.vehicles:
+        counts[keys.meas(v)] = counts[keys.est(v)] = steps
+    for src, dst in config.links:
+        counts[keys.link(src, dst)] = steps
+    return counts
+
+
+def _lockstep_equals_simulate(config_path, gains, out, steps, *arguments) -> tuple[dict, str]:
+    """Run in lockstep; check estimates and log against the simulation; the summary and stderr."""
+    command = ("--steps", str(steps), "--gains", str(gains), "--run", "fast", *arguments)
+    with platoon_up(config_path, out, *command) as up:
+        _, stderr = up.communicate(timeout=300)
+    assert up.returncode == 0, stderr
+    config, reference = simulated_reference(config_path, gains, steps)
+    records, recovered = read_records(out / "traffic.mcap")
+    assert not recovered
+    traffic = RunTraffic.from_records(Keys("fast"), records)
+    deployed = traffic_result(config, traffic).estimates
+    np.testing.assert_allclose(deployed, reference.estimates, rtol=0, atol=1e-9)
+    # Every message crossed the mesh to the logger: the sensors' measurements like the plant's.
+    real = Counter(r.topic for r in records if "/stats/" not in r.topic)
+    assert real == _expected_counts(config, steps, Keys("fast"))
+    roles = {"plant", *sensor_roles(config), *(f"vehicle-{v}" for v in config.network.vehicles)}
+    assert roles <= set(traffic.stats)
+    return json.loads((out / "summary.json").read_text()), stderr
+
+
+@pytest.mark.processes
+@pytest.mark.parametrize("mode", ["open", "auth"])
+def test_three_hosts_on_loopback_in_lockstep_equal_the_simulation(mode, fast_gain_book, tmp_path):
+    config_path = write_toml(tmp_path / "hosts.toml", _hosts_data())
+    arguments = ("--loopback", "--security", mode)
+    summary, stderr = _lockstep_equals_simulate(
+        config_path, fast_gain_book, tmp_path / "out", 150, *arguments
+    )
+    assert "not emulating the 3 hosts (--loopback): each host's router on loopback" in stderr
+    assert set(summary["processes"]) >= {"router-a", "router-b", "router-c", "sensors-b", "sensors-c"}
+
+
+@pytest.mark.processes
+@needs_network_namespaces
+def test_three_emulated_hosts_in_lockstep_equal_the_simulation_over_tls(fast_gain_book, tmp_path):
+    config_path = write_toml(tmp_path / "hosts.toml", _hosts_data())
+    out = tmp_path / "out"
+    _, stderr = _lockstep_equals_simulate(config_path, fast_gain_book, out, 200, "--security", "tls")
+    assert "emulating 3 hosts, each its own network namespace" in stderr
+    run = json.loads((out / "run.json").read_text())
+    assert run["hosts"] == {"a": "tls/10.77.0.1:7447", "b": "tls/10.77.0.2:7447", "c": "tls/10.77.0.3:7447"}
+
+
+def _scenario(path, *events: dict):
+    path.write_text(
+        "".join("[[event]]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in e.items()) for e in events)
+    )
+    return path
+
+
+def _record(out, run="fast"):
+    records, recovered = read_records(out / "traffic.mcap")
+    assert not recovered
+    return records, RunTraffic.from_records(Keys(run), records)
+
+
+@pytest.mark.processes
+@pytest.mark.slow
+@needs_network_namespaces
+def test_a_partitioned_host_keeps_tracking_and_everyone_rejoins_when_it_heals(fast_gain_book, tmp_path):
+    steps, cut, heal = 450, 120, 260
+    config_path = write_toml(tmp_path / "hosts.toml", _hosts_data())
+    scenario = _scenario(
+        tmp_path / "partition.toml",
+        {"step": cut, "action": "host-down", "host": "c"},
+        {"step": heal, "action": "host-up", "host": "c"},
+    )
+    out = tmp_path / "out"
+    arguments = ("--steps", str(steps), "--pace", "realtime", "--scenario", str(scenario))
+    run_platoon(config_path, out, *arguments, "--gains", str(fast_gain_book), "--run", "fast", timeout=240)
+    summary = json.loads((out / "summary.json").read_text())
+    entry = summary["scenarios"][0]
+    _, traffic = _record(out)
+    # The logger's side marked the partition, from about the cut to about the heal (a lease on).
+    (outage,) = entry["deployment"]["partitions"]
+    assert outage["host"] == "c" and cut <= outage["after_step"] <= cut + 15
+    assert heal <= outage["until_step"] <= heal + 20
+    # The other side noticed and switched to node-4; after the heal everyone is nominal again.
+    phases = entry["phases"]
+    assert [p["scenario"] for p in phases] == ["nominal", "node-4", "nominal"], phases
+    assert phases[1]["vehicles"] == [1, 2, 3] and outage["after_step"] <= phases[1]["first_step"] <= cut + 20
+    assert phases[2]["first_step"] >= outage["until_step"]
+    for v in (1, 2, 3):  # they kept tracking throughout: an estimate of every step
+        assert set(traffic.estimates[v]) == set(range(1, steps + 1)), v
+    # Vehicle 4, alone, estimated every step from its own sensor (which coasted on its own
+    # clock while the plant was unheard); its counters came back with the heal.
+    vehicle_4, sensors_c = traffic.stats["vehicle-4"], traffic.stats["sensors-c"]
+    assert vehicle_4["estimated"] >= steps - 5, vehicle_4
+    assert sensors_c["coasted"] >= 0.8 * (outage["until_step"] - outage["after_step"]), sensors_c
+    log_4 = (out / "logs" / "vehicle-4.log").read_text()
+    assert "switching to node-1+node-2+node-3" in log_4 and log_4.count("switching to nominal") == 1
+    missing_4 = set(range(1, steps + 1)) - set(traffic.estimates[4])
+    assert min(missing_4) > cut and max(missing_4) < outage["until_step"] + 5  # heard again after
+    # After the heal every vehicle's accuracy is within 2x of the simulation's, over the same steps.
+    config, reference = simulated_reference(config_path, fast_gain_book, steps)
+    window = slice(phases[2]["steady_from"], steps + 1)
+    simulated = reference.mse()[window, :, 0].mean(axis=0)
+    for slot, v in enumerate(config.network.vehicles):
+        assert phases[2]["mse"][str(v)]["p"] < 2 * simulated[slot], (v, phases[2]["mse"], simulated)
+    assert not entry["deployment"]["counters_missing"]
+
+
+@pytest.mark.processes
+@needs_network_namespaces
+def test_platoon_fault_cuts_a_host_off_and_sets_a_links_delay_from_outside_the_namespace(
+    fast_gain_book, tmp_path
+):
+    config_path = write_toml(tmp_path / "hosts.toml", _hosts_data())
+    out = tmp_path / "out"
+    arguments = ("--steps", "250", "--pace", "realtime", "--gains", str(fast_gain_book), "--run", "fast")
+
+    def fault(*words: str) -> str:
+        command = [sys.executable, "-m", "platoon.cli", "fault", *words, "--run-dir", str(out)]
+        done = subprocess.run(command, capture_output=True, text=True, timeout=30, check=False)
+        assert done.returncode == 0, done.stderr
+        return done.stdout
+
+    with platoon_up(config_path, out, *arguments) as up:
+        wait_for_file(out / "run.json", up, timeout=60)
+        time.sleep(8)
+        assert fault("host-down", "b") == "host-down b: done in run 'fast'\n"
+        time.sleep(4)
+        fault("host-up", "b")
+        assert "sent to run 'fast'" in fault("delay", "1", "4", "--ms", "80")
+        _, stderr = up.communicate(timeout=120)
+    assert up.returncode == 0, stderr
+    records, traffic = _record(out)
+    summary = json.loads((out / "summary.json").read_text())
+    (outage,) = summary["scenarios"][0]["deployment"]["partitions"]
+    assert outage["host"] == "b" and outage["until_step"] is not None
+    scenarios = [p["scenario"] for p in summary["scenarios"][0]["phases"]]
+    # An 80 ms delay is past the 50 ms deadline: every message on 1 -> 4 is late, and the link
+    # counts as down for good (late messages bring back a down link only within the deadline).
+    assert scenarios == ["nominal", "node-2+node-3", "nominal", "link-1-4"], scenarios
+    faults = [decode(Keys("fast"), r.topic, r.data) for r in records if r.topic == Keys("fast").fault]
+    assert faults == [Fault("delay", 1, 4, ms=80.0)]
+    assert traffic.stats["vehicle-4"]["late:1"] > 10
+
+
+def _delayed_config(tmp_path, deadline: float):
+    data = _hosts_data(
+        hosts={},
+        faults={"delay": [{"link": [1, 2], "ms": 20, "jitter_ms": 5}]},
+        deployment={"deadline": deadline},
+    )
+    del data["hosts"]
+    return write_toml(tmp_path / "delayed.toml", data)
+
+
+@pytest.mark.processes
+def test_delayed_links_change_nothing_in_lockstep(fast_gain_book, tmp_path):
+    config_path = _delayed_config(tmp_path, deadline=0.05)
+    scenario = _scenario(
+        tmp_path / "delay.toml", {"step": 30, "action": "delay", "link": [3, 4], "ms": 20, "jitter_ms": 5}
+    )
+    out = tmp_path / "out"
+    run_platoon(
+        config_path,
+        out,
+        "--steps",
+        "120",
+        "--gains",
+        str(fast_gain_book),
+        "--run",
+        "fast",
+        "--scenario",
+        str(scenario),
+    )
+    config, reference = simulated_reference(config_path, fast_gain_book, 120)
+    _, traffic = _record(out)
+    np.testing.assert_allclose(
+        traffic_result(config, traffic).estimates, reference.estimates, rtol=0, atol=1e-9
+    )
+    assert not any(
+        count for stats in traffic.stats.values() for name, count in stats.items() if "late" in name
+    )
+
+
+@pytest.mark.processes
+def test_delayed_links_in_real_time_are_counted_late_per_link_and_the_error_stays_bounded(
+    fast_gain_book, tmp_path
+):
+    # A 25 ms deadline: about a fifth of the messages delayed 20 +- 5 ms come after it.
+    steps = 200
+    config_path = _delayed_config(tmp_path, deadline=0.025)
+    scenario = _scenario(
+        tmp_path / "delay.toml", {"step": 30, "action": "delay", "link": [3, 4], "ms": 20, "jitter_ms": 5}
+    )
+    out = tmp_path / "out"
+    arguments = ("--steps", str(steps), "--pace", "realtime", "--scenario", str(scenario))
+    run_platoon(config_path, out, *arguments, "--gains", str(fast_gain_book), "--run", "fast")
+    config, reference = simulated_reference(config_path, fast_gain_book, steps)
+    _, traffic = _record(out)
+    links = json.loads((out / "summary.json").read_text())["scenarios"][0]["deployment"]["links"]
+    for link in ("1->2", "3->4"):
+        counts = links[link]
+        assert 0.05 * steps < counts["late_at_receiver"] <= counts["missed_by_receiver"], (link, counts)
+        # Every miss on a delayed link is a late message, but the last step's, whose message may
+        # come after its receiver finished.
+        assert counts["missed_by_receiver"] <= counts["late_at_receiver"] + 1, (link, counts)
+        assert counts["delivered"] == steps, (link, counts)  # late, not lost
+    on_time = [counts["late_at_receiver"] for link, counts in links.items() if link not in ("1->2", "3->4")]
+    assert sum(on_time) <= 0.02 * steps * len(on_time), links
+    # Each recorded estimate is the observer's step over exactly the messages that made it.
+    for v in config.network.vehicles:
+        assert misses_that_explain(config, fast_gain_book, traffic, v, steps) == traffic.stats[
+            f"vehicle-{v}"
+        ].get("missed", 0), v
+    deployed = traffic_result(config, traffic).mse()[10:, :, 0].mean()
+    assert deployed < 1.5 * reference.mse()[10:, :, 0].mean()
