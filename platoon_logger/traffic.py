@@ -46,7 +46,8 @@ class RunTraffic:
     measurements : dict vehicle -> dict k -> float
         Every position measurement the plant published.
     estimates : dict vehicle -> dict k -> (vehicles, (N,) array)
-        Every estimate each vehicle published.
+        Every estimate each vehicle published (NaN for the vehicles it said it
+        only placed in formation, a step or two after a partition healed).
     topics : Counter
         Messages per key expression.
     rejected : Counter
@@ -140,7 +141,11 @@ class RunTraffic:
                 self.truth[k] = x
             case Measurement(k=k, y=y):
                 self.measurements[int(parse_key(keys, record.topic)[1]["i"])][k] = y
-            case Estimate(k=k, vehicle=vehicle, vehicles=vehicles, xhat=xhat):
+            case Estimate(k=k, vehicle=vehicle, vehicles=vehicles, xhat=xhat, placed=placed):
+                if placed:  # states the vehicle only guessed are no estimate: NaN, like those it lacks
+                    xhat = xhat.copy()
+                    for v in placed:
+                        xhat[3 * vehicles.index(v) : 3 * vehicles.index(v) + 3] = np.nan
                 self.estimates[vehicle][k] = (vehicles, xhat)
             case LinkMessage():
                 self.links[record.topic] += 1

@@ -231,11 +231,13 @@ def test_a_double_failure_is_designed_on_demand(fast_config_path, fast_gain_book
         assert _final_gap(traffic, v, (3, 4), offline, steps) < 0.05
 
 
-def test_the_shipped_scenarios_load(fast_config):
+def test_the_shipped_scenarios_load():
+    # The paper's platoon on three hosts: the same vehicles and links, and hosts for host events.
+    config = load_config(REPO / "configs" / "paper-3-hosts.toml")
     paths = sorted((REPO / "configs" / "scenarios").glob("*.toml"))
-    assert {p.stem for p in paths} >= {"paper-link-1-3", "paper-node-3", "loss-20"}
+    assert {p.stem for p in paths} >= {"paper-link-1-3", "paper-node-3", "loss-20", "partition-host-c"}
     for path in paths:
-        assert load_scenario(path, fast_config)
+        assert load_scenario(path, config)
 
 
 @pytest.mark.slow

@@ -30,7 +30,7 @@ from platoon_logger.traffic import RunTraffic
 from tests.checks import misses_that_explain
 from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
 from tests.launch import platoon_up, run_platoon, wait_for_file
-from tests.system import needs_network_namespaces
+from tests.system import needs_docker_compose, needs_network_namespaces
 
 THREE_HOSTS = {
     "a": {"address": "10.77.0.1", "roles": ["plant", "logger", "vehicle-1"]},
@@ -178,6 +178,22 @@ def test_one_hosts_compose_file_runs_its_processes_and_publishes_its_mesh_port()
     assert '"--connect", "tcp/router:7447"' in text and "--host" in text
     with pytest.raises(ConfigError, match=r"write each host's compose file with --host NAME, one of a, b, c"):
         render_compose(config, "configs/hosts.toml", 300)
+
+
+@needs_docker_compose
+def test_docker_compose_validates_each_hosts_file(tmp_path):
+    config = parse_config(_hosts_data(), "hosts.toml")
+    write_secrets(tmp_path / "secrets", config, "fast", tls=False)
+    for host in ("a", "b", "c"):
+        (tmp_path / f"{host}.yml").write_text(render_compose(config, "hosts.toml", 300, host=host))
+        done = subprocess.run(
+            ["docker-compose", "-f", f"{host}.yml", "config", "-q"],
+            capture_output=True,
+            text=True,
+            check=False,
+            cwd=tmp_path,
+        )
+        assert done.returncode == 0, (host, done.stderr)
 
 
 # -- runs ------------------------------------------------------------------------------------

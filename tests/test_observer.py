@@ -68,6 +68,39 @@ def test_one_linear_map_equals_prediction_then_innovation(arrived):
     np.testing.assert_allclose(fast, predict_then_correct(observer, xhat_in, y_in, arrived), atol=1e-12)
 
 
+@pytest.mark.parametrize(
+    ("arrived", "trusted"),
+    [
+        (None, np.array([[True, True, True], [True, False, True], [False, True, True]])),
+        (
+            np.array([True, True, False]),
+            np.array([[True, False, True], [True, True, True], [True, True, True]]),
+        ),
+        (None, np.array([[True, True, False], [True, True, False], [True, True, False]])),  # none left
+    ],
+)
+def test_a_guessed_estimate_is_left_out_of_its_vehicles_consensus_alone(arrived, trusted):
+    rng = np.random.default_rng(12)
+    weights = rng.uniform(0.1, 1.0, size=(3, 3))
+    weights /= weights.sum(axis=0)
+    observer = LocalObserver.build(
+        MODEL, 2, (1, 2, 3), (1, 2, 3), weights, rng.normal(scale=0.3, size=(9, 9))
+    )
+    xhat_in, y_in = rng.normal(size=(3, 9)), rng.normal(size=3)
+    fast = observer_step(observer, xhat_in, y_in, arrived, trusted)
+    np.testing.assert_allclose(
+        fast, predict_then_correct(observer, xhat_in, y_in, arrived, trusted), atol=1e-12
+    )
+    # What a neighbour's estimate left out holds does not matter (the own row, with nothing left
+    # for a vehicle, is used as the fallback).
+    guessed = xhat_in.copy()
+    for j, l in zip(*np.nonzero(~trusted), strict=True):
+        if j != observer.in_neighbors.index(2):
+            guessed[j, 3 * l : 3 * l + 3] = np.nan
+    np.testing.assert_allclose(observer_step(observer, guessed, y_in, arrived, trusted), fast, atol=1e-12)
+    assert not np.allclose(fast, observer_step(observer, xhat_in, y_in, arrived))  # it did leave some out
+
+
 def test_the_readable_step_is_the_hand_worked_one():
     K = 0.5 * np.eye(6)
     K[1, 0] = 2.0

@@ -123,6 +123,7 @@ class VehicleAgent:
         self._delay_line = DelayLine()
         self._faults: list[Fault] = []  # received, not yet in force
         self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
+        self._placed: set[int] = set()  # vehicles whose states in xhat are a formation guess (see _step)
         self._running: tuple[int, float] | None = None  # (k, y) of the step waiting for its inputs
         self._deadline: float | None = None  # when that step goes ahead with what arrived
         self._deadlines: dict[int, float] = {}  # of the recent steps: was a late message within it?
@@ -215,6 +216,11 @@ class VehicleAgent:
         if local.vehicles != self.local.vehicles:
             h, D = self.config.platoon.h, self.config.platoon.D
             self.xhat = project_estimate(self.xhat, self.local.vehicles, local.vehicles, h, D)
+            # A vehicle back in the estimate (a heal, a rejoin) is only placed in formation: until
+            # a neighbour that knows it is heard, the estimate of it is marked as a guess.
+            self._placed = (self._placed | set(local.vehicles) - set(self.local.vehicles)) & set(
+                local.vehicles
+            )
         log.warning("vehicle %d step %d: switching to %s (%s)", self.vehicle, k, wanted, reason)
         self.node.counts["switches"] += 1
         self.local, self.scenario, self.dead = local, wanted, dead
@@ -288,7 +294,8 @@ class VehicleAgent:
             self._dropper.apply(fault)
         alive = self._alive()
         # Every out-link carries the same message: it is encoded once.
-        payload = encode(LinkMessage(k, self.vehicle, y, self.xhat, self.local.vehicles))
+        message = LinkMessage(k, self.vehicle, y, self.xhat, self.local.vehicles, tuple(sorted(self._placed)))
+        payload = encode(message)
         dropped = []
         for dst in self.nominal.out_neighbors(self.vehicle):
             if dst not in alive:
@@ -316,34 +323,45 @@ class VehicleAgent:
             self._fresh = k > 1 and not self._initialise_from(received, y)
         # One row per in-neighbour, in summation order; a neighbour not heard (or whose estimate
         # does not cover our vehicles) keeps a placeholder row that observer_step ignores.
-        rows, ys, missed = [], [], []
+        rows, ys, missed, guesses = [], [], [], []  # guesses: per row, the vehicles it only placed
         for j in self.local.in_neighbors:
             message = received.get(j)
             if j == self.vehicle:
                 rows.append(self.xhat)
                 ys.append(y)
-            elif isinstance(message, LinkMessage) and message.vehicles == self.local.vehicles:
-                rows.append(message.xhat)
-                ys.append(message.y)
+                guesses.append(frozenset(self._placed))
             elif isinstance(message, LinkMessage) and set(self.local.vehicles) <= set(message.vehicles):
-                rows.append(self._project(message))  # an estimate over more vehicles than ours
+                same = message.vehicles == self.local.vehicles
+                rows.append(message.xhat if same else self._project(message))  # over more vehicles
                 ys.append(message.y)
+                guesses.append(frozenset(message.placed))
             else:
                 rows.append(self.xhat)
                 ys.append(0.0)
                 missed.append(j)
+                guesses.append(frozenset())
         arrived = None
         if missed:
             self.node.counts["missed"] += len(missed)
             for j in missed:
                 self.node.counts[f"missed:{j}"] += 1
             arrived = np.array([j not in missed for j in self.local.in_neighbors])
-        self.xhat = observer_step(self.local, np.array(rows), np.array(ys), arrived)
+        trusted = None
+        if any(guesses):
+            trusted = np.array([[v not in guessed for v in self.local.vehicles] for guessed in guesses])
+            # A vehicle is known again once a neighbour that knows it was heard: its consensus
+            # was over those neighbours' estimates alone.
+            self._placed -= {
+                v
+                for j, guessed in zip(self.local.in_neighbors, guesses, strict=True)
+                if j != self.vehicle and j not in missed
+                for v in self._placed - guessed
+            }
+        self.xhat = observer_step(self.local, np.array(rows), np.array(ys), arrived, trusted)
         self.k = k
         self.node.counts["estimated"] += 1  # also the steps no logger hears (a host cut off)
-        self.node.put(
-            self.node.keys.est(self.vehicle), Estimate(k, self.vehicle, self.local.vehicles, self.xhat)
-        )
+        estimate = Estimate(k, self.vehicle, self.local.vehicles, self.xhat, tuple(sorted(self._placed)))
+        self.node.put(self.node.keys.est(self.vehicle), estimate)
         # The bookkeeping waits until the estimate is out: the plant waits for it.
         self._watch_links(k, received)
         for old in [s for s in self._links if s <= k]:

@@ -141,6 +141,7 @@ def observer_step(
     xhat_in: np.ndarray,
     y_in: np.ndarray,
     arrived: np.ndarray | None = None,
+    trusted: np.ndarray | None = None,
 ) -> np.ndarray:
     """One sample of vehicle ``i``'s distributed observer.
 
@@ -157,6 +158,13 @@ def observer_step(
         Which in-neighbours were heard this step (default: all). The vehicle's
         own row must be present. Missing ones drop out of both sums and the
         consensus weights are renormalised over those that arrived.
+    trusted : (m, n) bool array, optional
+        Which in-neighbour's estimate of which vehicle enters that vehicle's
+        consensus (default: all). An estimate that is only a guess (a vehicle
+        back after a partition, placed in formation) is left out of that
+        vehicle's sum ``sum_j w^l_ij A xhat^{j,l}``, whose weights are
+        renormalised over the rest, the own row included; with none left the
+        own estimate is used.
 
     Returns
     -------
@@ -164,16 +172,21 @@ def observer_step(
         The new estimate ``xhat^i_{k|k}``, computed as ``F vec(xhat_in) + G y_in``
         (:func:`step_matrices`; the matrices of a full step are computed once).
     """
-    if arrived is None:
+    if arrived is None and trusted is None:
         F, G = local.full_step_matrices
-    else:
-        own = local.in_neighbors.index(local.vehicle)
-        if not arrived[own]:
-            raise ValueError("a vehicle always has its own estimate and measurement")
-        weights = normalise_weights(np.where(arrived[:, None], local.weights, 0.0), own)
-        F, G = step_matrices(local, weights, local.H * arrived[:, None])
-        xhat_in = np.where(arrived[:, None], xhat_in, 0.0)
-        y_in = np.where(arrived, y_in, 0.0)
+        return F @ xhat_in.reshape(-1) + G @ y_in
+    m, n = len(local.in_neighbors), len(local.vehicles)
+    heard = np.ones(m, dtype=bool) if arrived is None else np.asarray(arrived, dtype=bool)
+    own = local.in_neighbors.index(local.vehicle)
+    if not heard[own]:
+        raise ValueError("a vehicle always has its own estimate and measurement")
+    used = heard[:, None] & (np.ones((m, n), dtype=bool) if trusted is None else trusted)
+    weights = normalise_weights(np.where(used, local.weights, 0.0), own)
+    F, G = step_matrices(local, weights, local.H * heard[:, None])
+    kept = used.copy()
+    kept[own] = True  # the fallback of a vehicle with no estimate of it left
+    xhat_in = np.where(np.repeat(kept, 3, axis=1), xhat_in, 0.0)  # what is left out may be NaN
+    y_in = np.where(heard, y_in, 0.0)
     return F @ xhat_in.reshape(-1) + G @ y_in
 
 
@@ -182,6 +195,7 @@ def predict_then_correct(
     xhat_in: np.ndarray,
     y_in: np.ndarray,
     arrived: np.ndarray | None = None,
+    trusted: np.ndarray | None = None,
 ) -> np.ndarray:
     r"""The observer step as the paper writes it: consensus prediction, then innovation.
 
@@ -195,7 +209,8 @@ def predict_then_correct(
     if not heard[own]:
         raise ValueError("a vehicle always has its own estimate and measurement")
     senders = [j for j in range(m) if heard[j]]
-    w = normalise_weights(np.where(heard[:, None], local.weights, 0.0), own)  # w^l_ij over who was heard
+    used = heard[:, None] if trusted is None else heard[:, None] & trusted
+    w = normalise_weights(np.where(used, local.weights, 0.0), own)  # w^l_ij over what is used
     x = np.asarray(xhat_in, dtype=float).reshape(m, n, 3)  # x[j, l] = xhat^{j,l}_{k-1|k-1}: (p, v, a)
     A = local.A_g[:3, :3]  # A_g = I_n kron A
     # xhat^{i,l}_{k|k-1} = A sum_j w^l_ij xhat^{j,l}_{k-1|k-1}, for every vehicle l of the estimate

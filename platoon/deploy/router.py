@@ -30,7 +30,7 @@ from platoon.deploy.transport import (
 )
 from platoon.deploy.wire import MAX_PAYLOAD
 
-__all__ = ["SIZE_FILTER", "main"]
+__all__ = ["MESH_RETRY", "SIZE_FILTER", "main"]
 
 #: Zenoh's low-pass filter at the router: what it takes in on the platoon's keys is at most
 #: ``MAX_PAYLOAD`` bytes (payload and attachment), the limit every receiver checks anyway.
@@ -43,10 +43,16 @@ SIZE_FILTER = {
 }
 
 
+#: How often a router tries again to reach another host's router it lost (Zenoh's default backs
+#: off to 4 s): a healed partition is noticed within a second, not four.
+MESH_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
 def main(listen: Sequence[str], lease_ms: int, peers: Sequence[str], files: SessionFiles = NO_FILES) -> int:
     """Route on ``listen`` (and to the routers at ``peers``) until a signal asks to stop."""
     config = zenoh_config("router", lease_ms, listen=listen, connect=peers, files=files)
     config.insert_json5("low_pass_filter", json.dumps([SIZE_FILTER]))
+    config.insert_json5("connect/retry", json.dumps(MESH_RETRY))
     with stop_on_signals() as stop, open_session(config, listen):
         print(f"router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
         stop.wait()

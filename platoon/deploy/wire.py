@@ -170,6 +170,7 @@ class LinkMessage:
     y: float
     xhat: np.ndarray
     vehicles: tuple[int, ...]
+    placed: tuple[int, ...] = ()  # vehicles whose states in xhat are a guess (back after a partition)
 
 
 @dataclass(frozen=True)
@@ -186,6 +187,7 @@ class Estimate:
     vehicle: int
     vehicles: tuple[int, ...]
     xhat: np.ndarray
+    placed: tuple[int, ...] = ()  # vehicles whose states in xhat are a guess, not an estimate
 
 
 @dataclass(frozen=True)
@@ -523,6 +525,17 @@ def _link_check(values: dict, key: dict[str, str]) -> None:
     src, dst = int(key["src"]), int(key["dst"])
     if src not in values["vehicles"] or dst not in values["vehicles"]:
         raise WireError(f"link {src} -> {dst} is outside the estimate's vehicles {values['vehicles']}")
+    _placed_check(values)
+
+
+def _placed_check(values: dict) -> None:
+    if not set(values["placed"]) <= set(values["vehicles"]):
+        raise WireError(f"placed vehicles {values['placed']} are not all in {values['vehicles']}")
+
+
+def _estimate_check(values: dict, key: dict[str, str]) -> None:
+    _sender_is_the_keys("i", "vehicle")(values, key)
+    _placed_check(values)
 
 
 def _stats_check(values: dict, key: dict[str, str]) -> None:
@@ -534,6 +547,13 @@ _K = Field("k", _STEP, "step")
 _VEHICLES = Field("vehicles", _Vehicles(), "the vehicles the state covers, in state order")
 _XHAT = Field("xhat", _State(), "estimate of the vehicles' (p, v, a), 3 per vehicle")
 _SRC = Field("src", _ID, "sender (must match the key)")
+_PLACED = Field(
+    "placed",
+    _Ids(),
+    "vehicles whose states in xhat are only placed in formation, not estimated (just back after a"
+    " partition or a rejoin): receivers leave them out of those vehicles' consensus (absent: none)",
+    (),
+)
 
 #: Every kind of message, in the order of the formats reference. Forms that share a key (a link
 #: and its gap) stand together, the one with a marker first.
@@ -577,6 +597,7 @@ KINDS: tuple[MessageKind, ...] = (
             Field("y", _Number(), "the sender's measured position [m]"),
             _VEHICLES,
             _XHAT,
+            _PLACED,
         ),
         check=_link_check,
     ),
@@ -590,8 +611,9 @@ KINDS: tuple[MessageKind, ...] = (
             Field("vehicle", _ID, "the estimating vehicle (must match the key)"),
             _VEHICLES,
             _XHAT,
+            _PLACED,
         ),
-        check=_sender_is_the_keys("i", "vehicle"),
+        check=_estimate_check,
     ),
     MessageKind(
         "stop",
