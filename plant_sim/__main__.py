@@ -23,7 +23,14 @@ from pathlib import Path
 from platoon.core.config import Config, ConfigError
 from platoon.core.plant import Plant
 from platoon.deploy.layout import measured_vehicles, sensor_roles
-from platoon.deploy.process_args import exit_with, load_process_config, process_parser, setup_logging
+from platoon.deploy.process_args import (
+    exit_with,
+    load_process_config,
+    plant_arguments,
+    plant_run,
+    process_parser,
+    setup_logging,
+)
 from platoon.deploy.scenario import Event, load_scenario
 from platoon.deploy.transport import NO_FILES, LivelinessWatch, Node, SessionFiles, open_node, stop_on_signals
 from platoon.deploy.wire import Estimate, Fault, Keys, Measurement, Stop, Truth
@@ -180,14 +187,12 @@ def main(
 
 if __name__ == "__main__":
     parser = process_parser(__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, help="samples to run (default: [simulation] steps)")
-    parser.add_argument("--seed", type=int, help="plant seed (default: the config's)")
+    plant_arguments(parser)
     parser.add_argument("--scenario", type=Path, help="timed events; the plant plays the link events")
     args = parser.parse_args()
     setup_logging("plant", args.log_level)
     config = load_process_config(args, "plant")
-    steps = args.steps or config.simulation.steps
-    seed = config.seed if args.seed is None else args.seed
+    steps, seed = plant_run(args, config)
     try:
         events = load_scenario(args.scenario, config) if args.scenario else []
     except ConfigError as error:

@@ -28,7 +28,14 @@ import numpy as np
 from platoon.core.config import Config, ConfigError
 from platoon.core.plant import Plant
 from platoon.deploy.layout import sensor_roles
-from platoon.deploy.process_args import exit_with, load_process_config, process_parser, setup_logging
+from platoon.deploy.process_args import (
+    exit_with,
+    load_process_config,
+    plant_arguments,
+    plant_run,
+    process_parser,
+    setup_logging,
+)
 from platoon.deploy.transport import NO_FILES, LivelinessWatch, SessionFiles, open_node, stop_on_signals
 from platoon.deploy.wire import Keys, Measurement, Stop, Truth
 
@@ -124,13 +131,11 @@ def main(
 if __name__ == "__main__":
     parser = process_parser(__doc__.splitlines()[0])
     parser.add_argument("--host", required=True, help="the host whose vehicles' sensors this is")
-    parser.add_argument("--steps", type=int, help="samples to run (default: [simulation] steps)")
-    parser.add_argument("--seed", type=int, help="plant seed (default: the config's)")
+    plant_arguments(parser)
     args = parser.parse_args()
     setup_logging(f"sensors-{args.host}", args.log_level)
     config = load_process_config(args, f"sensors-{args.host}")
-    seed = config.seed if args.seed is None else args.seed
-    steps = args.steps or config.simulation.steps
+    steps, seed = plant_run(args, config)
     exit_with(
         f"sensors-{args.host}",
         lambda: main(config, args.run, args.connect, args.host, steps, args.pace, seed, args.session_files),

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import itertools
+from collections import Counter
 
 import numpy as np
 
 from platoon.core.gainbook import load_vehicle_gains
 from platoon.core.observer import observer_step
 from platoon.core.plant import planned_formation
+from platoon.deploy.wire import Keys
 
 
 def misses_that_explain(config, gains, traffic, vehicle, steps) -> int:
@@ -41,3 +43,13 @@ def misses_that_explain(config, gains, traffic, vehicle, steps) -> int:
         else:
             raise AssertionError(f"vehicle {vehicle}'s estimate of step {k} matches no set of arrivals")
     return missed
+
+
+def expected_counts(config, steps: int, keys: Keys) -> Counter:
+    """Messages a nominal lockstep run of ``steps`` sends, per key (counters aside)."""
+    counts = Counter({keys.truth: steps + 1, keys.stop: 1})
+    for v in config.network.vehicles:
+        counts[keys.meas(v)] = counts[keys.est(v)] = steps
+    for src, dst in config.links:
+        counts[keys.link(src, dst)] = steps
+    return counts

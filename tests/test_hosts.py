@@ -27,7 +27,7 @@ from platoon.deploy.wire import Fault, Keys, decode
 from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
-from tests.checks import misses_that_explain
+from tests.checks import expected_counts, misses_that_explain
 from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
 from tests.launch import platoon_up, run_platoon, wait_for_file
 from tests.system import needs_docker_compose, needs_network_namespaces
@@ -199,16 +199,6 @@ def test_docker_compose_validates_each_hosts_file(tmp_path):
 # -- runs ------------------------------------------------------------------------------------
 
 
-def _expected_counts(config, steps: int, keys: Keys) -> Counter:
-    """Messages a nominal lockstep run of ``steps`` sends, per key (counters aside)."""
-    counts = Counter({keys.truth: steps + 1, keys.stop: 1})
-    for v in config.network.vehicles:
-        counts[keys.meas(v)] = counts[keys.est(v)] = steps
-    for src, dst in config.links:
-        counts[keys.link(src, dst)] = steps
-    return counts
-
-
 def _lockstep_equals_simulate(config_path, gains, out, steps, *arguments) -> tuple[dict, str]:
     """Run in lockstep; check estimates and log against the simulation; the summary and stderr."""
     command = ("--steps", str(steps), "--gains", str(gains), "--run", "fast", *arguments)
@@ -223,7 +213,7 @@ def _lockstep_equals_simulate(config_path, gains, out, steps, *arguments) -> tup
     np.testing.assert_allclose(deployed, reference.estimates, rtol=0, atol=1e-9)
     # Every message crossed the mesh to the logger: the sensors' measurements like the plant's.
     real = Counter(r.topic for r in records if "/stats/" not in r.topic)
-    assert real == _expected_counts(config, steps, Keys("fast"))
+    assert real == expected_counts(config, steps, Keys("fast"))
     roles = {"plant", *sensor_roles(config), *(f"vehicle-{v}" for v in config.network.vehicles)}
     assert roles <= set(traffic.stats)
     return json.loads((out / "summary.json").read_text()), stderr

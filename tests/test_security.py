@@ -51,6 +51,7 @@ from platoon.deploy.wire import MAX_PAYLOAD, Fault, Keys, LinkMessage, Measureme
 from platoon_logger.mcap_log import read_records, read_run_records, segments
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
+from tests.checks import expected_counts
 from tests.conftest import paper_data, simulated_reference, write_toml
 from tests.launch import PlantStep, platoon_up, rrd_entities, wait_for_file
 
@@ -295,16 +296,6 @@ def _flood_as_vehicle_3(keys: Keys, step: int) -> list[tuple[str, bytes]]:
     ]
 
 
-def _expected_counts(config, steps: int, keys: Keys) -> Counter:
-    """Messages a nominal lockstep run of ``steps`` sends, per key (counters aside)."""
-    counts = Counter({keys.truth: steps + 1, keys.stop: 1})
-    for v in config.network.vehicles:
-        counts[keys.meas(v)] = counts[keys.est(v)] = steps
-    for src, dst in config.links:
-        counts[keys.link(src, dst)] = steps
-    return counts
-
-
 @pytest.mark.processes
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["open", "auth"])
@@ -360,7 +351,7 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
     # Every real message is in the log (the flood's are told by their bytes, which no real
     # message has); with access control, the forged ones on others' keys never reached it.
     real = Counter(r.topic for r in records if r.data not in flood_payloads and "/stats/" not in r.topic)
-    assert real == _expected_counts(config, steps, keys)
+    assert real == expected_counts(config, steps, keys)
     flood = Counter(r.topic for r in records if r.data in flood_payloads)
     assert not any(len(r.data) > MAX_PAYLOAD for r in records)  # the router's size filter took them
     own = (keys.link(3, ""), keys.est(3), keys.topology(3))

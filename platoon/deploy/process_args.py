@@ -25,6 +25,8 @@ __all__ = [
     "exit_with",
     "load_process_config",
     "parse_loss",
+    "plant_arguments",
+    "plant_run",
     "process_parser",
     "run_name_argument",
     "session_arguments",
@@ -93,6 +95,17 @@ def process_parser(description: str) -> argparse.ArgumentParser:
         help="least severe log lines written (default: INFO)",
     )
     return parser
+
+
+def plant_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--steps`` and ``--seed``: the run of the plant, as the plant and the hosts' sensors replay it."""
+    parser.add_argument("--steps", type=int, help="samples to run (default: [simulation] steps)")
+    parser.add_argument("--seed", type=int, help="plant seed (default: the config's)")
+
+
+def plant_run(args: argparse.Namespace, config: Config) -> tuple[int, int]:
+    """The ``(steps, seed)`` of :func:`plant_arguments`, the config's where not given."""
+    return args.steps or config.simulation.steps, config.seed if args.seed is None else args.seed
 
 
 def load_process_config(args: argparse.Namespace, role: str) -> Config:
