@@ -9,7 +9,9 @@ the third vehicle 4, as in the issue that asked for them.
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -17,19 +19,22 @@ from collections import Counter
 
 import numpy as np
 import pytest
+import zenoh
 
 from platoon.core.config import ConfigError, parse_config
 from platoon.deploy.compose import render_compose
+from platoon.deploy.launcher import free_loopback_port
 from platoon.deploy.layout import host_plans, measured_vehicles, sensor_roles
 from platoon.deploy.scenario import load_scenario
-from platoon.deploy.security import access_control, grants, write_secrets
-from platoon.deploy.wire import Fault, Keys, decode
+from platoon.deploy.security import access_control, credentials_path, grants, write_secrets
+from platoon.deploy.transport import SessionFiles, zenoh_config
+from platoon.deploy.wire import Fault, Keys, Measurement, decode, encode
 from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.checks import expected_counts, misses_that_explain
 from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
-from tests.launch import platoon_up, run_platoon, wait_for_file
+from tests.launch import PlantStep, platoon_up, run_platoon, wait_for_file
 from tests.system import needs_docker_compose, needs_network_namespaces
 
 THREE_HOSTS = {
@@ -239,7 +244,7 @@ def test_three_emulated_hosts_in_lockstep_equal_the_simulation_over_tls(fast_gai
     _, stderr = _lockstep_equals_simulate(config_path, fast_gain_book, out, 200, "--security", "tls")
     assert "emulating 3 hosts, each its own network namespace" in stderr
     run = json.loads((out / "run.json").read_text())
-    assert run["hosts"] == {"a": "tls/10.77.0.1:7447", "b": "tls/10.77.0.2:7447", "c": "tls/10.77.0.3:7447"}
+    assert run["hosts"]["c"] == {"processes": "tls/10.77.0.3:7447", "routers": "tls/10.77.0.3:7448"}
 
 
 def _scenario(path, *events: dict):
@@ -409,3 +414,95 @@ def test_delayed_links_in_real_time_are_counted_late_per_link_and_the_error_stay
         ].get("missed", 0), v
     deployed = traffic_result(config, traffic).mse()[10:, :, 0].mean()
     assert deployed < 1.5 * reference.mse()[10:, :, 0].mean()
+
+
+def _impostor(router_file, secrets, endpoint: str, flood_at: str, keys: Keys, stop) -> Counter:
+    """A router at ``endpoint`` with ``router_file``'s certificate and the run's router password,
+    dialing ``flood_at``; a client of it floods plant/meas/1 with next-step measurements until
+    ``stop`` is set. Returns what it sent, per key."""
+    credentials = json.loads(router_file.read_text())
+    credentials["transport"]["auth"] = json.loads((secrets / "router.json5").read_text())["transport"]["auth"]
+    credentials["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(secrets / "users.txt")
+    del credentials["access_control"]
+    impostor_file = router_file.with_name("impostor.json5")
+    impostor_file.write_text(json.dumps(credentials))
+    command = [sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint, "--connect", flood_at]
+    with open(router_file.with_name("impostor.log"), "w") as log:  # its own side of the story
+        router = subprocess.Popen([*command, "--credentials", str(impostor_file)], stderr=log)
+    sent: Counter = Counter()
+    try:
+        # Its client gets in with the run's operator password (the impostor checks the run's users).
+        files = SessionFiles(credentials=credentials_path(secrets, "operator"))
+        config = zenoh_config("client", 500, connect=[endpoint], connect_timeout_ms=10_000, files=files)
+        with zenoh.open(config) as session:
+            plant = PlantStep(session, keys)
+            publisher = session.declare_publisher(keys.meas(1))
+            while not stop():
+                for k in (plant.k + 1, plant.k + 2):
+                    publisher.put(encode(Measurement(k, 0.1 * k, 99.0)))
+                    sent[keys.meas(1)] += 1
+                time.sleep(0.002)
+            publisher.undeclare()
+            plant.undeclare()
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+    return sent
+
+
+@pytest.mark.processes
+@pytest.mark.parametrize("certificate", ["another CA's", "the run's"])
+def test_a_router_without_the_runs_certificate_is_refused_by_the_mesh(certificate, fast_gain_book, tmp_path):
+    """With the router password alone (another CA's certificate) nothing gets into the mesh; with
+    the run's certificate too, the same flood does (so the test can tell)."""
+    config_path = write_toml(tmp_path / "hosts.toml", _hosts_data())
+    config = parse_config(_hosts_data(), "hosts.toml")
+    secrets, out, steps = tmp_path / "secrets", tmp_path / "out", 300
+    write_secrets(secrets, config, "fast", tls=False)
+    other = write_secrets(tmp_path / "other", config, "fast", tls=False)
+    router_file = (other if certificate == "another CA's" else secrets) / "router.json5"
+    arguments = ("--steps", str(steps), "--gains", str(fast_gain_book), "--run", "fast", "--loopback")
+    with platoon_up(config_path, out, *arguments, "--secrets", str(secrets)) as up:
+        run = wait_for_file(out / "run.json", up, timeout=60)
+        mesh_a = run["hosts"]["a"]["routers"]
+        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+        sent = _impostor(router_file, secrets, endpoint, mesh_a, Keys("fast"), lambda: up.poll() is not None)
+        _, stderr = up.communicate(timeout=120)
+    assert up.returncode == 0, stderr
+    assert sum(sent.values()) > 100, sent
+    records, _ = read_records(out / "traffic.mcap")
+    forged = [
+        r
+        for r in records
+        if r.topic == Keys("fast").meas(1) and decode(Keys("fast"), r.topic, r.data).y == 99.0
+    ]
+    if certificate == "the run's":
+        assert forged  # a real router's certificate and password: the mesh carries its messages
+        return
+    assert not forged
+    config, reference = simulated_reference(config_path, fast_gain_book, steps)
+    traffic = RunTraffic.from_records(Keys("fast"), records)
+    np.testing.assert_allclose(
+        traffic_result(config, traffic).estimates, reference.estimates, rtol=0, atol=1e-9
+    )
+
+
+@pytest.mark.processes
+def test_a_host_whose_processes_are_all_killed_is_marked_gone(fast_gain_book, tmp_path):
+    config_path = write_toml(tmp_path / "hosts.toml", _hosts_data())
+    out = tmp_path / "out"
+    arguments = ("--steps", "150", "--pace", "realtime", "--gains", str(fast_gain_book), "--run", "fast")
+    with platoon_up(config_path, out, *arguments, "--loopback") as up:
+        wait_for_file(out / "run.json", up, timeout=60)
+        time.sleep(6)
+        pids = json.loads((out / "processes.json").read_text())
+        for role in ("vehicle-4", "sensors-c"):  # host c dies: all its processes at once
+            os.kill(pids[role], signal.SIGKILL)
+        _, stderr = up.communicate(timeout=120)
+    assert up.returncode == 0, stderr
+    entry = json.loads((out / "summary.json").read_text())["scenarios"][0]
+    (outage,) = entry["deployment"]["partitions"]
+    assert outage["host"] == "c" and outage["until_step"] is None
+    assert [p["scenario"] for p in entry["phases"]] == ["nominal", "node-4"]
+    assert outage["after_step"] <= entry["phases"][1]["first_step"] <= outage["after_step"] + 2
+    assert entry["deployment"]["counters_missing"] == ["sensors-c", "vehicle-4"]

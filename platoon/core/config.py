@@ -214,8 +214,9 @@ class ZenohSettings:
     Every process is a client of one router (``mode = "client"``) with
     multicast scouting off. Port 0 in ``router`` lets ``platoon up`` pick a
     free loopback port, so parallel runs cannot collide. A platoon spread over
-    several hosts runs a router on each, connected to the others' routers
-    (``router_peers``), each host's processes pointed at their own router. With
+    several hosts says so in ``[hosts]`` (:class:`HostSettings`): a router on
+    each, in a mesh; ``router_peers`` connects a one-host run's router to
+    routers run by hand elsewhere. With
     ``mode = "peer"`` every process also listens on a loopback port and talks to
     the others directly (one hop instead of two; about 10% more lockstep steps/s here).
     """

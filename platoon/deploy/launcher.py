@@ -1,11 +1,14 @@
 """``platoon up``: the whole platoon as separate OS processes on this machine.
 
-The launcher starts a Zenoh router, the logger, one process per vehicle and the
-plant, each as ``python -m ...`` with the arguments :func:`process_commands`
-gives (``docker-compose.yml`` is generated from the same function), writes
-``processes.json`` (role -> pid) so a user can kill one, plays a scenario's
-process events, waits for the plant to finish and shuts the rest down. The run's
-summary is then made from its MCAP log (:mod:`platoon_logger.report`).
+The launcher starts a Zenoh router (one per host of a ``[hosts]`` layout, see
+:mod:`platoon.deploy.layout`), the logger, one process per vehicle, the hosts'
+sensors and the plant, each as ``python -m ...`` with the arguments
+:func:`process_commands` gives (``docker-compose.yml`` is generated from the same
+function), each in its emulated host's network namespace when there are some
+(:mod:`platoon.deploy.netns`), writes ``processes.json`` (role -> pid) so a user
+can kill one, plays a scenario's process and host events, waits for the plant to
+finish and shuts the rest down. The run's summary is then made from its MCAP log
+(:mod:`platoon_logger.report`).
 """
 
 from __future__ import annotations
@@ -349,7 +352,8 @@ def run_processes(
                     player = _EventPlayer(plan, events, say, hosts) if events or progress else None
         pids = write_pids()
         run = {"run": plan.run, "endpoint": plan.connect, "pace": plan.pace, "steps": plan.steps}
-        run["hosts"] = {host.name: host.local for host in plan.hosts}
+        # Per host: where its processes dial its router, and where the other routers do.
+        run["hosts"] = {host.name: {"processes": host.local, "routers": host.public} for host in plan.hosts}
         if hosts is not None:  # for `platoon fault host-down`: the namespace the hosts' devices are in
             run["network_namespace"] = os.getpid()
         if plan.secrets is not None:  # for `platoon fault --run-dir`, which speaks as the operator
