@@ -10,8 +10,8 @@ import pytest
 import scipy.linalg
 
 from platoon.core.estimation import CentralizedKalman, ErrorModel, information_limit_mse
-from platoon.core.graph import Network
-from platoon.core.h2 import design_h2, h2_cost, local_kalman_gains, routing_weights
+from platoon.core.graph import Network, failure_scenarios
+from platoon.core.h2 import design_h2, h2_cost, local_kalman_gains, routing_weights, warm_start
 from platoon.core.model import VehicleModel
 from platoon.core.survivable import ring_with_chords
 from tests.conftest import PAPER
@@ -140,6 +140,35 @@ def test_the_rho_bound_is_kept(consensus):
     bounded = design_h2(error_model, Q, R, consensus=consensus, max_rho=0.76)
     assert bounded.rho <= 0.76
     assert _mse_ratio(error_model, bounded)[0] <= 1.5
+
+
+@pytest.mark.parametrize(
+    ("n", "consensus", "max_rho", "failure"),
+    [
+        (12, "per-target", None, "node-5"),
+        (12, "per-target", None, "link-3-4"),
+        (8, "per-target", 0.9, "node-2"),
+        (8, "shared", None, "link-1-2"),
+    ],
+)
+def test_a_failure_started_from_the_nominal_design_reaches_the_same_optimum(n, consensus, max_rho, failure):
+    """From the nominal design on the survivors, and at 12 vehicles in fewer iterations (at 8 the
+    routing tree already starts next to the optimum)."""
+    network = _ring(n)
+    nominal = design_h2(ErrorModel(MODEL, network), Q, R, consensus=consensus, max_rho=max_rho)
+    scenario = next(s for s in failure_scenarios(network) if s.id == failure).network
+    error_model = ErrorModel(MODEL, scenario)
+    cold = design_h2(error_model, Q, R, consensus=consensus, max_rho=max_rho)
+    designed = ErrorModel(MODEL, network, nominal.weights)
+    g = designed.target_gains(designed.full_gains(nominal.reduced_gains))
+    start = warm_start(g, nominal.weights, network, scenario)
+    ErrorModel(MODEL, scenario, start[1])  # row-stochastic, on the scenario's links only
+    warm = design_h2(error_model, Q, R, consensus=consensus, max_rho=max_rho, start=start)
+    assert warm.objective <= cold.objective * 1.001, (warm.objective, cold.objective)
+    if n >= 12:
+        assert warm.iterations < cold.iterations, (warm.iterations, cold.iterations)
+    if max_rho is not None:
+        assert warm.rho <= max_rho
 
 
 def test_unknown_consensus_is_refused():

@@ -214,19 +214,26 @@ class ErrorModel:
         return self.correction(g_m) @ np.kron(self.consensus[m], self.model.A)
 
     def target_system(
-        self, m: int, g_m: np.ndarray, input_variance: float, noise_variance: float
+        self,
+        m: int,
+        g_m: np.ndarray,
+        input_variance: float,
+        noise_variance: float,
+        weights: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``Z_m``, ``M_m = W_m kron A`` and the noise covariance of target slot ``m``'s errors.
 
         ``e^m_k = Z_m M_m e^m_{k-1} + eta^m_k`` with ``E[eta eta^T] = Z Qbar Z^T + r g g^T``:
         ``Qbar = 1 1^T kron q B B^T`` (every vehicle's error about ``m`` sees ``m``'s
         input) and ``g = vec(g_m)`` (all that hear ``m`` share its sensor noise).
+        ``weights`` is the ``(n, n)`` ``W_m`` to use instead of the model's own.
         """
         Z = self.correction(g_m)
         common = Z @ np.kron(np.ones((self.network.n, 1)), self.model.B)
         gain = g_m.reshape(-1, 1)
         Q = input_variance * common @ common.T + noise_variance * gain @ gain.T
-        return Z, np.kron(self.consensus[m], self.model.A), Q
+        W_m = self.consensus[m] if weights is None else weights
+        return Z, np.kron(W_m, self.model.A), Q
 
     def correction(self, g_m: np.ndarray) -> np.ndarray:
         """``Z_m = I - blockdiag_i(g[m, i] C)``."""

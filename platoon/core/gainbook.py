@@ -48,7 +48,7 @@ from platoon.core.estimation import (
     per_vehicle_filter,
 )
 from platoon.core.graph import Network, Scenario, failure_scenarios
-from platoon.core.h2 import design_h2
+from platoon.core.h2 import design_h2, warm_start
 from platoon.core.model import VehicleModel
 from platoon.core.observer import LocalObserver
 from platoon.core.threads import single_threaded_children
@@ -109,8 +109,13 @@ def gain_file(directory: str | Path, vehicle: int) -> Path:
     return Path(directory) / f"vehicle-{vehicle}.msgpack"
 
 
-def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
+def design_scenario(
+    config: Config, scenario: Scenario, nominal: DesignedScenario | None = None
+) -> DesignedScenario:
     """Design the gains of one scenario with the config's method and record the outcome.
+
+    With ``nominal`` (the nominal network's design) an h2 design starts from
+    its gains and weights on the survivors (:func:`platoon.core.h2.warm_start`).
 
     Raises
     ------
@@ -118,20 +123,32 @@ def design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
         As the design method does, the message prefixed with the scenario's id.
     """
     try:
-        return _design_scenario(config, scenario)
+        return _design_scenario(config, scenario, nominal)
     except (DesignError, FixedModeError) as error:
         raise type(error)(f"scenario {scenario.id}: {error}") from None
 
 
-def _design_scenario(config: Config, scenario: Scenario) -> DesignedScenario:
+def _design_scenario(
+    config: Config, scenario: Scenario, nominal: DesignedScenario | None
+) -> DesignedScenario:
     network = scenario.network
     error_model = ErrorModel(config.model, network)
     settings = config.design
     q, r = config.inputs.variance, config.noise_variance
     if settings.method == "h2":
         fixed_modes = error_model.require_no_fixed_modes(separable=True)
-        result = design_h2(error_model, q, r, consensus=settings.consensus, max_rho=settings.max_rho or None)
-        details = {"max_rho": settings.max_rho or None, "objective": result.objective}
+        start = None
+        if nominal is not None:
+            designed = ErrorModel(config.model, nominal.scenario.network, nominal.weights)
+            g = designed.target_gains(nominal.gains)
+            start = warm_start(g, nominal.weights, nominal.scenario.network, network)
+        max_rho = settings.max_rho or None
+        result = design_h2(error_model, q, r, consensus=settings.consensus, max_rho=max_rho, start=start)
+        details = {
+            "max_rho": max_rho,
+            "objective": result.objective,
+            "started_from": "scratch" if start is None else "nominal",
+        }
         weights = result.weights
     else:
         # Imported here: cvxpy takes about a second to import, and a vehicle that only
@@ -196,6 +213,8 @@ def write_gain_book(
     directory = Path(directory)
     scenarios = [s for s in failure_scenarios(config.network) if only is None or s.id in only]
     designed: dict[str, DesignedScenario] = {}
+    # An h2 failure scenario starts from the nominal design on its survivors: design that first.
+    warm = config.design.method == "h2" and bool(scenarios) and scenarios[0].id == "nominal"
 
     def report(done: DesignedScenario) -> None:
         designed[done.scenario.id] = done
@@ -208,18 +227,23 @@ def write_gain_book(
                 f"({record['iterations']} iterations, {record['seconds']:.1f} s)",
             )
 
-    if workers > 1:
+    rest = scenarios
+    if warm:
+        report(design_scenario(config, scenarios[0]))
+        rest = scenarios[1:]
+    nominal = designed.get("nominal") if warm else None
+    if workers > 1 and len(rest) > 1:
         context = multiprocessing.get_context("spawn")
         with (
             single_threaded_children(),
             ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool,
         ):
-            futures = [pool.submit(design_scenario, config, scenario) for scenario in scenarios]
+            futures = [pool.submit(design_scenario, config, scenario, nominal) for scenario in rest]
             for future in as_completed(futures):
                 report(future.result())
     else:
-        for scenario in scenarios:
-            report(design_scenario(config, scenario))
+        for scenario in rest:
+            report(design_scenario(config, scenario, nominal))
     ordered = [designed[scenario.id] for scenario in scenarios]
     directory.mkdir(parents=True, exist_ok=True)
     fingerprint = config.design_fingerprint()

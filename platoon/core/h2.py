@@ -58,8 +58,9 @@ from platoon.core.estimation import (
     per_vehicle_filter,
     spectral_radius,
 )
+from platoon.core.graph import Network
 
-__all__ = ["H2Result", "design_h2", "h2_cost", "local_kalman_gains", "routing_weights"]
+__all__ = ["H2Result", "design_h2", "h2_cost", "local_kalman_gains", "routing_weights", "warm_start"]
 
 #: Weight of the discounted-covariance barrier that keeps rho below ``max_rho``.
 BARRIER = 1e-3
@@ -125,9 +126,7 @@ def h2_cost(
     hears = (error_model.network.W > 0).T  # hears[m, i]: vehicle i hears vehicle m
     g = g * hears[:, :, None]
     Omega = np.tile(1.0 / np.diag(per_vehicle_filter(error_model.model, input_variance, noise_variance).P), n)
-    terms = [] if discounted_only else [(1.0, 1.0)]
-    if max_rho is not None:
-        terms.append((max_rho, BARRIER))
+    terms = _terms(max_rho, discounted_only)
     B = error_model.model.B
     Qbar = input_variance * np.kron(np.ones((n, n)), B @ B.T)
     value, gradient_g, gradient_w = 0.0, np.zeros_like(g), np.zeros((n, n, n))
@@ -275,8 +274,15 @@ def design_h2(
     consensus: str = "per-target",
     max_rho: float | None = None,
     max_iterations: int = 1000,
+    start: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> H2Result:
     """Minimise ``J = tr(Omega P)`` over separable gains (and consensus weights), L-BFGS-B.
+
+    With per-target weights the targets are independent: ``J`` and the barrier
+    are sums over them and rho is the largest of theirs, so each target's gains
+    ``g[m, :]`` and weights ``W_m`` are designed on their own, each problem with
+    ``3 |hearers| + |links|`` variables and one pair of ``3 n`` Lyapunov
+    equations an evaluation, and each stops when it has converged.
 
     Parameters
     ----------
@@ -290,7 +296,12 @@ def design_h2(
     max_rho : float, optional
         Keep ``rho(Ahat) < max_rho`` by the discounted-covariance barrier.
     max_iterations : int
-        L-BFGS-B iterations of the main run.
+        L-BFGS-B iterations of the main run (of each target's, per target).
+    start : (g, weights), optional
+        Gains ``g[m, i]`` ``(n, n, 3)`` and weights ``w[m, i, j]`` ``(n, n, n)`` on this
+        network to start from instead (:func:`warm_start`: a failure scenario
+        from the nominal design); where they cannot meet ``max_rho`` the usual
+        starts are tried.
 
     Raises
     ------
@@ -302,84 +313,229 @@ def design_h2(
     if consensus not in CONSENSUS:
         raise ValueError(f"consensus must be one of {', '.join(CONSENSUS)}, got {consensus!r}")
     began = time.perf_counter()
-    runs, failures = [], []
-    for weights in _starts(error_model, consensus, max_rho is not None, input_variance, noise_variance):
-        try:
-            runs.append(
-                _design_from(
-                    error_model, weights, consensus, input_variance, noise_variance, max_rho, max_iterations
-                )
+    gains = local_kalman_gains(error_model, input_variance, noise_variance)
+    cold = [
+        (gains, w)
+        for w in _starts(error_model, consensus, max_rho is not None, input_variance, noise_variance)
+    ]
+    problem = _Problem(error_model, consensus, input_variance, noise_variance, max_rho, max_iterations)
+    if consensus == "per-target":
+        result = problem.per_target([start] if start is not None else cold, cold if start is not None else [])
+    else:
+        result = problem.joint([start] if start is not None else cold, cold if start is not None else [])
+    return replace(result, seconds=time.perf_counter() - began)
+
+
+def warm_start(
+    g: np.ndarray, weights: np.ndarray, network: Network, scenario: Network
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gains ``g[m, i]`` and weights ``w[m, i, j]`` designed on ``network``, on a failure ``scenario`` of it.
+
+    The survivors keep their gains about the survivors; a weight on a lost
+    in-neighbour is spread over the ones left, in proportion to their weights.
+    A failure scenario's design starts there, near its optimum, instead of
+    from scratch.
+    """
+    keep = [network.slot(v) for v in scenario.vehicles]
+    links = scenario.W > 0
+    g = g[np.ix_(keep, keep)] * links.T[:, :, None]
+    weights = weights[np.ix_(keep, keep, keep)] * links
+    return g, weights / weights.sum(axis=2, keepdims=True)  # every vehicle keeps its own estimate
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """One design's settings; :meth:`joint` and :meth:`per_target` solve it."""
+
+    error_model: ErrorModel
+    consensus: str
+    input_variance: float
+    noise_variance: float
+    max_rho: float | None
+    max_iterations: int
+
+    def joint(self, starts, fallbacks) -> H2Result:
+        """All targets at once (their weights shared, or the average): the best run of ``starts``."""
+
+        def run(start_g: np.ndarray, start_w: np.ndarray) -> H2Result:
+            packing = _Packing(self.error_model, self.consensus, start_w)
+            x, iterations = self._optimise(
+                lambda x, bound, only: self._joint_cost(packing, x, bound, only),
+                packing.pack(start_g),
+                lambda x: self._joint_rho(packing, x),
             )
-        except DesignError as failure:  # this start cannot meet the bound; another may
-            failures.append(failure)
-    if not runs:
-        raise failures[0]
-    best = min(runs, key=lambda run: run.objective)
-    return replace(best, iterations=sum(run.iterations for run in runs), seconds=time.perf_counter() - began)
+            return self._result(*packing.unpack(x), iterations)
 
+        results = _runs(run, starts, fallbacks)
+        best = min(results, key=lambda result: result.objective)
+        return replace(best, iterations=sum(result.iterations for result in results))
 
-def _design_from(
-    error_model, start_weights, consensus, input_variance, noise_variance, max_rho, max_iterations
-):
-    """One L-BFGS-B design (after the rho homotopy, if bounded) from the given start weights."""
-    network, model = error_model.network, error_model.model
-    packing = _Packing(error_model, consensus, start_weights)
+    def per_target(self, starts, fallbacks) -> H2Result:
+        """Each target on its own: from every one of ``starts``, keeping the best run.
 
-    def cost(x: np.ndarray, bound: float | None, discounted_only: bool) -> tuple[float, np.ndarray]:
+        With ``fallbacks`` (``starts`` is a warm start) each target runs from just
+        the start of lowest cost among both: the nominal design on the
+        survivors is next to the optimum where a failure barely touches the
+        target, the routing tree where it does (a vehicle gone from a ring).
+        """
+        n = self.error_model.network.n
+        g, weights, iterations = np.zeros((n, n, 3)), np.zeros((n, n, n)), 0
+        for m in range(n):
+            candidates = [(start_g[m], start_w[m]) for start_g, start_w in [*starts, *fallbacks]]
+            g[m], weights[m], used = self._target(m, candidates, choose=bool(fallbacks))
+            iterations += used
+        return self._result(g, weights, iterations)
+
+    def _target(self, m: int, starts, choose: bool) -> tuple[np.ndarray, np.ndarray, int]:
+        """Target ``m``'s gains ``g[m, :]`` and weights ``W_m``, and the iterations it took.
+
+        ``starts`` are ``(g_m, W_m)`` pairs; with ``choose`` only the one of lowest
+        cost runs (all of them if none meets the bound yet: each gets the homotopy).
+        """
+        error_model = self.error_model
+        links = error_model.network.W > 0
+        hears = links[:, m]  # the vehicles that hear m
+        count = 3 * int(hears.sum())
+        Omega, Qbar = self._weighting()
+
+        def pack(g_m: np.ndarray, w_m: np.ndarray) -> np.ndarray:
+            return np.concatenate([g_m[hears].ravel(), np.log(np.maximum(w_m[links], 1e-300))])
+
+        def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            g = np.zeros((len(hears), 3))
+            g[hears] = x[:count].reshape(-1, 3)
+            logits = np.full(links.shape, -np.inf)
+            logits[links] = x[count:]
+            w = np.exp(logits - logits.max(axis=1, keepdims=True))
+            return g, w / w.sum(axis=1, keepdims=True)
+
+        def cost(x: np.ndarray, bound: float | None, discounted_only: bool) -> tuple[float, np.ndarray]:
+            g, w = unpack(x)
+            system = error_model.target_system(m, g, self.input_variance, self.noise_variance, w)
+            value, gradient_g, gradient_w = 0.0, np.zeros_like(g), np.zeros_like(w)
+            for scale, weight in _terms(bound, discounted_only):
+                terms = _target_terms(error_model, system, g, Qbar, self.noise_variance, Omega, scale)
+                if terms is None:
+                    return _UNSTABLE, np.zeros_like(x)
+                value += weight * terms[0]
+                gradient_g += weight * terms[1]
+                gradient_w += weight * terms[2]
+            through = w * (gradient_w - np.sum(w * gradient_w, axis=1, keepdims=True))  # the softmax
+            return value, np.concatenate([gradient_g[hears].ravel(), through[links]])
+
+        def rho_of(x: np.ndarray) -> float:
+            g, w = unpack(x)
+            return spectral_radius(error_model.correction(g) @ np.kron(w, error_model.model.A))
+
+        packed = [pack(*start) for start in starts]
+        if choose:
+            values = [cost(x, self.max_rho, False)[0] for x in packed]
+            if min(values) < _UNSTABLE:
+                packed = [packed[int(np.argmin(values))]]
+        runs = _runs(lambda x: self._optimise(cost, x, rho_of), [(x,) for x in packed], [])
+        x, _ = min(runs, key=lambda run: cost(run[0], None, False)[0])
+        return *unpack(x), sum(used for _, used in runs)
+
+    def _weighting(self) -> tuple[np.ndarray, np.ndarray]:
+        """``Omega`` (as a vector) and ``Qbar`` of the objective (see the module's docstring)."""
+        model, n = self.error_model.model, self.error_model.network.n
+        P = per_vehicle_filter(model, self.input_variance, self.noise_variance).P
+        return np.tile(1.0 / np.diag(P), n), self.input_variance * np.kron(
+            np.ones((n, n)), model.B @ model.B.T
+        )
+
+    def _joint_cost(self, packing, x, bound, discounted_only):
         g, weights = packing.unpack(x)
         value, gradient_g, gradient_w = h2_cost(
-            ErrorModel(model, network, weights), g, input_variance, noise_variance, bound, discounted_only
+            ErrorModel(self.error_model.model, self.error_model.network, weights),
+            g,
+            self.input_variance,
+            self.noise_variance,
+            bound,
+            discounted_only,
         )
         if not np.isfinite(value):
             return _UNSTABLE, np.zeros_like(x)
         return value, packing.gradient(gradient_g, gradient_w, weights)
 
-    def minimise(
-        x: np.ndarray, bound: float | None, discounted_only: bool = False, iterations=max_iterations
-    ):
-        if cost(x, bound, discounted_only)[0] >= _UNSTABLE:
-            raise DesignError(
-                f"the start gains (local Kalman gains, {consensus} consensus) are not stabilising"
-                + (f" below rho {bound:.3f}" if bound else "")
-                + "; another [design] consensus may be"
-            )
-        return scipy.optimize.minimize(
-            cost,
-            x,
-            args=(bound, discounted_only),
-            jac=True,
-            method="L-BFGS-B",
-            options={"maxiter": iterations, "gtol": 1e-10},
-        )
-
-    def rho_of(x: np.ndarray) -> float:
+    def _joint_rho(self, packing, x) -> float:
         g, weights = packing.unpack(x)
-        designed = ErrorModel(model, network, weights)
+        designed = ErrorModel(self.error_model.model, self.error_model.network, weights)
         return designed.rho(designed.separable_gains(g))
 
-    x = packing.pack(local_kalman_gains(error_model, input_variance, noise_variance))
-    iterations = 0
+    def _optimise(self, cost, x, rho_of) -> tuple[np.ndarray, int]:
+        """L-BFGS-B on ``cost(x, bound, discounted_only)`` from ``x``, after the rho homotopy if bounded."""
+
+        def minimise(x, bound, discounted_only=False, iterations=self.max_iterations):
+            if cost(x, bound, discounted_only)[0] >= _UNSTABLE:
+                raise DesignError(
+                    f"the start gains (local Kalman gains, {self.consensus} consensus) are not stabilising"
+                    + (f" below rho {bound:.3f}" if bound else "")
+                    + "; another [design] consensus may be"
+                )
+            return scipy.optimize.minimize(
+                cost,
+                x,
+                args=(bound, discounted_only),
+                jac=True,
+                method="L-BFGS-B",
+                options={"maxiter": iterations, "gtol": 1e-10},
+            )
+
+        iterations = 0
+        if self.max_rho is not None:
+            # Homotopy: minimise the covariance discounted just above the current rho, which pulls
+            # rho down, until the start meets the bound.
+            for _ in range(50):
+                rho = rho_of(x)
+                if rho < self.max_rho - 1e-3:
+                    break
+                step = minimise(x, rho + 0.01, discounted_only=True, iterations=50)
+                x, iterations = step.x, iterations + step.nit
+            else:
+                raise DesignError(
+                    f"could not bring rho below {self.max_rho} (reached {rho:.3f}): raise max_rho"
+                )
+        result = minimise(x, self.max_rho)
+        return result.x, int(iterations + result.nit)
+
+    def _result(self, g: np.ndarray, weights: np.ndarray, iterations: int) -> H2Result:
+        designed = ErrorModel(self.error_model.model, self.error_model.network, np.array(weights))
+        gains = designed.separable_gains(g)
+        H = designed.selections()
+        return H2Result(
+            reduced_gains=[K @ h.T for K, h in zip(gains, H, strict=True)],
+            weights=np.array(weights),
+            rho=designed.rho(gains),
+            objective=h2_cost(designed, g, self.input_variance, self.noise_variance)[0],
+            iterations=iterations,
+            seconds=0.0,
+        )
+
+
+def _runs(run, starts, fallbacks) -> list:
+    """``run(g, weights)`` from every start; from the fallbacks only if no start meets the bound.
+
+    Raises
+    ------
+    DesignError
+        The first failure, when no start at all meets it.
+    """
+    runs, failures = [], []
+    for group in (starts, fallbacks):
+        for start in group:
+            try:
+                runs.append(run(*start))
+            except DesignError as failure:  # this start cannot meet the bound; another may
+                failures.append(failure)
+        if runs:
+            return runs
+    raise failures[0]
+
+
+def _terms(max_rho: float | None, discounted_only: bool) -> list[tuple[float, float]]:
+    """``(scale, weight)`` of the objective's parts: ``J`` (unless ``discounted_only``), the barrier."""
+    terms = [] if discounted_only else [(1.0, 1.0)]
     if max_rho is not None:
-        # Homotopy: minimise the covariance discounted just above the current rho, which pulls
-        # rho down, until the start meets the bound.
-        for _ in range(50):
-            rho = rho_of(x)
-            if rho < max_rho - 1e-3:
-                break
-            step = minimise(x, rho + 0.01, discounted_only=True, iterations=50)
-            x, iterations = step.x, iterations + step.nit
-        else:
-            raise DesignError(f"could not bring rho below {max_rho} (reached {rho:.3f}): raise max_rho")
-    result = minimise(x, max_rho)
-    g, weights = packing.unpack(result.x)
-    designed = ErrorModel(model, network, np.array(weights))
-    gains = designed.separable_gains(g)
-    H = designed.selections()
-    return H2Result(
-        reduced_gains=[K @ h.T for K, h in zip(gains, H, strict=True)],
-        weights=np.array(weights),
-        rho=designed.rho(gains),
-        objective=h2_cost(designed, g, input_variance, noise_variance)[0],
-        iterations=int(iterations + result.nit),
-        seconds=0.0,
-    )
+        terms.append((max_rho, BARRIER))
+    return terms
