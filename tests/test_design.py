@@ -12,30 +12,30 @@ import scipy.linalg
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from platoon.core.ccl import design_ccl
+from platoon.core.ccl import design_ccl, design_ccl_per_target
+from platoon.core.config import load_config
 from platoon.core.estimation import RHO_TOLERANCE, ErrorModel, FixedModeError
 from platoon.core.gainbook import GainBookError, gain_file, is_current, load_vehicle_gains, read_design
-from platoon.core.graph import Network
+from platoon.core.graph import Network, failure_scenarios
 from platoon.core.h2 import design_h2
 from platoon.core.model import VehicleModel
 from platoon.core.survivable import design_network
-from tests.conftest import paper_data, write_toml
+from tests.conftest import PAPER, paper_data, write_toml
 
 MODEL = VehicleModel(T=0.1, tau=0.5)
+NETWORK = load_config(PAPER).network
 
 
-@pytest.mark.parametrize(
-    ("book", "gains"), [("fast_gain_book", "separable"), ("ccl_gain_book", "block-diagonal")]
-)
-def test_every_scenario_of_the_paper_is_stable(book, gains, request):
+@pytest.mark.parametrize("book", ["fast_gain_book", "ccl_gain_book"])
+def test_every_scenario_of_the_paper_is_stable(book, request):
     design = read_design(request.getfixturevalue(book))
     ids = [s["id"] for s in design["scenarios"]]
     assert ids[0] == "nominal" and "link-1-3" in ids and "node-3" in ids and len(ids) == 14
     for record in design["scenarios"]:
         assert record["rho"] < 1.0 - RHO_TOLERANCE, record["id"]
         assert record["strongly_connected"]
-        # The fixed-mode check ran with the structure of the method's gains (h2's are separable).
-        assert record["fixed_modes"] == {"gains": gains, "trials": 3, "unmoved": 0}
+        # The fixed-mode check ran with the structure of the methods' gains: separable, both.
+        assert record["fixed_modes"] == {"gains": "separable", "trials": 3, "unmoved": 0}
         np.testing.assert_allclose(np.sum(record["W"], axis=2), 1.0)  # W[m][i][j]: rows stochastic
 
 
@@ -138,6 +138,21 @@ def test_design_stabilises_random_strongly_connected_networks(network):
     # The dense closed loop agrees with the per-target route the design took.
     dense = np.linalg.eigvals(designed.closed_loop(designed.full_gains(h2.reduced_gains)))
     assert max(abs(dense)) == pytest.approx(h2.rho, abs=1e-9)
+
+
+@pytest.mark.parametrize("scenario", ["nominal", "link-2-3", "node-2"])
+def test_per_target_ccl_meets_the_decay_rate_and_beats_the_full_blocks(scenario):
+    """The separable per-target LMIs (the book's CCL) against the paper's full blocks, same settings."""
+    network = next(s for s in failure_scenarios(NETWORK) if s.id == scenario).network
+    error_model = ErrorModel(MODEL, network)
+    full = design_ccl(error_model, alpha=0.9, max_iterations=30)
+    per_target = design_ccl_per_target(error_model, alpha=0.9, max_iterations=30)
+    assert per_target.rho < 0.9 - RHO_TOLERANCE
+    # The rho it reports is the closed loop's, with the gains it returns.
+    assert error_model.rho(error_model.full_gains(per_target.reduced_gains)) == pytest.approx(per_target.rho)
+    assert error_model.target_gains(error_model.full_gains(per_target.reduced_gains)) is not None  # separable
+    assert per_target.rho <= full.rho + 1e-4, (per_target.rho, full.rho)
+    assert per_target.seconds < full.seconds
 
 
 def test_a_design_that_finds_no_gain_is_one_line_not_a_traceback(tmp_path):

@@ -17,6 +17,17 @@ reduced ``(N, |N(i)|)`` blocks ``G_i``.
 
 Each iteration builds a new problem with the previous ``X_k, Y_k`` as
 constants: with cvxpy Parameters a trial used 15 times the memory.
+
+``per_target`` (the gain book's default) restricts each ``K_i`` to the
+separable structure the h2 design uses, vehicle ``i`` correcting its estimate
+of vehicle ``m`` with ``m``'s position only (``g[m, i]``, 3 numbers). Then
+``Ahat`` is, up to a permutation, ``blockdiag_m F_m`` with
+``F_m = Z_m (W_m kron A)`` of size ``3 n``, so ``rho(Ahat) < alpha`` iff every
+``F_m`` has a Lyapunov certificate: ``n`` LMIs of size ``3 n`` (``6 n`` with
+``Y``) instead of one of size ``3 n^2``, each linearised problem small enough to
+keep as a cvxpy problem with Parameters ``X_k, Y_k``. This is a restriction of
+the paper's full blocks; on the paper's network it reaches the same rho or a
+lower one (tests/test_design.py), in a fraction of the time.
 """
 
 from __future__ import annotations
@@ -30,7 +41,7 @@ import numpy as np
 
 from platoon.core.estimation import RHO_TOLERANCE, DesignError, ErrorModel, spectral_radius
 
-__all__ = ["CCLResult", "design_ccl", "design_ccl_min_rho"]
+__all__ = ["CCLResult", "design_ccl", "design_ccl_min_rho", "design_ccl_per_target"]
 
 #: Margin that stands in for the strict inequalities of the LMIs.
 _STRICT = 1e-7
@@ -153,6 +164,128 @@ def design_ccl(
     return CCLResult(gains, rho, alpha, iteration, time.perf_counter() - start, gap)
 
 
+def _target_problems(error_model: ErrorModel, m: int, alpha: float):
+    """Target ``m``'s LMIs: ``(feasibility, linearised, g, X, Y, X_k, Y_k, hears, M_m)``.
+
+    ``F_m = Z_m M_m`` with ``M_m = W_m kron A`` and row block ``i`` of ``Z_m M_m``
+    ``M_i - g[m, i] (C M_i)`` for each vehicle ``i`` that hears ``m`` (``M_i`` for the
+    others): affine in the gains ``g``, one row of 3 per hearer.
+    """
+    n, model = error_model.network.n, error_model.model
+    size = 3 * n
+    M = np.kron(np.asarray(error_model.consensus[m]), model.A)
+    hears = error_model.network.W[:, m] > 0
+    X = cp.Variable((size, size), symmetric=True)
+    Y = cp.Variable((size, size), symmetric=True)
+    g = cp.Variable((int(hears.sum()), 3))
+    rows, hearer = [], 0
+    for i in range(n):
+        M_i = M[3 * i : 3 * i + 3]
+        if hears[i]:
+            rows.append(M_i - cp.reshape(g[hearer], (3, 1), order="C") @ (model.C @ M_i))
+            hearer += 1
+        else:
+            rows.append(M_i)
+    F = cp.vstack(rows)
+    I = np.eye(size)
+    constraints = [
+        cp.bmat([[alpha**2 * X, F.T], [F, Y]]) >> _STRICT * np.eye(2 * size),
+        cp.bmat([[X, I], [I, Y]]) >> 0,
+    ]
+    X_k = cp.Parameter((size, size), symmetric=True)
+    Y_k = cp.Parameter((size, size), symmetric=True)
+    feasibility = cp.Problem(cp.Minimize(cp.trace(X + Y)), constraints)
+    linearised = cp.Problem(cp.Minimize(cp.trace(X_k @ Y + Y_k @ X)), constraints)
+    return feasibility, linearised, g, X, Y, X_k, Y_k, hears, M
+
+
+def design_ccl_per_target(
+    error_model: ErrorModel,
+    alpha: float = 1.0,
+    solver: str = "SCS",
+    max_iterations: int = 30,
+    eps: float = 1e-3,
+    refinements: int = 4,
+) -> CCLResult:
+    """Separable gains with ``rho(Ahat) < alpha``: CCL on each target's LMIs (see the module's docstring).
+
+    ``rho(Ahat)`` is the largest of the targets' radii, and a target's design is
+    cheap, so after every target meets ``alpha`` the worst one is designed
+    again for a lower decay rate (down to the next worst, by 0.01 at most), up
+    to ``refinements`` times or until one fails: the rho a full-block design
+    reaches, in a fraction of its time. Parameters and errors otherwise as
+    :func:`design_ccl`; ``eps`` bounds each target's ``tr(X_m Y_m) - 3 n``,
+    ``iterations`` counts the linearised problems of all targets,
+    ``trace_gap`` sums their gaps.
+
+    Raises
+    ------
+    DesignError
+        A target's LMIs are infeasible, or no iterate reached ``rho < alpha``.
+    """
+    start = time.perf_counter()
+    n = error_model.network.n
+    targets = [_design_target(error_model, m, alpha, solver, max_iterations, eps) for m in range(n)]
+    for _ in range(refinements):
+        radii = sorted(target[0] for target in targets)
+        worst = max(range(n), key=lambda m: targets[m][0])
+        lower = max(radii[-2] if n > 1 else 0.0, radii[-1] - 0.01)
+        try:
+            again = _design_target(error_model, worst, lower, solver, max_iterations, eps)
+        except DesignError:
+            break
+        targets[worst] = (*again[:3], targets[worst][3] + again[3])
+    g = np.array([target[1] for target in targets])
+    gains = error_model.separable_gains(g)
+    reduced = [K @ H.T for K, H in zip(gains, error_model.selections(), strict=True)]
+    return CCLResult(
+        reduced,
+        max(target[0] for target in targets),
+        alpha,
+        sum(target[3] for target in targets),
+        time.perf_counter() - start,
+        sum(target[2] for target in targets),
+    )
+
+
+def _design_target(
+    error_model: ErrorModel, m: int, alpha: float, solver: str, max_iterations: int, eps: float
+) -> tuple[float, np.ndarray, float, int]:
+    """CCL on target ``m``'s LMIs at decay rate ``alpha``: ``(rho_m, g[m], gap, iterations)``.
+
+    Raises
+    ------
+    DesignError
+        The LMIs are infeasible, or no iterate reached ``rho_m < alpha``.
+    """
+    n = error_model.network.n
+    feasibility, linearised, gains, X, Y, X_k, Y_k, hears, M = _target_problems(error_model, m, alpha)
+    _solve(feasibility, solver)
+    best: tuple[float, np.ndarray, float, int] | None = None
+    for iteration in range(1, max_iterations + 1):
+        X_k.value, Y_k.value = _symmetric(X.value), _symmetric(Y.value)
+        _solve(linearised, solver)
+        g_m = np.zeros((n, 3))
+        g_m[hears] = gains.value
+        rho = spectral_radius(error_model.correction(g_m) @ M)
+        gap = float(np.trace(X.value @ Y.value)) - 3 * n
+        if best is None or rho < best[0]:
+            best = (rho, g_m, gap, iteration)
+        if gap < eps:
+            break
+    rho, g_m, gap, _ = best
+    if rho >= alpha - RHO_TOLERANCE:
+        raise DesignError(
+            f"no gain about vehicle slot {m} with rho < {alpha:.4f} after {max_iterations} iterations"
+            f" (best rho = {rho:.4f})"
+        )
+    return rho, g_m, gap, iteration
+
+
+def _symmetric(value: np.ndarray) -> np.ndarray:
+    return (value + value.T) / 2  # a solver's symmetric variable, to its last bit
+
+
 def design_ccl_min_rho(
     error_model: ErrorModel,
     solver: str = "SCS",
@@ -160,19 +293,23 @@ def design_ccl_min_rho(
     eps: float = 1e-3,
     bisect_steps: int = 6,
     alpha: float = 1.0,
+    per_target: bool = True,
 ) -> CCLResult:
     """CCL at decay rate ``alpha``, then bisect the decay rate to push ``rho`` down.
 
     The bisection keeps the smallest ``alpha`` whose design succeeds; each step
-    is a full :func:`design_ccl`. With ``bisect_steps = 0`` this is one design.
+    is a full design (:func:`design_ccl_per_target`, or with ``per_target``
+    False the paper's full blocks, :func:`design_ccl`). With ``bisect_steps = 0``
+    this is one design.
     """
     start = time.perf_counter()
-    best = design_ccl(error_model, alpha, solver, max_iterations, eps)
+    design_ccl_at = design_ccl_per_target if per_target else design_ccl
+    best = design_ccl_at(error_model, alpha, solver, max_iterations, eps)
     low, high = 0.0, min(alpha, best.rho)
     for _ in range(bisect_steps):
         trial = (low + high) / 2
         try:
-            result = design_ccl(error_model, trial, solver, max_iterations, eps)
+            result = design_ccl_at(error_model, trial, solver, max_iterations, eps)
         except DesignError:
             low = trial
         else:

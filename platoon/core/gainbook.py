@@ -155,7 +155,7 @@ def _design_scenario(
         # loads its gain file (every vehicle, at every start) never designs by CCL.
         from platoon.core.ccl import design_ccl_min_rho
 
-        fixed_modes = error_model.require_no_fixed_modes()
+        fixed_modes = error_model.require_no_fixed_modes(separable=True)  # per-target CCL is separable
         result = design_ccl_min_rho(
             error_model,
             solver=settings.solver,
