@@ -205,15 +205,15 @@ def design_ccl_per_target(
     solver: str = "SCS",
     max_iterations: int = 30,
     eps: float = 1e-3,
-    refinements: int = 4,
+    refinements: int = 1,
 ) -> CCLResult:
     """Separable gains with ``rho(Ahat) < alpha``: CCL on each target's LMIs (see the module's docstring).
 
     ``rho(Ahat)`` is the largest of the targets' radii, and a target's design is
-    cheap, so after every target meets ``alpha`` the worst one is designed
-    again for a lower decay rate (down to the next worst, by 0.01 at most), up
-    to ``refinements`` times or until one fails: the rho a full-block design
-    reaches, in a fraction of its time. Parameters and errors otherwise as
+    cheap, so after every target meets ``alpha`` the worst ones (within 0.01
+    of the largest radius) are designed again for a decay rate 0.01 below it,
+    ``refinements`` times or until one fails: the rho a full-block design
+    reaches or better, in a fraction of its time. Parameters and errors otherwise as
     :func:`design_ccl`; ``eps`` bounds each target's ``tr(X_m Y_m) - 3 n``,
     ``iterations`` counts the linearised problems of all targets,
     ``trace_gap`` sums their gaps.
@@ -227,14 +227,14 @@ def design_ccl_per_target(
     n = error_model.network.n
     targets = [_design_target(error_model, m, alpha, solver, max_iterations, eps) for m in range(n)]
     for _ in range(refinements):
-        radii = sorted(target[0] for target in targets)
-        worst = max(range(n), key=lambda m: targets[m][0])
-        lower = max(radii[-2] if n > 1 else 0.0, radii[-1] - 0.01)
+        lower = max(target[0] for target in targets) - 0.01
+        worst = [m for m in range(n) if targets[m][0] >= lower]
         try:
-            again = _design_target(error_model, worst, lower, solver, max_iterations, eps)
+            again = {m: _design_target(error_model, m, lower, solver, max_iterations, eps) for m in worst}
         except DesignError:
-            break
-        targets[worst] = (*again[:3], targets[worst][3] + again[3])
+            break  # this decay rate is out of reach for one of them: keep the last
+        for m, target in again.items():
+            targets[m] = (*target[:3], targets[m][3] + target[3])
     g = np.array([target[1] for target in targets])
     gains = error_model.separable_gains(g)
     reduced = [K @ H.T for K, H in zip(gains, error_model.selections(), strict=True)]
