@@ -296,7 +296,9 @@ def test_a_partitioned_host_keeps_tracking_and_everyone_rejoins_when_it_heals(fa
     log_4 = (out / "logs" / "vehicle-4.log").read_text()
     assert "switching to node-1+node-2+node-3" in log_4 and log_4.count("switching to nominal") == 1
     missing_4 = set(range(1, steps + 1)) - set(traffic.estimates[4])
-    assert min(missing_4) > cut and max(missing_4) < outage["until_step"] + 5  # heard again after
+    # Its estimates are missing from about the cut (the one in flight then may be lost too) and
+    # heard again after the heal.
+    assert min(missing_4) >= cut and max(missing_4) < outage["until_step"] + 5
     # After the heal every vehicle's accuracy is within 2x of the simulation's, over the same steps.
     config, reference = simulated_reference(config_path, fast_gain_book, steps)
     window = slice(phases[2]["steady_from"], steps + 1)
