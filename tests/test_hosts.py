@@ -418,10 +418,10 @@ def test_delayed_links_in_real_time_are_counted_late_per_link_and_the_error_stay
     assert deployed < 1.5 * reference.mse()[10:, :, 0].mean()
 
 
-def _impostor(router_file, secrets, endpoint: str, flood_at: str, keys: Keys, stop) -> Counter:
+def _impostor(router_file, secrets, endpoint: str, flood_at: str, keys: Keys, stop, most: int) -> Counter:
     """A router at ``endpoint`` with ``router_file``'s certificate and the run's router password,
     dialing ``flood_at``; a client of it floods plant/meas/1 with next-step measurements until
-    ``stop`` is set. Returns what it sent, per key."""
+    ``stop()`` or ``most`` were sent. Returns what it sent, per key."""
     credentials = json.loads(router_file.read_text())
     credentials["transport"]["auth"] = json.loads((secrets / "router.json5").read_text())["transport"]["auth"]
     credentials["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(secrets / "users.txt")
@@ -439,7 +439,7 @@ def _impostor(router_file, secrets, endpoint: str, flood_at: str, keys: Keys, st
         with zenoh.open(config) as session:
             plant = PlantStep(session, keys)
             publisher = session.declare_publisher(keys.meas(1))
-            while not stop():
+            while not stop() and sent[keys.meas(1)] < most:
                 for k in (plant.k + 1, plant.k + 2):
                     publisher.put(encode(Measurement(k, 0.1 * k, 99.0)))
                     sent[keys.meas(1)] += 1
@@ -468,10 +468,17 @@ def test_a_router_without_the_runs_certificate_is_refused_by_the_mesh(certificat
         run = wait_for_file(out / "run.json", up, timeout=60)
         mesh_a = run["hosts"]["a"]["routers"]
         endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-        sent = _impostor(router_file, secrets, endpoint, mesh_a, Keys("fast"), lambda: up.poll() is not None)
-        _, stderr = up.communicate(timeout=120)
+        # Let in, forged measurements of the coming steps stall the run's steps (each waits out its
+        # timeout): a short flood shows they get in; refused, the flood lasts the whole run.
+        most = 40 if certificate == "the run's" else 10**9
+
+        def ended() -> bool:
+            return up.poll() is not None
+
+        sent = _impostor(router_file, secrets, endpoint, mesh_a, Keys("fast"), ended, most)
+        _, stderr = up.communicate(timeout=300)
     assert up.returncode == 0, stderr
-    assert sum(sent.values()) > 100, sent
+    assert sum(sent.values()) >= 40, sent
     records, _ = read_records(out / "traffic.mcap")
     forged = [
         r
