@@ -380,8 +380,12 @@ def run_processes(
             say("interrupted: stopping the platoon")
             _stop(processes, ["plant"], timeout=5.0)
         if player is not None and player.hung:
-            # A vehicle left hung has lost its session: it will not see the stop message.
-            _stop(processes, sorted(player.hung), timeout=5.0)
+            # A vehicle left hung has lost its session: it will not see the stop message, and woken
+            # to take a SIGTERM it would act on a platoon that has gone (a fresh-clone run logged
+            # its switch). It ends as it hung.
+            for role in sorted(player.hung):
+                processes[role].kill()
+                processes[role].wait()
         deadline = time.monotonic() + _SHUTDOWN_GRACE
         for role, process in processes.items():
             if role not in routers and process.poll() is None:
