@@ -125,10 +125,8 @@ def h2_cost(
     n = error_model.network.n
     hears = (error_model.network.W > 0).T  # hears[m, i]: vehicle i hears vehicle m
     g = g * hears[:, :, None]
-    Omega = np.tile(1.0 / np.diag(per_vehicle_filter(error_model.model, input_variance, noise_variance).P), n)
+    Omega, Qbar = _weighting(error_model, input_variance, noise_variance)
     terms = _terms(max_rho, discounted_only)
-    B = error_model.model.B
-    Qbar = input_variance * np.kron(np.ones((n, n)), B @ B.T)
     value, gradient_g, gradient_w = 0.0, np.zeros_like(g), np.zeros((n, n, n))
     for m in range(n):
         system = error_model.target_system(m, g[m], input_variance, noise_variance)
@@ -141,6 +139,13 @@ def h2_cost(
             gradient_w[m] += weight * target[2]
     pattern = error_model.network.W > 0
     return value, gradient_g * hears[:, :, None], gradient_w * pattern
+
+
+def _weighting(error_model: ErrorModel, input_variance: float, noise_variance: float):
+    """``Omega`` (as a vector) and ``Qbar`` of the objective (see the module's docstring)."""
+    model, n = error_model.model, error_model.network.n
+    P = per_vehicle_filter(model, input_variance, noise_variance).P
+    return np.tile(1.0 / np.diag(P), n), input_variance * np.kron(np.ones((n, n)), model.B @ model.B.T)
 
 
 def _target_terms(error_model, system, g_m, Qbar, noise_variance, Omega, scale):
@@ -396,7 +401,7 @@ class _Problem:
         links = error_model.network.W > 0
         hears = links[:, m]  # the vehicles that hear m
         count = 3 * int(hears.sum())
-        Omega, Qbar = self._weighting()
+        Omega, Qbar = _weighting(error_model, self.input_variance, self.noise_variance)
 
         def pack(g_m: np.ndarray, w_m: np.ndarray) -> np.ndarray:
             return np.concatenate([g_m[hears].ravel(), np.log(np.maximum(w_m[links], 1e-300))])
@@ -435,14 +440,6 @@ class _Problem:
         runs = _runs(lambda x: self._optimise(cost, x, rho_of), [(x,) for x in packed], [])
         x, _ = min(runs, key=lambda run: cost(run[0], None, False)[0])
         return *unpack(x), sum(used for _, used in runs)
-
-    def _weighting(self) -> tuple[np.ndarray, np.ndarray]:
-        """``Omega`` (as a vector) and ``Qbar`` of the objective (see the module's docstring)."""
-        model, n = self.error_model.model, self.error_model.network.n
-        P = per_vehicle_filter(model, self.input_variance, self.noise_variance).P
-        return np.tile(1.0 / np.diag(P), n), self.input_variance * np.kron(
-            np.ones((n, n)), model.B @ model.B.T
-        )
 
     def _joint_cost(self, packing, x, bound, discounted_only):
         g, weights = packing.unpack(x)
