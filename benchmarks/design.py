@@ -6,7 +6,9 @@
 Methods: ``ccl`` (the paper's LMI, stability only), and ``h2`` with the network's averaged
 consensus weights, one optimised ``W`` shared by all targets, or per-target weights (the
 default). Each design is the production one (``platoon.core.gainbook.design_scenario`` on the
-nominal network) and runs in its own process, so its peak resident memory can be read.
+nominal network) and runs in its own process, so its peak resident memory can be read. Beside
+them, ``icf``: the information consensus filter (Kamal et al., one consensus round per sample,
+``platoon.core.icf``), its consensus rate tuned on the simulated samples; its time is the tuning's.
 
 Accuracy, per row: rho, and the steady-state MSE of p, v, a (means over vehicles) as ratios to
 the centralized Kalman filter's and to the information limit of one exchange per sample, from
@@ -32,9 +34,9 @@ sys.path.insert(0, str(REPO))
 
 from platoon.core.survivable import circulant, ring_with_chords  # noqa: E402
 
-METHODS = ("ccl", "h2-average", "h2-shared", "h2-per-target")
+METHODS = ("ccl", "h2-average", "h2-shared", "h2-per-target", "icf")
 #: Largest n each method is run at unless --limit says otherwise (CCL takes 64 s a solve at n = 8).
-LIMITS = {"ccl": 6, "h2-average": 16, "h2-shared": 16, "h2-per-target": 32}
+LIMITS = {"ccl": 6, "h2-average": 16, "h2-shared": 16, "h2-per-target": 32, "icf": 32}
 
 
 NETWORKS = {"ring-with-chords": ring_with_chords, "circulant": circulant}
@@ -52,6 +54,34 @@ def _config(method: str, n: int, network: str):
     else:
         data["design"].update(method="h2", consensus=method.removeprefix("h2-"))
     return parse_config(data, f"{method}-{n}")
+
+
+def _icf(n: int, network: str, steps: int, results) -> None:
+    import time
+
+    from platoon.core.estimation import CentralizedKalman, information_limit_mse
+    from platoon.core.icf import tune_consensus_rate
+
+    config = _config("h2-per-target", n, network)
+    start = time.perf_counter()
+    epsilon, ratio = tune_consensus_rate(config, config.network, steps, config.seed, min(500, steps // 2))
+    q, r = config.inputs.variance, config.noise_variance
+    limit = information_limit_mse(config.model, config.network, q, r)[:, 0].mean()
+    limit_ratio = limit / CentralizedKalman.design(config.model, n, q, r).steady_state_mse()[0]
+    results.put(
+        {
+            "method": "icf",
+            "n": n,
+            "network": network,
+            "links": len(config.links),
+            "seconds": time.perf_counter() - start,
+            "peak_mb": _peak_mb(),
+            "epsilon": epsilon,
+            "simulated_ratio_p": ratio,
+            "simulated_steps": steps,
+            "limit_ratio": {"p": ratio / limit_ratio},
+        }
+    )
 
 
 def _design(method: str, n: int, network: str, steps: int, results) -> None:
@@ -96,6 +126,12 @@ def _line(row: dict) -> str:
     head = f"{row['method']:<14} n={row['n']:<3}"
     if "error" in row:
         return f"{head} failed: {row['error']}"
+    if row["method"] == "icf":
+        return (
+            f"{head} {row['seconds']:8.1f} s {row['peak_mb']:6.0f} MB  epsilon {row['epsilon']:.3f}"
+            f"{'':27}(simulated p {row['simulated_ratio_p']:5.2f})  "
+            f"over the limit p {row['limit_ratio']['p']:5.3f}"
+        )
     return (
         f"{head} {row['seconds']:8.1f} s {row['peak_mb']:6.0f} MB  rho {row['rho']:.3f}  "
         f"MSE/KF p {row['ratio']['p']:5.2f} v {row['ratio']['v']:5.2f} a {row['ratio']['a']:5.2f}  "
@@ -112,7 +148,10 @@ def main(sizes: list[int], network: str, limits: dict[str, int], steps: int, out
             if n > limits[method]:
                 continue
             results = context.Queue()
-            process = context.Process(target=_design, args=(method, n, network, steps, results))
+            if method == "icf":
+                process = context.Process(target=_icf, args=(n, network, steps, results))
+            else:
+                process = context.Process(target=_design, args=(method, n, network, steps, results))
             process.start()
             row = results.get()
             process.join()
@@ -137,9 +176,11 @@ def plot(rows: list[dict], path: Path) -> None:
         mine = sorted((row for row in done if row["method"] == method), key=lambda row: row["n"])
         if mine:
             sizes = [row["n"] for row in mine]
-            accuracy.plot(sizes, [row["ratio"]["p"] for row in mine], "o-", label=method)
+            ratios = [row["ratio"]["p"] if "ratio" in row else row["simulated_ratio_p"] for row in mine]
+            accuracy.plot(sizes, ratios, "o-", label=method)
             speed.plot(sizes, [row["seconds"] for row in mine], "o-", label=method)
-    limit = sorted({(row["n"], row["ratio"]["p"] / row["limit_ratio"]["p"]) for row in done})
+    designed = (row for row in done if "ratio" in row)
+    limit = sorted({(row["n"], row["ratio"]["p"] / row["limit_ratio"]["p"]) for row in designed})
     accuracy.plot(*zip(*limit, strict=True), "k--", label="information limit")
     accuracy.set(xlabel="vehicles n", ylabel="position MSE / centralized KF", yscale="log")
     speed.set(xlabel="vehicles n", ylabel="design time [s]", yscale="log")
