@@ -180,12 +180,27 @@ def cpu_times() -> tuple[int, int]:
     return sum(ticks[:8]), ticks[7]  # user nice system idle iowait irq softirq steal
 
 
-def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dict:
-    command = [
+def step_times(mcap: Path) -> tuple[dict[int, int], dict[int, int]]:
+    """Per step, when the logger received its first measurement and its last estimate (ns since the epoch)."""
+    records, _ = read_records(mcap)
+    first_measurement, last_estimate = {}, {}
+    for record in records:
+        if "/plant/meas/" in record.topic:
+            k = msgpack.unpackb(record.data)["k"]
+            first_measurement[k] = min(first_measurement.get(k, record.log_time), record.log_time)
+        elif "/est/" in record.topic:
+            k = msgpack.unpackb(record.data)["k"]
+            last_estimate[k] = max(last_estimate.get(k, 0), record.log_time)
+    return first_measurement, last_estimate
+
+
+def up_command(config: Path, gains: Path, out: Path, steps: int, pace: str) -> list[str]:
+    """``platoon up`` of one benchmark run, quiet (no progress: nothing but the platoon follows its steps)."""
+    return [
         sys.executable,
         "-m",
         "platoon.cli",
-        "-q",  # no progress: nothing but the platoon follows its steps
+        "-q",
         "up",
         str(config),
         "--gains",
@@ -197,18 +212,14 @@ def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dic
         "--pace",
         pace,
     ]
+
+
+def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dict:
+    command = up_command(config, gains, out, steps, pace)
     total_before, stolen_before = cpu_times()
     subprocess.run(command, check=True, capture_output=True, cwd=REPO)
     total_after, stolen_after = cpu_times()
-    records, _ = read_records(out / "traffic.mcap")
-    first_measurement, last_estimate = {}, {}
-    for record in records:
-        if "/plant/meas/" in record.topic:
-            k = msgpack.unpackb(record.data)["k"]
-            first_measurement[k] = min(first_measurement.get(k, record.log_time), record.log_time)
-        elif "/est/" in record.topic:
-            k = msgpack.unpackb(record.data)["k"]
-            last_estimate[k] = max(last_estimate.get(k, 0), record.log_time)
+    first_measurement, last_estimate = step_times(out / "traffic.mcap")
     steps_done = sorted(k for k in last_estimate if k in first_measurement)
     latency = np.array([(last_estimate[k] - first_measurement[k]) / 1e6 for k in steps_done])
     span = (first_measurement[steps_done[-1]] - first_measurement[steps_done[0]]) / 1e9

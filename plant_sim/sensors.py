@@ -106,7 +106,7 @@ def main(
         watch = LivelinessWatch(node.session, keys)
         node.subscribe(keys.truth, on_plant)
         node.subscribe(keys.stop, on_plant)
-        node.announce()
+        node.announce(keys.meas(vehicle) for vehicle in vehicles)
         plant, k = Plant(config, seed), 0
         while not stop.is_set() and k < steps:
             with clock.changed:

@@ -59,7 +59,8 @@ def main(
         agent = VehicleAgent(node, config, book, prior, watch, wait, gaps=pace == "lockstep")
         for key in (keys.meas(vehicle), keys.links_to(vehicle), keys.stop, keys.all_topology, keys.fault):
             node.subscribe(key, agent.on_message)
-        node.announce()
+        links = (keys.link(vehicle, dst) for dst in config.network.out_neighbors(vehicle))
+        node.announce([*links, keys.est(vehicle), keys.topology(vehicle)])
         agent.run(stop)
         watch.undeclare()
     return 0

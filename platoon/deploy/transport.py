@@ -15,7 +15,7 @@ import signal
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +52,9 @@ RECORDED_TIMEOUT = 2.0
 COUNTER_ATTEMPTS = 3
 #: Seconds the logger gives a process's counters to reach its subscriber before it says they are not in.
 COUNTER_PATIENCE = 0.5
+
+#: Seconds a process waits, before it says it is alive, for its publishers to meet a subscriber.
+PUBLISHER_MATCH_TIMEOUT = 2.0
 
 #: Seconds between two logged rejections on one key (the counters count every one).
 REJECTION_LOG_PERIOD = 1.0
@@ -373,14 +376,18 @@ class Node:
     def put_payload(self, key: str, payload: bytes) -> None:
         """Publish an encoded message on ``key``; safe from any thread (a delayed link's, say)."""
         with self._publishing:
-            if key not in self._publishers:
-                self._publishers[key] = self.session.declare_publisher(
-                    key, encoding=zenoh.Encoding(ENCODING), congestion_control=zenoh.CongestionControl.BLOCK
-                )
-                self._declared.append(self._publishers[key])
+            publisher = self._publisher(key)
             self.counts["sent"] += 1
-            publisher = self._publishers[key]
         publisher.put(payload)
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        """The publisher of ``key``, declared on its first use (with ``_publishing`` held)."""
+        if key not in self._publishers:
+            self._publishers[key] = self.session.declare_publisher(
+                key, encoding=zenoh.Encoding(ENCODING), congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            self._declared.append(self._publishers[key])
+        return self._publishers[key]
 
     def subscribe(self, key: str, on_message: Callable[[str, bytes], None]) -> None:
         """Call ``on_message(key, payload)`` for every sample on ``key`` (a key expression).
@@ -394,8 +401,21 @@ class Node:
 
         self._declared.append(self.session.declare_subscriber(key, deliver))
 
-    def announce(self) -> None:
-        """Declare this role's liveliness token; call it once the subscriptions are in place."""
+    def announce(self, publishes: Iterable[str] = ()) -> None:
+        """Declare this role's liveliness token; call it once the subscriptions are in place.
+
+        The publishers of ``publishes`` (the keys the role will put on) are
+        declared first, and the token waits until each has met a subscriber
+        (the logger's, in a run), at most :data:`PUBLISHER_MATCH_TIMEOUT`: a
+        publisher declared on its first message can lose that message: in one
+        32-vehicle run on two cores, the plant's first measurements of four
+        vehicles reached nobody. The counters' publisher is declared here too.
+        """
+        with self._publishing:
+            publishers = [self._publisher(key) for key in (*publishes, self.keys.stats(self.role))]
+        deadline = time.monotonic() + PUBLISHER_MATCH_TIMEOUT
+        while not all(p.matching_status.matching for p in publishers) and time.monotonic() < deadline:
+            time.sleep(0.005)
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.role)))
 
     def decode(self, key: str, payload: bytes) -> Message | None:

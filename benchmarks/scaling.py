@@ -1,0 +1,284 @@
+"""Scaling with the platoon's size: the gain book, accuracy beside the peer, the deployed platoon.
+
+    python benchmarks/scaling.py [--sizes 4 8 16 32] [--minutes 10] [--lockstep-steps 1000]
+                                 [--book full|quick] [--ccl-limit 16] [--ccl-timeout 600] [--out FILE]
+
+Every size ``n`` runs on the network ``platoon network design --vehicles n --kappa 2`` makes
+(2-node and 2-link connected, two in-links a vehicle) with the default design (h2, per-target
+weights), every vehicle its own process, over an authenticated bus on loopback. A row reports:
+
+- **book**: wall time and peak resident memory (the largest process) of designing the gain book
+  on 2 workers: ``full``, every single failure; ``quick``, the nominal network and vehicle 1 lost.
+  A book designed before for the same config is reused, with the time it took then.
+- **accuracy**: position MSE over the centralized Kalman filter's, of h2 (the book's nominal
+  design, from its Lyapunov solution), of the ICF (``platoon.core.icf``, one consensus round, its
+  rate tuned on 3000 simulated samples) and of CCL (the paper's LMI, per target, up to
+  ``--ccl-limit`` vehicles and ``--ccl-timeout`` seconds), beside the information limit.
+- **lockstep**: steps per second, and a step's duration in raw router round trips (a Zenoh
+  ping-pong through a router, measured in the same run): what carries over between machines.
+- **real time** at 10 Hz for ``--minutes``: missed deadlines (neighbour messages a step went
+  ahead without), p50/p99 from a step's first measurement to its last estimate (at the logger),
+  CPU per step by role (from ``/proc``, between the first and the last step), peak resident
+  memory per vehicle process, start-up (from ``platoon up`` to the first measurement in the
+  log) and messages the logger lost (every key's count against what the run sent).
+
+Prints a table and writes JSON (``benchmarks/results/scaling.json``). Linux only (``/proc``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from benchmarks.deployment import step_times, up_command, zenoh_ping_pong  # noqa: E402
+from platoon.core.config import Config, load_config, parse_config  # noqa: E402
+from platoon.core.gainbook import is_current, write_gain_book  # noqa: E402
+from platoon.core.survivable import design_network  # noqa: E402
+from platoon.deploy.wire import Keys  # noqa: E402
+from tests.checks import expected_counts  # noqa: E402
+from tests.conftest import write_toml  # noqa: E402
+
+#: Where books are kept between runs of the benchmark (the 32-vehicle one takes minutes).
+BOOKS = REPO / "build" / "benchmarks" / "scaling"
+#: Samples the ICF's consensus rate is tuned on, and the first one counted.
+ICF_STEPS, ICF_STEADY = 3000, 500
+_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def make_config(n: int, book: str) -> Path:
+    """The paper's platoon with ``n`` vehicles on the kappa = 2 network, h2 with per-target weights."""
+    data = load_config(REPO / "configs" / "paper.toml").to_dict()
+    data["name"] = f"scale{n}"
+    data["platoon"]["vehicles"] = n
+    data["network"]["links"] = [list(link) for link in design_network(n, 2).links]
+    data["design"].update(method="h2", consensus="per-target")
+    BOOKS.mkdir(parents=True, exist_ok=True)
+    return write_toml(BOOKS / f"scale{n}-{book}.toml", data)
+
+
+def _design_book(config: Config, gains: Path, book: str, results) -> None:
+    start = time.perf_counter()
+    write_gain_book(config, gains, workers=2, only=None if book == "full" else ["nominal", "node-1"])
+    seconds = time.perf_counter() - start
+    peak = max(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    results.put({"seconds": seconds, "peak_mb": peak / 1024})
+
+
+def gain_book(config_path: Path, book: str) -> tuple[Path, dict]:
+    """The book of ``config_path`` (designed in a process of its own, or reused) and its cost."""
+    config = load_config(config_path)
+    gains = config_path.with_suffix("")
+    cost_file = gains / "cost.json"
+    if is_current(config, gains) and cost_file.exists():
+        return gains, {**json.loads(cost_file.read_text()), "reused": True}
+    context = multiprocessing.get_context("spawn")
+    results = context.Queue()
+    process = context.Process(target=_design_book, args=(config, gains, book, results))
+    process.start()
+    cost = results.get()
+    process.join()
+    design = json.loads((gains / "design.json").read_text())
+    cost["scenarios"] = len(design["scenarios"])
+    cost["worst_limit_ratio_p"] = max(s["limit_ratio"]["p"] for s in design["scenarios"])
+    cost_file.write_text(json.dumps(cost) + "\n")
+    return gains, {**cost, "reused": False}
+
+
+def _ccl(config: Config, results) -> None:
+    from platoon.core.gainbook import design_scenario
+    from platoon.core.graph import Scenario
+
+    data = config.to_dict()
+    data["design"].update(method="ccl", consensus="average", alpha=1.0, max_iterations=5)
+    designed = design_scenario(parse_config(data, "ccl"), Scenario("nominal", config.network))
+    results.put({"seconds": designed.record["seconds"], "ratio_p": designed.record["mse_ratio"]["p"]})
+
+
+def accuracy(config: Config, gains: Path, ccl_limit: int, ccl_timeout: float) -> dict:
+    """Position MSE over the centralized filter's: h2, ICF, CCL and the information limit."""
+    from platoon.core.icf import tune_consensus_rate
+
+    nominal = next(
+        s for s in json.loads((gains / "design.json").read_text())["scenarios"] if s["id"] == "nominal"
+    )
+    h2 = nominal["mse_ratio"]["p"]
+    row = {"h2": h2, "limit": h2 / nominal["limit_ratio"]["p"]}
+    epsilon, row["icf"] = tune_consensus_rate(config, config.network, ICF_STEPS, config.seed, ICF_STEADY)
+    row["icf_epsilon"] = epsilon
+    if config.network.n <= ccl_limit:
+        context = multiprocessing.get_context("spawn")
+        results = context.Queue()
+        process = context.Process(target=_ccl, args=(config, results), daemon=True)
+        process.start()
+        try:
+            ccl = results.get(timeout=ccl_timeout)
+            row["ccl"], row["ccl_seconds"] = ccl["ratio_p"], ccl["seconds"]
+        except Exception:  # queue.Empty: not done in time
+            row["ccl_unfinished_after_s"] = ccl_timeout
+        finally:
+            process.kill()
+            process.join()
+    return row
+
+
+class ProcessSampler(threading.Thread):
+    """Samples the CPU time and peak memory of a run's processes (``processes.json``) every 0.2 s."""
+
+    def __init__(self, out: Path) -> None:
+        super().__init__(daemon=True)
+        self.out, self.done = out, threading.Event()
+        self.samples: list[tuple[int, dict[str, float]]] = []  # (ns since the epoch, role -> CPU s)
+        self.peak_kb: dict[str, int] = {}
+
+    def run(self) -> None:
+        listing = self.out / "processes.json"
+        while not self.done.wait(0.2):
+            try:
+                pids = json.loads(listing.read_text())
+            except (OSError, ValueError):  # not written yet, or being written
+                continue
+            cpu = {}
+            for role, pid in pids.items():
+                try:
+                    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                    status = Path(f"/proc/{pid}/status").read_text()
+                except OSError:  # it has ended
+                    continue
+                cpu[role] = (int(fields[11]) + int(fields[12])) / _TICK  # utime + stime
+                peak = next(line for line in status.splitlines() if line.startswith("VmHWM"))
+                self.peak_kb[role] = max(self.peak_kb.get(role, 0), int(peak.split()[1]))
+            self.samples.append((time.time_ns(), cpu))
+
+    def cpu_between(self, start_ns: int, end_ns: int) -> dict[str, float]:
+        """CPU seconds each role used between two instants (the nearest samples inside them)."""
+        inside = [cpu for t, cpu in self.samples if start_ns <= t <= end_ns]
+        first, last = inside[0], inside[-1]
+        return {role: last[role] - first[role] for role in last if role in first}
+
+
+def run_platoon(config_path: Path, gains: Path, steps: int, pace: str) -> dict:
+    """One ``platoon up``: speed, latency, CPU and memory by role, start-up, and what the log lost."""
+    config = load_config(config_path)
+    out = BOOKS / f"{config_path.stem}-{pace}"
+    sampler = ProcessSampler(out)
+    if (out / "processes.json").exists():
+        (out / "processes.json").unlink()  # the last run's
+    launched = time.time_ns()
+    sampler.start()
+    try:
+        subprocess.run(
+            up_command(config_path, gains, out, steps, pace), check=True, capture_output=True, cwd=REPO
+        )
+    finally:
+        sampler.done.set()
+        sampler.join()
+    first_measurement, last_estimate = step_times(out / "traffic.mcap")
+    done = sorted(k for k in last_estimate if k in first_measurement)
+    latency = sorted((last_estimate[k] - first_measurement[k]) / 1e6 for k in done)
+    start_ns, end_ns = first_measurement[done[0]], last_estimate[done[-1]]
+    cpu = sampler.cpu_between(start_ns, end_ns)
+    vehicles = [role for role in cpu if role.startswith("vehicle-")]
+    per_step = {
+        role: 1000 * cpu[role] / (len(done) - 1) for role in ("router", "logger", "plant") if role in cpu
+    }
+    per_step["vehicle"] = statistics.mean(1000 * cpu[role] / (len(done) - 1) for role in vehicles)
+    per_step["all"] = 1000 * sum(cpu.values()) / (len(done) - 1)
+    summary = json.loads((out / "summary.json").read_text())["scenarios"][0]["deployment"]
+    expected = expected_counts(config, steps, Keys(config.name))
+    lost = sum(max(count - summary["messages"].get(key, 0), 0) for key, count in expected.items())
+    return {
+        "steps": len(done),
+        "steps_per_s": (len(done) - 1) / ((first_measurement[done[-1]] - start_ns) / 1e9),
+        "latency_p50_ms": latency[len(latency) // 2],
+        "latency_p99_ms": latency[min(len(latency) - 1, int(0.99 * len(latency)))],
+        "missed": sum(stats.get("missed", 0) for stats in summary["stats"].values()),
+        "cpu_ms_per_step": per_step,
+        "vehicle_peak_mb": max(sampler.peak_kb[role] for role in vehicles) / 1024,
+        "startup_s": (first_measurement[done[0]] - launched) / 1e9,
+        "logger_lost": lost,
+    }
+
+
+def measure(
+    n: int, book: str, lockstep_steps: int, minutes: float, ccl_limit: int, ccl_timeout: float
+) -> dict:
+    config_path = make_config(n, book)
+    config = load_config(config_path)
+    gains, cost = gain_book(config_path, book)
+    row = {"n": n, "links": len(config.links), "book": {"kind": book, **cost}}
+    row["accuracy"] = accuracy(config, gains, ccl_limit, ccl_timeout)
+    row["lockstep"] = run_platoon(config_path, gains, lockstep_steps, "lockstep")
+    row["realtime"] = run_platoon(
+        config_path, gains, max(int(minutes * 60 / config.platoon.T), 2), "realtime"
+    )
+    return row
+
+
+def _print(rows: list[dict], round_trip_us: float) -> None:
+    print(f"raw router round trip (Zenoh ping-pong, client): p50 {round_trip_us:.0f} us")
+    print(
+        f"{'n':>3} {'book':>8} {'MB':>5} | {'h2':>6} {'ICF':>6} {'CCL':>6} {'limit':>6} | "
+        f"{'lock/s':>6} {'trips':>5} | {'missed':>6} {'p50':>6} {'p99':>6} {'start':>5} {'lost':>4} "
+        f"| CPU ms/step: vehicle plant router logger all | vehicle MB"
+    )
+    for row in rows:
+        book, acc, lock, real = row["book"], row["accuracy"], row["lockstep"], row["realtime"]
+        ccl = f"{acc['ccl']:6.2f}" if "ccl" in acc else "     -"
+        trips = 1e6 / lock["steps_per_s"] / round_trip_us
+        cpu = real["cpu_ms_per_step"]
+        print(
+            f"{row['n']:3d} {book['seconds']:7.0f}s {book['peak_mb']:5.0f} | "
+            f"{acc['h2']:6.2f} {acc['icf']:6.2f} {ccl} {acc['limit']:6.2f} | "
+            f"{lock['steps_per_s']:6.0f} {trips:5.1f} | {real['missed']:6d} "
+            f"{real['latency_p50_ms']:6.1f} {real['latency_p99_ms']:6.1f} {real['startup_s']:5.1f} "
+            f"{real['logger_lost']:4d} | {cpu['vehicle']:7.2f} {cpu.get('plant', 0):5.2f} "
+            f"{cpu.get('router', 0):6.2f} {cpu.get('logger', 0):6.2f} {cpu['all']:5.1f} | "
+            f"{real['vehicle_peak_mb']:5.0f}"
+        )
+
+
+def main(sizes, book, lockstep_steps, minutes, ccl_limit, ccl_timeout, out: Path) -> dict:
+    results = {"sizes": sizes, "minutes": minutes, "rows": []}
+    results["round_trip"] = zenoh_ping_pong("client")
+    for n in sizes:
+        results["rows"].append(measure(n, book, lockstep_steps, minutes, ccl_limit, ccl_timeout))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(results, indent=2) + "\n")  # after every size: a long one may be cut short
+        _print(results["rows"][-1:], results["round_trip"]["p50_us"])
+    print()
+    _print(results["rows"], results["round_trip"]["p50_us"])
+    print(f"wrote {out}")
+    return results
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[4, 8, 16, 32])
+    parser.add_argument("--book", choices=("full", "quick"), default="full")
+    parser.add_argument("--lockstep-steps", type=int, default=1000)
+    parser.add_argument("--minutes", type=float, default=10.0, help="of the real-time run of every size")
+    parser.add_argument("--ccl-limit", type=int, default=16, help="largest n CCL is designed at")
+    parser.add_argument("--ccl-timeout", type=float, default=600.0, help="seconds a CCL design may take")
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "scaling.json")
+    arguments = parser.parse_args()
+    main(
+        arguments.sizes,
+        arguments.book,
+        arguments.lockstep_steps,
+        arguments.minutes,
+        arguments.ccl_limit,
+        arguments.ccl_timeout,
+        arguments.out,
+    )
