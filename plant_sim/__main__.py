@@ -140,7 +140,8 @@ def main(
     ):
         watch = LivelinessWatch(node.session, keys)
         estimates = EstimateWatch(node, watch)
-        node.subscribe(keys.all_estimates, estimates)
+        if pace == "lockstep":  # in real time the clock paces the steps: 32 estimates a step unread
+            node.subscribe(keys.all_estimates, estimates)
         node.announce([*(keys.meas(v) for v in vehicles if v in measured), keys.truth, keys.stop, keys.fault])
         startup_ends = time.monotonic() + config.deployment.startup_timeout
         while not (stop.is_set() or watch.wait_for(expected, 0.1)):

@@ -158,16 +158,50 @@ def _target_terms(error_model, system, g_m, Qbar, noise_variance, Omega, scale):
     Z, M, Q = system
     M = M / scale
     F = Z @ M
-    if spectral_radius(F) >= 1.0 - RHO_TOLERANCE:
+    solved = _lyapunov_pair(F, Q, np.diag(Omega))
+    if solved is None:
         return None
-    P = scipy.linalg.solve_discrete_lyapunov(F, Q)
-    S = scipy.linalg.solve_discrete_lyapunov(F.T, np.diag(Omega))
+    P, S = solved
     dZ = (2 * S @ (Z @ Qbar + F @ P @ M.T)).reshape(n, 3, n, 3)
     slots = np.arange(n)
     gradient_g = -dZ[slots, :, slots, 0] + 2 * noise_variance * (S @ g_m.reshape(-1)).reshape(n, 3)
     dM = (2 * Z.T @ S @ F @ P / scale).reshape(n, 3, n, 3)
     gradient_w = np.einsum("iajb,ab->ij", dM, A)
     return float(Omega @ np.diag(P)), gradient_g, gradient_w
+
+
+#: L-BFGS-B stops once an iteration lowers ``J`` by less than this fraction. SciPy's default
+#: (2.2e-9) spent most of a design's iterations on the last 3e-5 of ``J`` (16 vehicles: 2089
+#: iterations to 208 here, for 2.6e-5 of ``J``; every ``limit_ratio`` stays within 1e-4 of 1).
+_FTOL = 1e-7
+
+#: Doublings :func:`_lyapunov_pair` takes at most: ``F^(2^30)`` has not decayed when
+#: ``rho(F) > 1 - 2e-8``, so it counts as unstable, as a mode on the unit circle must.
+_DOUBLINGS = 30
+
+
+def _lyapunov_pair(F: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``P = F P F^T + Q`` and ``S = F^T S F + R`` by doubling; None unless ``F`` is Schur stable.
+
+    ``P = sum_k F^k Q F^(k T)`` summed in doublings: ``P <- P + F_j P F_j^T``,
+    ``F_j <- F_j^2``, until ``F_j`` has decayed (the tail left is of order
+    ``|F_j|^2 |P|``), ``S`` the same with ``F^T``. For the ``3 n`` systems of a
+    target this is about ten products of ``3 n`` matrices, a tenth of the time of
+    the eigenvalues and two Schur-based solves it replaces (96 x 96: 1.3 ms
+    against 14 ms), and a powers sequence that does not decay is the
+    stability test.
+    """
+    P, S, F_j = Q, R, F
+    for _ in range(_DOUBLINGS):
+        P = P + F_j @ P @ F_j.T
+        S = S + F_j.T @ S @ F_j
+        F_j = F_j @ F_j
+        size = np.abs(F_j).max()
+        if size < 1e-10:
+            return P, S
+        if not size < 1e50:  # growing (or NaN): unstable
+            return None
+    return None
 
 
 def local_kalman_gains(error_model: ErrorModel, input_variance: float, noise_variance: float) -> np.ndarray:
@@ -476,7 +510,7 @@ class _Problem:
                 args=(bound, discounted_only),
                 jac=True,
                 method="L-BFGS-B",
-                options={"maxiter": iterations, "gtol": 1e-10},
+                options={"maxiter": iterations, "gtol": 1e-10, "ftol": _FTOL},
             )
 
         iterations = 0
