@@ -159,8 +159,31 @@ def main(sizes: list[int], network: str, limits: dict[str, int], steps: int, out
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps(rows, indent=2) + "\n")  # after every row: a long size may be cut short
             print(_line(row), flush=True)
+    print(markdown(rows))
     print(f"wrote {out}")
     return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    """The rows as the table of docs/design.md."""
+    lines = [
+        "| n | method | time | peak memory | rho | p | v | a | p, simulated | p over the limit |",
+        "|--:|--------|-----:|------------:|----:|--:|--:|--:|-------------:|-----------------:|",
+    ]
+    for row in rows:
+        head = f"| {row['n']} | {row['method']} |"
+        if "error" in row:
+            lines.append(f"{head} failed: {row['error']} |||||||")
+            continue
+        cost = f" {row['seconds']:.1f} s | {row['peak_mb']:.0f} MB |"
+        limit = f" {row['simulated_ratio_p']:.2f} | {row['limit_ratio']['p']:.3f} |"
+        if row["method"] == "icf":
+            lines.append(f"{head}{cost} - | - | - | - |{limit}")
+        else:
+            ratio = row["ratio"]
+            accuracy = f" {row['rho']:.3f} | {ratio['p']:.2f} | {ratio['v']:.2f} | {ratio['a']:.2f} |"
+            lines.append(f"{head}{cost}{accuracy}{limit}")
+    return "\n".join(lines)
 
 
 def plot(rows: list[dict], path: Path) -> None:

@@ -14,8 +14,9 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
   design, from its Lyapunov solution), of the ICF (``platoon.core.icf``, one consensus round, its
   rate tuned on 3000 simulated samples) and of CCL (the paper's LMI, per target, up to
   ``--ccl-limit`` vehicles and ``--ccl-timeout`` seconds), beside the information limit.
-- **lockstep**: steps per second, and a step's duration in raw router round trips (a Zenoh
-  ping-pong through a router, measured in the same run): what carries over between machines.
+- **lockstep**: steps per second, and a step's duration in raw router round trips (``RT``: a
+  Zenoh ping-pong through a router, median of three, measured just before): what carries over
+  between machines.
 - **real time** at 10 Hz for ``--minutes``: missed deadlines (neighbour messages a step went
   ahead without), p50/p99 from a step's first measurement to its last estimate (at the logger),
   CPU per step by role (from ``/proc``, between the first and the last step), peak resident
@@ -157,8 +158,9 @@ class ProcessSampler(threading.Thread):
                 except OSError:  # it has ended
                     continue
                 cpu[role] = (int(fields[11]) + int(fields[12])) / _TICK  # utime + stime
-                peak = next(line for line in status.splitlines() if line.startswith("VmHWM"))
-                self.peak_kb[role] = max(self.peak_kb.get(role, 0), int(peak.split()[1]))
+                for line in status.splitlines():  # a process that has just ended has no memory left
+                    if line.startswith("VmHWM"):
+                        self.peak_kb[role] = max(self.peak_kb.get(role, 0), int(line.split()[1]))
             self.samples.append((time.time_ns(), cpu))
 
     def cpu_between(self, start_ns: int, end_ns: int) -> dict[str, float]:
@@ -219,6 +221,8 @@ def measure(
     gains, cost = gain_book(config_path, book)
     row = {"n": n, "links": len(config.links), "book": {"kind": book, **cost}}
     row["accuracy"] = accuracy(config, gains, ccl_limit, ccl_timeout)
+    # The raw round trip beside the lockstep run (median of three): what its steps are measured in.
+    row["round_trip_us"] = statistics.median(zenoh_ping_pong("client")["p50_us"] for _ in range(3))
     row["lockstep"] = run_platoon(config_path, gains, lockstep_steps, "lockstep")
     row["realtime"] = run_platoon(
         config_path, gains, max(int(minutes * 60 / config.platoon.T), 2), "realtime"
@@ -226,22 +230,22 @@ def measure(
     return row
 
 
-def _print(rows: list[dict], round_trip_us: float) -> None:
-    print(f"raw router round trip (Zenoh ping-pong, client): p50 {round_trip_us:.0f} us")
+def _print(rows: list[dict]) -> None:
     print(
         f"{'n':>3} {'book':>8} {'MB':>5} | {'h2':>6} {'ICF':>6} {'CCL':>6} {'limit':>6} | "
-        f"{'lock/s':>6} {'trips':>5} | {'missed':>6} {'p50':>6} {'p99':>6} {'start':>5} {'lost':>4} "
+        f"{'lock/s':>6} {'RT us':>5} {'trips':>5} | "
+        f"{'missed':>6} {'p50':>6} {'p99':>6} {'start':>5} {'lost':>4} "
         f"| CPU ms/step: vehicle plant router logger all | vehicle MB"
     )
     for row in rows:
         book, acc, lock, real = row["book"], row["accuracy"], row["lockstep"], row["realtime"]
         ccl = f"{acc['ccl']:6.2f}" if "ccl" in acc else "     -"
-        trips = 1e6 / lock["steps_per_s"] / round_trip_us
+        trips = 1e6 / lock["steps_per_s"] / row["round_trip_us"]
         cpu = real["cpu_ms_per_step"]
         print(
             f"{row['n']:3d} {book['seconds']:7.0f}s {book['peak_mb']:5.0f} | "
             f"{acc['h2']:6.2f} {acc['icf']:6.2f} {ccl} {acc['limit']:6.2f} | "
-            f"{lock['steps_per_s']:6.0f} {trips:5.1f} | {real['missed']:6d} "
+            f"{lock['steps_per_s']:6.0f} {row['round_trip_us']:5.0f} {trips:5.1f} | {real['missed']:6d} "
             f"{real['latency_p50_ms']:6.1f} {real['latency_p99_ms']:6.1f} {real['startup_s']:5.1f} "
             f"{real['logger_lost']:4d} | {cpu['vehicle']:7.2f} {cpu.get('plant', 0):5.2f} "
             f"{cpu.get('router', 0):6.2f} {cpu.get('logger', 0):6.2f} {cpu['all']:5.1f} | "
@@ -251,14 +255,13 @@ def _print(rows: list[dict], round_trip_us: float) -> None:
 
 def main(sizes, book, lockstep_steps, minutes, ccl_limit, ccl_timeout, out: Path) -> dict:
     results = {"sizes": sizes, "minutes": minutes, "rows": []}
-    results["round_trip"] = zenoh_ping_pong("client")
     for n in sizes:
         results["rows"].append(measure(n, book, lockstep_steps, minutes, ccl_limit, ccl_timeout))
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(results, indent=2) + "\n")  # after every size: a long one may be cut short
-        _print(results["rows"][-1:], results["round_trip"]["p50_us"])
+        _print(results["rows"][-1:])
     print()
-    _print(results["rows"], results["round_trip"]["p50_us"])
+    _print(results["rows"])
     print(f"wrote {out}")
     return results
 

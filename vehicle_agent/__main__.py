@@ -14,7 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from platoon.core.config import Config
-from platoon.core.gainbook import load_vehicle_gains
+from platoon.core.gainfile import load_vehicle_gains
 from platoon.core.plant import planned_formation
 from platoon.deploy.process_args import (
     exit_with,

@@ -38,7 +38,6 @@ import msgpack
 import numpy as np
 
 from platoon.core.config import Config
-from platoon.core.errors import PlatoonError
 from platoon.core.estimation import (
     DesignError,
     ErrorModel,
@@ -47,7 +46,18 @@ from platoon.core.estimation import (
     mse_by_state,
     per_vehicle_filter,
 )
-from platoon.core.graph import Network, Scenario, failure_scenarios
+from platoon.core.gainfile import (
+    DESIGN_FILE,
+    DESIGN_FORMAT,
+    GAINS_FORMAT,
+    GainBookError,
+    gain_file,
+    is_current,
+    load_vehicle_gains,
+    read_design,
+    scenario_network,
+)
+from platoon.core.graph import Scenario, failure_scenarios
 from platoon.core.h2 import design_h2, warm_start
 from platoon.core.model import VehicleModel
 from platoon.core.observer import LocalObserver
@@ -66,14 +76,6 @@ __all__ = [
     "scenario_network",
     "write_gain_book",
 ]
-
-GAINS_FORMAT = "platoon-gains/2"
-DESIGN_FORMAT = "platoon-design/1"
-DESIGN_FILE = "design.json"
-
-
-class GainBookError(PlatoonError, ValueError):
-    """A gain book that is missing, stale or malformed."""
 
 
 @dataclass(frozen=True)
@@ -102,11 +104,6 @@ class DesignedScenario:
             self.local_weights(vehicle),
             self.gains[network.slot(vehicle)],
         )
-
-
-def gain_file(directory: str | Path, vehicle: int) -> Path:
-    """Path of vehicle ``vehicle``'s gain file in a gain-book directory."""
-    return Path(directory) / f"vehicle-{vehicle}.msgpack"
 
 
 def design_scenario(
@@ -273,70 +270,3 @@ def write_gain_book(
     }
     (directory / DESIGN_FILE).write_text(json.dumps(design, indent=2) + "\n")
     return ordered
-
-
-def read_design(directory: str | Path) -> dict[str, Any]:
-    """The parsed ``design.json`` of a gain book."""
-    path = Path(directory) / DESIGN_FILE
-    try:
-        design = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise GainBookError(f"{path}: no gain book here (run 'platoon design')") from None
-    except (OSError, json.JSONDecodeError) as error:
-        raise GainBookError(f"{path}: unreadable design record ({error})") from None
-    if not isinstance(design, dict) or design.get("format") != DESIGN_FORMAT:
-        raise GainBookError(f"{path}: not a {DESIGN_FORMAT} file")
-    return design
-
-
-def is_current(config: Config, directory: str | Path) -> bool:
-    """True when ``directory`` holds a complete book designed for this config."""
-    try:
-        design = read_design(directory)
-    except GainBookError:
-        return False
-    files = all(gain_file(directory, v).is_file() for v in config.network.vehicles)
-    return files and design.get("fingerprint") == config.design_fingerprint()
-
-
-def _local_observer(
-    model: VehicleModel, vehicle: int, scenario_id: str, entry: Any, source: Path
-) -> LocalObserver:
-    try:
-        vehicles = [int(v) for v in entry["vehicles"]]
-        in_neighbors = [int(v) for v in entry["in_neighbors"]]
-        K = np.array(entry["K"], dtype=float)
-        return LocalObserver.build(model, vehicle, vehicles, in_neighbors, entry["weights"], K)
-    except (KeyError, TypeError, ValueError) as error:
-        raise GainBookError(f"{source}: scenario {scenario_id!r} is malformed ({error})") from None
-
-
-def load_vehicle_gains(directory: str | Path, vehicle: int, model: VehicleModel) -> dict[str, LocalObserver]:
-    """Read vehicle ``vehicle``'s gain file: scenario id -> its :class:`LocalObserver`.
-
-    Only ``vehicle-<vehicle>.msgpack`` is opened: an agent never sees another
-    vehicle's gains.
-    """
-    path = gain_file(directory, vehicle)
-    try:
-        payload = msgpack.unpackb(path.read_bytes())
-    except FileNotFoundError:
-        raise GainBookError(f"{path}: no gain file for vehicle {vehicle}") from None
-    except (OSError, ValueError, msgpack.UnpackException) as error:
-        raise GainBookError(f"{path}: unreadable gain file ({error})") from None
-    if not isinstance(payload, dict) or payload.get("format") != GAINS_FORMAT:
-        raise GainBookError(f"{path}: not a {GAINS_FORMAT} file")
-    if payload.get("vehicle") != vehicle:
-        raise GainBookError(f"{path}: holds vehicle {payload.get('vehicle')!r}, not {vehicle}")
-    scenarios = payload.get("scenarios")
-    if not isinstance(scenarios, dict) or "nominal" not in scenarios:
-        raise GainBookError(f"{path}: has no nominal scenario")
-    return {
-        scenario_id: _local_observer(model, vehicle, scenario_id, entry, path)
-        for scenario_id, entry in scenarios.items()
-    }
-
-
-def scenario_network(record: dict[str, Any]) -> Network:
-    """The network of a ``design.json`` scenario record."""
-    return Network(tuple(record["vehicles"]), tuple(tuple(link) for link in record["links"]))

@@ -14,11 +14,21 @@ matplotlib.use("Agg")  # files only: no display on our machines
 import matplotlib.pyplot as plt
 import numpy as np
 
-__all__ = ["MsePanel", "legend_below", "plot_mse", "running_mean", "vehicle_colour"]
+__all__ = ["LEGEND_VEHICLES", "MsePanel", "legend_below", "plot_mse", "running_mean", "vehicle_colour"]
 
 _ROWS = ((0, "position MSE [m²]"), (3, "MSE, all states"))
 #: Seconds of the running mean drawn over each MSE curve: one run's squared error is too noisy to read.
 SMOOTHING = 2.0
+
+
+#: Up to this many vehicles each has its own legend entry and its unsmoothed curve.
+LEGEND_VEHICLES = 10
+
+
+def _curve_label(vehicles: Sequence[int], slot: int, many: bool) -> str:
+    if not many:
+        return f"vehicle {vehicles[slot]}"
+    return f"vehicles {vehicles[0]}-{vehicles[-1]}, one curve each" if slot == 0 else "_nolegend_"
 
 
 def vehicle_colour(vehicle: int) -> str:
@@ -108,13 +118,16 @@ def plot_mse(panels: Sequence[MsePanel], path: str | Path) -> Path:
         for row, (kind, label) in enumerate(_ROWS):
             axis = axes[row, column]
             window = max(1, round(SMOOTHING / panel.T))
+            many = len(panel.vehicles) > LEGEND_VEHICLES  # then one legend entry for them all
             curves = [
-                (panel.mse[:, slot, kind], vehicle_colour(v), f"vehicle {v}")
+                (panel.mse[:, slot, kind], vehicle_colour(v), _curve_label(panel.vehicles, slot, many))
                 for slot, v in enumerate(panel.vehicles)
             ]
             for values, colour, name in [*curves, (panel.kalman[:, kind], "black", "centralized KF")]:
-                axis.semilogy(t, values, color=colour, alpha=0.25, linewidth=0.6)
-                axis.semilogy(t, running_mean(values, window), color=colour, linewidth=1.6, label=name)
+                if not many or colour == "black":  # 32 noisy curves would hide each other
+                    axis.semilogy(t, values, color=colour, alpha=0.25, linewidth=0.6)
+                width = 0.8 if many and colour != "black" else 1.6
+                axis.semilogy(t, running_mean(values, window), color=colour, linewidth=width, label=name)
             for first, last, text in panel.spans:
                 axis.axvspan(first * panel.T, last * panel.T, color="tab:red", alpha=0.08, label=text)
             for step, text in panel.events:
