@@ -234,10 +234,12 @@ def test_a_double_failure_is_designed_on_demand(fast_config_path, fast_gain_book
 def test_the_shipped_scenarios_load():
     # The paper's platoon on three hosts: the same vehicles and links, and hosts for host events.
     config = load_config(REPO / "configs" / "paper-3-hosts.toml")
+    long_platoon = load_config(REPO / "configs" / "platoon-32.toml")  # the one scenario of 32 vehicles
     paths = sorted((REPO / "configs" / "scenarios").glob("*.toml"))
-    assert {p.stem for p in paths} >= {"paper-link-1-3", "paper-node-3", "loss-20", "partition-host-c"}
+    shipped = {"paper-link-1-3", "paper-node-3", "loss-20", "partition-host-c", "kill-7"}
+    assert {p.stem for p in paths} >= shipped
     for path in paths:
-        assert load_scenario(path, config)
+        assert load_scenario(path, long_platoon if path.stem == "kill-7" else config)
 
 
 @pytest.mark.slow
