@@ -418,10 +418,13 @@ def test_delayed_links_in_real_time_are_counted_late_per_link_and_the_error_stay
     assert deployed < 1.5 * reference.mse()[10:, :, 0].mean()
 
 
-def _impostor(router_file, secrets, endpoint: str, flood_at: str, keys: Keys, stop, most: int) -> Counter:
+def _impostor(
+    router_file, secrets, endpoint: str, flood_at: str, keys: Keys, stop, most: int, reachable_within: float
+) -> Counter:
     """A router at ``endpoint`` with ``router_file``'s certificate and the run's router password,
     dialing ``flood_at``; a client of it floods plant/meas/1 with next-step measurements until
-    ``stop()`` or ``most`` were sent. Returns what it sent, per key."""
+    ``stop()`` or ``most`` were sent, once the run's subscribers are reachable through it or
+    ``reachable_within`` seconds have passed. Returns what it sent, per key."""
     credentials = json.loads(router_file.read_text())
     credentials["transport"]["auth"] = json.loads((secrets / "router.json5").read_text())["transport"]["auth"]
     credentials["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(secrets / "users.txt")
@@ -439,6 +442,11 @@ def _impostor(router_file, secrets, endpoint: str, flood_at: str, keys: Keys, st
         with zenoh.open(config) as session:
             plant = PlantStep(session, keys)
             publisher = session.declare_publisher(keys.meas(1))
+            # A publisher drops what it sends before it knows of a subscriber: a fresh root's slower
+            # run had not linked the impostor into the mesh during a 40-message flood.
+            reachable_by = time.monotonic() + reachable_within
+            while not (stop() or publisher.matching_status.matching) and time.monotonic() < reachable_by:
+                time.sleep(0.01)
             while not stop() and sent[keys.meas(1)] < most:
                 for k in (plant.k + 1, plant.k + 2):
                     publisher.put(encode(Measurement(k, 0.1 * k, 99.0)))
@@ -469,13 +477,14 @@ def test_a_router_without_the_runs_certificate_is_refused_by_the_mesh(certificat
         mesh_a = run["hosts"]["a"]["routers"]
         endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         # Let in, forged measurements of the coming steps stall the run's steps (each waits out its
-        # timeout): a short flood shows they get in; refused, the flood lasts the whole run.
-        most = 40 if certificate == "the run's" else 10**9
+        # timeout): a short flood, once the mesh has linked the impostor, shows they get in;
+        # refused, the flood lasts from the start to the run's end.
+        most, reachable_within = (40, 20.0) if certificate == "the run's" else (10**9, 0.0)
 
         def ended() -> bool:
             return up.poll() is not None
 
-        sent = _impostor(router_file, secrets, endpoint, mesh_a, Keys("fast"), ended, most)
+        sent = _impostor(router_file, secrets, endpoint, mesh_a, Keys("fast"), ended, most, reachable_within)
         _, stderr = up.communicate(timeout=300)
     assert up.returncode == 0, stderr
     assert sum(sent.values()) >= 40, sent
