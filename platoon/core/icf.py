@@ -28,6 +28,7 @@ Everything here is pure numpy: arrays in, arrays out.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -76,7 +77,7 @@ class ConsensusFilter:
         if self.rounds < 1:
             raise ValueError(f"rounds must be at least 1, got {self.rounds}")
 
-    @property
+    @cached_property  # used at every sample
     def consensus(self) -> np.ndarray:
         """(n, n) matrix ``I - epsilon L`` of one round: ``V^k = consensus @ V^{k-1}`` over nodes."""
         adjacency = (self.network.W > 0) & ~np.eye(self.network.n, dtype=bool)
