@@ -25,6 +25,7 @@ from platoon.core.plant import Plant
 from platoon.deploy.layout import measured_vehicles, sensor_roles
 from platoon.deploy.process_args import (
     exit_with,
+    freeze_startup_heap,
     load_process_config,
     plant_arguments,
     plant_run,
@@ -142,6 +143,7 @@ def main(
         estimates = EstimateWatch(node, watch)
         if pace == "lockstep":  # in real time the clock paces the steps: 32 estimates a step unread
             node.subscribe(keys.all_estimates, estimates)
+        freeze_startup_heap()
         node.announce([*(keys.meas(v) for v in vehicles if v in measured), keys.truth, keys.stop, keys.fault])
         startup_ends = time.monotonic() + config.deployment.startup_timeout
         while not (stop.is_set() or watch.wait_for(expected, 0.1)):

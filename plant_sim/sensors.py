@@ -30,6 +30,7 @@ from platoon.core.plant import Plant
 from platoon.deploy.layout import sensor_roles
 from platoon.deploy.process_args import (
     exit_with,
+    freeze_startup_heap,
     load_process_config,
     plant_arguments,
     plant_run,
@@ -106,6 +107,7 @@ def main(
         watch = LivelinessWatch(node.session, keys)
         node.subscribe(keys.truth, on_plant)
         node.subscribe(keys.stop, on_plant)
+        freeze_startup_heap()
         node.announce(keys.meas(vehicle) for vehicle in vehicles)
         plant, k = Plant(config, seed), 0
         while not stop.is_set() and k < steps:

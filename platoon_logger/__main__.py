@@ -26,7 +26,13 @@ from pathlib import Path
 
 from platoon import versions
 from platoon.core.config import Config
-from platoon.deploy.process_args import exit_with, load_process_config, process_parser, setup_logging
+from platoon.deploy.process_args import (
+    exit_with,
+    freeze_startup_heap,
+    load_process_config,
+    process_parser,
+    setup_logging,
+)
 from platoon.deploy.transport import (
     NO_FILES,
     LivelinessWatch,
@@ -104,6 +110,7 @@ def main(
             node.subscribe(keys.everything, record)
             node.serve_recorded(recorded_counters.__contains__)
             watch, hosts = LivelinessWatch(node.session, keys), HostWatch(config)
+            freeze_startup_heap()
             node.announce()
             _lower_this_threads_priority()  # after Zenoh's threads started: they keep theirs
             last_message, step = time.monotonic(), 0

@@ -18,6 +18,7 @@ from platoon.core.gainfile import load_vehicle_gains
 from platoon.core.plant import planned_formation
 from platoon.deploy.process_args import (
     exit_with,
+    freeze_startup_heap,
     load_process_config,
     parse_loss,
     process_parser,
@@ -59,6 +60,7 @@ def main(
         agent = VehicleAgent(node, config, book, prior, watch, wait, gaps=pace == "lockstep")
         for key in (keys.meas(vehicle), keys.links_to(vehicle), keys.stop, keys.all_topology, keys.fault):
             node.subscribe(key, agent.on_message)
+        freeze_startup_heap()
         links = (keys.link(vehicle, dst) for dst in config.network.out_neighbors(vehicle))
         node.announce([*links, keys.est(vehicle), keys.topology(vehicle)])
         agent.run(stop)

@@ -8,6 +8,7 @@ line on stderr and exit status 2 instead of a traceback.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import sys
@@ -23,6 +24,7 @@ __all__ = [
     "LOG_LEVELS",
     "PACES",
     "exit_with",
+    "freeze_startup_heap",
     "load_process_config",
     "parse_loss",
     "plant_arguments",
@@ -159,3 +161,18 @@ def exit_with(role: str, main: Callable[[], int]) -> None:
         print(f"{role}: error: {error}", file=sys.stderr)
         status = 1
     sys.exit(status)
+
+
+def freeze_startup_heap() -> None:
+    """Exempt what the process built to start (modules, config, gain book) from garbage collection.
+
+    Call once, when the process is set up and about to go live. Those objects
+    live as long as the process, yet each full collection walks all of them:
+    25-30 ms of CPU in a vehicle (40,000 objects, most of them networkx's and
+    numpy's functions). All vehicles allocate alike, so they ran that collection
+    at the same sample (a kill's switch tipped it), and 31 of them on two cores
+    stalled a 32-vehicle platoon for a second. Frozen, a collection walks only
+    what was allocated since.
+    """
+    gc.collect()  # garbage of the start-up is freed, not frozen
+    gc.freeze()
