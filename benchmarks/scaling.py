@@ -1,7 +1,8 @@
 """Scaling with the platoon's size: the gain book, accuracy beside the peer, the deployed platoon.
 
-    python benchmarks/scaling.py [--sizes 4 8 16 32] [--minutes 10] [--lockstep-steps 1000]
-                                 [--book full|quick] [--ccl-limit 16] [--ccl-timeout 600] [--out FILE]
+    python benchmarks/scaling.py [--sizes 4 8 16 32] [--minutes 10] [--kill-steps 600]
+                                 [--lockstep-steps 1000] [--book full|quick] [--ccl-limit 16]
+                                 [--ccl-timeout 600] [--out FILE]
 
 Every size ``n`` runs on the network ``platoon network design --vehicles n --kappa 2`` makes
 (2-node and 2-link connected, two in-links a vehicle) with the default design (h2, per-target
@@ -22,6 +23,10 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
   CPU per step by role (from ``/proc``, between the first and the last step), peak resident
   memory per vehicle process, start-up (from ``platoon up`` to the first measurement in the
   log) and messages the logger lost (every key's count against what the run sent).
+- **a kill** in real time: ``--kill-steps`` at 10 Hz with vehicle 1's process SIGKILLed half way
+  (as ``configs/scenarios/kill-7.toml`` does to a 32-vehicle platoon): the worst latency of the
+  ten steps after it, how many of them missed the deadline, the switches (one a survivor is
+  right: to the book's ``node-1``) and the in-links the vehicles declared down (none is right).
 
 Prints a table and writes JSON (``benchmarks/results/scaling.json``). Linux only (``/proc``).
 """
@@ -55,6 +60,8 @@ from tests.conftest import write_toml  # noqa: E402
 BOOKS = REPO / "build" / "benchmarks" / "scaling"
 #: Samples the ICF's consensus rate is tuned on, and the first one counted.
 ICF_STEPS, ICF_STEADY = 3000, 500
+#: The vehicle the kill run kills (the quick book has its gains too), and the steps watched after.
+KILLED, AFTER_KILL = 1, 10
 _TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
@@ -170,19 +177,28 @@ class ProcessSampler(threading.Thread):
         return {role: last[role] - first[role] for role in last if role in first}
 
 
-def run_platoon(config_path: Path, gains: Path, steps: int, pace: str) -> dict:
-    """One ``platoon up``: speed, latency, CPU and memory by role, start-up, and what the log lost."""
+def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: int | None = None) -> dict:
+    """One ``platoon up``: speed, latency, CPU and memory by role, start-up, and what the log lost.
+
+    With ``kill_at``, vehicle :data:`KILLED` is killed at that step, and the row has a ``kill``
+    entry: what the survivors went through in the :data:`AFTER_KILL` steps after it.
+    """
     config = load_config(config_path)
-    out = BOOKS / f"{config_path.stem}-{pace}"
+    out = BOOKS / f"{config_path.stem}-{pace}{'' if kill_at is None else '-kill'}"
+    command = up_command(config_path, gains, out, steps, pace)
+    if kill_at is not None:
+        scenario = write_toml(
+            BOOKS / f"kill-{KILLED}-at-{kill_at}.toml",
+            {"event": [{"step": kill_at, "action": "kill", "vehicle": KILLED}]},
+        )
+        command += ["--scenario", str(scenario)]
     sampler = ProcessSampler(out)
     if (out / "processes.json").exists():
         (out / "processes.json").unlink()  # the last run's
     launched = time.time_ns()
     sampler.start()
     try:
-        subprocess.run(
-            up_command(config_path, gains, out, steps, pace), check=True, capture_output=True, cwd=REPO
-        )
+        subprocess.run(command, check=True, capture_output=True, cwd=REPO)
     finally:
         sampler.done.set()
         sampler.join()
@@ -200,7 +216,7 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str) -> dict:
     summary = json.loads((out / "summary.json").read_text())["scenarios"][0]["deployment"]
     expected = expected_counts(config, steps, Keys(config.name))
     lost = sum(max(count - summary["messages"].get(key, 0), 0) for key, count in expected.items())
-    return {
+    row = {
         "steps": len(done),
         "steps_per_s": (len(done) - 1) / ((first_measurement[done[-1]] - start_ns) / 1e9),
         "latency_p50_ms": latency[len(latency) // 2],
@@ -211,10 +227,30 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str) -> dict:
         "startup_s": (first_measurement[done[0]] - launched) / 1e9,
         "logger_lost": lost,
     }
+    if kill_at is None:
+        return row
+    after = [
+        (last_estimate[k] - first_measurement[k]) / 1e6 for k in done if kill_at < k <= kill_at + AFTER_KILL
+    ]
+    row["kill"] = {
+        "vehicle": KILLED,
+        "step": kill_at,
+        "worst_ms_after": max(after),
+        "late_steps_after": sum(ms > 1000 * config.deployment.deadline for ms in after),
+        "switches": sum(event["reason"] != "announce" for event in summary["events"]),
+        "links_down": len({tuple(link) for event in summary["events"] for link in event["down"]}),
+    }
+    return row
 
 
 def measure(
-    n: int, book: str, lockstep_steps: int, minutes: float, ccl_limit: int, ccl_timeout: float
+    n: int,
+    book: str,
+    lockstep_steps: int,
+    minutes: float,
+    kill_steps: int,
+    ccl_limit: int,
+    ccl_timeout: float,
 ) -> dict:
     config_path = make_config(n, book)
     config = load_config(config_path)
@@ -227,6 +263,7 @@ def measure(
     row["realtime"] = run_platoon(
         config_path, gains, max(int(minutes * 60 / config.platoon.T), 2), "realtime"
     )
+    row["kill"] = run_platoon(config_path, gains, kill_steps, "realtime", kill_at=kill_steps // 2)["kill"]
     return row
 
 
@@ -235,10 +272,16 @@ def _print(rows: list[dict]) -> None:
         f"{'n':>3} {'book':>8} {'MB':>5} | {'h2':>6} {'ICF':>6} {'CCL':>6} {'limit':>6} | "
         f"{'lock/s':>6} {'RT us':>5} {'trips':>5} | "
         f"{'missed':>6} {'p50':>6} {'p99':>6} {'start':>5} {'lost':>4} "
-        f"| CPU ms/step: vehicle plant router logger all | vehicle MB"
+        f"| CPU ms/step: vehicle plant router logger all | vehicle MB | kill: worst late switches down"
     )
     for row in rows:
-        book, acc, lock, real = row["book"], row["accuracy"], row["lockstep"], row["realtime"]
+        book, acc, lock, real, kill = (
+            row["book"],
+            row["accuracy"],
+            row["lockstep"],
+            row["realtime"],
+            row["kill"],
+        )
         ccl = f"{acc['ccl']:6.2f}" if "ccl" in acc else "     -"
         trips = 1e6 / lock["steps_per_s"] / row["round_trip_us"]
         cpu = real["cpu_ms_per_step"]
@@ -249,14 +292,15 @@ def _print(rows: list[dict]) -> None:
             f"{real['latency_p50_ms']:6.1f} {real['latency_p99_ms']:6.1f} {real['startup_s']:5.1f} "
             f"{real['logger_lost']:4d} | {cpu['vehicle']:7.2f} {cpu.get('plant', 0):5.2f} "
             f"{cpu.get('router', 0):6.2f} {cpu.get('logger', 0):6.2f} {cpu['all']:5.1f} | "
-            f"{real['vehicle_peak_mb']:5.0f}"
+            f"{real['vehicle_peak_mb']:5.0f} | {kill['worst_ms_after']:5.0f} {kill['late_steps_after']:4d} "
+            f"{kill['switches']:8d} {kill['links_down']:4d}"
         )
 
 
-def main(sizes, book, lockstep_steps, minutes, ccl_limit, ccl_timeout, out: Path) -> dict:
-    results = {"sizes": sizes, "minutes": minutes, "rows": []}
+def main(sizes, book, lockstep_steps, minutes, kill_steps, ccl_limit, ccl_timeout, out: Path) -> dict:
+    results = {"sizes": sizes, "minutes": minutes, "kill_steps": kill_steps, "rows": []}
     for n in sizes:
-        results["rows"].append(measure(n, book, lockstep_steps, minutes, ccl_limit, ccl_timeout))
+        results["rows"].append(measure(n, book, lockstep_steps, minutes, kill_steps, ccl_limit, ccl_timeout))
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(results, indent=2) + "\n")  # after every size: a long one may be cut short
         _print(results["rows"][-1:])
@@ -272,6 +316,7 @@ if __name__ == "__main__":
     parser.add_argument("--book", choices=("full", "quick"), default="full")
     parser.add_argument("--lockstep-steps", type=int, default=1000)
     parser.add_argument("--minutes", type=float, default=10.0, help="of the real-time run of every size")
+    parser.add_argument("--kill-steps", type=int, default=600, help="of the real-time run with a kill")
     parser.add_argument("--ccl-limit", type=int, default=16, help="largest n CCL is designed at")
     parser.add_argument("--ccl-timeout", type=float, default=600.0, help="seconds a CCL design may take")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "scaling.json")
@@ -281,6 +326,7 @@ if __name__ == "__main__":
         arguments.book,
         arguments.lockstep_steps,
         arguments.minutes,
+        arguments.kill_steps,
         arguments.ccl_limit,
         arguments.ccl_timeout,
         arguments.out,
