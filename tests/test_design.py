@@ -15,7 +15,14 @@ from hypothesis import strategies as st
 from platoon.core.ccl import design_ccl, design_ccl_per_target
 from platoon.core.config import load_config
 from platoon.core.estimation import RHO_TOLERANCE, ErrorModel, FixedModeError
-from platoon.core.gainbook import GainBookError, gain_file, is_current, load_vehicle_gains, read_design
+from platoon.core.gainbook import (
+    GAINS_FORMAT,
+    GainBookError,
+    gain_file,
+    is_current,
+    load_vehicle_gains,
+    read_design,
+)
 from platoon.core.graph import Network, failure_scenarios
 from platoon.core.h2 import design_h2
 from platoon.core.model import VehicleModel
@@ -57,7 +64,7 @@ def test_rho_recomputed_from_the_vehicle_files_alone(book, request):
             payload = msgpack.unpackb(gain_file(directory, vehicle).read_bytes())
             entry = payload["scenarios"][record["id"]]
             assert entry["vehicles"] == vehicles
-            blocks.append(np.array(entry["K"]))
+            blocks.append(np.frombuffer(entry["K"], dtype="<f8").reshape(N, N))
             D = np.zeros((N, N))
             for sender, weights in zip(entry["in_neighbors"], entry["weights"], strict=True):
                 j = vehicles.index(sender)
@@ -75,9 +82,8 @@ def test_a_vehicle_file_holds_only_its_own_blocks(fast_gain_book):
     assert "node-3" not in payload["scenarios"]  # vehicle 3 is gone in that scenario
     nominal = payload["scenarios"]["nominal"]
     assert nominal["in_neighbors"] == [1, 2, 3, 4]
-    assert np.array(nominal["K"]).shape == (12, 12)
     # K_3 acts only on the positions of its in-neighbours.
-    K = np.array(nominal["K"])
+    K = np.frombuffer(nominal["K"], dtype="<f8").reshape(12, 12)
     assert np.count_nonzero(K[:, [1, 2, 4, 5, 7, 8, 10, 11]]) == 0
 
 
@@ -86,17 +92,45 @@ def test_design_json_is_current_and_stale_books_are_detected(fast_config, fast_g
     assert not is_current(fast_config, tmp_path)
     design = json.loads((fast_gain_book / "design.json").read_text())
     assert design["fingerprint"] == fast_config.design_fingerprint()
+    # A book in an older format of the vehicle files (format 2 wrote no gains_format) is stale.
+    old = tmp_path / "old"
+    old.mkdir()
+    for vehicle in fast_config.network.vehicles:
+        gain_file(old, vehicle).write_bytes(gain_file(fast_gain_book, vehicle).read_bytes())
+    del design["gains_format"]
+    (old / "design.json").write_text(json.dumps(design))
+    assert not is_current(fast_config, old)
 
 
 def test_corrupt_gain_files_are_refused(tmp_path):
     gain_file(tmp_path, 1).write_bytes(b"\xc1 not msgpack")
     with pytest.raises(GainBookError, match="unreadable gain file"):
         load_vehicle_gains(tmp_path, 1, MODEL)
-    gain_file(tmp_path, 2).write_bytes(msgpack.packb({"format": "platoon-gains/2", "vehicle": 1}))
+    gain_file(tmp_path, 2).write_bytes(msgpack.packb({"format": GAINS_FORMAT, "vehicle": 1}))
     with pytest.raises(GainBookError, match="holds vehicle 1, not 2"):
         load_vehicle_gains(tmp_path, 2, MODEL)
     with pytest.raises(GainBookError, match="no gain file for vehicle 3"):
         load_vehicle_gains(tmp_path, 3, MODEL)
+    gain_file(tmp_path, 4).write_bytes(msgpack.packb({"format": "platoon-gains/2", "vehicle": 4}))
+    with pytest.raises(GainBookError, match="not a platoon-gains/3 file"):
+        load_vehicle_gains(tmp_path, 4, MODEL)
+
+
+@pytest.mark.parametrize(
+    ("K", "problem"),
+    [
+        (np.eye(6).tolist(), "a bytes-like object is required"),  # format 2's lists of floats
+        (np.eye(6).tobytes()[:-3], "buffer size must be a multiple of element size"),
+        (np.eye(3).tobytes(), "K holds 9 numbers, not 6 x 6"),
+    ],
+    ids=["lists", "torn bytes", "wrong size"],
+)
+def test_a_malformed_gain_block_is_refused(K, problem, tmp_path):
+    entry = {"vehicles": [1, 2], "in_neighbors": [1, 2], "weights": [0.5, 0.5], "K": K}
+    payload = {"format": GAINS_FORMAT, "vehicle": 1, "scenarios": {"nominal": entry}}
+    gain_file(tmp_path, 1).write_bytes(msgpack.packb(payload))
+    with pytest.raises(GainBookError, match=f"scenario 'nominal' is malformed.*{problem}"):
+        load_vehicle_gains(tmp_path, 1, MODEL)
 
 
 def test_a_directed_path_has_fixed_modes_at_one():

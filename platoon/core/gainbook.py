@@ -9,17 +9,20 @@
   ``trace_P`` (``tr(P)``), ``mse_ratio``
   (predicted p/v/a MSE over the centralized filter's) and ``limit_ratio`` (over
   the information limit of one exchange per sample), design iterations and
-  seconds, connectivity, and the config fingerprint;
+  seconds, connectivity, the config fingerprint and the vehicle files' format;
 - ``vehicle-<i>.msgpack``: ONLY vehicle ``i``'s part, what its agent loads::
 
-      {"format": "platoon-gains/2", "vehicle": i, "fingerprint": "...",
+      {"format": "platoon-gains/3", "vehicle": i, "fingerprint": "...",
        "scenarios": {ID: {"vehicles": [...state order...],
                           "in_neighbors": [...self included, summation order...],
-                          "weights": [[...]], "K": [[...]]}}}
+                          "weights": [[...]], "K": b"..."}}}
 
   ``weights`` has a row per in-neighbour and a column per vehicle of the
   estimate; ``K`` is the ``3n' x 3n'`` block ``K_i`` of the scenario's ``n'``
-  vehicles. A vehicle's file has no entry for the scenario in which it has failed.
+  vehicles, as the bytes of its little-endian float64 entries, row by row: read
+  as lists of floats, a 32-vehicle book (96 scenarios of 96 x 96) took a vehicle
+  from 52 to 99 MB at its peak; as bytes, to 65 MB. A vehicle's file has no
+  entry for the scenario in which it has failed.
 
 Scenario ids are ``nominal``, ``link-<src>-<dst>`` and ``node-<id>``.
 """
@@ -253,7 +256,7 @@ def write_gain_book(
                     "vehicles": list(network.vehicles),
                     "in_neighbors": list(network.in_neighbors(vehicle)),
                     "weights": done.local_weights(vehicle).tolist(),
-                    "K": done.gains[network.slot(vehicle)].tolist(),
+                    "K": done.gains[network.slot(vehicle)].astype("<f8").tobytes(),
                 }
         payload = {
             "format": GAINS_FORMAT,
@@ -266,6 +269,7 @@ def write_gain_book(
         "format": DESIGN_FORMAT,
         "config": config.name,
         "fingerprint": fingerprint,
+        "gains_format": GAINS_FORMAT,
         "scenarios": [done.record for done in ordered],
     }
     (directory / DESIGN_FILE).write_text(json.dumps(design, indent=2) + "\n")

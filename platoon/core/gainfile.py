@@ -33,7 +33,7 @@ __all__ = [
     "scenario_network",
 ]
 
-GAINS_FORMAT = "platoon-gains/2"
+GAINS_FORMAT = "platoon-gains/3"
 DESIGN_FORMAT = "platoon-design/1"
 DESIGN_FILE = "design.json"
 
@@ -62,13 +62,14 @@ def read_design(directory: str | Path) -> dict[str, Any]:
 
 
 def is_current(config: Config, directory: str | Path) -> bool:
-    """True when ``directory`` holds a complete book designed for this config."""
+    """True when ``directory`` holds a complete book designed for this config, in this version's format."""
     try:
         design = read_design(directory)
     except GainBookError:
         return False
     files = all(gain_file(directory, v).is_file() for v in config.network.vehicles)
-    return files and design.get("fingerprint") == config.design_fingerprint()
+    current = design.get("fingerprint") == config.design_fingerprint()
+    return files and current and design.get("gains_format") == GAINS_FORMAT
 
 
 def _local_observer(
@@ -77,7 +78,10 @@ def _local_observer(
     try:
         vehicles = [int(v) for v in entry["vehicles"]]
         in_neighbors = [int(v) for v in entry["in_neighbors"]]
-        K = np.array(entry["K"], dtype=float)
+        K, N = np.frombuffer(entry["K"], dtype="<f8"), 3 * len(vehicles)
+        if K.size != N * N:
+            raise ValueError(f"K holds {K.size} numbers, not {N} x {N}")
+        K = K.reshape(N, N)
         return LocalObserver.build(model, vehicle, vehicles, in_neighbors, entry["weights"], K)
     except (KeyError, TypeError, ValueError) as error:
         raise GainBookError(f"{source}: scenario {scenario_id!r} is malformed ({error})") from None
