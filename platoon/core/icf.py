@@ -84,6 +84,11 @@ class ConsensusFilter:
         L = np.diag(adjacency.sum(axis=1)) - adjacency  # in-degree Laplacian
         return np.eye(self.network.n) - self.epsilon * L
 
+    @cached_property  # used at every sample
+    def Phi(self) -> np.ndarray:
+        """(N, N) transition ``A_g`` of the whole platoon."""
+        return self.model.A_g(self.network.n)
+
     def start(self, x0: np.ndarray, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every node's prior: (n, N) estimates ``x0`` and (n, N, N) information ``P0^{-1}``."""
         n = self.network.n
@@ -110,8 +115,8 @@ class ConsensusFilter:
         V[np.arange(n), own, own] += 1 / self.noise_variance
         for _ in range(self.rounds):  # V^k = V^{k-1} + epsilon sum_j (V^{k-1}_j - V^{k-1}_i)
             V = np.tensordot(self.consensus, V, axes=(1, 0))
-        A = self.model.A_g(n)
-        P_prior = A @ np.linalg.inv(n * V) @ A.T + self.model.process_covariance(n, self.input_variance)
+        P_prior = self.Phi @ np.linalg.inv(n * V) @ self.Phi.T
+        P_prior += self.model.process_covariance(n, self.input_variance)
         # J^-_i = (Phi (J^+_i)^{-1} Phi^T + Q)^{-1} with J^+_i = N_C V^K_i
         return V, np.linalg.inv((P_prior + P_prior.transpose(0, 2, 1)) / 2)
 
@@ -128,7 +133,7 @@ class ConsensusFilter:
         for _ in range(self.rounds):
             v = self.consensus @ v
         x_post = np.einsum("iab,ib->ia", V_inverse, v)  # x^+_i = (V^K_i)^{-1} v^K_i
-        return x_post, x_post @ self.model.A_g(n).T
+        return x_post, x_post @ self.Phi.T
 
     def step(self, x: np.ndarray, J: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One sample of Algorithm 2: (n, N) priors ``x``, (n, N, N) ``J`` and (n,) positions ``z`` in.
