@@ -34,6 +34,7 @@ from platoon.core.config import (
 from platoon.core.errors import PlatoonError
 from platoon.core.estimation import DesignError
 from platoon.core.gainbook import (
+    GAINS_FORMAT,
     GainBookError,
     is_current,
     load_vehicle_gains,
@@ -138,6 +139,12 @@ def ensure_gain_book(
     settings (another method, say): that is how one runs a config with ``h2`` gains.
     """
     if chosen is not None and (chosen / "design.json").is_file():
+        written = read_design(chosen).get("gains_format", "platoon-gains/2")  # format 2 did not say
+        if written != GAINS_FORMAT:
+            raise GainBookError(
+                f"{chosen}: its gain files are {written}, this version reads {GAINS_FORMAT}:"
+                f" design it again (platoon design CONFIG --out {chosen})"
+            )
         if not is_current(config, chosen):
             _say(f"note: {chosen} was designed for other settings than {config.name}'s; using it as it is")
         return chosen

@@ -12,6 +12,7 @@ import scipy.linalg
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from platoon.cli import ensure_gain_book
 from platoon.core.ccl import design_ccl, design_ccl_per_target
 from platoon.core.config import load_config
 from platoon.core.estimation import RHO_TOLERANCE, ErrorModel, FixedModeError
@@ -100,6 +101,9 @@ def test_design_json_is_current_and_stale_books_are_detected(fast_config, fast_g
     del design["gains_format"]
     (old / "design.json").write_text(json.dumps(design))
     assert not is_current(fast_config, old)
+    # Named by the user, it is not overwritten: refused before any vehicle tries to read it.
+    with pytest.raises(GainBookError, match=r"gain files are platoon-gains/2, .* design it again"):
+        ensure_gain_book(fast_config, old, workers=1, progress=None)
 
 
 def test_corrupt_gain_files_are_refused(tmp_path):
