@@ -133,6 +133,27 @@ def test_survivors_that_are_split_keep_the_stopgap_for_good(fast_config, fast_ga
         )
     finally:
         selection.close()
-    stopgap, reason = answers[-1]
+    assert len(answers) == 1  # no design is tried: none can mend a split
+    stopgap, reason = answers[0]
     assert reason is SwitchReason.STOPGAP_NO_GAIN and stopgap.vehicles == (1, 3)
     assert "node-2+node-4" not in book
+
+
+def test_a_stopgap_sums_again_over_an_in_link_that_came_back(fast_config, fast_gain_book):
+    # Every link down splits the platoon; then the links into vehicle 3 work again, the others not.
+    book = load_vehicle_gains(fast_gain_book, 3, fast_config.model)
+    nominal = book["nominal"]
+    links = fast_config.network.links
+    into_3 = [(src, dst) for src, dst in links if dst == 3]
+    selection = GainSelection(fast_config, 3, book)
+    try:
+        alone, reason = selection.select("all-down", frozenset(), frozenset(links), nominal, {3})
+        assert reason is SwitchReason.STOPGAP_NO_GAIN and alone.in_neighbors == (3,)
+        down = frozenset(links) - set(into_3)
+        heard = {3} | {src for src, _ in into_3}
+        back, reason = selection.select("into-3-back", frozenset(), down, alone, heard)
+    finally:
+        selection.close()
+    assert reason is SwitchReason.STOPGAP_NO_GAIN  # the others are still split off
+    assert back.in_neighbors == nominal.in_neighbors
+    np.testing.assert_array_equal(back.K, nominal.K)

@@ -28,6 +28,8 @@ from vehicle_agent.link_health import SWITCH_DELAY
 
 pytestmark = pytest.mark.processes
 
+ALL = (1, 2, 3, 4)  # the vehicles of the fast config
+
 
 def _run(config_path, gains, out, steps, *arguments):
     run_platoon(config_path, out, "--steps", str(steps), "--gains", str(gains), "--run", "f", *arguments)
@@ -149,6 +151,40 @@ def test_a_restored_link_brings_back_the_nominal_gains(fast_config_path, fast_ga
     silence = load_config(fast_config_path).faults.silence_steps
     back = max(e["k"] for e in switches if e["scenario"] == "nominal")
     assert back <= 150 + silence + SWITCH_DELAY + 3
+
+
+def test_every_link_late_for_two_seconds_then_on_time_again(fast_config_path, fast_gain_book, tmp_path):
+    """A radio fade in real time: every link 150 ms late (the deadline is 50 ms) for 20 steps.
+
+    Every receiver declares its in-links down, the platoon splits into vehicles alone on their
+    stopgaps, and once the messages are on time again every in-link comes back and every vehicle
+    returns to the nominal gains, and tracks as designed again.
+    """
+    config = load_config(fast_config_path)
+    fade = [
+        {"step": step, "action": "delay", "link": list(link), "ms": ms}
+        for step, ms in ((100, 150), (120, 0))
+        for link in config.links
+    ]
+    steps = 400
+    traffic, summary = _run(
+        fast_config_path, fast_gain_book, tmp_path / "run", steps,
+        "--pace", "realtime", "--scenario", str(_scenario(tmp_path, *fade)),
+    )  # fmt: skip
+    deployment = summary["scenarios"][0]["deployment"]
+    switches = [e for e in deployment["events"] if e["reason"] != "announce"]
+    alone = {(e["vehicle"], e["scenario"], e["reason"]) for e in switches if e["scenario"] != "nominal"}
+    everything_down = "+".join(f"link-{src}-{dst}" for src, dst in sorted(config.links))
+    assert alone == {(v, everything_down, "old gains over the survivors, no gain exists") for v in ALL}
+    back = [e for e in switches if e["scenario"] == "nominal"]
+    assert sorted(e["vehicle"] for e in back) == list(ALL) and len(switches) == 2 * len(ALL)
+    silence = config.faults.silence_steps
+    assert max(e["k"] for e in back) <= 120 + silence + SWITCH_DELAY + 3
+    last = summary["scenarios"][0]["phases"][-1]
+    assert last["scenario"] == "nominal"
+    predicted = {r["id"]: r["mse_ratio"]["p"] for r in read_design(fast_gain_book)["scenarios"]}["nominal"]
+    assert all(ratio["p"] < 1.5 * predicted for ratio in last["ratio"].values())
+    _survivors_logged_everything(traffic, ALL)
 
 
 def test_twenty_percent_loss_on_every_link(fast_config_path, fast_gain_book, tmp_path):
@@ -295,7 +331,8 @@ def test_a_split_platoon_says_so_and_each_vehicle_keeps_tracking_itself(
         o["returncode"] == 0 for r, o in summary["processes"].items() if r in ("vehicle-2", "vehicle-4")
     )
     log = (tmp_path / "run" / "logs" / "vehicle-2.log").read_text()
-    assert "no gains for node-1+node-3" in log and "the survivors are split" in log
+    assert "switching to node-1+node-3 (old gains over the survivors, no gain exists)" in log
+    assert "the survivors are split" in log and "no gains for" not in log  # no design was tried
     for v in (2, 4):
         vehicles, xhat = traffic.estimates[v][steps]
         assert vehicles == (2, 4)
