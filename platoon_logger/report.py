@@ -27,7 +27,7 @@ from platoon.core.config import Config, dump_toml
 from platoon.core.estimation import CentralizedKalman, mse_by_state
 from platoon.core.model import state_indices
 from platoon.core.plant import planned_formation
-from platoon.core.plots import MsePanel, legend_below, plot_mse, vehicle_colour
+from platoon.core.plots import MsePanel, legend_below, plot_mse, scenario_label, vehicle_colour
 from platoon.core.simulation import PAPER_RHO, SimulationResult, by_state_kind, summarize
 from platoon.deploy.layout import host_plans, sensor_roles
 from platoon.deploy.wire import Keys
@@ -228,8 +228,15 @@ def host_outages(traffic: RunTraffic) -> list[dict[str, Any]]:
 
 
 def switches(traffic: RunTraffic) -> list[tuple[int, str]]:
-    """One (step, scenario) mark per distinct topology switch of a run."""
-    return sorted({(event.k, event.scenario) for event in traffic.events if event.is_switch})
+    """One (step, scenario label) mark per topology switch of a run; vehicles that switch to the
+    same scenario at different steps (a step apart, as they notice) make one mark, the first."""
+    marks: list[tuple[int, str]] = []
+    for k, label in sorted(
+        {(event.k, scenario_label(event.scenario)) for event in traffic.events if event.is_switch}
+    ):
+        if not marks or marks[-1][1] != label:
+            marks.append((k, label))
+    return marks
 
 
 def write_run_outputs(
@@ -259,12 +266,12 @@ def write_run_outputs(
         summary["processes"] = processes
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     result = traffic_result(config, traffic)
+    phases = [
+        scenario_label(phase["scenario"]) + (f" (rho {phase['rho']:.3f})" if phase["rho"] is not None else "")
+        for phase in entry["phases"]
+    ]
     panel = MsePanel(
-        f"{keys.run} ({pace}): "
-        + ", ".join(
-            f"{phase['scenario']}" + (f" (rho {phase['rho']:.3f})" if phase["rho"] is not None else "")
-            for phase in entry["phases"]
-        ),
+        f"{keys.run} ({pace}): " + ", ".join(phases),
         config.platoon.T,
         result.vehicles,
         result.mse(),

@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from platoon.core.plots import MsePanel, plot_mse, running_mean, vehicle_colour
+from platoon.core.plots import (
+    LABEL_FAILURES,
+    MsePanel,
+    plot_mse,
+    running_mean,
+    scenario_label,
+    vehicle_colour,
+)
 from platoon_logger.rerun_view import series_style
 
 
@@ -43,3 +50,19 @@ def test_an_mse_figure_of_two_panels_with_a_switch_is_written(tmp_path):
     panel = MsePanel("nominal", 0.1, (1, 2, 3, 4), mse, mse.mean(axis=1), events=[(150, "node-3")])
     path = plot_mse([panel, panel], tmp_path / "mse.png")
     assert path.read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize(
+    ("scenario", "label"),
+    [
+        ("nominal", "nominal"),
+        ("node-7+link-1-3+link-2-4", "node-7+link-1-3+link-2-4"),
+        (
+            "+".join(f"link-{v}-{v + 1}" for v in range(1, 65)),
+            "link-1-2+... (64 failures)",
+        ),
+    ],
+    ids=["nominal", f"{LABEL_FAILURES} failures", "a fade of 64 links"],
+)
+def test_a_scenario_is_named_in_a_plot_by_its_first_failures_and_their_count(scenario, label):
+    assert scenario_label(scenario) == label

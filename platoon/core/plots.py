@@ -14,7 +14,16 @@ matplotlib.use("Agg")  # files only: no display on our machines
 import matplotlib.pyplot as plt
 import numpy as np
 
-__all__ = ["LEGEND_VEHICLES", "MsePanel", "legend_below", "plot_mse", "running_mean", "vehicle_colour"]
+__all__ = [
+    "LABEL_FAILURES",
+    "LEGEND_VEHICLES",
+    "MsePanel",
+    "legend_below",
+    "plot_mse",
+    "running_mean",
+    "scenario_label",
+    "vehicle_colour",
+]
 
 _ROWS = ((0, "position MSE [m²]"), (3, "MSE, all states"))
 #: Seconds of the running mean drawn over each MSE curve: one run's squared error is too noisy to read.
@@ -23,6 +32,17 @@ SMOOTHING = 2.0
 
 #: Up to this many vehicles each has its own legend entry and its unsmoothed curve.
 LEGEND_VEHICLES = 10
+#: Failures a plot names in a scenario's label; of more, it names the first and counts them all
+#: (a radio fade takes the 64 links of a 32-vehicle platoon down: its id ran over the figure).
+LABEL_FAILURES = 3
+
+
+def scenario_label(scenario: str) -> str:
+    """A scenario id short enough for a plot: itself, or ``link-1-2+... (64 failures)``."""
+    failures = scenario.split("+")
+    if len(failures) <= LABEL_FAILURES:
+        return scenario
+    return f"{failures[0]}+... ({len(failures)} failures)"
 
 
 def _curve_label(vehicles: Sequence[int], slot: int, many: bool) -> str:
