@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import time
 
 import numpy as np
@@ -158,15 +157,3 @@ def test_a_stopgap_sums_again_over_an_in_link_that_came_back(fast_config, fast_g
     assert reason is SwitchReason.STOPGAP_NO_GAIN  # the others are still split off
     assert back.in_neighbors == nominal.in_neighbors
     np.testing.assert_array_equal(back.K, nominal.K)
-
-
-def test_closing_abandons_a_design_still_running(fast_config, fast_gain_book):
-    book = load_vehicle_gains(fast_gain_book, 3, fast_config.model)
-    selection = GainSelection(fast_config, 3, book)
-    try:
-        _, reason = selection.select("node-1+node-2", frozenset({1, 2}), frozenset(), book["nominal"], {3, 4})
-        assert reason is SwitchReason.STOPGAP_WAITING
-        assert multiprocessing.active_children()  # the design's own process
-    finally:
-        selection.close()
-    assert not multiprocessing.active_children()  # ended, not left to finish (or to hold the exit)

@@ -2,9 +2,9 @@
 
 A failure set the book lacks is designed on demand, the same way on every
 survivor (same inputs, same gains), in a process of its own at the lowest CPU
-priority: at 32 vehicles a design holds Python's lock for seconds, and 31
-vehicles designing in a thread beside their steps, on two cores, put the platoon
-seconds behind its clock, which took more links down and asked for more designs. Until
+priority: a design holds Python's lock for seconds at 32 vehicles, and 31
+vehicles designing in their own processes on two cores put the platoon seconds
+behind its clock, which took more links down and asked for more designs. Until
 the design is ready, or for good if no gain exists (a design failed, or the
 survivors are split, which no gain can mend and none is tried for), the vehicle
 runs a stopgap: the book's gains for the dead vehicles (links all up), else the
@@ -19,7 +19,7 @@ import logging
 import multiprocessing
 import os
 from collections.abc import Set
-from multiprocessing.pool import AsyncResult, Pool
+from concurrent.futures import Future, ProcessPoolExecutor
 
 from platoon.core.config import Config
 from platoon.core.graph import Scenario, scenario_id, surviving_network
@@ -63,8 +63,14 @@ class GainSelection:
 
     def __init__(self, config: Config, vehicle: int, book: dict[str, LocalObserver]) -> None:
         self.config, self.vehicle, self.book = config, vehicle, book
-        self._designer: Pool | None = None  # started at the first design: most vehicles never design
-        self._designs: dict[str, AsyncResult] = {}
+        # Started at the first design: a vehicle that never designs has no such process.
+        self._designer = ProcessPoolExecutor(
+            max_workers=1,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=os.nice,
+            initargs=(DESIGN_NICENESS,),
+        )
+        self._designs: dict[str, Future] = {}
         self._no_gain: set[str] = set()  # failed designs, split survivors
 
     def select(
@@ -79,19 +85,18 @@ class GainSelection:
             return self.book[wanted], SwitchReason.BOOK
         if wanted not in self._designs and wanted not in self._no_gain:
             if surviving_network(self.config.network, dead, down).is_strongly_connected():
-                self._designs[wanted] = self._design_process().apply_async(
-                    design_local_observer, (self.config, self.vehicle, dead, down)
+                self._designs[wanted] = self._designer.submit(
+                    design_local_observer, self.config, self.vehicle, dead, down
                 )
             else:
                 self._no_gain.add(wanted)  # the agent reports the split as it switches
         design = self._designs.get(wanted)
-        if design is not None and design.ready() and wanted not in self._no_gain:
-            try:
-                self.book[wanted] = design.get()
+        if design is not None and design.done() and wanted not in self._no_gain:
+            if design.exception() is None:
+                self.book[wanted] = design.result()
                 return self.book[wanted], SwitchReason.DESIGNED
-            except Exception as error:  # whatever the design raised, in its process
-                self._no_gain.add(wanted)
-                log.error("vehicle %d: no gains for %s: %s", self.vehicle, wanted, error)
+            self._no_gain.add(wanted)
+            log.error("vehicle %d: no gains for %s: %s", self.vehicle, wanted, design.exception())
         # From the book, not from ``current``: a stopgap of a stopgap would never sum over a
         # recovered in-link again (32 vehicles that had all lost their in-links stayed alone).
         base = self.book.get(scenario_id(dead, frozenset()), self.book["nominal"])
@@ -102,14 +107,6 @@ class GainSelection:
         waiting = wanted not in self._no_gain
         return stopgap, SwitchReason.STOPGAP_WAITING if waiting else SwitchReason.STOPGAP_NO_GAIN
 
-    def _design_process(self) -> Pool:
-        if self._designer is None:
-            context = multiprocessing.get_context("spawn")
-            self._designer = context.Pool(1, initializer=os.nice, initargs=(DESIGN_NICENESS,))
-        return self._designer
-
     def close(self) -> None:
-        """End the design process; a design still running is abandoned."""
-        if self._designer is not None:
-            self._designer.terminate()
-            self._designer.join()
+        """Stop the designer; a design still running is abandoned."""
+        self._designer.shutdown(wait=False, cancel_futures=True)
