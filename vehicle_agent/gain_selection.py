@@ -2,9 +2,9 @@
 
 A failure set the book lacks is designed on demand, the same way on every
 survivor (same inputs, same gains), in a process of its own at the lowest CPU
-priority: a design holds Python's lock for seconds at 32 vehicles, and 31
-vehicles designing in their own processes on two cores put the platoon seconds
-behind its clock, which took more links down and asked for more designs. Until
+priority: at 32 vehicles a design holds Python's lock for seconds, and 31
+vehicles designing in a thread beside their steps, on two cores, put the platoon
+seconds behind its clock, which took more links down and asked for more designs. Until
 the design is ready, or for good if no gain exists (a design failed, or the
 survivors are split, which no gain can mend and none is tried for), the vehicle
 runs a stopgap: the book's gains for the dead vehicles (links all up), else the
@@ -108,5 +108,6 @@ class GainSelection:
         return stopgap, SwitchReason.STOPGAP_WAITING if waiting else SwitchReason.STOPGAP_NO_GAIN
 
     def close(self) -> None:
-        """Stop the designer; a design still running is abandoned."""
+        """Stop the designer: no new design starts. One still running finishes in its process,
+        and the vehicle's exit waits for it (the executor cannot end it)."""
         self._designer.shutdown(wait=False, cancel_futures=True)
