@@ -1,4 +1,4 @@
-"""Starting ``platoon up`` from a test, and making sure nothing it started outlives the test."""
+"""Starting ``platoon up`` or a lone router from a test; nothing it started outlives the test."""
 
 from __future__ import annotations
 
@@ -14,6 +14,10 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import msgpack
+import zenoh
+
+from platoon.deploy.launcher import free_loopback_port
+from platoon.deploy.transport import SessionFiles, open_session, zenoh_config
 
 
 def _ours(pid: int, marker: str) -> bool:
@@ -58,6 +62,28 @@ def run_platoon(config: Path, out: Path, *arguments: str, timeout: float = 300) 
     with platoon_up(config, out, *arguments) as up:
         _, stderr = up.communicate(timeout=timeout)
     assert up.returncode == 0, stderr
+
+
+@contextmanager
+def loopback_router(credentials: Path | None = None, tls: bool = False) -> Iterator[str]:
+    """A router process on a free loopback port (with its credentials, if any); its endpoint."""
+    endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_loopback_port()}"
+    command = [sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint]
+    if credentials is not None:
+        command += ["--credentials", str(credentials)]
+    router = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "router listening" in router.stderr.readline()
+        yield endpoint
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+
+
+def client_session(endpoint: str, credentials: Path | None = None) -> zenoh.Session:
+    """A plain Zenoh client session at ``endpoint``: a test's own voice on the bus."""
+    config = zenoh_config("client", 500, connect=[endpoint], files=SessionFiles(credentials=credentials))
+    return open_session(config, [endpoint])
 
 
 def wait_for_file(path: Path, launcher: subprocess.Popen, timeout: float) -> dict:

@@ -10,19 +10,24 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
+from collections import defaultdict
 
 import numpy as np
 import pytest
+import zenoh
 
 from platoon.core.config import dump_toml, load_config
 from platoon.core.gainbook import load_vehicle_gains, read_design
+from platoon.core.plant import planned_formation
 from platoon.core.simulation import simulate
 from platoon.deploy.scenario import load_scenario
-from platoon.deploy.wire import Keys
+from platoon.deploy.transport import LivelinessWatch
+from platoon.deploy.wire import Keys, LinkMessage, Measurement, Stop, decode, encode
 from platoon_logger.mcap_log import read_records
 from platoon_logger.traffic import RunTraffic
-from tests.conftest import REPO
-from tests.launch import platoon_up, run_platoon, wait_for_file
+from tests.conftest import REPO, paper_data, write_toml
+from tests.launch import client_session, loopback_router, platoon_up, run_platoon, wait_for_file
 from vehicle_agent.gain_selection import design_local_observer
 from vehicle_agent.link_health import SWITCH_DELAY
 
@@ -245,6 +250,84 @@ def test_a_restarted_vehicle_rejoins(fast_config_path, fast_gain_book, tmp_path)
     vehicles, offline = _offline(config, fast_gain_book, "nominal", steps)
     for v in vehicles:
         assert _final_gap(traffic, v, vehicles, offline, steps) < 0.05
+
+
+def test_a_vehicle_the_others_do_not_know_yet_neither_waits_behind_nor_judges_links(fast_gain_book, tmp_path):
+    """A rejoining vehicle whose first measurements come before the others have seen its token.
+
+    Under load a restarted vehicle's subscriptions can be in force steps before its token reaches
+    the others: the plant, not knowing it, races on in lockstep, and its neighbours send it
+    nothing. Here the test plays the plant and vehicles 1, 2 and 4 on a real router: it sends
+    vehicle 3's measurements of steps ``first..join`` at once and the neighbours' messages only
+    for ``join``. With a step timeout no test waits out, vehicle 3 must not wait on the steps
+    left behind, nor take the silence for links down (it did both: the platoon stood still for
+    20 s, then split).
+    """
+    config_path = write_toml(
+        tmp_path / "open.toml",
+        paper_data(
+            design={"method": "h2"},
+            name="fast",
+            security={"mode": "open"},
+            deployment={"step_timeout": 600.0},
+        ),
+    )
+    config, keys, vehicle = load_config(config_path), Keys("join"), 3
+    first = 287
+    join = first + 3 * config.faults.silence_steps  # silent long enough to take three links down
+    prior = planned_formation(config)
+
+    def position(v: int) -> float:
+        return float(prior[3 * config.network.vehicles.index(v)])
+
+    heard: dict[str, list] = defaultdict(list)
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        heard[key].append(decode(keys, key, sample.payload.to_bytes()))
+
+    def wait_until(done, what: str, timeout: float = 60) -> None:
+        ends = time.monotonic() + timeout
+        while not done():
+            assert agent.poll() is None, f"vehicle {vehicle} ended before {what}"
+            assert time.monotonic() < ends, f"no {what} within {timeout} s"
+            time.sleep(0.01)
+
+    with loopback_router() as endpoint, client_session(endpoint) as session:
+        everything = session.declare_subscriber(keys.everything, on_sample)
+        others = [
+            session.liveliness().declare_token(keys.alive(role))
+            for role in ("plant", "vehicle-1", "vehicle-2", "vehicle-4")
+        ]
+        command = [sys.executable, "-m", "vehicle_agent", "--config", str(config_path), "--run", keys.run]
+        command += ["--id", str(vehicle), "--gains", str(fast_gain_book), "--connect", endpoint]
+        agent = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+        try:
+            assert LivelinessWatch(session, keys).wait_for({f"vehicle-{vehicle}"}, timeout=60)
+            for k in range(first, join + 1):  # the plant that does not know vehicle 3 yet
+                session.put(
+                    keys.meas(vehicle), encode(Measurement(k, k * config.platoon.T, position(vehicle)))
+                )
+            estimated = heard[keys.est(vehicle)]
+            wait_until(lambda: len(estimated) >= join - first, f"estimates of steps {first}..{join - 1}")
+            for j in config.network.in_neighbors(vehicle):  # neighbours that saw its token at step `join`
+                if j != vehicle:
+                    message = LinkMessage(join, j, position(j), prior, config.network.vehicles)
+                    session.put(keys.link(j, vehicle), encode(message))
+            wait_until(lambda: len(estimated) > join - first, f"estimate of step {join}")
+            session.put(keys.stop, encode(Stop(join)))
+            others[0].undeclare()  # the plant has gone: the vehicle ends
+            _, stderr = agent.communicate(timeout=60)
+        finally:
+            if agent.poll() is None:
+                agent.kill()
+                agent.wait()
+        everything.undeclare()
+    assert agent.returncode == 0, stderr
+    assert [e.k for e in estimated] == list(range(first, join + 1))
+    assert heard[keys.topology(vehicle)] == []  # no link announced down, no switch
+    (stats,) = heard[keys.stats(f"vehicle-{vehicle}")]
+    assert stats.counts["rejoined"] == 1 and stats.counts["missed"] == 3 * (join - first)
 
 
 def test_a_double_failure_is_designed_on_demand(fast_config_path, fast_gain_book, tmp_path):

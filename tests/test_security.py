@@ -16,8 +16,6 @@ import subprocess
 import sys
 import time
 from collections import Counter
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -29,7 +27,6 @@ from cryptography import x509
 from cryptography.hazmat.primitives.asymmetric import ec
 
 from platoon.core.config import ConfigError
-from platoon.deploy.launcher import free_loopback_port
 from platoon.deploy.security import (
     SecretsError,
     access_control,
@@ -44,7 +41,6 @@ from platoon.deploy.transport import (
     SessionFiles,
     TransportError,
     check_endpoints,
-    open_session,
     zenoh_config,
 )
 from platoon.deploy.wire import MAX_PAYLOAD, Fault, Keys, LinkMessage, Measurement, Stop, encode
@@ -53,7 +49,7 @@ from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.checks import expected_counts
 from tests.conftest import paper_data, simulated_reference, write_toml
-from tests.launch import PlantStep, platoon_up, rrd_entities, wait_for_file
+from tests.launch import PlantStep, client_session, loopback_router, platoon_up, rrd_entities, wait_for_file
 
 #: The step of the flood's stop messages: not one a real stop of these runs could have.
 FORGED_STOP = 10**6
@@ -181,36 +177,16 @@ def test_a_zenoh_config_file_is_the_base_and_the_platoon_keys_lie_over_it(tmp_pa
 # -- sessions at a real router ----------------------------------------------------------------
 
 
-@contextmanager
-def _router(secrets: Path, tls: bool) -> Iterator[str]:
-    """A router process of the run on a free loopback port, with its credentials; its endpoint."""
-    endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_loopback_port()}"
-    command = [sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint]
-    command += ["--credentials", str(credentials_path(secrets, "router"))]
-    router = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
-    try:
-        assert "router listening" in router.stderr.readline()
-        yield endpoint
-    finally:
-        router.terminate()
-        router.wait(timeout=10)
-
-
-def _client(endpoint: str, credentials: Path | None = None) -> zenoh.Session:
-    config = zenoh_config("client", 500, connect=[endpoint], files=SessionFiles(credentials=credentials))
-    return open_session(config, [endpoint])
-
-
 @pytest.mark.processes
 def test_without_credentials_or_with_a_wrong_password_no_session_opens(fast_config, tmp_path):
     secrets = write_secrets(tmp_path / "secrets", fast_config, "run-a", tls=False)
     forged = tmp_path / "forged.json5"
     forged.write_text(json.dumps({"transport": {"auth": {"usrpwd": {"user": "vehicle-3", "password": "x"}}}}))
-    with _router(secrets, tls=False) as endpoint:
+    with loopback_router(credentials_path(secrets, "router")) as endpoint:
         for credentials in (None, forged):
             with pytest.raises(TransportError, match=r"refused this session's credentials"):
-                _client(endpoint, credentials)
-        with _client(endpoint, credentials_path(secrets, "vehicle-3")):
+                client_session(endpoint, credentials)
+        with client_session(endpoint, credentials_path(secrets, "vehicle-3")):
             pass
 
 
@@ -218,12 +194,12 @@ def test_without_credentials_or_with_a_wrong_password_no_session_opens(fast_conf
 def test_with_tls_plain_tcp_and_another_cas_certificate_are_refused(fast_config, tmp_path):
     secrets = write_secrets(tmp_path / "secrets", fast_config, "run-a", tls=True)
     strangers = write_secrets(tmp_path / "other-ca", fast_config, "run-a", tls=True)
-    with _router(secrets, tls=True) as endpoint:
+    with loopback_router(credentials_path(secrets, "router"), tls=True) as endpoint:
         with pytest.raises(TransportError):
-            _client(endpoint.replace("tls/", "tcp/"), credentials_path(secrets, "vehicle-1"))
+            client_session(endpoint.replace("tls/", "tcp/"), credentials_path(secrets, "vehicle-1"))
         with pytest.raises(TransportError):
-            _client(endpoint, credentials_path(strangers, "vehicle-1"))  # same role, other CA
-        with _client(endpoint, credentials_path(secrets, "vehicle-1")):
+            client_session(endpoint, credentials_path(strangers, "vehicle-1"))  # same role, other CA
+        with client_session(endpoint, credentials_path(secrets, "vehicle-1")):
             pass
 
 
@@ -314,7 +290,7 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
         secrets = Path(started["secrets"]) if mode == "auth" else None
         follower = credentials_path(secrets, "operator") if secrets else None
         attacker = credentials_path(secrets, "vehicle-3") if secrets else None
-        with _client(endpoint, follower) as watching, _client(endpoint, attacker) as flooding:
+        with client_session(endpoint, follower) as watching, client_session(endpoint, attacker) as flooding:
             plant = PlantStep(watching, keys)
             watch = LivelinessWatch(watching, keys)
             assert watch.wait_for({"plant"}, timeout=60)
@@ -394,7 +370,7 @@ def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_
     with platoon_up(fast_config_path, out, *arguments) as up:
         started = wait_for_file(out / "run.json", up, timeout=60)
         keys = Keys(run)
-        with _client(started["endpoint"], credentials_path(started["secrets"], "operator")) as session:
+        with client_session(started["endpoint"], credentials_path(started["secrets"], "operator")) as session:
             plant = PlantStep(session, keys)
             while plant.k < kill_at and up.poll() is None:
                 time.sleep(0.005)
