@@ -15,8 +15,8 @@ router each, in a mesh; the issue's layouts): emulated hosts (network
 namespaces on a bridge) when run as root, else each host's router on loopback;
 the row's name says which. A message between vehicles on two hosts crosses two
 routers, so their step lasts more raw (one-router) round trips.
-Step latency is, per step, the time from the logger receiving the step's first
-measurement to it receiving the last vehicle's estimate of that step. The raw
+Step latency is, per step, the time from the step's first measurement passing the
+router to the last vehicle's estimate of that step passing it (the router's stamps). The raw
 round trip runs on Zenoh's default thread pools; the platoon's clients run
 theirs on one thread (``platoon.deploy.transport.CLIENT_RUNTIME``). ``stolen`` is the
 share of the machine's CPU time the hypervisor gave to others during the runs.
@@ -181,16 +181,20 @@ def cpu_times() -> tuple[int, int]:
 
 
 def step_times(mcap: Path) -> tuple[dict[int, int], dict[int, int]]:
-    """Per step, when the logger received its first measurement and its last estimate (ns since the epoch)."""
+    """Per step, when its first measurement and its last estimate passed the router (ns since the epoch).
+
+    The router's stamps, not the logger's receive times: those wait on the logger's own
+    scheduling, which runs behind the platoon on a busy machine.
+    """
     records, _ = read_records(mcap)
     first_measurement, last_estimate = {}, {}
     for record in records:
         if "/plant/meas/" in record.topic:
             k = msgpack.unpackb(record.data)["k"]
-            first_measurement[k] = min(first_measurement.get(k, record.log_time), record.log_time)
+            first_measurement[k] = min(first_measurement.get(k, record.sent_time), record.sent_time)
         elif "/est/" in record.topic:
             k = msgpack.unpackb(record.data)["k"]
-            last_estimate[k] = max(last_estimate.get(k, 0), record.log_time)
+            last_estimate[k] = max(last_estimate.get(k, 0), record.sent_time)
     return first_measurement, last_estimate
 
 

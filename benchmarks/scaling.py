@@ -19,7 +19,7 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
   Zenoh ping-pong through a router, median of three, measured just before): what carries over
   between machines.
 - **real time** at 10 Hz for ``--minutes``: missed deadlines (neighbour messages a step went
-  ahead without), p50/p99 from a step's first measurement to its last estimate (at the logger),
+  ahead without), p50/p99 from a step's first measurement to its last estimate (as the router stamped them),
   CPU per step by role (from ``/proc``, between the first and the last step), peak resident
   memory per vehicle process, start-up (from ``platoon up`` to the first measurement in the
   log) and messages the logger lost (every key's count against what the run sent).

@@ -102,12 +102,12 @@ def main(
             stats_prefix = keys.stats("")
             recorded_counters: set[str] = set()  # whose counters are in the recorder, for Node.close
 
-            def record(key: str, payload: bytes) -> None:
-                recorder(key, payload)  # first: a process told its counters are in may leave at once
+            def record(sample) -> None:
+                key = recorder(sample)  # first: a process told its counters are in may leave at once
                 if key.startswith(stats_prefix):
                     recorded_counters.add(key[len(stats_prefix) :])
 
-            node.subscribe(keys.everything, record)
+            node.subscribe_samples(keys.everything, record)
             node.serve_recorded(recorded_counters.__contains__)
             watch, hosts = LivelinessWatch(node.session, keys), HostWatch(config)
             freeze_startup_heap()

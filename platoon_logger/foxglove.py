@@ -44,7 +44,7 @@ def export_foxglove(records: list[Record], keys: Keys, path: str | Path) -> tupl
                 channels[record.topic] = writer.register_channel(record.topic, "json", schemas[kind])
             payload = json.dumps(msgpack.unpackb(record.data)).encode()
             writer.add_message(
-                channels[record.topic], record.log_time, payload, record.log_time, sequence=written
+                channels[record.topic], record.log_time, payload, record.sent_time, sequence=written
             )
             written += 1
         writer.finish()

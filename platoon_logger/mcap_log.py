@@ -48,11 +48,22 @@ _FLUSH_EVERY = 20
 
 @dataclass(frozen=True)
 class Record:
-    """One captured message: its key, receive time (ns since the epoch) and payload."""
+    """One captured message: its key, receive time, payload and the time it was sent.
+
+    Times are ns since the epoch. ``publish_time`` is when the first router on
+    its way stamped it (:func:`platoon.deploy.transport.routed_time_ns`), or the
+    receive time for what no router carried (the logger's own marks).
+    """
 
     topic: str
     log_time: int
     data: bytes
+    publish_time: int | None = None  # None: the log time
+
+    @property
+    def sent_time(self) -> int:
+        """``publish_time``, or the log time where there is none."""
+        return self.log_time if self.publish_time is None else self.publish_time
 
 
 class McapLog:
@@ -82,7 +93,9 @@ class McapLog:
         if channel is None:
             channel = self._writer.register_channel(record.topic, MESSAGE_ENCODING, schema_id=0)
             self._channels[record.topic] = channel
-        self._writer.add_message(channel, record.log_time, record.data, record.log_time, sequence=self._count)
+        self._writer.add_message(
+            channel, record.log_time, record.data, record.sent_time, sequence=self._count
+        )
         self._count += 1
         if self._count % _FLUSH_EVERY == 0:
             self._file.flush()
@@ -103,7 +116,9 @@ def read_records(path: str | Path) -> tuple[list[Record], bool]:
     with open(path, "rb") as stream:
         try:
             reader = make_reader(stream)
-            records = [Record(c.topic, m.log_time, m.data) for _, c, m in reader.iter_messages()]
+            records = [
+                Record(c.topic, m.log_time, m.data, m.publish_time) for _, c, m in reader.iter_messages()
+            ]
             return records, False
         except _TORN:
             pass
@@ -111,7 +126,7 @@ def read_records(path: str | Path) -> tuple[list[Record], bool]:
     with open(path, "rb") as stream:
         try:
             for _, channel, message in NonSeekingReader(stream).iter_messages(log_time_order=False):
-                records.append(Record(channel.topic, message.log_time, message.data))
+                records.append(Record(channel.topic, message.log_time, message.data, message.publish_time))
         except _TORN:
             pass  # the torn tail of a killed writer: keep what came before it
     records.sort(key=lambda r: r.log_time)

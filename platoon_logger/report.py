@@ -289,7 +289,7 @@ def write_run_outputs(
 
 
 def step_latencies(keys: Keys, records: list[Record]) -> np.ndarray:
-    """Per step, ms from the logger receiving the true state to it receiving the last estimate."""
+    """Per step, ms from the true state passing the router to the last estimate passing it (their stamps)."""
     truth_at: dict[int, int] = {}
     last_estimate: dict[int, int] = {}
     for record in records:
@@ -301,9 +301,9 @@ def step_latencies(keys: Keys, records: list[Record]) -> np.ndarray:
         except (ValueError, KeyError, TypeError, msgpack.UnpackException):
             continue  # the traffic's own counters say what did not decode
         if is_truth:
-            truth_at.setdefault(k, record.log_time)
+            truth_at.setdefault(k, record.sent_time)
         else:
-            last_estimate[k] = max(last_estimate.get(k, 0), record.log_time)
+            last_estimate[k] = max(last_estimate.get(k, 0), record.sent_time)
     steps = sorted(k for k in last_estimate if k in truth_at)
     return np.array([(last_estimate[k] - truth_at[k]) / 1e6 for k in steps])
 

@@ -96,6 +96,8 @@ def test_mcap_holds_every_message_and_the_links_are_exactly_the_network(lockstep
     assert sent == len(records) - len(stats)  # stats are sent after their own count
     assert all(counts.get("rejected", 0) == 0 and counts.get("missed", 0) == 0 for counts in stats.values())
     assert all(r.topic.startswith("platoon/lock/") for r in records)
+    # Each message carries the time the router stamped it, before the logger had it.
+    assert all(0 < r.log_time - r.publish_time < 10**10 for r in records)
     metadata = read_metadata(lockstep_run / "traffic.mcap")
     assert "[network]" in metadata["config"]["toml"]
     # What ran is recorded with the run: the project's version and those of what it runs on.

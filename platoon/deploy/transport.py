@@ -237,22 +237,41 @@ def open_session(config: zenoh.Config, routers: Sequence[str]) -> zenoh.Session:
 
 
 class Recorder:
-    """Keeps each message received as ``(key, receive time in ns, payload)``; a ``subscribe`` callback.
+    """Keeps each sample received as ``(key, receive time, payload, routed time)``; a subscriber callback.
 
-    For a reader that takes messages in batches (the logger): nothing wakes it
-    per message, which on a busy machine costs more than the message itself.
+    Times are ns since the epoch. The routed time is the Zenoh timestamp the
+    first router on the sample's way gave it (:func:`routed_time_ns`): it does
+    not wait on the recorder's own scheduling, so it times the platoon even when
+    the recorder runs behind. For a reader that takes samples in batches (the
+    logger): nothing wakes it per sample, which on a busy machine costs more
+    than the sample itself.
     """
 
     def __init__(self) -> None:
-        self._samples: deque[tuple[str, int, bytes]] = deque()
+        self._samples: deque[tuple[str, int, bytes, int]] = deque()
 
-    def __call__(self, key: str, payload: bytes) -> None:
-        self._samples.append((key, time.time_ns(), payload))
+    def __call__(self, sample: zenoh.Sample) -> str:
+        """Keep ``sample``; returns its key."""
+        key, received = str(sample.key_expr), time.time_ns()
+        self._samples.append((key, received, sample.payload.to_bytes(), routed_time_ns(sample, received)))
+        return key
 
-    def drain(self) -> list[tuple[str, int, bytes]]:
+    def drain(self) -> list[tuple[str, int, bytes, int]]:
         """Every sample received since the last call, in arrival order."""
         samples = self._samples
         return [samples.popleft() for _ in range(len(samples))]
+
+
+def routed_time_ns(sample: zenoh.Sample, default: int) -> int:
+    """When the first router on ``sample``'s way stamped it (ns since the epoch), else ``default``.
+
+    Routers stamp every sample that lacks a timestamp (Zenoh's ``timestamping``,
+    on by default in routers), from their hybrid logical clock, to microseconds.
+    """
+    stamp = sample.timestamp
+    if stamp is None:
+        return default
+    return round(stamp.get_time().timestamp() * 1e6) * 1000
 
 
 @contextmanager
@@ -399,7 +418,11 @@ class Node:
         def deliver(sample: zenoh.Sample) -> None:
             on_message(str(sample.key_expr), sample.payload.to_bytes())
 
-        self._declared.append(self.session.declare_subscriber(key, deliver))
+        self.subscribe_samples(key, deliver)
+
+    def subscribe_samples(self, key: str, on_sample: Callable[[zenoh.Sample], object]) -> None:
+        """Call ``on_sample(sample)`` for every Zenoh sample on ``key`` (a :class:`Recorder`, say)."""
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
 
     def announce(self, publishes: Iterable[str] = ()) -> None:
         """Declare this role's liveliness token; call it once the subscriptions are in place.
