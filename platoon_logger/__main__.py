@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import logging
 import os
-import sys
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -53,15 +51,12 @@ log = logging.getLogger("platoon")
 
 #: Seconds between two batches of received messages written to the MCAP file.
 BATCH_PERIOD = 0.01
-#: Niceness of the thread that writes the file: it yields the cores to the platoon, whose
-#: steps it would delay otherwise. It needs a few percent of a core; receive times are taken
-#: on Zenoh's callback thread, which keeps its priority.
-WRITER_NICENESS = 5
-
-
-def _lower_this_threads_priority() -> None:
-    if sys.platform == "linux":  # where a thread id names one thread, not the process
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICENESS)
+#: Niceness of the whole logger, set before its session opens so that Zenoh's threads inherit
+#: it: the logger is off the platoon's critical path and takes only the CPU the steps leave.
+#: At 32 vehicles on two cores it uses ~10 ms of CPU a step; at the platoon's priority, neighbour
+#: messages missed their deadline 2.4 times as often (docs/deployment.md). It catches up between
+#: the steps, and what it records keeps the router's stamps (``transport.routed_time_ns``).
+LOGGER_NICENESS = 19
 
 
 def _decoded(keys: Keys, record: Record) -> object:
@@ -83,6 +78,7 @@ def main(
     files: SessionFiles = NO_FILES,
 ) -> int:
     """Record run ``run`` until it stops; returns the exit status."""
+    os.nice(LOGGER_NICENESS)
     keys = Keys(run)
     records: list[Record] = []
     end = RunEnd()
@@ -112,7 +108,6 @@ def main(
             watch, hosts = LivelinessWatch(node.session, keys), HostWatch(config)
             freeze_startup_heap()
             node.announce()
-            _lower_this_threads_priority()  # after Zenoh's threads started: they keep theirs
             last_message, step = time.monotonic(), 0
             while not stop.wait(BATCH_PERIOD):
                 now, alive = time.monotonic(), watch.roles() - {"logger"}
