@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -51,12 +53,17 @@ log = logging.getLogger("platoon")
 
 #: Seconds between two batches of received messages written to the MCAP file.
 BATCH_PERIOD = 0.01
-#: Niceness of the whole logger, set before its session opens so that Zenoh's threads inherit
-#: it: the logger is off the platoon's critical path and takes only the CPU the steps leave.
-#: At 32 vehicles on two cores it uses ~10 ms of CPU a step; at the platoon's priority, neighbour
-#: messages missed their deadline 2.4 times as often (docs/deployment.md). It catches up between
-#: the steps, and what it records keeps the router's stamps (``transport.routed_time_ns``).
-LOGGER_NICENESS = 19
+#: Niceness of the thread that writes the file: it yields the cores to the platoon, whose
+#: steps it would delay otherwise. It needs a few percent of a core. Zenoh's threads keep the
+#: platoon's priority: starved, they miss the session's keep-alives, the router closes the
+#: session after its lease, and what the run sends meanwhile is lost (the whole logger at
+#: niceness 19 lost 0.8 s of a 4-vehicle run and 9 s of a 32-vehicle one under load).
+WRITER_NICENESS = 5
+
+
+def _lower_this_threads_priority() -> None:
+    if sys.platform == "linux":  # where a thread id names one thread, not the process
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICENESS)
 
 
 def _decoded(keys: Keys, record: Record) -> object:
@@ -78,7 +85,6 @@ def main(
     files: SessionFiles = NO_FILES,
 ) -> int:
     """Record run ``run`` until it stops; returns the exit status."""
-    os.nice(LOGGER_NICENESS)
     keys = Keys(run)
     records: list[Record] = []
     end = RunEnd()
@@ -108,6 +114,7 @@ def main(
             watch, hosts = LivelinessWatch(node.session, keys), HostWatch(config)
             freeze_startup_heap()
             node.announce()
+            _lower_this_threads_priority()  # after Zenoh's threads started: they keep theirs
             last_message, step = time.monotonic(), 0
             while not stop.wait(BATCH_PERIOD):
                 now, alive = time.monotonic(), watch.roles() - {"logger"}
