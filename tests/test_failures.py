@@ -25,8 +25,9 @@ from platoon.deploy.scenario import load_scenario
 from platoon.deploy.transport import LivelinessWatch
 from platoon.deploy.wire import Keys, LinkMessage, Measurement, Stop, decode, encode
 from platoon_logger.mcap_log import read_records
+from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
-from tests.conftest import REPO, paper_data, write_toml
+from tests.conftest import REPO, paper_data, simulated_reference, write_toml
 from tests.launch import client_session, loopback_router, platoon_up, run_platoon, wait_for_file
 from vehicle_agent.gain_selection import design_local_observer
 from vehicle_agent.link_health import SWITCH_DELAY
@@ -190,6 +191,35 @@ def test_every_link_late_for_two_seconds_then_on_time_again(fast_config_path, fa
     predicted = {r["id"]: r["mse_ratio"]["p"] for r in read_design(fast_gain_book)["scenarios"]}["nominal"]
     assert all(ratio["p"] < 1.5 * predicted for ratio in last["ratio"].values())
     _survivors_logged_everything(traffic, ALL)
+
+
+def test_every_vehicle_frozen_past_the_lease_comes_back(fast_config_path, fast_gain_book, tmp_path):
+    """A host's vehicles all hang for 1.5 s in real time (SIGSTOP), three times the session lease.
+
+    The router closes their sessions, so on SIGCONT each takes the others for dead and then sees
+    them back; the platoon must return to the nominal gains and track as designed, and the log
+    must hold every message the plant sent meanwhile and every one the vehicles sent.
+    """
+    frozen, thawed, steps = 100, 115, 400
+    events = [
+        {"step": step, "action": action, "vehicle": v}
+        for step, action in ((frozen, "stop"), (thawed, "cont"))
+        for v in ALL
+    ]
+    traffic, summary = _run(
+        fast_config_path, fast_gain_book, tmp_path / "run", steps,
+        "--pace", "realtime", "--scenario", str(_scenario(tmp_path, *events)),
+    )  # fmt: skip
+    keys = Keys("f")
+    assert traffic.topics[keys.truth] == steps + 1
+    assert all(traffic.topics[keys.meas(v)] == steps for v in ALL)
+    _survivors_logged_everything(traffic, ALL)
+    assert summary["scenarios"][0]["phases"][-1]["scenario"] == "nominal"
+    # Long after the thaw the estimates are as good as those of a run that never froze.
+    config, reference = simulated_reference(fast_config_path, fast_gain_book, steps)  # the plant's seed
+    deployed = traffic_result(config, traffic)
+    after = slice(thawed + 100, steps + 1)
+    assert deployed.mse()[after, :, 0].mean() < 1.5 * reference.mse()[after, :, 0].mean()
 
 
 def test_twenty_percent_loss_on_every_link(fast_config_path, fast_gain_book, tmp_path):
