@@ -55,9 +55,10 @@ log = logging.getLogger("platoon")
 BATCH_PERIOD = 0.01
 #: Niceness of the thread that writes the file: it yields the cores to the platoon, whose
 #: steps it would delay otherwise. It needs a few percent of a core. Zenoh's threads keep the
-#: platoon's priority: starved, they miss the session's keep-alives, the router closes the
-#: session after its lease, and what the run sends meanwhile is lost (the whole logger at
-#: niceness 19 lost 0.8 s of a 4-vehicle run and 9 s of a 32-vehicle one under load).
+#: platoon's priority: the whole logger at niceness 19 lost 0.8 s of a 4-vehicle run's traffic
+#: and 9 s of a 32-vehicle one's (after a freeze of every vehicle), none at its own priority in
+#: the same runs; starved Zenoh threads that miss the session's keep-alives, so that the router
+#: closes the session after its lease, would explain it (not confirmed).
 WRITER_NICENESS = 5
 
 
