@@ -77,15 +77,20 @@ def _scenario(tmp_path, *events: dict):
     return path
 
 
+def _unlogged(traffic, vehicle) -> int:
+    """How many of the messages vehicle ``vehicle`` says it sent the log lacks."""
+    v = vehicle
+    logged = sum(
+        count
+        for topic, count in traffic.topics.items()
+        if topic.startswith((f"platoon/f/link/{v}/", f"platoon/f/est/{v}", f"platoon/f/topology/{v}"))
+    )
+    return traffic.stats[f"vehicle-{v}"]["sent"] - logged
+
+
 def _survivors_logged_everything(traffic, survivors):
     for v in survivors:
-        sent = traffic.stats[f"vehicle-{v}"]["sent"]
-        mine = sum(
-            count
-            for topic, count in traffic.topics.items()
-            if topic.startswith((f"platoon/f/link/{v}/", f"platoon/f/est/{v}", f"platoon/f/topology/{v}"))
-        )
-        assert mine == sent, (v, mine, sent)
+        assert _unlogged(traffic, v) == 0, v
 
 
 @pytest.mark.parametrize("kill_at", [51, 68, 121])  # early, mid-transient, steady state
@@ -198,7 +203,8 @@ def test_every_vehicle_frozen_past_the_lease_comes_back(fast_config_path, fast_g
 
     The router closes their sessions, so on SIGCONT each takes the others for dead and then sees
     them back; the platoon must return to the nominal gains and track as designed, and the log
-    must hold every message the plant sent meanwhile and every one the vehicles sent.
+    must hold every message the plant sent meanwhile and all the vehicles sent but what died
+    with their sessions.
     """
     frozen, thawed, steps = 100, 115, 400
     events = [
@@ -213,10 +219,14 @@ def test_every_vehicle_frozen_past_the_lease_comes_back(fast_config_path, fast_g
     keys = Keys("f")
     assert traffic.topics[keys.truth] == steps + 1
     assert all(traffic.topics[keys.meas(v)] == steps for v in ALL)
-    _survivors_logged_everything(traffic, ALL)
+    # What a vehicle put as it froze can die with its session, which the router closes after the
+    # lease: at most one estimate and one step's link messages; everything else is in the log.
+    config = load_config(fast_config_path)
+    for v in ALL:
+        assert 0 <= _unlogged(traffic, v) <= 1 + len(config.network.out_neighbors(v)), v
     assert summary["scenarios"][0]["phases"][-1]["scenario"] == "nominal"
     # Long after the thaw the estimates are as good as those of a run that never froze.
-    config, reference = simulated_reference(fast_config_path, fast_gain_book, steps)  # the plant's seed
+    _, reference = simulated_reference(fast_config_path, fast_gain_book, steps)  # the plant's seed
     deployed = traffic_result(config, traffic)
     after = slice(thawed + 100, steps + 1)
     assert deployed.mse()[after, :, 0].mean() < 1.5 * reference.mse()[after, :, 0].mean()

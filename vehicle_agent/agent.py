@@ -6,8 +6,8 @@ Per sample ``k`` the vehicle
 2. settles the network it runs on (below) and sends ``{k, y^i_k, xhat^i_{k-1}}``
    on each of its out-links;
 3. waits for the same from each in-neighbour (lockstep: up to ``step_timeout``;
-   realtime: up to ``deadline`` after its measurement; never once the next
-   measurement is in), then proceeds with what arrived, counting every miss;
+   realtime: up to ``deadline`` after its measurement), then proceeds with what
+   arrived, counting every miss;
 4. calls :func:`platoon.core.observer.observer_step` and publishes its estimate.
 
 Failures. A vehicle is dead while its liveliness token is absent (a kill is seen
@@ -22,9 +22,10 @@ from the next sample, to the gain book's scenario for the survivors
 (``node-<id>``, ``link-<src>-<dst>``), carrying its estimate over to the new set
 of vehicles. A failure set the book lacks is designed on demand, the same way on
 every vehicle; until then the vehicle runs its old gains restricted to the
-survivors. A rejoining vehicle starts from its neighbours' estimates; until the
-first of them arrives it judges no link (the others may not have seen its
-token yet, so they do not send to it: their silence says nothing of the links).
+survivors. A rejoining vehicle starts from its neighbours' estimates. Until the
+first of them arrives, the others may not have seen its token yet, so they do
+not send to it: it judges no link by their silence, and waits on no step whose
+successor's measurement is in (the platoon went on without it).
 
 Messages it cannot use are counted and logged, never fatal: malformed ones, ones
 from a vehicle that is not a neighbour, steps already done or too far ahead,
@@ -284,10 +285,12 @@ class VehicleAgent:
                 self._send(k, self._running[1])
                 self._deadline = self._deadlines[k] = time.monotonic() + self.wait
             k, y = self._running
-            # Once the next measurement is in, nobody waits for this step any more (in lockstep
-            # the plant went on without its estimate: it gave up on it, or does not know this
-            # vehicle yet, a rejoining one whose first measurements came before its token).
-            late = bool(self._measurements) or time.monotonic() >= self._deadline
+            # A rejoining vehicle that nobody has answered yet may be one the others do not know
+            # yet (its first measurements came before its token): once the next measurement is
+            # in, the platoon went on without it. Any other vehicle waits: after a partition heals
+            # a burst of steps comes at once, and its neighbours' messages for each come too.
+            behind = self._fresh and bool(self._measurements)
+            late = behind or time.monotonic() >= self._deadline
             if not (self.stopped or self._inputs_in(k) or late):
                 return
             self._running = self._deadline = None
