@@ -12,6 +12,9 @@ import subprocess
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,6 +32,7 @@ from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.conftest import REPO, paper_data, simulated_reference, write_toml
 from tests.launch import client_session, loopback_router, platoon_up, run_platoon, wait_for_file
+from vehicle_agent.agent import STEP_WINDOW
 from vehicle_agent.gain_selection import design_local_observer
 from vehicle_agent.link_health import SWITCH_DELAY
 
@@ -292,82 +296,146 @@ def test_a_restarted_vehicle_rejoins(fast_config_path, fast_gain_book, tmp_path)
         assert _final_gap(traffic, v, vehicles, offline, steps) < 0.05
 
 
+class LoneVehicle:
+    """Vehicle 3's real process on a real router, with the test as its plant and its neighbours.
+
+    The run is open (no credentials) and its step timeout is longer than any test waits, so
+    a step that waits for what will not come shows as a test that times out.
+    """
+
+    vehicle = 3
+
+    def __init__(self, gains: Path, tmp_path: Path, run: str) -> None:
+        data = paper_data(
+            design={"method": "h2"},
+            name="fast",
+            security={"mode": "open"},
+            deployment={"step_timeout": 600.0},
+        )
+        self.config_path = write_toml(tmp_path / "open.toml", data)
+        self.config, self.keys, self.gains = load_config(self.config_path), Keys(run), gains
+        self.prior = planned_formation(self.config)
+        self.heard: dict[str, list] = defaultdict(list)  # key -> the messages the vehicle sent on it
+
+    @contextmanager
+    def running(self) -> Iterator[LoneVehicle]:
+        keys = self.keys
+        with loopback_router() as endpoint, client_session(endpoint) as self.session:
+            everything = self.session.declare_subscriber(keys.everything, self._on_sample)
+            roles = ("plant", "vehicle-1", "vehicle-2", "vehicle-4")
+            self._tokens = [self.session.liveliness().declare_token(keys.alive(role)) for role in roles]
+            command = [
+                sys.executable,
+                "-m",
+                "vehicle_agent",
+                "--config",
+                str(self.config_path),
+                "--run",
+                keys.run,
+            ]
+            command += ["--id", str(self.vehicle), "--gains", str(self.gains), "--connect", endpoint]
+            self.process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+            try:
+                assert LivelinessWatch(self.session, keys).wait_for({f"vehicle-{self.vehicle}"}, timeout=60)
+                yield self
+            finally:
+                if self.process.poll() is None:
+                    self.process.kill()
+                    self.process.communicate()
+            everything.undeclare()
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        self.heard[key].append(decode(self.keys, key, sample.payload.to_bytes()))
+
+    def _position(self, v: int) -> float:
+        return float(self.prior[3 * self.config.network.vehicles.index(v)])
+
+    def measure(self, k: int) -> None:
+        """The plant's measurement of step ``k``."""
+        y = self._position(self.vehicle)
+        self.session.put(self.keys.meas(self.vehicle), encode(Measurement(k, k * self.config.platoon.T, y)))
+
+    def neighbours_send(self, k: int) -> None:
+        """Every in-neighbour's message of step ``k``."""
+        for j in self.config.network.in_neighbors(self.vehicle):
+            if j != self.vehicle:
+                message = LinkMessage(k, j, self._position(j), self.prior, self.config.network.vehicles)
+                self.session.put(self.keys.link(j, self.vehicle), encode(message))
+
+    @property
+    def estimated(self) -> list[int]:
+        """The steps of the estimates it published."""
+        return [e.k for e in self.heard[self.keys.est(self.vehicle)]]
+
+    def wait_for_estimates(self, count: int, timeout: float = 60) -> None:
+        ends = time.monotonic() + timeout
+        while len(self.estimated) < count:
+            assert self.process.poll() is None, f"vehicle {self.vehicle} ended at {count} estimates"
+            assert time.monotonic() < ends, (
+                f"{len(self.estimated)} estimates, not {count}, within {timeout} s"
+            )
+            time.sleep(0.01)
+
+    def stop(self, k: int) -> dict[str, int]:
+        """The plant's stop after step ``k``; its counters once it has ended."""
+        self.session.put(self.keys.stop, encode(Stop(k)))
+        self._tokens[0].undeclare()  # the plant has gone: the vehicle ends
+        _, stderr = self.process.communicate(timeout=60)
+        assert self.process.returncode == 0, stderr
+        (stats,) = self.heard[self.keys.stats(f"vehicle-{self.vehicle}")]
+        return stats.counts
+
+
 def test_a_vehicle_the_others_do_not_know_yet_neither_waits_behind_nor_judges_links(fast_gain_book, tmp_path):
     """A rejoining vehicle whose first measurements come before the others have seen its token.
 
     Under load a restarted vehicle's subscriptions can be in force steps before its token reaches
     the others: the plant, not knowing it, races on in lockstep, and its neighbours send it
-    nothing. Here the test plays the plant and vehicles 1, 2 and 4 on a real router: it sends
-    vehicle 3's measurements of steps ``first..join`` at once and the neighbours' messages only
-    for ``join``. With a step timeout no test waits out, vehicle 3 must not wait on the steps
-    left behind, nor take the silence for links down (it did both: the platoon stood still for
-    20 s, then split).
+    nothing. Here the test plays the plant and vehicles 1, 2 and 4: it sends vehicle 3's
+    measurements of steps ``first..join`` at once and the neighbours' messages only for
+    ``join``. Vehicle 3 must not wait on the steps left behind, nor take the silence for links
+    down (it did both: the platoon stood still for 20 s, then split).
     """
-    config_path = write_toml(
-        tmp_path / "open.toml",
-        paper_data(
-            design={"method": "h2"},
-            name="fast",
-            security={"mode": "open"},
-            deployment={"step_timeout": 600.0},
-        ),
-    )
-    config, keys, vehicle = load_config(config_path), Keys("join"), 3
+    lone = LoneVehicle(fast_gain_book, tmp_path, "join")
     first = 287
-    join = first + 3 * config.faults.silence_steps  # silent long enough to take three links down
-    prior = planned_formation(config)
+    join = first + 3 * lone.config.faults.silence_steps  # silent long enough to take three links down
+    with lone.running():
+        for k in range(first, join + 1):  # the plant that does not know vehicle 3 yet
+            lone.measure(k)
+        lone.wait_for_estimates(join - first)
+        lone.neighbours_send(join)  # neighbours that saw its token at step `join`
+        lone.wait_for_estimates(join - first + 1)
+        counts = lone.stop(join)
+    assert lone.estimated == list(range(first, join + 1))
+    assert lone.heard[lone.keys.topology(lone.vehicle)] == []  # no link announced down, no switch
+    assert counts["rejoined"] == 1 and counts["missed"] == 3 * (join - first)
 
-    def position(v: int) -> float:
-        return float(prior[3 * config.network.vehicles.index(v)])
 
-    heard: dict[str, list] = defaultdict(list)
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        heard[key].append(decode(keys, key, sample.payload.to_bytes()))
-
-    def wait_until(done, what: str, timeout: float = 60) -> None:
-        ends = time.monotonic() + timeout
-        while not done():
-            assert agent.poll() is None, f"vehicle {vehicle} ended before {what}"
-            assert time.monotonic() < ends, f"no {what} within {timeout} s"
-            time.sleep(0.01)
-
-    with loopback_router() as endpoint, client_session(endpoint) as session:
-        everything = session.declare_subscriber(keys.everything, on_sample)
-        others = [
-            session.liveliness().declare_token(keys.alive(role))
-            for role in ("plant", "vehicle-1", "vehicle-2", "vehicle-4")
-        ]
-        command = [sys.executable, "-m", "vehicle_agent", "--config", str(config_path), "--run", keys.run]
-        command += ["--id", str(vehicle), "--gains", str(fast_gain_book), "--connect", endpoint]
-        agent = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
-        try:
-            assert LivelinessWatch(session, keys).wait_for({f"vehicle-{vehicle}"}, timeout=60)
-            for k in range(first, join + 1):  # the plant that does not know vehicle 3 yet
-                session.put(
-                    keys.meas(vehicle), encode(Measurement(k, k * config.platoon.T, position(vehicle)))
-                )
-            estimated = heard[keys.est(vehicle)]
-            wait_until(lambda: len(estimated) >= join - first, f"estimates of steps {first}..{join - 1}")
-            for j in config.network.in_neighbors(vehicle):  # neighbours that saw its token at step `join`
-                if j != vehicle:
-                    message = LinkMessage(join, j, position(j), prior, config.network.vehicles)
-                    session.put(keys.link(j, vehicle), encode(message))
-            wait_until(lambda: len(estimated) > join - first, f"estimate of step {join}")
-            session.put(keys.stop, encode(Stop(join)))
-            others[0].undeclare()  # the plant has gone: the vehicle ends
-            _, stderr = agent.communicate(timeout=60)
-        finally:
-            if agent.poll() is None:
-                agent.kill()
-                agent.wait()
-        everything.undeclare()
-    assert agent.returncode == 0, stderr
-    assert [e.k for e in estimated] == list(range(first, join + 1))
-    assert heard[keys.topology(vehicle)] == []  # no link announced down, no switch
-    (stats,) = heard[keys.stats(f"vehicle-{vehicle}")]
-    assert stats.counts["rejoined"] == 1 and stats.counts["missed"] == 3 * (join - first)
+def test_a_vehicle_left_far_behind_rejoins_where_its_measurements_are(fast_gain_book, tmp_path):
+    """A vehicle whose measurements resume more than STEP_WINDOW steps on (a cut held them back and
+    they were lost) rejoins there, as a restarted one would; before, it refused every one of them
+    as too far ahead, for the rest of the run. A lone far-ahead one is still refused."""
+    lone = LoneVehicle(fast_gain_book, tmp_path, "behind")
+    silence = lone.config.faults.silence_steps
+    ahead = 3 + STEP_WINDOW + 100
+    with lone.running():
+        for k in (1, 2, 3):  # running with its neighbours
+            lone.neighbours_send(k)
+            lone.measure(k)
+            lone.wait_for_estimates(k)
+        lone.measure(ahead + 50)  # one message far ahead: refused, no jump
+        for k in range(ahead, ahead + silence):
+            lone.measure(k)
+        rejoin = ahead + silence - 1  # the step the run of far-ahead measurements made it take
+        lone.measure(rejoin + 1)  # unknown to the others, it goes on without them to the next step
+        lone.wait_for_estimates(4)
+        lone.neighbours_send(rejoin + 1)  # (sent earlier, they could beat the measurements: refused)
+        lone.wait_for_estimates(5)
+        counts = lone.stop(rejoin + 1)
+    assert lone.estimated == [1, 2, 3, rejoin, rejoin + 1]
+    assert counts["left behind"] == 1 and counts["rejoined"] == 1
+    assert counts["rejected:ahead"] == 1 + silence - 1  # the lone one, and all of the run but its last
 
 
 def test_a_double_failure_is_designed_on_demand(fast_config_path, fast_gain_book, tmp_path):

@@ -22,7 +22,8 @@ from the next sample, to the gain book's scenario for the survivors
 (``node-<id>``, ``link-<src>-<dst>``), carrying its estimate over to the new set
 of vehicles. A failure set the book lacks is designed on demand, the same way on
 every vehicle; until then the vehicle runs its old gains restricted to the
-survivors. A rejoining vehicle starts from its neighbours' estimates. Until the
+survivors. A rejoining vehicle starts from its neighbours' estimates, and so does
+one left behind (its own measurements far ahead, ``silence_steps`` in a row). Until the
 first of them arrives, the others may not have seen its token yet, so they do
 not send to it: it judges no link by their silence, and waits on no step whose
 successor's measurement is in (the platoon went on without it).
@@ -126,6 +127,7 @@ class VehicleAgent:
         self._delay_line = DelayLine()
         self._faults: list[Fault] = []  # received, not yet in force
         self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
+        self._far_ahead: list[int] = []  # consecutive steps of own measurements far ahead (_left_behind)
         self._placed: set[int] = set()  # vehicles whose states in xhat are a formation guess (see _step)
         self._running: tuple[int, float] | None = None  # (k, y) of the step waiting for its inputs
         self._deadline: float | None = None  # when that step goes ahead with what arrived
@@ -148,6 +150,8 @@ class VehicleAgent:
             case Measurement(k=k, y=y):
                 if self._fresh and self.k == 0 and not self._measurements:
                     self.k = k - 1  # joining a running platoon: its first step is ours
+                elif self._left_behind(k):
+                    self._rejoin_at(k)
                 if k in self._measurements:
                     self.node.reject(key, "duplicate", f"second measurement for step {k}")
                 elif self._in_window(key, k):
@@ -185,6 +189,32 @@ class VehicleAgent:
     def stopped(self) -> bool:
         """The plant said stop and has finished: no single message, from anyone, ends a vehicle's run."""
         return self._stop_heard and "plant" not in self.watch.roles()
+
+    def _left_behind(self, k: int) -> bool:
+        """Count a measurement of step ``k``; True once this vehicle has been left behind.
+
+        That is: with nothing left to do, it received ``silence_steps`` of its own
+        measurements in a row, of consecutive steps, all more than ``STEP_WINDOW``
+        ahead (a cut held its measurements back and they were lost, so the next
+        ones it can hear are far on). One far-ahead message is refused as ever.
+        """
+        if k <= self.k + STEP_WINDOW:
+            self._far_ahead = []
+            return False
+        run = self._far_ahead
+        self._far_ahead = [*run, k] if run and k == run[-1] + 1 else [k]
+        idle = self._running is None and not self._measurements
+        return idle and len(self._far_ahead) >= self.config.faults.silence_steps
+
+    def _rejoin_at(self, k: int) -> None:
+        """Start again at step ``k`` as a restarted vehicle would, from the neighbours' estimates."""
+        log.warning(
+            "vehicle %d: left behind at step %d, its measurements at %d: rejoining", self.vehicle, self.k, k
+        )
+        self.node.counts["left behind"] += 1
+        self.k, self._fresh, self._far_ahead = k - 1, True, []
+        self._links.clear()
+        self._deadlines.clear()
 
     def _in_window(self, key: str, k: int) -> bool:
         if k <= self.k:
