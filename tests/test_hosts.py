@@ -467,7 +467,9 @@ def test_a_router_without_the_runs_certificate_is_refused_by_the_mesh(certificat
     the run's certificate too, the same flood does (so the test can tell)."""
     config_path = write_toml(tmp_path / "hosts.toml", _hosts_data())
     config = parse_config(_hosts_data(), "hosts.toml")
-    secrets, out, steps = tmp_path / "secrets", tmp_path / "out", 300
+    # Long enough that the mesh links the impostor before the run ends: 300 lockstep steps ended
+    # first on a quiet machine (and nothing was sent).
+    secrets, out, steps = tmp_path / "secrets", tmp_path / "out", 3000
     write_secrets(secrets, config, "fast", tls=False)
     other = write_secrets(tmp_path / "other", config, "fast", tls=False)
     router_file = (other if certificate == "another CA's" else secrets) / "router.json5"
