@@ -127,7 +127,7 @@ class VehicleAgent:
         self._delay_line = DelayLine()
         self._faults: list[Fault] = []  # received, not yet in force
         self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
-        self._far_ahead: list[int] = []  # consecutive steps of own measurements far ahead (_left_behind)
+        self._far_ahead = (0, 0)  # (last step, length) of the run of own measurements far ahead
         self._placed: set[int] = set()  # vehicles whose states in xhat are a formation guess (see _step)
         self._running: tuple[int, float] | None = None  # (k, y) of the step waiting for its inputs
         self._deadline: float | None = None  # when that step goes ahead with what arrived
@@ -199,12 +199,12 @@ class VehicleAgent:
         ones it can hear are far on). One far-ahead message is refused as ever.
         """
         if k <= self.k + STEP_WINDOW:
-            self._far_ahead = []
+            self._far_ahead = (0, 0)
             return False
-        run = self._far_ahead
-        self._far_ahead = [*run, k] if run and k == run[-1] + 1 else [k]
+        last, length = self._far_ahead
+        self._far_ahead = (k, length + 1 if length and k == last + 1 else 1)
         idle = self._running is None and not self._measurements
-        return idle and len(self._far_ahead) >= self.config.faults.silence_steps
+        return idle and self._far_ahead[1] >= self.config.faults.silence_steps
 
     def _rejoin_at(self, k: int) -> None:
         """Start again at step ``k`` as a restarted vehicle would, from the neighbours' estimates."""
@@ -212,7 +212,7 @@ class VehicleAgent:
             "vehicle %d: left behind at step %d, its measurements at %d: rejoining", self.vehicle, self.k, k
         )
         self.node.counts["left behind"] += 1
-        self.k, self._fresh, self._far_ahead = k - 1, True, []
+        self.k, self._fresh, self._far_ahead = k - 1, True, (0, 0)
         self._links.clear()
         self._deadlines.clear()
 
