@@ -7,7 +7,8 @@ the true state (for evaluation only; no vehicle reads it). Over several hosts it
 publishes the positions of its own host's vehicles only; each other host's
 sensors process (:mod:`plant_sim.sensors`) publishes those of its vehicles. ``lockstep`` starts
 step k + 1 once every live vehicle has published its estimate of step k (or
-``step_timeout`` passed); ``realtime`` steps every T seconds.
+``step_timeout`` passed); ``realtime`` steps every T seconds. The first step waits
+until every process is alive and every vehicle ready (it has seen all the others).
 """
 
 from __future__ import annotations
@@ -133,23 +134,32 @@ def main(
     keys = Keys(run)
     vehicles = config.network.vehicles
     measured = set(measured_vehicles(config))
-    expected = {f"vehicle-{v}" for v in vehicles} | {"logger"} | set(sensor_roles(config))
+    fleet = {f"vehicle-{v}" for v in vehicles}
+    expected = fleet | {"logger"} | set(sensor_roles(config))
     T = config.platoon.T
     with (
         stop_on_signals() as stop,
         open_node(keys, "plant", config.zenoh, connect, config.deployment.startup_timeout, files) as node,
     ):
         watch = LivelinessWatch(node.session, keys)
+        ready = LivelinessWatch(node.session, keys, keys.all_ready)
         estimates = EstimateWatch(node, watch)
         if pace == "lockstep":  # in real time the clock paces the steps: 32 estimates a step unread
             node.subscribe(keys.all_estimates, estimates)
         freeze_startup_heap()
         node.announce([*(keys.meas(v) for v in vehicles if v in measured), keys.truth, keys.stop, keys.fault])
+        # Every process alive, and every vehicle has seen every other (its readiness token): else a
+        # vehicle that has not yet seen another's token runs the first step as if that one had failed.
         startup_ends = time.monotonic() + config.deployment.startup_timeout
-        while not (stop.is_set() or watch.wait_for(expected, 0.1)):
+        while not (stop.is_set() or (watch.wait_for(expected, 0.1) and ready.wait_for(fleet, 0.1))):
             if time.monotonic() > startup_ends:
-                log.warning("starting without %s", sorted(expected - watch.roles()))
+                log.warning(
+                    "starting without %s; not ready: %s",
+                    sorted(expected - watch.roles()) or "nobody",
+                    sorted(fleet - ready.roles()) or "nobody",
+                )
                 break
+        ready.undeclare()
         logged = "logger" in watch.roles()  # in lockstep, the run waits for a restarted logger
         plant = Plant(config, seed)
         node.put(keys.truth, Truth(0, 0.0, vehicles, plant.x))

@@ -296,6 +296,14 @@ def test_a_restarted_vehicle_rejoins(fast_config_path, fast_gain_book, tmp_path)
         assert _final_gap(traffic, v, vehicles, offline, steps) < 0.05
 
 
+def _open_config(tmp_path: Path) -> Path:
+    """The fast config, open (no credentials), with a step timeout longer than any test waits."""
+    data = paper_data(
+        design={"method": "h2"}, name="fast", security={"mode": "open"}, deployment={"step_timeout": 600.0}
+    )
+    return write_toml(tmp_path / "open.toml", data)
+
+
 class LoneVehicle:
     """Vehicle 3's real process on a real router, with the test as its plant and its neighbours.
 
@@ -306,23 +314,19 @@ class LoneVehicle:
     vehicle = 3
 
     def __init__(self, gains: Path, tmp_path: Path, run: str) -> None:
-        data = paper_data(
-            design={"method": "h2"},
-            name="fast",
-            security={"mode": "open"},
-            deployment={"step_timeout": 600.0},
-        )
-        self.config_path = write_toml(tmp_path / "open.toml", data)
+        self.config_path = _open_config(tmp_path)
         self.config, self.keys, self.gains = load_config(self.config_path), Keys(run), gains
         self.prior = planned_formation(self.config)
         self.heard: dict[str, list] = defaultdict(list)  # key -> the messages the vehicle sent on it
 
     @contextmanager
-    def running(self) -> Iterator[LoneVehicle]:
+    def running(
+        self, roles: tuple[str, ...] = ("plant", "vehicle-1", "vehicle-2", "vehicle-4")
+    ) -> Iterator[LoneVehicle]:
+        """The vehicle's process, and the test's tokens of ``roles`` (the plant's first)."""
         keys = self.keys
         with loopback_router() as endpoint, client_session(endpoint) as self.session:
             everything = self.session.declare_subscriber(keys.everything, self._on_sample)
-            roles = ("plant", "vehicle-1", "vehicle-2", "vehicle-4")
             self._tokens = [self.session.liveliness().declare_token(keys.alive(role)) for role in roles]
             command = [
                 sys.executable,
@@ -385,6 +389,50 @@ class LoneVehicle:
         assert self.process.returncode == 0, stderr
         (stats,) = self.heard[self.keys.stats(f"vehicle-{self.vehicle}")]
         return stats.counts
+
+
+def test_a_vehicle_is_ready_once_it_has_seen_every_vehicle_alive(fast_gain_book, tmp_path):
+    """Its readiness token, which the plant starts on (next test), waits for the whole fleet."""
+    lone = LoneVehicle(fast_gain_book, tmp_path, "ready")
+    with lone.running(roles=("plant", "vehicle-1", "vehicle-2")):  # vehicle 4 not seen yet
+        ready = LivelinessWatch(lone.session, lone.keys, lone.keys.all_ready)
+        assert not ready.wait_for({"vehicle-3"}, timeout=2.0)
+        vehicle_4 = lone.session.liveliness().declare_token(lone.keys.alive("vehicle-4"))
+        assert ready.wait_for({"vehicle-3"}, timeout=30)
+        ready.undeclare()
+        lone.stop(0)
+        vehicle_4.undeclare()
+
+
+def test_the_plant_starts_once_every_vehicle_is_ready_not_only_alive(tmp_path):
+    """The start-up race of a run over several hosts: the plant saw every vehicle's token, but
+    vehicle 1 had not yet seen vehicle 3's, ran step 1 as if vehicle 3 had failed, and vehicle 3
+    refused its messages. The test plays the logger and the vehicles around a real plant."""
+    config_path, keys = _open_config(tmp_path), Keys("start")
+    fleet = [f"vehicle-{v}" for v in ALL]
+    with loopback_router() as endpoint, client_session(endpoint) as session:
+        measured = []
+        subscriber = session.declare_subscriber(keys.meas(1), measured.append)
+        tokens = [session.liveliness().declare_token(keys.alive(role)) for role in ("logger", *fleet)]
+        tokens += [session.liveliness().declare_token(keys.ready(role)) for role in fleet[:-1]]
+        command = [sys.executable, "-m", "plant_sim", "--config", str(config_path), "--run", keys.run]
+        command += ["--connect", endpoint, "--pace", "realtime", "--steps", "3"]
+        plant = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+        try:
+            time.sleep(3.0)  # it sees every token in a fraction of that
+            assert measured == [] and plant.poll() is None  # vehicle 4 is alive, not ready
+            tokens.append(session.liveliness().declare_token(keys.ready(fleet[-1])))
+            _, stderr = plant.communicate(timeout=60)
+        finally:
+            if plant.poll() is None:
+                plant.kill()
+                plant.communicate()
+        assert plant.returncode == 0, stderr
+        assert [decode(keys, str(s.key_expr), s.payload.to_bytes()).k for s in measured] == [1, 2, 3]
+        assert "starting without" not in stderr
+        for token in tokens:
+            token.undeclare()
+        subscriber.undeclare()
 
 
 def test_a_vehicle_the_others_do_not_know_yet_neither_waits_behind_nor_judges_links(fast_gain_book, tmp_path):

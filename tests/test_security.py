@@ -99,7 +99,7 @@ def test_each_role_is_allowed_exactly_its_own_keys(fast_config):
         "platoon/r/topology/3",
         "platoon/r/stats/vehicle-3",
     )
-    assert role_grants["vehicle-3"].token == ("platoon/r/alive/vehicle-3",)
+    assert role_grants["vehicle-3"].token == ("platoon/r/alive/vehicle-3", "platoon/r/ready/vehicle-3")
     assert "platoon/r/plant/meas/3" in role_grants["vehicle-3"].receive
     assert "platoon/r/plant/meas/1" not in role_grants["vehicle-3"].receive
     assert role_grants["operator"].publish == ("platoon/r/control/fault",)
@@ -109,7 +109,8 @@ def test_each_role_is_allowed_exactly_its_own_keys(fast_config):
     for role, grant in role_grants.items():
         stats = [key for key in grant.publish if key.startswith("platoon/r/stats/")]
         assert stats in ([f"platoon/r/stats/{role}"], []), role
-        assert not grant.token or grant.token == (f"platoon/r/alive/{role}",), role
+        assert not grant.token or grant.token[0] == f"platoon/r/alive/{role}", role
+        assert set(grant.token[1:]) <= {f"platoon/r/ready/{role}"}, role
     # The replay puts recorded data but declares no liveliness: it cannot pose as a live vehicle.
     assert role_grants["replay"].publish == ("platoon/r/**",) and not role_grants["replay"].token
 

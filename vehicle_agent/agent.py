@@ -136,6 +136,7 @@ class VehicleAgent:
         self._wake_at = 0.0  # when run() will look again by itself
         self._roles_seen: frozenset[str] | None = None
         self._alive_now: frozenset[int] = frozenset()
+        self._ready = False  # its readiness token is declared
 
     # -- receiving ---------------------------------------------------------------------------
 
@@ -290,11 +291,12 @@ class VehicleAgent:
 
         Messages drive the steps (:meth:`on_message`); this loop wakes at the
         running step's deadline, and every ``POLL`` seconds to notice a vanished
-        neighbour, which nobody must wait for.
+        neighbour, which nobody must wait for, and to say it is ready.
         """
         try:
             with self._wakeup:
                 while not (self.stopped or stop.is_set()):
+                    self._declare_ready()
                     self._advance()
                     now = time.monotonic()
                     self._wake_at = now + POLL if self._deadline is None else min(self._deadline, now + POLL)
@@ -302,6 +304,18 @@ class VehicleAgent:
         finally:
             self._delay_line.close()  # what is still on a delayed link goes out before the counters
             self.gains.close()
+
+    def _declare_ready(self) -> None:
+        """Declare the readiness token once every vehicle of the fleet is seen alive.
+
+        The plant starts once every vehicle is ready, not only alive: tokens reach
+        each process in their own time (over several hosts, tens of milliseconds
+        apart), and a vehicle that had not yet seen one ran the first step on a
+        failure scenario's gains, its messages refused by the vehicle it missed.
+        """
+        if not self._ready and self._alive() == self._fleet:
+            self.node.declare_ready()
+            self._ready = True
 
     def _advance(self) -> None:
         """Start the next step once its measurement is in; end it once its inputs are, or at its deadline."""

@@ -68,6 +68,10 @@ def wire_table() -> str:
         "| `alive/<role>` | liveliness token of a process (`plant`, `logger`, `vehicle-<i>`,"
         " `sensors-<host>`) | none |"
     )
+    rows.append(
+        "| `ready/vehicle-<i>` | liveliness token of vehicle i once it has seen every vehicle's"
+        " `alive` token; the plant's first step waits for all of them | none |"
+    )
     return "\n".join(rows)
 
 

@@ -116,8 +116,9 @@ def grants(
     the scenario's faults and reads the estimates; the logger reads
     everything and publishes only its counters; the operator sends faults and
     follows the plant's step; the replay puts whatever was recorded, as data
-    only (no liveliness token). Everyone may follow the run's liveliness and
-    ask the logger whether its messages are in; only the logger answers.
+    only (no liveliness token). A vehicle also declares its readiness token.
+    Everyone may follow the run's liveliness and readiness and ask the logger
+    whether its messages are in; only the logger answers.
 
     Over several hosts, ``sensors`` maps each host's sensors role to its
     vehicles, whose measurements it alone publishes (it follows the plant's
@@ -125,7 +126,7 @@ def grants(
     all, may carry everything of the run between each other.
     """
     alive, recorded = keys.all_alive, keys.recorded
-    common = {"watch": (alive,), "ask": (recorded,), "listeners": (keys.everything,)}
+    common = {"watch": (alive, keys.all_ready), "ask": (recorded,), "listeners": (keys.everything,)}
     roles = {
         "plant": Grant(
             publish=(f"{keys.root}/plant/**", keys.stop, keys.fault, keys.stats("plant")),
@@ -149,7 +150,7 @@ def grants(
         roles[role] = Grant(
             publish=(f"{keys.root}/link/{v}/*", keys.est(v), keys.topology(v), keys.stats(role)),
             receive=(keys.meas(v), keys.links_to(v), keys.stop, keys.all_topology, keys.fault),
-            token=(keys.alive(role),),
+            token=(keys.alive(role), keys.ready(role)),
             **common,
         )
     for role, measured in sensors.items():

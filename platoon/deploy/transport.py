@@ -293,11 +293,12 @@ class LivelinessWatch:
     hung one's when its lease runs out.
     """
 
-    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, tokens: str | None = None) -> None:
+        """Follow the tokens of ``tokens`` (by default ``keys.all_alive``); a role is a token's last chunk."""
         self._roles: frozenset[str] = frozenset()  # replaced, never changed: readers need no lock
         self._changed = threading.Condition()
         self._subscriber = session.liveliness().declare_subscriber(
-            keys.all_alive, self._on_sample, history=True
+            tokens or keys.all_alive, self._on_sample, history=True
         )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -440,6 +441,10 @@ class Node:
         while not all(p.matching_status.matching for p in publishers) and time.monotonic() < deadline:
             time.sleep(0.005)
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.role)))
+
+    def declare_ready(self) -> None:
+        """Declare this role's readiness token (:meth:`Keys.ready`); it lives as long as the node."""
+        self._declared.append(self.session.liveliness().declare_token(self.keys.ready(self.role)))
 
     def decode(self, key: str, payload: bytes) -> Message | None:
         """Decode a received message, or count and log its rejection and return None."""

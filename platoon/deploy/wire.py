@@ -147,6 +147,14 @@ class Keys:
     def all_alive(self) -> str:
         return f"{self.root}/alive/*"
 
+    def ready(self, role: str) -> str:
+        """A vehicle's second token: it has seen every vehicle alive (the plant starts on them)."""
+        return f"{self.root}/ready/{role}"
+
+    @property
+    def all_ready(self) -> str:
+        return f"{self.root}/ready/*"
+
 
 @dataclass(frozen=True)
 class Measurement:
