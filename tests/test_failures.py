@@ -360,10 +360,10 @@ class LoneVehicle:
         y = self._position(self.vehicle)
         self.session.put(self.keys.meas(self.vehicle), encode(Measurement(k, k * self.config.platoon.T, y)))
 
-    def neighbours_send(self, k: int) -> None:
-        """Every in-neighbour's message of step ``k``."""
+    def neighbours_send(self, k: int, only: tuple[int, ...] | None = None) -> None:
+        """Every in-neighbour's message of step ``k`` (or those of ``only``)."""
         for j in self.config.network.in_neighbors(self.vehicle):
-            if j != self.vehicle:
+            if j != self.vehicle and (only is None or j in only):
                 message = LinkMessage(k, j, self._position(j), self.prior, self.config.network.vehicles)
                 self.session.put(self.keys.link(j, self.vehicle), encode(message))
 
@@ -458,6 +458,35 @@ def test_a_vehicle_the_others_do_not_know_yet_neither_waits_behind_nor_judges_li
     assert lone.estimated == list(range(first, join + 1))
     assert lone.heard[lone.keys.topology(lone.vehicle)] == []  # no link announced down, no switch
     assert counts["rejoined"] == 1 and counts["missed"] == 3 * (join - first)
+
+
+def test_a_burst_of_held_back_steps_waits_only_for_the_neighbours_that_will_send_and_judges_no_link(
+    fast_gain_book, tmp_path
+):
+    """The heal of a partition: the steps held back on the cut host come at once. Vehicle 3's
+    neighbour across the cut (1 and 4) went past them counting it dead; its neighbour on its own
+    host (2) catches up beside it. Vehicle 3 must wait for 2 on each held-back step but not for
+    1 and 4, whose later message is in (it waited out their step timeout on each step), and must
+    not take their silence about steps long gone for links down (it took 1 -> 3 and 4 -> 3 down
+    for a second, and the run's phases had a spurious link failure)."""
+    lone = LoneVehicle(fast_gain_book, tmp_path, "burst")
+    silence = lone.config.faults.silence_steps
+    heal = 4 + 3 * silence  # the held-back steps are 4 .. heal - 1
+    with lone.running():
+        for k in (1, 2, 3):
+            lone.neighbours_send(k)
+            lone.measure(k)
+            lone.wait_for_estimates(k)
+        lone.neighbours_send(heal, only=(1, 4))  # across the healed cut, at the platoon's step
+        for k in range(4, heal + 1):
+            lone.measure(k)
+        for k in range(4, heal + 1):
+            lone.neighbours_send(k, only=(2,))  # on its host, catching up too
+        lone.wait_for_estimates(heal)
+        counts = lone.stop(heal)
+    assert lone.estimated == list(range(1, heal + 1))
+    assert lone.heard[lone.keys.topology(lone.vehicle)] == []  # no link announced down, no switch
+    assert counts["missed:1"] == counts["missed:4"] == heal - 4 and "missed:2" not in counts
 
 
 def test_a_vehicle_left_far_behind_rejoins_where_its_measurements_are(fast_gain_book, tmp_path):

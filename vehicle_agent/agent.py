@@ -6,16 +6,18 @@ Per sample ``k`` the vehicle
 2. settles the network it runs on (below) and sends ``{k, y^i_k, xhat^i_{k-1}}``
    on each of its out-links;
 3. waits for the same from each in-neighbour (lockstep: up to ``step_timeout``;
-   realtime: up to ``deadline`` after its measurement), then proceeds with what
-   arrived, counting every miss;
+   realtime: up to ``deadline`` after its measurement) but one that has sent a
+   later step's already, then proceeds with what arrived, counting every miss;
 4. calls :func:`platoon.core.observer.observer_step` and publishes its estimate.
 
 Failures. A vehicle is dead while its liveliness token is absent (a kill is seen
 in milliseconds, a hang after the session lease). A link ``j -> i`` is down once
-``i`` has missed ``silence_steps`` messages in a row from a live ``j``, and up
-again once messages of as many consecutive steps have arrived within their
-step's deadline (late ones count, as ``i`` no longer waits for them; a link
-whose messages all come after the deadline stays down); ``i`` announces its in-links' state in a
+``i`` has missed ``silence_steps`` messages in a row from a live ``j`` (a step run
+behind its own clock, the next measurement in already, is not judged: after a
+partition or a freeze the neighbours went on without ``i``), and up again once
+messages of as many consecutive steps have arrived within their step's deadline
+(late ones count, as ``i`` no longer waits for them; a link whose messages all
+come after the deadline stays down); ``i`` announces its in-links' state in a
 topology message, in force ``SWITCH_DELAY`` steps later, and every vehicle takes
 the receiver's word for its own in-links. On any change the vehicle switches,
 from the next sample, to the gain book's scenario for the survivors
@@ -329,16 +331,16 @@ class VehicleAgent:
                 self._send(k, self._running[1])
                 self._deadline = self._deadlines[k] = time.monotonic() + self.wait
             k, y = self._running
+            behind = bool(self._measurements)  # the next step's measurement is in already
             # A rejoining vehicle that nobody has answered yet may be one the others do not know
-            # yet (its first measurements came before its token): once the next measurement is
-            # in, the platoon went on without it. Any other vehicle waits: after a partition heals
-            # a burst of steps comes at once, and its neighbours' messages for each come too.
-            behind = self._fresh and bool(self._measurements)
-            late = behind or time.monotonic() >= self._deadline
+            # yet (its first measurements came before its token): once it is behind, the platoon
+            # went on without it. Any other vehicle waits: after a partition heals a burst of
+            # steps comes at once, and its neighbours' messages for each come too.
+            late = (self._fresh and behind) or time.monotonic() >= self._deadline
             if not (self.stopped or self._inputs_in(k) or late):
                 return
             self._running = self._deadline = None
-            self._step(k, y)
+            self._step(k, y, judge_links=not behind)
 
     def _send(self, k: int, y: float) -> None:
         due = [fault for fault in self._faults if fault.k <= k]
@@ -366,11 +368,24 @@ class VehicleAgent:
                 self.node.put_on_each(dropped, LinkGap(k, self.vehicle))
 
     def _inputs_in(self, k: int) -> bool:
-        """Whether every live in-neighbour's message for step ``k`` has arrived."""
-        expected = self._alive().intersection(self.local.in_neighbors) - {self.vehicle}
-        return expected <= self._links[k].keys()
+        """Whether every live in-neighbour's message for step ``k`` has arrived, or never will.
 
-    def _step(self, k: int, y: float) -> None:
+        A neighbour whose message for a later step is in has gone past ``k`` without
+        sending it (a link delivers in order): it counted this vehicle dead then, as
+        across a partition whose held-back steps come in a burst at the heal.
+        """
+        expected = self._alive().intersection(self.local.in_neighbors) - {self.vehicle}
+        awaited = expected - self._links[k].keys()
+        gone_past = {j for later, messages in self._links.items() if later > k for j in messages}
+        return awaited <= gone_past
+
+    def _step(self, k: int, y: float, judge_links: bool) -> None:
+        """Run step ``k`` on what arrived; ``judge_links``: count its silent in-links.
+
+        A step run behind the vehicle's own clock (a burst after a partition, a
+        thaw) says nothing of its links: the neighbours went on without this
+        vehicle, and the silence is theirs about steps long gone.
+        """
         received = self._links.pop(k, {})
         if self._fresh:  # joining a running platoon: wait for a neighbour's estimate to start from
             self._fresh = k > 1 and not self._initialise_from(received, y)
@@ -416,7 +431,7 @@ class VehicleAgent:
         estimate = Estimate(k, self.vehicle, self.local.vehicles, self.xhat, tuple(sorted(self._placed)))
         self.node.put(self.node.keys.est(self.vehicle), estimate)
         # The bookkeeping waits until the estimate is out: the plant waits for it.
-        if not self._fresh:  # a vehicle nobody has answered yet may be one nobody knows yet
+        if judge_links and not self._fresh:  # nobody may know a vehicle nobody has answered yet
             self._watch_links(k, received)
         for old in [s for s in self._links if s <= k]:
             del self._links[old]
