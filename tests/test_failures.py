@@ -606,3 +606,26 @@ def test_a_split_platoon_says_so_and_each_vehicle_keeps_tracking_itself(
         assert vehicles == (2, 4)
         slot = vehicles.index(v)
         assert abs(xhat[3 * slot] - traffic.truth[steps][3 * (v - 1)]) < 1.0  # its own position
+
+
+def test_a_vehicle_left_behind_rejoins_at_once_when_a_neighbour_is_as_far_ahead(fast_gain_book, tmp_path):
+    """Its measurement and a neighbour's message, two senders, agree that the platoon is far on:
+    it rejoins at the first of its measurements, not ten steps later (meanwhile its neighbours
+    had taken its silence for links down)."""
+    lone = LoneVehicle(fast_gain_book, tmp_path, "witness")
+    ahead = 3 + STEP_WINDOW + 100
+    with lone.running():
+        for k in (1, 2, 3):
+            lone.neighbours_send(k)
+            lone.measure(k)
+            lone.wait_for_estimates(k)
+        lone.neighbours_send(ahead, only=(2,))  # refused as too far ahead, but heard
+        lone.measure(ahead)
+        lone.measure(ahead + 1)  # unknown to the others, it goes on without them to the next step
+        lone.wait_for_estimates(4)
+        lone.neighbours_send(ahead + 1)
+        lone.wait_for_estimates(5)
+        counts = lone.stop(ahead + 1)
+    assert lone.estimated == [1, 2, 3, ahead, ahead + 1]
+    assert counts["left behind"] == 1 and counts["rejoined"] == 1
+    assert counts["rejected:ahead"] == 1  # the neighbour's message only

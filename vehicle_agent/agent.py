@@ -25,7 +25,8 @@ from the next sample, to the gain book's scenario for the survivors
 of vehicles. A failure set the book lacks is designed on demand, the same way on
 every vehicle; until then the vehicle runs its old gains restricted to the
 survivors. A rejoining vehicle starts from its neighbours' estimates, and so does
-one left behind (its own measurements far ahead, ``silence_steps`` in a row). Until the
+one left behind (its own measurements far ahead, ``silence_steps`` in a row, or
+one with a neighbour's message beside it). Until the
 first of them arrives, the others may not have seen its token yet, so they do
 not send to it: it judges no link by their silence, and waits on no step whose
 successor's measurement is in (the platoon went on without it).
@@ -130,6 +131,7 @@ class VehicleAgent:
         self._faults: list[Fault] = []  # received, not yet in force
         self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
         self._far_ahead = (0, 0)  # (last step, length) of the run of own measurements far ahead
+        self._neighbour_far_ahead = 0  # the step of the last in-neighbour's message that far ahead
         self._placed: set[int] = set()  # vehicles whose states in xhat are a formation guess (see _step)
         self._running: tuple[int, float] | None = None  # (k, y) of the step waiting for its inputs
         self._deadline: float | None = None  # when that step goes ahead with what arrived
@@ -179,6 +181,8 @@ class VehicleAgent:
                         self.node.reject(key, "duplicate", f"second message from {src} for step {k}")
                     else:
                         self._links[k][src] = message
+                elif k > self.k:
+                    self._neighbour_far_ahead = k  # refused, but a witness for _left_behind
             case Topology(vehicle=receiver, down=down, reason=SwitchReason.ANNOUNCE, k=start):
                 self.links.announced(receiver, start, down)  # a receiver speaks for its own in-links
             case Topology():
@@ -199,7 +203,10 @@ class VehicleAgent:
         That is: with nothing left to do, it received ``silence_steps`` of its own
         measurements in a row, of consecutive steps, all more than ``STEP_WINDOW``
         ahead (a cut held its measurements back and they were lost, so the next
-        ones it can hear are far on). One far-ahead message is refused as ever.
+        ones it can hear are far on), or one such measurement when an in-neighbour's
+        message of a step less than ``silence_steps`` from it came too: two senders
+        agree where the platoon is, so it rejoins at once, before its neighbours
+        take its silence for links down. One far-ahead message is refused as ever.
         """
         if k <= self.k + STEP_WINDOW:
             self._far_ahead = (0, 0)
@@ -207,7 +214,9 @@ class VehicleAgent:
         last, length = self._far_ahead
         self._far_ahead = (k, length + 1 if length and k == last + 1 else 1)
         idle = self._running is None and not self._measurements
-        return idle and self._far_ahead[1] >= self.config.faults.silence_steps
+        silence = self.config.faults.silence_steps
+        witnessed = abs(self._neighbour_far_ahead - k) < silence
+        return idle and (self._far_ahead[1] >= silence or witnessed)
 
     def _rejoin_at(self, k: int) -> None:
         """Start again at step ``k`` as a restarted vehicle would, from the neighbours' estimates."""
@@ -215,7 +224,7 @@ class VehicleAgent:
             "vehicle %d: left behind at step %d, its measurements at %d: rejoining", self.vehicle, self.k, k
         )
         self.node.counts["left behind"] += 1
-        self.k, self._fresh, self._far_ahead = k - 1, True, (0, 0)
+        self.k, self._fresh, self._far_ahead, self._neighbour_far_ahead = k - 1, True, (0, 0), 0
         self._links.clear()
         self._deadlines.clear()
 
@@ -375,17 +384,20 @@ class VehicleAgent:
         across a partition whose held-back steps come in a burst at the heal.
         """
         expected = self._alive().intersection(self.local.in_neighbors) - {self.vehicle}
-        awaited = expected - self._links[k].keys()
-        gone_past = {j for later, messages in self._links.items() if later > k for j in messages}
-        return awaited <= gone_past
+        return expected - self._links[k].keys() <= self._gone_past(k)
+
+    def _gone_past(self, k: int) -> set[int]:
+        """The in-neighbours whose message for a step after ``k`` is in (see :meth:`_inputs_in`)."""
+        return {j for later, messages in self._links.items() if later > k for j in messages}
 
     def _step(self, k: int, y: float, judge_links: bool) -> None:
         """Run step ``k`` on what arrived; ``judge_links``: count its silent in-links.
 
         A step run behind the vehicle's own clock (a burst after a partition, a
-        thaw) says nothing of its links: the neighbours went on without this
+        thaw) says little of its links: the neighbours went on without this
         vehicle, and the silence is theirs about steps long gone.
         """
+        gone_past = self._gone_past(k) - self._links[k].keys()  # silent at k, heard after it
         received = self._links.pop(k, {})
         if self._fresh:  # joining a running platoon: wait for a neighbour's estimate to start from
             self._fresh = k > 1 and not self._initialise_from(received, y)
@@ -432,7 +444,7 @@ class VehicleAgent:
         self.node.put(self.node.keys.est(self.vehicle), estimate)
         # The bookkeeping waits until the estimate is out: the plant waits for it.
         if judge_links and not self._fresh:  # nobody may know a vehicle nobody has answered yet
-            self._watch_links(k, received)
+            self._watch_links(k, received, gone_past)
         for old in [s for s in self._links if s <= k]:
             del self._links[old]
         for old in [s for s in self._measurements if s <= k]:
@@ -462,10 +474,15 @@ class VehicleAgent:
         self.node.counts["rejoined"] += 1
         return True
 
-    def _watch_links(self, k: int, received: dict[int, LinkMessage | LinkGap]) -> None:
-        """Judge the in-links by step ``k``'s messages; announce a change (in force two steps on)."""
+    def _watch_links(self, k: int, received: dict[int, LinkMessage | LinkGap], gone_past: set[int]) -> None:
+        """Judge the in-links by step ``k``'s messages; announce a change (in force two steps on).
+
+        A neighbour in ``gone_past`` sent nothing for ``k`` but a later step's
+        message: it went past ``k`` counting this vehicle dead (a partition, a
+        freeze), which says nothing of the link, so it is not judged by ``k``.
+        """
         heard = {j for j, message in received.items() if isinstance(message, LinkMessage)}
-        change = self.links.after_step(k, self._alive(), heard)
+        change = self.links.after_step(k, self._alive() - gone_past, heard)
         if change is None:
             return
         start, mine = change
