@@ -384,7 +384,8 @@ class VehicleAgent:
         across a partition whose held-back steps come in a burst at the heal.
         """
         expected = self._alive().intersection(self.local.in_neighbors) - {self.vehicle}
-        return expected - self._links[k].keys() <= self._gone_past(k)
+        awaited = expected - self._links[k].keys()
+        return not awaited or awaited <= self._gone_past(k)  # (the usual case needs no search)
 
     def _gone_past(self, k: int) -> set[int]:
         """The in-neighbours whose message for a step after ``k`` is in (see :meth:`_inputs_in`)."""
@@ -397,7 +398,6 @@ class VehicleAgent:
         thaw) says little of its links: the neighbours went on without this
         vehicle, and the silence is theirs about steps long gone.
         """
-        gone_past = self._gone_past(k) - self._links[k].keys()  # silent at k, heard after it
         received = self._links.pop(k, {})
         if self._fresh:  # joining a running platoon: wait for a neighbour's estimate to start from
             self._fresh = k > 1 and not self._initialise_from(received, y)
@@ -444,7 +444,7 @@ class VehicleAgent:
         self.node.put(self.node.keys.est(self.vehicle), estimate)
         # The bookkeeping waits until the estimate is out: the plant waits for it.
         if judge_links and not self._fresh:  # nobody may know a vehicle nobody has answered yet
-            self._watch_links(k, received, gone_past)
+            self._watch_links(k, received)
         for old in [s for s in self._links if s <= k]:
             del self._links[old]
         for old in [s for s in self._measurements if s <= k]:
@@ -474,14 +474,15 @@ class VehicleAgent:
         self.node.counts["rejoined"] += 1
         return True
 
-    def _watch_links(self, k: int, received: dict[int, LinkMessage | LinkGap], gone_past: set[int]) -> None:
+    def _watch_links(self, k: int, received: dict[int, LinkMessage | LinkGap]) -> None:
         """Judge the in-links by step ``k``'s messages; announce a change (in force two steps on).
 
-        A neighbour in ``gone_past`` sent nothing for ``k`` but a later step's
-        message: it went past ``k`` counting this vehicle dead (a partition, a
-        freeze), which says nothing of the link, so it is not judged by ``k``.
+        A neighbour that sent nothing for ``k`` but a later step's message went
+        past ``k`` counting this vehicle dead (a partition, a freeze), which says
+        nothing of the link, so it is not judged by ``k``.
         """
         heard = {j for j, message in received.items() if isinstance(message, LinkMessage)}
+        gone_past = self._gone_past(k) - received.keys()  # the later steps are still buffered
         change = self.links.after_step(k, self._alive() - gone_past, heard)
         if change is None:
             return
