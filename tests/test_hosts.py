@@ -336,7 +336,11 @@ def test_platoon_fault_cuts_a_host_off_and_sets_a_links_delay_from_outside_the_n
     summary = json.loads((out / "summary.json").read_text())
     (outage,) = summary["scenarios"][0]["deployment"]["partitions"]
     assert outage["host"] == "b" and outage["until_step"] is not None
-    scenarios = [p["scenario"] for p in summary["scenarios"][0]["phases"]]
+    # At the heal the other hosts' tokens come back one router link at a time: a vehicle that
+    # steps in between (host b's catch up on the held-back steps in a burst) runs a mix of them,
+    # node-1 say, for a step. A spurious link failure lasts at least `silence_steps`.
+    phases = summary["scenarios"][0]["phases"]
+    scenarios = [p["scenario"] for p in phases if p["last_step"] > p["first_step"]]
     # An 80 ms delay is past the 50 ms deadline: every message on 1 -> 4 is late, and the link
     # counts as down for good (late messages bring back a down link only within the deadline).
     assert scenarios == ["nominal", "node-2+node-3", "nominal", "link-1-4"], scenarios
