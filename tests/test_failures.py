@@ -608,7 +608,10 @@ def test_a_split_platoon_says_so_and_each_vehicle_keeps_tracking_itself(
         assert abs(xhat[3 * slot] - traffic.truth[steps][3 * (v - 1)]) < 1.0  # its own position
 
 
-def test_a_vehicle_left_behind_rejoins_at_once_when_a_neighbour_is_as_far_ahead(fast_gain_book, tmp_path):
+@pytest.mark.parametrize("first", ["neighbour", "measurement"])
+def test_a_vehicle_left_behind_rejoins_at_once_when_a_neighbour_is_as_far_ahead(
+    first, fast_gain_book, tmp_path
+):
     """Its measurement and a neighbour's message, two senders, agree that the platoon is far on:
     it rejoins at the first of its measurements, not ten steps later (meanwhile its neighbours
     had taken its silence for links down)."""
@@ -619,8 +622,13 @@ def test_a_vehicle_left_behind_rejoins_at_once_when_a_neighbour_is_as_far_ahead(
             lone.neighbours_send(k)
             lone.measure(k)
             lone.wait_for_estimates(k)
-        lone.neighbours_send(ahead, only=(2,))  # refused as too far ahead, but heard
-        lone.measure(ahead)
+        # The two come on subscriptions with callback threads of their own, in either order:
+        # the first is refused as too far ahead but noted, the second makes it rejoin. (The
+        # pause makes the order likely; either order must give the same.)
+        witness, own = lambda: lone.neighbours_send(ahead, only=(2,)), lambda: lone.measure(ahead)
+        for send in (witness, own) if first == "neighbour" else (own, witness):
+            send()
+            time.sleep(0.3)
         lone.measure(ahead + 1)  # unknown to the others, it goes on without them to the next step
         lone.wait_for_estimates(4)
         lone.neighbours_send(ahead + 1)
@@ -628,4 +636,4 @@ def test_a_vehicle_left_behind_rejoins_at_once_when_a_neighbour_is_as_far_ahead(
         counts = lone.stop(ahead + 1)
     assert lone.estimated == [1, 2, 3, ahead, ahead + 1]
     assert counts["left behind"] == 1 and counts["rejoined"] == 1
-    assert counts["rejected:ahead"] == 1  # the neighbour's message only
+    assert counts["rejected:ahead"] == 1  # the first of the two

@@ -130,7 +130,7 @@ class VehicleAgent:
         self._delay_line = DelayLine()
         self._faults: list[Fault] = []  # received, not yet in force
         self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
-        self._far_ahead = (0, 0)  # (last step, length) of the run of own measurements far ahead
+        self._far_ahead = (0, 0, 0.0)  # (last step, length, last y) of own measurements far ahead
         self._neighbour_far_ahead = 0  # the step of the last in-neighbour's message that far ahead
         self._placed: set[int] = set()  # vehicles whose states in xhat are a formation guess (see _step)
         self._running: tuple[int, float] | None = None  # (k, y) of the step waiting for its inputs
@@ -155,7 +155,7 @@ class VehicleAgent:
             case Measurement(k=k, y=y):
                 if self._fresh and self.k == 0 and not self._measurements:
                     self.k = k - 1  # joining a running platoon: its first step is ours
-                elif self._left_behind(k):
+                elif self._left_behind(k, y):
                     self._rejoin_at(k)
                 if k in self._measurements:
                     self.node.reject(key, "duplicate", f"second measurement for step {k}")
@@ -166,23 +166,10 @@ class VehicleAgent:
                     self.node.reject(key, "foreign", f"vehicle {src} is not an in-neighbour")
                 elif isinstance(message, LinkMessage) and not self._fleet.issuperset(message.vehicles):
                     self.node.reject(key, "foreign", f"estimate over {message.vehicles}")
-                elif self.k - STEP_WINDOW < k <= self.k and isinstance(message, LinkMessage):
-                    # Too late for its step, which went ahead without it: a deadline miss of the
-                    # link, counted per sender (the run's summary shows them per link).
-                    self.node.counts["late"] += 1
-                    self.node.counts[f"late:{src}"] += 1
-                    # A down link is not waited for, so its messages come after their step even
-                    # when the link works again: one within the step's deadline counts for its
-                    # recovery; a link whose messages all miss it (a slow one) stays down.
-                    if self.links.is_down(src) and time.monotonic() <= self._deadlines.get(k, 0.0):
-                        self.links.heard_late(src, k)
-                elif self._in_window(key, k):
-                    if src in self._links[k]:
-                        self.node.reject(key, "duplicate", f"second message from {src} for step {k}")
-                    else:
-                        self._links[k][src] = message
-                elif k > self.k:
-                    self._neighbour_far_ahead = k  # refused, but a witness for _left_behind
+                else:
+                    if k > self.k + STEP_WINDOW:
+                        self._witness_far_ahead(k)  # it may rejoin there, and take the message
+                    self._take_link(key, message)
             case Topology(vehicle=receiver, down=down, reason=SwitchReason.ANNOUNCE, k=start):
                 self.links.announced(receiver, start, down)  # a receiver speaks for its own in-links
             case Topology():
@@ -192,31 +179,66 @@ class VehicleAgent:
             case _:
                 self.node.reject(key, "unexpected", type(message).__name__)
 
+    def _take_link(self, key: str, message: LinkMessage | LinkGap) -> None:
+        """Buffer an in-neighbour's message for its step, or count it late or refused."""
+        k, src = message.k, message.src
+        if self.k - STEP_WINDOW < k <= self.k and isinstance(message, LinkMessage):
+            # Too late for its step, which went ahead without it: a deadline miss of the
+            # link, counted per sender (the run's summary shows them per link).
+            self.node.counts["late"] += 1
+            self.node.counts[f"late:{src}"] += 1
+            # A down link is not waited for, so its messages come after their step even
+            # when the link works again: one within the step's deadline counts for its
+            # recovery; a link whose messages all miss it (a slow one) stays down.
+            if self.links.is_down(src) and time.monotonic() <= self._deadlines.get(k, 0.0):
+                self.links.heard_late(src, k)
+        elif self._in_window(key, k):
+            if src in self._links[k]:
+                self.node.reject(key, "duplicate", f"second message from {src} for step {k}")
+            else:
+                self._links[k][src] = message
+
     @property
     def stopped(self) -> bool:
         """The plant said stop and has finished: no single message, from anyone, ends a vehicle's run."""
         return self._stop_heard and "plant" not in self.watch.roles()
 
-    def _left_behind(self, k: int) -> bool:
-        """Count a measurement of step ``k``; True once this vehicle has been left behind.
+    def _idle(self) -> bool:
+        """No step running and none waiting for it."""
+        return self._running is None and not self._measurements
+
+    def _left_behind(self, k: int, y: float) -> bool:
+        """Count its own measurement ``y`` of step ``k``; True once this vehicle has been left behind.
 
         That is: with nothing left to do, it received ``silence_steps`` of its own
         measurements in a row, of consecutive steps, all more than ``STEP_WINDOW``
         ahead (a cut held its measurements back and they were lost, so the next
-        ones it can hear are far on), or one such measurement when an in-neighbour's
-        message of a step less than ``silence_steps`` from it came too: two senders
-        agree where the platoon is, so it rejoins at once, before its neighbours
-        take its silence for links down. One far-ahead message is refused as ever.
+        ones it can hear are far on), or one such measurement and an in-neighbour's
+        message of a step less than ``silence_steps`` from it, in either order (see
+        :meth:`_witness_far_ahead`): two senders agree where the platoon is, so it
+        rejoins at once, before its neighbours take its silence for links down. One
+        far-ahead message is refused as ever.
         """
         if k <= self.k + STEP_WINDOW:
-            self._far_ahead = (0, 0)
+            self._far_ahead = (0, 0, 0.0)
             return False
-        last, length = self._far_ahead
-        self._far_ahead = (k, length + 1 if length and k == last + 1 else 1)
-        idle = self._running is None and not self._measurements
+        last, length, _ = self._far_ahead
+        self._far_ahead = (k, length + 1 if length and k == last + 1 else 1, y)
         silence = self.config.faults.silence_steps
         witnessed = abs(self._neighbour_far_ahead - k) < silence
-        return idle and (self._far_ahead[1] >= silence or witnessed)
+        return self._idle() and (self._far_ahead[1] >= silence or witnessed)
+
+    def _witness_far_ahead(self, k: int) -> None:
+        """Note an in-neighbour's message of step ``k``, far ahead; rejoin if its own is beside it.
+
+        The measurement and the links come on subscriptions of their own, each with
+        its own callback thread, so either may be first.
+        """
+        self._neighbour_far_ahead = k
+        last, _, y = self._far_ahead
+        if last and self._idle() and abs(k - last) < self.config.faults.silence_steps:
+            self._rejoin_at(last)
+            self._measurements[last] = y  # refused when it came, before its witness
 
     def _rejoin_at(self, k: int) -> None:
         """Start again at step ``k`` as a restarted vehicle would, from the neighbours' estimates."""
@@ -224,7 +246,7 @@ class VehicleAgent:
             "vehicle %d: left behind at step %d, its measurements at %d: rejoining", self.vehicle, self.k, k
         )
         self.node.counts["left behind"] += 1
-        self.k, self._fresh, self._far_ahead, self._neighbour_far_ahead = k - 1, True, (0, 0), 0
+        self.k, self._fresh, self._far_ahead, self._neighbour_far_ahead = k - 1, True, (0, 0, 0.0), 0
         self._links.clear()
         self._deadlines.clear()
 
