@@ -74,6 +74,7 @@ def test_a_layout_places_every_process_and_adds_sensors_where_the_plant_is_not()
     assert [p.router for p in plans] == ["router-a", "router-b", "router-c"]
     # A full mesh, one link per pair: each router dials those of the hosts before it.
     assert [p.dial for p in plans] == [(), ("tls/10.77.0.1:2",), ("tls/10.77.0.1:2", "tls/10.77.0.2:2")]
+    assert [p.mesh_links for p in plans] == [2, 2, 2]  # dialled or dialling
     assert plans[1].roles == ("vehicle-2", "vehicle-3", "sensors-b")
 
 
@@ -177,6 +178,8 @@ def test_one_hosts_compose_file_runs_its_processes_and_publishes_its_mesh_port()
         "500",
         "--connect",
         "tls/10.77.0.1:7448",
+        "--mesh-links",
+        "2",  # to a, and from c
         "--credentials",
         "/run/secrets/router.json5",
     ]
@@ -347,6 +350,10 @@ def test_platoon_fault_cuts_a_host_off_and_sets_a_links_delay_from_outside_the_n
     faults = [decode(Keys("fast"), r.topic, r.data) for r in records if r.topic == Keys("fast").fault]
     assert faults == [Fault("delay", 1, 4, ms=80.0)]
     assert traffic.stats["vehicle-4"]["late:1"] > 10
+    # Cut off, host b went on: its sensors measured, its router routed, its vehicles estimated
+    # every step (the count includes the steps no logger heard). Its router used to stall for
+    # the whole cut, both of Zenoh's receive threads closing the links to a and c (lingering).
+    assert {v: traffic.stats[f"vehicle-{v}"]["estimated"] for v in (2, 3)} == {2: 250, 3: 250}
 
 
 def _delayed_config(tmp_path, deadline: float):

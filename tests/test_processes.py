@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -21,7 +22,7 @@ from platoon.deploy.security import credentials_path, write_secrets
 from platoon.deploy.transport import COUNTER_ATTEMPTS, Node, confirm_recorded, zenoh_config
 from platoon.deploy.wire import Keys, Measurement
 from platoon_logger.mcap_log import McapLog, Record, read_records
-from tests.launch import platoon_up, wait_for_file
+from tests.launch import client_session, platoon_up, wait_for_file
 
 pytestmark = pytest.mark.processes
 
@@ -154,10 +155,10 @@ def test_sigterm_to_the_launcher_stops_every_process(fast_config_path, fast_gain
     assert summary["scenarios"][0]["steps"] > 10  # it ran, and the summary covers what ran
 
 
-def _zenoh_runtimes(pid: int) -> set[str]:
-    """Which of Zenoh's runtimes (rx, tx, app, acc, net) have threads in process ``pid``."""
+def _zenoh_threads(pid: int) -> Counter[str]:
+    """Zenoh's runtime (rx, tx, app, acc, net) -> its threads in process ``pid``."""
     names = (Path(task, "comm").read_text().strip() for task in Path(f"/proc/{pid}/task").iterdir())
-    return {match[1] for name in names if (match := re.fullmatch(r"(rx|tx|app|acc|net)-\d+", name))}
+    return Counter(match[1] for name in names if (match := re.fullmatch(r"(rx|tx|app|acc|net)-\d+", name)))
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="reads thread names from /proc")
@@ -175,10 +176,42 @@ def test_the_clients_run_zenoh_on_one_thread_unless_told_otherwise(
     with platoon_up(fast_config_path, tmp_path, "--steps", "100000", "--gains", str(fast_gain_book)) as up:
         pids = wait_for_file(tmp_path / "processes.json", up, timeout=60)
         _wait_until_logged(tmp_path, up, 20_000)  # every session open, and working
-        runtimes = {role: _zenoh_runtimes(pid) for role, pid in pids.items()}
+        runtimes = {role: set(_zenoh_threads(pid)) for role, pid in pids.items()}
     router = runtimes.pop("router")
     assert runtimes == {role: client_runtimes for role in runtimes}
     assert {"rx", "tx"} <= router  # the router keeps Zenoh's own pools
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="reads thread names from /proc")
+@pytest.mark.parametrize(
+    ("arguments", "environment", "receive_threads"),
+    [
+        ((), {}, 2),  # Zenoh's default
+        (("--mesh-links", "3"), {}, 5),
+        (("--mesh-links", "3"), {"ZENOH_RUNTIME": "(rx: (worker_threads: 1))"}, 1),
+    ],
+    ids=["alone", "in a mesh", "the user's"],
+)
+def test_a_router_has_a_receive_thread_for_every_link_to_another_router_beyond_zenohs_two(
+    arguments, environment, receive_threads
+):
+    """A mesh link closing after a cut holds its receive thread while it lingers (platoon.deploy.router)."""
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    command = [sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint, *arguments]
+    env = {name: value for name, value in os.environ.items() if name != "ZENOH_RUNTIME"} | environment
+    router = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert "router listening" in router.stderr.readline()
+        # Zenoh starts its receive pool with the first link it receives on.
+        with client_session(endpoint):
+            deadline = time.monotonic() + 10
+            while not _zenoh_threads(router.pid)["rx"] and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.2)  # Tokio starts a pool's threads together: a moment for any straggler
+            assert _zenoh_threads(router.pid)["rx"] == receive_threads
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
 
 
 def test_routers_on_two_hosts_relay_between_their_clients():

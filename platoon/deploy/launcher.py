@@ -130,6 +130,8 @@ def process_commands(plan: RunPlan) -> dict[str, list[str]]:
             "--lease-ms",
             str(plan.lease_ms),
             *[argument for peer in host.dial for argument in ("--connect", peer)],
+            # Its receive threads: by itself a router counts only the routers it dials.
+            *(("--mesh-links", str(host.mesh_links)) if host.mesh_links else ()),
             *plan.credentials(host.router),
         ]
         for host in plan.hosts

@@ -47,7 +47,8 @@ class HostPlan:
     other routers), ``local`` where the host's own processes dial it and
     ``public`` where the other hosts' routers do (they differ in containers:
     ``0.0.0.0``, the service name, the host's address). ``dial`` are the other
-    routers this one connects to.
+    routers this one connects to; ``mesh_links`` counts its links to other
+    routers, those it dials and those that dial it.
     """
 
     name: str
@@ -56,6 +57,7 @@ class HostPlan:
     local: str
     public: str
     dial: tuple[str, ...]
+    mesh_links: int
     roles: tuple[str, ...]
 
 
@@ -105,14 +107,14 @@ def host_plans(
     if not config.hosts:
         listen, local = one_host
         roles = ("logger", *(f"vehicle-{v}" for v in config.network.vehicles), "plant")
-        return (HostPlan(ONE_HOST, "router", (listen,), local, local, peers, roles),)
+        return (HostPlan(ONE_HOST, "router", (listen,), local, local, peers, len(peers), roles),)
     plans = []
     sensors = {role.removeprefix("sensors-"): role for role in sensor_roles(config)}
     for index, host in enumerate(config.hosts):
         listen, local, public = endpoints(host)
         roles = tuple(host.roles) + ((sensors[host.name],) if host.name in sensors else ())
         dial = tuple(plan.public for plan in plans[:index])
-        plans.append(
-            HostPlan(host.name, router_role(host.name, len(config.hosts)), listen, local, public, dial, roles)
-        )
+        router = router_role(host.name, len(config.hosts))
+        # Every host's router dials those of the hosts before it: a full mesh.
+        plans.append(HostPlan(host.name, router, listen, local, public, dial, len(config.hosts) - 1, roles))
     return tuple(plans)

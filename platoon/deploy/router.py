@@ -1,14 +1,15 @@
 """The Zenoh router of a platoon, run from zenoh-python (the PyPI wheel ships no zenohd).
 
     python -m platoon.deploy.router --listen tcp/127.0.0.1:7447 [--lease-ms 500] [--connect EP ...]
-        [--zenoh-config FILE] [--credentials router.json5]
+        [--mesh-links N] [--zenoh-config FILE] [--credentials router.json5]
 
 It routes for every client of the run, and to the routers of other hosts given
 with ``--connect``; with the router's file from ``platoon secrets`` it admits
 only the run's roles, each to its own keys. It drops, with Zenoh's low-pass
 filter, every message on a platoon key larger than any the platoon sends
 (:data:`platoon.deploy.wire.MAX_PAYLOAD`), so no flood of huge payloads
-reaches a process. It exits on SIGINT or SIGTERM.
+reaches a process. It runs Zenoh's receive tasks on two threads more than it has
+links to other routers (:func:`receive_runtime`). It exits on SIGINT or SIGTERM.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from platoon.deploy.transport import (
 )
 from platoon.deploy.wire import MAX_PAYLOAD
 
-__all__ = ["MESH_RETRY", "SIZE_FILTER", "main"]
+__all__ = ["MESH_RETRY", "SIZE_FILTER", "main", "receive_runtime"]
 
 #: Zenoh's low-pass filter at the router: what it takes in on the platoon's keys is at most
 #: ``MAX_PAYLOAD`` bytes (payload and attachment), the limit every receiver checks anyway.
@@ -48,8 +49,34 @@ SIZE_FILTER = {
 MESH_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
-def main(listen: Sequence[str], lease_ms: int, peers: Sequence[str], files: SessionFiles = NO_FILES) -> int:
-    """Route on ``listen`` (and to the routers at ``peers``) until a signal asks to stop."""
+def receive_runtime(mesh_links: int) -> str:
+    """Zenoh's thread pools (``ZENOH_RUNTIME``, RON) of a router with ``mesh_links`` links to other routers.
+
+    Zenoh closes a link on the receive thread that served it, and its TCP and
+    TLS links linger (10 s, not configurable): closing the link to a router
+    that was cut off blocks that thread until the data still unacknowledged is
+    delivered, at the heal, or 10 s have passed. With Zenoh's two receive
+    threads, a host cut off from the other two lost both, and its router
+    routed nothing, not even between the host's own processes, until the cut
+    healed. Every link to another router gets a thread of its own beyond those two.
+    """
+    return f"(rx: (worker_threads: {2 + mesh_links}))"
+
+
+def main(
+    listen: Sequence[str],
+    lease_ms: int,
+    peers: Sequence[str],
+    files: SessionFiles = NO_FILES,
+    mesh_links: int | None = None,
+) -> int:
+    """Route on ``listen`` (and to the routers at ``peers``) until a signal asks to stop.
+
+    ``mesh_links`` counts the links to other routers, those at ``peers`` and
+    those that will dial this one (by default only the former). A
+    ``ZENOH_RUNTIME`` in the environment overrides :func:`receive_runtime`.
+    """
+    os.environ.setdefault("ZENOH_RUNTIME", receive_runtime(len(peers) if mesh_links is None else mesh_links))
     config = zenoh_config("router", lease_ms, listen=listen, connect=peers, files=files)
     config.insert_json5("low_pass_filter", json.dumps([SIZE_FILTER]))
     config.insert_json5("connect/retry", json.dumps(MESH_RETRY))
@@ -66,8 +93,16 @@ if __name__ == "__main__":
     )
     parser.add_argument("--lease-ms", type=int, default=500)
     parser.add_argument("--connect", action="append", default=[], help="another host's router (repeatable)")
+    parser.add_argument(
+        "--mesh-links",
+        type=int,
+        help="links to other routers, dialled or dialling (default: the --connect ones)",
+    )
     session_arguments(parser)
     arguments = parser.parse_args()
     base = arguments.zenoh_config or os.environ.get("ZENOH_CONFIG")
     files = SessionFiles(Path(base) if base else None, arguments.credentials)
-    exit_with("router", lambda: main(arguments.listen, arguments.lease_ms, arguments.connect, files))
+    exit_with(
+        "router",
+        lambda: main(arguments.listen, arguments.lease_ms, arguments.connect, files, arguments.mesh_links),
+    )
