@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 
 import numpy as np
 import pytest
 
+from platoon.core.config import parse_config
 from platoon.core.gainbook import load_vehicle_gains
 from platoon.deploy.wire import SwitchReason
+from tests.conftest import paper_data
 from vehicle_agent.gain_selection import GainSelection, design_local_observer
 from vehicle_agent.link_health import SWITCH_DELAY, LinkHealth, consecutive_steps_up_to
 
@@ -121,6 +124,22 @@ def test_a_failure_set_the_book_lacks_is_designed_meanwhile_the_old_gains_run(fa
     assert reason is SwitchReason.DESIGNED and "node-1+node-2" in book
     expected = design_local_observer(fast_config, 3, dead, frozenset())
     np.testing.assert_array_equal(designed.K, expected.K)  # every survivor designs the same gains
+
+
+def test_closing_ends_a_design_still_running(fast_gain_book):
+    # The paper's CCL bisected six times: a design of some 20 s, as one at 32 vehicles can take.
+    config = parse_config(paper_data(name="slow", design={"bisect_steps": 6}), "slow.toml")
+    book = load_vehicle_gains(fast_gain_book, 3, config.model)
+    del book["node-2"]
+    selection = GainSelection(config, 3, book)
+    try:
+        _, reason = selection.select("node-2", frozenset({2}), frozenset(), book["nominal"], {1, 3, 4})
+        assert reason is SwitchReason.STOPGAP_WAITING
+        (designer,) = multiprocessing.active_children()
+    finally:
+        selection.close()
+    designer.join(timeout=5)  # before, the design went on in its process, and the exit waited
+    assert not designer.is_alive() and "node-2" not in book
 
 
 def test_survivors_that_are_split_keep_the_stopgap_for_good(fast_config, fast_gain_book):

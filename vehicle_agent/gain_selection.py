@@ -108,6 +108,9 @@ class GainSelection:
         return stopgap, SwitchReason.STOPGAP_WAITING if waiting else SwitchReason.STOPGAP_NO_GAIN
 
     def close(self) -> None:
-        """Stop the designer: no new design starts. One still running finishes in its process,
-        and the vehicle's exit waits for it (the executor cannot end it)."""
+        """Stop the designer, and end a design still running: at 32 vehicles one takes up to a
+        minute, which the vehicle's exit would wait for (the executor itself cannot end it)."""
         self._designer.shutdown(wait=False, cancel_futures=True)
+        for worker in multiprocessing.active_children():  # the designer's: the vehicle has no other
+            worker.terminate()
+            worker.join()
