@@ -62,7 +62,7 @@ from platoon.deploy.netns import (
     in_private_network,
     run_ip,
 )
-from platoon.deploy.process_args import LOG_LEVELS, PACES, parse_loss, run_name_argument
+from platoon.deploy.process_args import LOG_LEVELS, PACES, int_at_least, parse_loss, run_name_argument
 from platoon.deploy.scenario import HOST_ACTIONS, load_scenario
 from platoon.deploy.security import client_roles, credentials_path, read_manifest, write_secrets
 from platoon.deploy.transport import (
@@ -648,14 +648,7 @@ def _window_size(text: str) -> str:
     return text
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
+_positive_int = int_at_least(1)
 
 
 def _parser() -> argparse.ArgumentParser:

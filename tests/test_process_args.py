@@ -1,13 +1,16 @@
-"""What every platoon process does as it goes live."""
+"""What every platoon process does as it goes live, and the arguments its command line takes."""
 
 from __future__ import annotations
 
+import argparse
 import gc
+import subprocess
+import sys
 import weakref
 
 import pytest
 
-from platoon.deploy.process_args import freeze_startup_heap
+from platoon.deploy.process_args import freeze_startup_heap, int_at_least
 
 
 class _Node:
@@ -36,3 +39,27 @@ def test_the_startup_heap_is_frozen_and_its_garbage_freed_first(thawed):
     assert dead() is None  # collected, not kept for the process's life
     assert gc.get_freeze_count() > frozen_before
     assert not any(obj is kept for obj in gc.get_objects())  # no longer walked by a collection
+
+
+@pytest.mark.parametrize(
+    ("text", "match"), [("-1", r"must be at least 0, got -1"), ("two", r"'two' is not an integer")]
+)
+def test_a_count_argument_is_an_integer_of_at_least_its_minimum(text, match):
+    assert int_at_least(0)("0") == 0 and int_at_least(0)("3") == 3
+    with pytest.raises(argparse.ArgumentTypeError, match=match):
+        int_at_least(0)(text)
+
+
+def test_a_router_refuses_a_negative_count_of_mesh_links_with_a_usage_error():
+    command = [
+        sys.executable,
+        "-m",
+        "platoon.deploy.router",
+        "--listen",
+        "tcp/127.0.0.1:9",
+        "--mesh-links",
+        "-1",
+    ]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=60, check=False)
+    assert done.returncode == 2 and "--mesh-links: must be at least 0, got -1" in done.stderr
+    assert "Traceback" not in done.stderr

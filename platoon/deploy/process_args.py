@@ -25,6 +25,7 @@ __all__ = [
     "PACES",
     "exit_with",
     "freeze_startup_heap",
+    "int_at_least",
     "load_process_config",
     "parse_loss",
     "plant_arguments",
@@ -40,6 +41,21 @@ __all__ = [
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 #: ``lockstep``: the plant waits for every live vehicle each step; ``realtime``: one step every T.
 PACES = ("lockstep", "realtime")
+
+
+def int_at_least(minimum: int) -> Callable[[str], int]:
+    """argparse type for an integer of at least ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
+        return value
+
+    return parse
 
 
 def run_name_argument(text: str) -> str:

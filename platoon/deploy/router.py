@@ -21,7 +21,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from platoon.deploy.process_args import exit_with, session_arguments
+from platoon.deploy.process_args import exit_with, int_at_least, session_arguments
 from platoon.deploy.transport import (
     NO_FILES,
     SessionFiles,
@@ -95,7 +95,7 @@ if __name__ == "__main__":
     parser.add_argument("--connect", action="append", default=[], help="another host's router (repeatable)")
     parser.add_argument(
         "--mesh-links",
-        type=int,
+        type=int_at_least(0),
         help="links to other routers, dialled or dialling (default: the --connect ones)",
     )
     session_arguments(parser)
