@@ -8,20 +8,23 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
+import tomllib
 from collections import Counter
 from pathlib import Path
 
 import pytest
 import zenoh
 
-from platoon.deploy.launcher import free_loopback_port
+from platoon.deploy.launcher import LOWEST_FREE_PORT, free_loopback_port
 from platoon.deploy.security import credentials_path, write_secrets
 from platoon.deploy.transport import COUNTER_ATTEMPTS, Node, confirm_recorded, zenoh_config
 from platoon.deploy.wire import Keys, Measurement
 from platoon_logger.mcap_log import McapLog, Record, read_records
+from tests.conftest import write_toml
 from tests.launch import client_session, platoon_up, wait_for_file
 
 pytestmark = pytest.mark.processes
@@ -212,6 +215,39 @@ def test_a_router_has_a_receive_thread_for_every_link_to_another_router_beyond_z
     finally:
         router.terminate()
         router.wait(timeout=10)
+
+
+def test_free_loopback_ports_are_below_the_ephemeral_ones_and_not_handed_out_twice():
+    """A port an outgoing connection can take is no port to give a router that binds it a second later."""
+    first_ephemeral = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    ports = [free_loopback_port() for _ in range(20)]  # none bound meanwhile, as for a run's routers
+    assert len(set(ports)) == 20 and all(LOWEST_FREE_PORT <= port < first_ephemeral for port in ports)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", ports[-1] + 1))  # the next the search would probe
+        assert free_loopback_port() == ports[-1] + 2
+
+
+def test_a_router_that_cannot_listen_says_why_and_the_launcher_passes_it_on(
+    fast_config_path, fast_gain_book, tmp_path
+):
+    # Another process listens on the router's port: a probe of the port would take it for the router.
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        data = tomllib.loads(fast_config_path.read_text())
+        data.setdefault("zenoh", {})["router"] = f"tcp/127.0.0.1:{port}"
+        config = write_toml(tmp_path / "taken.toml", data)
+        command = [sys.executable, "-m", "platoon.cli", "up", str(config), "--gains", str(fast_gain_book)]
+        done = subprocess.run(
+            [*command, "--out", str(tmp_path / "out")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+    assert done.returncode != 0 and "Traceback" not in done.stderr
+    assert f"cannot listen on tcp/127.0.0.1:{port}" in done.stderr and "Address already in use" in done.stderr
 
 
 def test_routers_on_two_hosts_relay_between_their_clients():

@@ -13,6 +13,7 @@ finish and shuts the rest down. The run's summary is then made from its MCAP log
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -32,12 +33,14 @@ from platoon.core.errors import PlatoonError
 from platoon.core.threads import child_environment
 from platoon.deploy.layout import HostPlan
 from platoon.deploy.netns import EmulatedHosts
+from platoon.deploy.router import ROUTER_LISTENING
 from platoon.deploy.scenario import HOST_ACTIONS, Event
 from platoon.deploy.security import credentials_path
 from platoon.deploy.transport import SessionFiles, open_session, zenoh_config
 from platoon.deploy.wire import Keys
 
 __all__ = [
+    "LOWEST_FREE_PORT",
     "LaunchError",
     "ProcessOutcome",
     "RunPlan",
@@ -58,11 +61,50 @@ class LaunchError(PlatoonError, RuntimeError):
     """The platoon could not be started (the router never came up, say)."""
 
 
-def free_loopback_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+#: The lowest port :func:`free_loopback_port` hands out.
+LOWEST_FREE_PORT = 10000
+#: How far the free-port search has gone in this process.
+_searched = itertools.count()
+
+
+def _ephemeral_ports_start() -> int:
+    """The first of the kernel's ephemeral ports (Linux's default where that cannot be read)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
+def _probe(port: int) -> int | None:
+    """The port a TCP socket on 127.0.0.1 binds to, asking for ``port`` (0: any); None if taken."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            return None
         return probe.getsockname()[1]
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing holds right now, below the kernel's ephemeral ports.
+
+    The port is bound later, by a router that takes a second to start. Any
+    outgoing connection on the machine may take an ephemeral port meanwhile
+    (a router of the 3-host test on loopback once found its port so taken), a
+    port below them only another bind. The search goes on from where the last
+    call stopped, from a start that differs by process, so runs side by side
+    probe different ports.
+    """
+    span = _ephemeral_ports_start() - LOWEST_FREE_PORT
+    start = os.getpid() * 7919  # a prime: neighbouring pids start far apart
+    for _ in range(max(span, 0)):
+        if (port := _probe(LOWEST_FREE_PORT + (start + next(_searched)) % span)) is not None:
+            return port
+    # None free there, or a kernel whose ephemeral ports start low: let it choose.
+    port = _probe(0)
+    if port is None:
+        raise LaunchError("no free TCP port on 127.0.0.1")
+    return port
 
 
 def listens(host: str, port: int, timeout: float = 0.2) -> bool:
@@ -190,25 +232,23 @@ class ProcessOutcome:
         return self.returncode is not None and self.returncode > 0
 
 
-def _listening(endpoint: str) -> bool:
-    """Whether the router accepts connections at ``endpoint`` (IPv4, ``[IPv6]`` or a unix socket)."""
-    protocol, address = endpoint.split("/", 1)
-    address = address.split("#", 1)[0].split("?", 1)[0]
-    if protocol.startswith("unixsock"):
-        return Path(address).exists()  # the socket file appears once it listens
-    host, port = address.rsplit(":", 1)
-    return listens(host.strip("[]"), int(port))
+def _wait_until_listening(router: subprocess.Popen, log: Path, timeout: float) -> None:
+    """Until the router says in its log that it listens; one that exits first is reported with its last word.
 
-
-def _wait_for_port(endpoint: str, router: subprocess.Popen, timeout: float) -> None:
+    Its word, not a probe of its ports: a port that another process took after
+    it was found free would answer a probe for a router that could not bind it.
+    """
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if router.poll() is not None:
-            raise LaunchError(f"the router exited with status {router.returncode} before listening")
-        if _listening(endpoint):
+        said = log.read_text(errors="replace") if log.is_file() else ""
+        if ROUTER_LISTENING in said:
             return
+        if router.poll() is not None:
+            last = said.strip().splitlines()[-1:]
+            why = f": {last[0]}" if last else ""
+            raise LaunchError(f"the router exited with status {router.returncode} before listening{why}")
         time.sleep(0.05)
-    raise LaunchError(f"the router did not listen on {endpoint} within {timeout:.0f} s")
+    raise LaunchError(f"the router did not listen within {timeout:.0f} s (see {log})")
 
 
 def with_free_port(endpoint: str) -> str:
@@ -348,8 +388,7 @@ def run_processes(
         for role in commands:
             start(role)
             if role in routers:
-                for endpoint in routers[role].listen:
-                    _wait_for_port(endpoint, processes[role], timeout=15.0)
+                _wait_until_listening(processes[role], logs / f"{role}.log", timeout=15.0)
                 if len(processes) == len(routers):  # every router is up
                     player = _EventPlayer(plan, events, say, hosts) if events or progress else None
         pids = write_pids()

@@ -25,13 +25,13 @@ from platoon.deploy.process_args import exit_with, int_at_least, session_argumen
 from platoon.deploy.transport import (
     NO_FILES,
     SessionFiles,
-    open_session,
+    open_router_session,
     stop_on_signals,
     zenoh_config,
 )
 from platoon.deploy.wire import MAX_PAYLOAD
 
-__all__ = ["MESH_RETRY", "SIZE_FILTER", "main", "receive_runtime"]
+__all__ = ["MESH_RETRY", "ROUTER_LISTENING", "SIZE_FILTER", "main", "receive_runtime"]
 
 #: Zenoh's low-pass filter at the router: what it takes in on the platoon's keys is at most
 #: ``MAX_PAYLOAD`` bytes (payload and attachment), the limit every receiver checks anyway.
@@ -43,6 +43,9 @@ SIZE_FILTER = {
     "size_limit": MAX_PAYLOAD,
 }
 
+
+#: What the router says on stderr once Zenoh listens on every endpoint (the launcher waits for it).
+ROUTER_LISTENING = "router listening on "
 
 #: How often a router tries again to reach another host's router it lost (Zenoh's default backs
 #: off to 4 s): a healed partition is noticed within a second, not four.
@@ -80,8 +83,8 @@ def main(
     config = zenoh_config("router", lease_ms, listen=listen, connect=peers, files=files)
     config.insert_json5("low_pass_filter", json.dumps([SIZE_FILTER]))
     config.insert_json5("connect/retry", json.dumps(MESH_RETRY))
-    with stop_on_signals() as stop, open_session(config, listen):
-        print(f"router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
+    with stop_on_signals() as stop, open_router_session(config, listen):
+        print(ROUTER_LISTENING + ", ".join(listen), file=sys.stderr, flush=True)
         stop.wait()
     return 0
 

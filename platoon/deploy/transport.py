@@ -38,6 +38,7 @@ __all__ = [
     "check_endpoints",
     "confirm_recorded",
     "open_node",
+    "open_router_session",
     "open_session",
     "process_session_config",
     "stop_on_signals",
@@ -153,11 +154,11 @@ def check_endpoints(config: Config) -> None:
 
 
 def _zenoh_reason(error: zenoh.ZError) -> str:
-    """Zenoh's message without the Rust source location it appends."""
+    """Zenoh's message without the Rust source location it appends (nor the bracket of a nested one)."""
     text = str(error)
     if 'msg: "' in text:
         text = text.split('msg: "', 1)[1].split('"', 1)[0]
-    return text.split(" at /", 1)[0].strip()
+    return text.split(" at /", 1)[0].replace(": [", ": ").strip()
 
 
 def _insert(config: zenoh.Config, key: str, value: object) -> None:
@@ -217,6 +218,20 @@ def process_session_config(
     """
     listen = ["tcp/127.0.0.1:0"] if mode == "peer" else []
     return zenoh_config(mode, lease_ms, listen, routers, connect_timeout_ms, files)
+
+
+def open_router_session(config: zenoh.Config, listen: Sequence[str]) -> zenoh.Session:
+    """Open a router's session, or say in one line why it cannot listen on ``listen``.
+
+    Raises
+    ------
+    TransportError
+        Zenoh could not listen there (the port is taken, the address is not this host's); its reason.
+    """
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as error:
+        raise TransportError(f"cannot listen on {', '.join(listen)}: {_zenoh_reason(error)}") from None
 
 
 def open_session(config: zenoh.Config, routers: Sequence[str]) -> zenoh.Session:
