@@ -9,7 +9,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -17,6 +17,7 @@ import msgpack
 import zenoh
 
 from platoon.deploy.launcher import free_loopback_port
+from platoon.deploy.router import ROUTER_LISTENING
 from platoon.deploy.transport import SessionFiles, open_session, zenoh_config
 
 
@@ -65,19 +66,27 @@ def run_platoon(config: Path, out: Path, *arguments: str, timeout: float = 300) 
 
 
 @contextmanager
-def loopback_router(credentials: Path | None = None, tls: bool = False) -> Iterator[str]:
-    """A router process on a free loopback port (with its credentials, if any); its endpoint."""
-    endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_loopback_port()}"
-    command = [sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint]
-    if credentials is not None:
-        command += ["--credentials", str(credentials)]
-    router = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+def router_process(
+    protocol: str = "tcp", arguments: Sequence[str] = (), env: dict[str, str] | None = None
+) -> Iterator[tuple[str, subprocess.Popen]]:
+    """A router process on a free loopback port, listening (with ``arguments``); its endpoint and process."""
+    endpoint = f"{protocol}/127.0.0.1:{free_loopback_port()}"
+    command = [sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint, *arguments]
+    router = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, env=env)
     try:
-        assert "router listening" in router.stderr.readline()
-        yield endpoint
+        assert ROUTER_LISTENING in router.stderr.readline()
+        yield endpoint, router
     finally:
         router.terminate()
         router.wait(timeout=10)
+
+
+@contextmanager
+def loopback_router(credentials: Path | None = None, tls: bool = False) -> Iterator[str]:
+    """A router process on a free loopback port (with its credentials, if any); its endpoint."""
+    arguments = () if credentials is None else ("--credentials", str(credentials))
+    with router_process("tls" if tls else "tcp", arguments) as (endpoint, _):
+        yield endpoint
 
 
 def client_session(endpoint: str, credentials: Path | None = None) -> zenoh.Session:

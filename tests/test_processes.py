@@ -25,7 +25,7 @@ from platoon.deploy.transport import COUNTER_ATTEMPTS, Node, confirm_recorded, z
 from platoon.deploy.wire import Keys, Measurement
 from platoon_logger.mcap_log import McapLog, Record, read_records
 from tests.conftest import write_toml
-from tests.launch import client_session, platoon_up, wait_for_file
+from tests.launch import client_session, platoon_up, router_process, wait_for_file
 
 pytestmark = pytest.mark.processes
 
@@ -199,22 +199,14 @@ def test_a_router_has_a_receive_thread_for_every_link_to_another_router_beyond_z
     arguments, environment, receive_threads
 ):
     """A mesh link closing after a cut holds its receive thread while it lingers (platoon.deploy.router)."""
-    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-    command = [sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint, *arguments]
     env = {name: value for name, value in os.environ.items() if name != "ZENOH_RUNTIME"} | environment
-    router = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, env=env)
-    try:
-        assert "router listening" in router.stderr.readline()
-        # Zenoh starts its receive pool with the first link it receives on.
-        with client_session(endpoint):
-            deadline = time.monotonic() + 10
-            while not _zenoh_threads(router.pid)["rx"] and time.monotonic() < deadline:
-                time.sleep(0.05)
-            time.sleep(0.2)  # Tokio starts a pool's threads together: a moment for any straggler
-            assert _zenoh_threads(router.pid)["rx"] == receive_threads
-    finally:
-        router.terminate()
-        router.wait(timeout=10)
+    # Zenoh starts its receive pool with the first link it receives on: a client's.
+    with router_process(arguments=arguments, env=env) as (endpoint, router), client_session(endpoint):
+        deadline = time.monotonic() + 10
+        while not _zenoh_threads(router.pid)["rx"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.2)  # Tokio starts a pool's threads together: a moment for any straggler
+        assert _zenoh_threads(router.pid)["rx"] == receive_threads
 
 
 def test_free_loopback_ports_are_below_the_ephemeral_ones_and_not_handed_out_twice():
