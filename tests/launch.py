@@ -20,6 +20,9 @@ from platoon.deploy.launcher import free_loopback_port
 from platoon.deploy.router import ROUTER_LISTENING
 from platoon.deploy.transport import SessionFiles, open_session, zenoh_config
 
+#: Seconds a lone router has to exit after SIGTERM.
+ROUTER_EXIT_TIMEOUT = 10
+
 
 def _ours(pid: int, marker: str) -> bool:
     """True if ``pid`` is still a process whose command line names ``marker`` (our output dir)."""
@@ -69,16 +72,39 @@ def run_platoon(config: Path, out: Path, *arguments: str, timeout: float = 300) 
 def router_process(
     protocol: str = "tcp", arguments: Sequence[str] = (), env: dict[str, str] | None = None
 ) -> Iterator[tuple[str, subprocess.Popen]]:
-    """A router process on a free loopback port, listening (with ``arguments``); its endpoint and process."""
+    """A router process on a free loopback port, listening (with ``arguments``); its endpoint and process.
+
+    A router still there :data:`ROUTER_EXIT_TIMEOUT` seconds after its SIGTERM gets SIGABRT, on
+    which Python's fault handler prints where each of its threads was: the test fails with that.
+    """
     endpoint = f"{protocol}/127.0.0.1:{free_loopback_port()}"
     command = [sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint, *arguments]
+    env = {**(os.environ if env is None else env), "PYTHONFAULTHANDLER": "1"}
     router = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, env=env)
     try:
         assert ROUTER_LISTENING in router.stderr.readline()
         yield endpoint, router
     finally:
-        router.terminate()
-        router.wait(timeout=10)
+        _end_router(router)
+
+
+def _end_router(router: subprocess.Popen) -> None:
+    """SIGTERM ``router``; fail with where its threads were if it has not exited in time (it is killed)."""
+    router.terminate()
+    try:
+        router.wait(timeout=ROUTER_EXIT_TIMEOUT)
+        return
+    except subprocess.TimeoutExpired:
+        pass
+    router.send_signal(signal.SIGABRT)
+    router.send_signal(signal.SIGCONT)  # a stopped router takes its signals once it runs
+    try:
+        stderr = router.communicate(timeout=ROUTER_EXIT_TIMEOUT)[1]
+    except subprocess.TimeoutExpired:
+        stderr = "(nor did it answer SIGABRT)"
+    router.kill()
+    router.wait()
+    raise AssertionError(f"the router did not exit within {ROUTER_EXIT_TIMEOUT} s of SIGTERM:\n{stderr}")
 
 
 @contextmanager
