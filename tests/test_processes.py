@@ -19,7 +19,6 @@ from pathlib import Path
 import pytest
 import zenoh
 
-import tests.launch
 from platoon.deploy.launcher import LOWEST_FREE_PORT, free_loopback_port
 from platoon.deploy.security import credentials_path, write_secrets
 from platoon.deploy.transport import COUNTER_ATTEMPTS, Node, confirm_recorded, zenoh_config
@@ -212,7 +211,7 @@ def test_a_router_has_a_receive_thread_for_every_link_to_another_router_beyond_z
 
 def test_a_router_that_will_not_exit_is_killed_and_shows_where_its_threads_were(monkeypatch):
     """The test's router helper leaves no router behind, and a hung one says where it hung."""
-    monkeypatch.setattr(tests.launch, "ROUTER_EXIT_TIMEOUT", 1.0)
+    monkeypatch.setattr("tests.launch.ROUTER_EXIT_TIMEOUT", 1.0)
     hung = pytest.raises(AssertionError, match=r"(?s)did not exit within 1.0 s.*most recent call first")
     with hung, router_process() as (_, router):
         os.kill(router.pid, signal.SIGSTOP)  # deaf to SIGTERM until SIGCONT
