@@ -1,3 +1,4 @@
+import networkx as nx
 import numpy as np
 import pytest
 
@@ -55,6 +56,26 @@ def test_not_strongly_connected_names_unreachable_vehicles():
     # A failure that disconnects is not a scenario.
     ring = Network((1, 2, 3), ((1, 2), (2, 3), (3, 1)))
     assert [s.id for s in failure_scenarios(ring)] == ["nominal"]
+
+
+def test_strong_connectivity_and_reach_agree_with_networkx():
+    """Our own search (a vehicle's process does without networkx) against networkx, on random digraphs."""
+    rng = np.random.default_rng(7)
+    verdicts = []
+    for density in np.repeat([0.15, 0.3, 0.5], 60):
+        n = int(rng.integers(2, 12))
+        vehicles = tuple(int(v) for v in rng.permutation(np.arange(1, n + 1)))  # state order is not id order
+        links = tuple((i, j) for i in vehicles for j in vehicles if i != j and rng.random() < density)
+        network = Network(vehicles, links)
+        graph = nx.DiGraph(links)
+        graph.add_nodes_from(vehicles)
+        verdicts.append(nx.is_strongly_connected(graph))
+        assert network.is_strongly_connected() is verdicts[-1]
+        missed = {v: set(vehicles) - nx.descendants(graph, v) - {v} for v in vehicles}
+        first_gap = next(((v, missed[v]) for v in vehicles if missed[v]), None)
+        ours = network.unreachable()
+        assert (None if ours is None else (ours[0], set(ours[1]))) == first_gap
+    assert 0.2 < np.mean(verdicts) < 0.8  # both kinds, often
 
 
 @pytest.mark.parametrize(

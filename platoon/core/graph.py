@@ -14,11 +14,14 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING
 
-import networkx as nx
 import numpy as np
 
 from platoon.core.errors import PlatoonError
+
+if TYPE_CHECKING:
+    import networkx as nx
 
 __all__ = ["Network", "NetworkError", "Scenario", "failure_scenarios", "scenario_id", "surviving_network"]
 
@@ -100,14 +103,21 @@ class Network:
     @cached_property
     def digraph(self) -> nx.DiGraph:
         """The network as a networkx digraph (no self loops)."""
+        import networkx as nx  # for the designs' graph measures: a vehicle's process does without it
+
         graph = nx.DiGraph()
         graph.add_nodes_from(self.vehicles)
         graph.add_edges_from(self.links)
         return graph
 
     def is_strongly_connected(self) -> bool:
-        """True when every vehicle's information reaches every other vehicle."""
-        return self.n == 1 or nx.is_strongly_connected(self.digraph)
+        """True when every vehicle's information reaches every other vehicle.
+
+        That is, the first vehicle reaches every vehicle along the links, and every
+        vehicle reaches it (along the links reversed).
+        """
+        first = self.vehicles[:1]
+        return all(len(_reached(first, step)) == self.n for step in (self._out_neighbors, self._senders))
 
     def unreachable(self) -> tuple[int, tuple[int, ...]] | None:
         """The first vehicle (state order) whose information misses some vehicles.
@@ -119,7 +129,7 @@ class Network:
             network is strongly connected.
         """
         for source in self.vehicles:
-            reached = nx.descendants(self.digraph, source) | {source}
+            reached = _reached((source,), self._out_neighbors)
             missed = tuple(v for v in self.vehicles if v not in reached)
             if missed:
                 return source, missed
@@ -136,14 +146,23 @@ class Network:
                 f"reached from vehicle {source}"
             )
 
+    @cached_property
+    def _senders(self) -> dict[int, tuple[int, ...]]:
+        """The in-neighbours of each vehicle, itself excluded: the links reversed."""
+        return {v: tuple(j for j in self.in_neighbors(v) if j != v) for v in self.vehicles}
+
     def node_connectivity(self) -> int:
         """Fewest vehicles whose removal breaks strong connectivity (0 if already broken)."""
+        import networkx as nx
+
         if self.n < 2 or not self.is_strongly_connected():
             return 0
         return nx.node_connectivity(self.digraph)
 
     def link_connectivity(self) -> int:
         """Fewest links whose removal breaks strong connectivity (0 if already broken)."""
+        import networkx as nx
+
         if self.n < 2 or not self.is_strongly_connected():
             return 0
         return nx.edge_connectivity(self.digraph)
@@ -160,6 +179,18 @@ class Network:
         if (src, dst) not in self.links:
             raise NetworkError(f"there is no link {src} -> {dst}")
         return Network(self.vehicles, tuple(link for link in self.links if link != (src, dst)))
+
+
+def _reached(sources: Iterable[int], step: dict[int, tuple[int, ...]]) -> set[int]:
+    """Every vehicle reached from ``sources`` (included) by following ``step`` (vehicle -> next vehicles)."""
+    reached = set(sources)
+    frontier = list(reached)
+    while frontier:
+        for nxt in step[frontier.pop()]:
+            if nxt not in reached:
+                reached.add(nxt)
+                frontier.append(nxt)
+    return reached
 
 
 @dataclass(frozen=True)
