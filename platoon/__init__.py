@@ -12,22 +12,26 @@ The code is in four layers, each importing only the layers before it
 4. The command line, :mod:`platoon.cli`.
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
 __all__ = ["__version__", "versions"]
 
 #: The distributions whose versions decide what a run does and records, ours first.
 _DISTRIBUTIONS = ("platoon-observer", "eclipse-zenoh", "rerun-sdk", "mcap", "numpy", "scipy", "cvxpy")
 
 
+def __getattr__(name: str) -> str:
+    # Looked up when asked, not at import: importlib.metadata would cost every process's start.
+    if name == "__version__":
+        return _version_of("platoon-observer")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def _version_of(distribution: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
     try:
         return version(distribution)
     except PackageNotFoundError:  # a source tree that was never installed, say
         return "unknown"
-
-
-__version__ = _version_of("platoon-observer")
 
 
 def versions() -> dict[str, str]:
