@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import time
 import tomllib
@@ -34,8 +35,11 @@ from platoon.core.config import (
 from platoon.core.errors import PlatoonError
 from platoon.core.estimation import DesignError
 from platoon.core.gainbook import (
+    DESIGN_FILE,
     GAINS_FORMAT,
     GainBookError,
+    design_rhos,
+    designed_for,
     is_current,
     load_vehicle_gains,
     read_design,
@@ -138,14 +142,15 @@ def ensure_gain_book(
     A book the user names is never overwritten, even if it was designed for other
     settings (another method, say): that is how one runs a config with ``h2`` gains.
     """
-    if chosen is not None and (chosen / "design.json").is_file():
-        written = read_design(chosen).get("gains_format", "platoon-gains/2")  # format 2 did not say
+    if chosen is not None and (chosen / DESIGN_FILE).is_file():
+        design = read_design(chosen)
+        written = design.get("gains_format", "platoon-gains/2")  # format 2 did not say
         if written != GAINS_FORMAT:
             raise GainBookError(
                 f"{chosen}: its gain files are {written}, this version reads {GAINS_FORMAT}:"
                 f" design it again (platoon design CONFIG --out {chosen})"
             )
-        if not is_current(config, chosen):
+        if not designed_for(config, chosen, design):
             _say(f"note: {chosen} was designed for other settings than {config.name}'s; using it as it is")
         return chosen
     directory = chosen or default_gains_dir(config)
@@ -347,9 +352,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if 0 not in traffic.truth:
         _say(f"platoon: error: {mcap} holds no step of the run; see the logs in {out / 'logs'}")
         return 1
-    design = read_design(gains)
-    (out / "design.json").write_text(json.dumps(design, indent=2) + "\n")  # the run's rho per topology
-    rhos = {record["id"]: record["rho"] for record in design["scenarios"]}
+    shutil.copyfile(gains / DESIGN_FILE, out / DESIGN_FILE)  # the run's rho per topology
+    rhos = design_rhos(out)
     processes = {o.role: {"pid": o.pid, "returncode": o.returncode} for o in outcomes}
     summary = write_run_outputs(
         out,
@@ -570,7 +574,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
     recorded = open_recorded_run(mcap, args.config)
     if recorded.recovered:
         _say(f"{mcap} was not finished (killed logger?): recovered {len(recorded.records)} messages")
-    design = read_design(mcap.parent) if (mcap.parent / "design.json").is_file() else None
+    rhos = design_rhos(mcap.parent) if (mcap.parent / DESIGN_FILE).is_file() else {}
     pace = read_metadata(mcap).get("config", {}).get("pace", "unknown")
     out = args.out or mcap.parent / "report"
     path = write_report(
@@ -579,7 +583,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
         recorded.config,
         recorded.records,
         recorded.recovered,
-        design,
+        rhos,
         pace,
         progress=_progress("decoding", args, "msg"),
         gaps=recorded.gaps,

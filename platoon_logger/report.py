@@ -412,18 +412,18 @@ def write_report(
     config: Config,
     records: list[Record],
     recovered: bool,
-    design: dict[str, Any] | None,
+    rhos: dict[str, float],
     pace: str,
     progress: Callable[[int, int], None] | None = None,
     gaps: Sequence[LogGap] = (),
 ) -> Path:
     """Plots, ``summary.json`` and a one-page ``report.md`` of a recorded run into ``out``.
 
-    ``gaps`` are those between the log's segments (a logger restarted).
+    ``rhos`` are the gain book's, by scenario id (empty: not known); ``gaps`` are
+    those between the log's segments (a logger restarted).
     """
     traffic = RunTraffic.from_records(keys, records, progress, gaps)
-    rho_by_id = {r["id"]: r["rho"] for r in design["scenarios"]} if design else {}
-    summary = write_run_outputs(out, keys, config, traffic, rho_by_id, pace, recovered)
+    summary = write_run_outputs(out, keys, config, traffic, rhos, pace, recovered)
     entry = summary["scenarios"][0]
     result = traffic_result(config, traffic)
     _plot_estimates(result, config.platoon.T, out / "estimates.png")

@@ -19,6 +19,7 @@ from platoon.core.estimation import RHO_TOLERANCE, ErrorModel, FixedModeError
 from platoon.core.gainbook import (
     GAINS_FORMAT,
     GainBookError,
+    design_rhos,
     gain_file,
     is_current,
     load_vehicle_gains,
@@ -36,7 +37,8 @@ NETWORK = load_config(PAPER).network
 
 @pytest.mark.parametrize("book", ["fast_gain_book", "ccl_gain_book"])
 def test_every_scenario_of_the_paper_is_stable(book, request):
-    design = read_design(request.getfixturevalue(book))
+    book_dir = request.getfixturevalue(book)
+    design = read_design(book_dir)
     ids = [s["id"] for s in design["scenarios"]]
     assert ids[0] == "nominal" and "link-1-3" in ids and "node-3" in ids and len(ids) == 14
     for record in design["scenarios"]:
@@ -44,7 +46,13 @@ def test_every_scenario_of_the_paper_is_stable(book, request):
         assert record["strongly_connected"]
         # The fixed-mode check ran with the structure of the methods' gains: separable, both.
         assert record["fixed_modes"] == {"gains": "separable", "trials": 3, "unmoved": 0}
-        np.testing.assert_allclose(np.sum(record["W"], axis=2), 1.0)  # W[m][i][j]: rows stochastic
+        # Per vehicle a row per in-neighbour, a column per target: each target's weights sum to 1,
+        # and they are the ones the vehicle's gain file holds.
+        assert len(record["W"]) == len(record["vehicles"])
+        for vehicle, rows in zip(record["vehicles"], record["W"], strict=True):
+            np.testing.assert_allclose(np.sum(rows, axis=0), 1.0)
+            entry = msgpack.unpackb(gain_file(book_dir, vehicle).read_bytes())["scenarios"][record["id"]]
+            assert entry["weights"] == rows
 
 
 @pytest.mark.parametrize("book", ["fast_gain_book", "ccl_gain_book"])
@@ -104,6 +112,17 @@ def test_design_json_is_current_and_stale_books_are_detected(fast_config, fast_g
     # Named by the user, it is not overwritten: refused before any vehicle tries to read it.
     with pytest.raises(GainBookError, match=r"gain files are platoon-gains/2, .* design it again"):
         ensure_gain_book(fast_config, old, workers=1, progress=None)
+    # A design record of format 1 (the whole W[m][i][j]) is stale too, and refused when named; as a
+    # run's record (a run directory's copy) its rho still reads.
+    design.update(format="platoon-design/1", gains_format=GAINS_FORMAT)
+    (old / "design.json").write_text(json.dumps(design))
+    assert not is_current(fast_config, old)
+    with pytest.raises(GainBookError, match=r"a platoon-design/1 record, .* design the book again"):
+        ensure_gain_book(fast_config, old, workers=1, progress=None)
+    assert design_rhos(old) == {record["id"]: record["rho"] for record in design["scenarios"]}
+    (old / "design.json").write_text(json.dumps({"format": "platoon-design/1", "scenarios": [{"id": 1}]}))
+    with pytest.raises(GainBookError, match="malformed scenarios"):
+        design_rhos(old)
 
 
 def test_corrupt_gain_files_are_refused(tmp_path):

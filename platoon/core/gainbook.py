@@ -3,9 +3,10 @@
 ``platoon design`` writes a directory holding
 
 - ``design.json``: for each scenario its id, vehicles, links, the consensus
-  weights ``W[m][i][j]`` (vehicle ``i``'s weight on in-neighbour ``j``'s estimate
-  of vehicle ``m``; the same for every ``m`` unless ``consensus`` is
-  ``per-target``), method (h2: its ``objective``, ``tr(Omega P)``), ``rho``,
+  weights ``W`` (per vehicle ``i`` of ``vehicles``, a row per in-neighbour ``j`` in
+  summation order, a column per vehicle ``m``: ``i``'s weight on ``j``'s estimate
+  of ``m``, as ``i``'s gain file holds them; the same for every ``m`` unless
+  ``consensus`` is ``per-target``), method (h2: its ``objective``, ``tr(Omega P)``), ``rho``,
   ``trace_P`` (``tr(P)``), ``mse_ratio``
   (predicted p/v/a MSE over the centralized filter's) and ``limit_ratio`` (over
   the information limit of one exchange per sample), design iterations and
@@ -54,13 +55,15 @@ from platoon.core.gainfile import (
     DESIGN_FORMAT,
     GAINS_FORMAT,
     GainBookError,
+    design_rhos,
+    designed_for,
     gain_file,
     is_current,
     load_vehicle_gains,
     read_design,
     scenario_network,
 )
-from platoon.core.graph import Scenario, failure_scenarios
+from platoon.core.graph import Network, Scenario, failure_scenarios
 from platoon.core.h2 import design_h2, warm_start
 from platoon.core.model import VehicleModel
 from platoon.core.observer import LocalObserver
@@ -71,7 +74,9 @@ __all__ = [
     "GAINS_FORMAT",
     "DesignedScenario",
     "GainBookError",
+    "design_rhos",
     "design_scenario",
+    "designed_for",
     "gain_file",
     "is_current",
     "load_vehicle_gains",
@@ -92,9 +97,7 @@ class DesignedScenario:
 
     def local_weights(self, vehicle: int) -> np.ndarray:
         """(|N(i)|, n) weights of vehicle ``vehicle``: a row per in-neighbour, a column per vehicle."""
-        network = self.scenario.network
-        senders = [network.slot(j) for j in network.in_neighbors(vehicle)]
-        return self.weights[:, network.slot(vehicle), senders].T
+        return _local_weights(self.scenario.network, self.weights, vehicle)
 
     def local_observer(self, model: VehicleModel, vehicle: int) -> LocalObserver:
         """What vehicle ``vehicle``'s agent runs on this scenario."""
@@ -107,6 +110,12 @@ class DesignedScenario:
             self.local_weights(vehicle),
             self.gains[network.slot(vehicle)],
         )
+
+
+def _local_weights(network: Network, weights: np.ndarray, vehicle: int) -> np.ndarray:
+    """(|N(i)|, n) rows ``weights[:, i, j]`` of vehicle ``i``'s in-neighbours ``j`` (summation order)."""
+    senders = [network.slot(j) for j in network.in_neighbors(vehicle)]
+    return weights[:, network.slot(vehicle), senders].T
 
 
 def design_scenario(
@@ -176,7 +185,9 @@ def _design_scenario(
         "id": scenario.id,
         "vehicles": list(network.vehicles),
         "links": [list(link) for link in network.links],
-        "W": weights.tolist(),
+        # Vehicle by vehicle, as its gain file holds them: the full (n, n, n) array is mostly zeros,
+        # and at 32 vehicles it made design.json 60 MB, read at every `platoon up`.
+        "W": [_local_weights(network, weights, vehicle).tolist() for vehicle in network.vehicles],
         "method": settings.method,
         "consensus": settings.consensus,
         **details,

@@ -26,6 +26,8 @@ __all__ = [
     "DESIGN_FORMAT",
     "GAINS_FORMAT",
     "GainBookError",
+    "design_rhos",
+    "designed_for",
     "gain_file",
     "is_current",
     "load_vehicle_gains",
@@ -34,7 +36,7 @@ __all__ = [
 ]
 
 GAINS_FORMAT = "platoon-gains/3"
-DESIGN_FORMAT = "platoon-design/1"
+DESIGN_FORMAT = "platoon-design/2"
 DESIGN_FILE = "design.json"
 
 
@@ -48,15 +50,37 @@ def gain_file(directory: str | Path, vehicle: int) -> Path:
 
 
 def read_design(directory: str | Path) -> dict[str, Any]:
-    """The parsed ``design.json`` of a gain book."""
+    """The parsed ``design.json`` of a gain book, in this version's format."""
     path = Path(directory) / DESIGN_FILE
+    design = _load_design(path)
+    if design["format"] != DESIGN_FORMAT:
+        raise GainBookError(
+            f"{path}: a {design['format']} record, this version reads {DESIGN_FORMAT}:"
+            f" design the book again (platoon design CONFIG --out {path.parent})"
+        )
+    return design
+
+
+def design_rhos(directory: str | Path) -> dict[str, float]:
+    """Scenario id -> ``rho``, from the ``design.json`` of a book or a run, of any format.
+
+    A run's copy is its record: a run recorded by an earlier version still reports.
+    """
+    path = Path(directory) / DESIGN_FILE
+    try:
+        return {str(record["id"]): float(record["rho"]) for record in _load_design(path)["scenarios"]}
+    except (KeyError, TypeError, ValueError) as error:
+        raise GainBookError(f"{path}: malformed scenarios ({error!r})") from None
+
+
+def _load_design(path: Path) -> dict[str, Any]:
     try:
         design = json.loads(path.read_text())
     except FileNotFoundError:
         raise GainBookError(f"{path}: no gain book here (run 'platoon design')") from None
     except (OSError, json.JSONDecodeError) as error:
         raise GainBookError(f"{path}: unreadable design record ({error})") from None
-    if not isinstance(design, dict) or design.get("format") != DESIGN_FORMAT:
+    if not isinstance(design, dict) or not str(design.get("format")).startswith("platoon-design/"):
         raise GainBookError(f"{path}: not a {DESIGN_FORMAT} file")
     return design
 
@@ -67,6 +91,11 @@ def is_current(config: Config, directory: str | Path) -> bool:
         design = read_design(directory)
     except GainBookError:
         return False
+    return designed_for(config, directory, design)
+
+
+def designed_for(config: Config, directory: str | Path, design: dict[str, Any]) -> bool:
+    """True when ``design``, ``directory``'s read, is of a complete book for this config, in this version."""
     files = all(gain_file(directory, v).is_file() for v in config.network.vehicles)
     current = design.get("fingerprint") == config.design_fingerprint()
     return files and current and design.get("gains_format") == GAINS_FORMAT
