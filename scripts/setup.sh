@@ -54,5 +54,11 @@ if [ ! -f "$stamp" ] || [ "$root/pyproject.toml" -nt "$stamp" ] || [ "$root/requ
   "$root/.venv/bin/python" -m pip install --quiet --constraint "$root/requirements.lock" -e "$root[dev]"
   touch "$stamp"
 fi
+# The bytecode of the project's own modules, as pip writes it for the packages it installs: where
+# writing it is off (PYTHONDONTWRITEBYTECODE, as on our CI machines), each of a platoon's processes
+# compiled them again at its start (a second of a 32-vehicle start on 2 cores). Up-to-date files
+# are skipped; an edited one is compiled again at import, as ever.
+"$root/.venv/bin/python" -m compileall -q "$root/platoon" "$root/vehicle_agent" "$root/plant_sim" \
+  "$root/platoon_logger" >/dev/null
 export PATH="$root/.venv/bin:$PATH"
 cd "$root"
