@@ -180,22 +180,28 @@ def cpu_times() -> tuple[int, int]:
     return sum(ticks[:8]), ticks[7]  # user nice system idle iowait irq softirq steal
 
 
-def step_times(mcap: Path) -> tuple[dict[int, int], dict[int, int]]:
-    """Per step, when its first measurement and its last estimate passed the router (ns since the epoch).
+def step_times(mcap: Path) -> tuple[dict[int, int], dict[int, int], list[float]]:
+    """When each step's first measurement and last estimate passed the router, and each vehicle's own latency.
 
+    Returns the two per step ``k`` (ns since the epoch), and per vehicle ``i`` and step ``k``
+    the milliseconds from ``y^i_k`` to ``xhat^i_k``, its own measurement to its own estimate.
     The router's stamps, not the logger's receive times: those wait on the logger's own
     scheduling, which runs behind the platoon on a busy machine.
     """
     records, _ = read_records(mcap)
-    first_measurement, last_estimate = {}, {}
+    measured, estimated = {}, {}  # (k, vehicle) -> stamp
     for record in records:
         if "/plant/meas/" in record.topic:
-            k = msgpack.unpackb(record.data)["k"]
-            first_measurement[k] = min(first_measurement.get(k, record.sent_time), record.sent_time)
+            measured[msgpack.unpackb(record.data)["k"], record.topic.rsplit("/", 1)[1]] = record.sent_time
         elif "/est/" in record.topic:
-            k = msgpack.unpackb(record.data)["k"]
-            last_estimate[k] = max(last_estimate.get(k, 0), record.sent_time)
-    return first_measurement, last_estimate
+            estimated[msgpack.unpackb(record.data)["k"], record.topic.rsplit("/", 1)[1]] = record.sent_time
+    first_measurement, last_estimate = {}, {}
+    for (k, _), stamp in measured.items():
+        first_measurement[k] = min(first_measurement.get(k, stamp), stamp)
+    for (k, _), stamp in estimated.items():
+        last_estimate[k] = max(last_estimate.get(k, 0), stamp)
+    own = [(stamp - measured[step]) / 1e6 for step, stamp in estimated.items() if step in measured]
+    return first_measurement, last_estimate, own
 
 
 def up_command(config: Path, gains: Path, out: Path, steps: int, pace: str) -> list[str]:
@@ -223,7 +229,7 @@ def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dic
     total_before, stolen_before = cpu_times()
     subprocess.run(command, check=True, capture_output=True, cwd=REPO)
     total_after, stolen_after = cpu_times()
-    first_measurement, last_estimate = step_times(out / "traffic.mcap")
+    first_measurement, last_estimate, _ = step_times(out / "traffic.mcap")
     steps_done = sorted(k for k in last_estimate if k in first_measurement)
     latency = np.array([(last_estimate[k] - first_measurement[k]) / 1e6 for k in steps_done])
     span = (first_measurement[steps_done[-1]] - first_measurement[steps_done[0]]) / 1e9

@@ -19,7 +19,8 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
   Zenoh ping-pong through a router, median of three, measured just before): what carries over
   between machines.
 - **real time** at 10 Hz for ``--minutes``: missed deadlines (neighbour messages a step went
-  ahead without), p50/p99 from a step's first measurement to its last estimate (as the router stamped them),
+  ahead without), p50/p99 from a step's first measurement to its last estimate (as the router stamped them)
+  and, ``own``, from a vehicle's measurement to its own estimate (over every vehicle and step),
   CPU per step by role (from ``/proc``, between the first and the last step), peak resident
   memory per vehicle process, start-up (from ``platoon up`` to the first measurement in the
   log) and messages the logger lost (every key's count against what the run sent).
@@ -202,9 +203,10 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: 
     finally:
         sampler.done.set()
         sampler.join()
-    first_measurement, last_estimate = step_times(out / "traffic.mcap")
+    first_measurement, last_estimate, own = step_times(out / "traffic.mcap")
     done = sorted(k for k in last_estimate if k in first_measurement)
     latency = sorted((last_estimate[k] - first_measurement[k]) / 1e6 for k in done)
+    own.sort()
     start_ns, end_ns = first_measurement[done[0]], last_estimate[done[-1]]
     cpu = sampler.cpu_between(start_ns, end_ns)
     vehicles = [role for role in cpu if role.startswith("vehicle-")]
@@ -219,8 +221,10 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: 
     row = {
         "steps": len(done),
         "steps_per_s": (len(done) - 1) / ((first_measurement[done[-1]] - start_ns) / 1e9),
-        "latency_p50_ms": latency[len(latency) // 2],
-        "latency_p99_ms": latency[min(len(latency) - 1, int(0.99 * len(latency)))],
+        "latency_p50_ms": _percentile(latency, 0.5),
+        "latency_p99_ms": _percentile(latency, 0.99),
+        "own_latency_p50_ms": _percentile(own, 0.5),
+        "own_latency_p99_ms": _percentile(own, 0.99),
         "missed": sum(stats.get("missed", 0) for stats in summary["stats"].values()),
         "cpu_ms_per_step": per_step,
         "vehicle_peak_mb": max(sampler.peak_kb[role] for role in vehicles) / 1024,
@@ -241,6 +245,11 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: 
         "links_down": len({tuple(link) for event in summary["events"] for link in event["down"]}),
     }
     return row
+
+
+def _percentile(ordered: list[float], q: float) -> float:
+    """The ``q`` quantile of ascending ``ordered``: the value at that share of them, no interpolation."""
+    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
 
 
 def measure(
@@ -271,7 +280,7 @@ def _print(rows: list[dict]) -> None:
     print(
         f"{'n':>3} {'book':>8} {'MB':>5} | {'h2':>6} {'ICF':>6} {'CCL':>6} {'limit':>6} | "
         f"{'lock/s':>6} {'RT us':>5} {'trips':>5} | "
-        f"{'missed':>6} {'p50':>6} {'p99':>6} {'start':>5} {'lost':>4} "
+        f"{'missed':>6} {'p50':>6} {'p99':>6} {'own50':>6} {'own99':>6} {'start':>5} {'lost':>4} "
         f"| CPU ms/step: vehicle plant router logger all | vehicle MB | kill: worst late switches down"
     )
     for row in rows:
@@ -289,7 +298,8 @@ def _print(rows: list[dict]) -> None:
             f"{row['n']:3d} {book['seconds']:7.0f}s {book['peak_mb']:5.0f} | "
             f"{acc['h2']:6.2f} {acc['icf']:6.2f} {ccl} {acc['limit']:6.2f} | "
             f"{lock['steps_per_s']:6.0f} {row['round_trip_us']:5.0f} {trips:5.1f} | {real['missed']:6d} "
-            f"{real['latency_p50_ms']:6.1f} {real['latency_p99_ms']:6.1f} {real['startup_s']:5.1f} "
+            f"{real['latency_p50_ms']:6.1f} {real['latency_p99_ms']:6.1f} "
+            f"{real['own_latency_p50_ms']:6.1f} {real['own_latency_p99_ms']:6.1f} {real['startup_s']:5.1f} "
             f"{real['logger_lost']:4d} | {cpu['vehicle']:7.2f} {cpu.get('plant', 0):5.2f} "
             f"{cpu.get('router', 0):6.2f} {cpu.get('logger', 0):6.2f} {cpu['all']:5.1f} | "
             f"{real['vehicle_peak_mb']:5.0f} | {kill['worst_ms_after']:5.0f} {kill['late_steps_after']:4d} "
