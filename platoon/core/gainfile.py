@@ -95,7 +95,11 @@ def is_current(config: Config, directory: str | Path) -> bool:
 
 
 def designed_for(config: Config, directory: str | Path, design: dict[str, Any]) -> bool:
-    """True when ``design``, ``directory``'s read, is of a complete book for this config, in this version."""
+    """True when ``design`` is of a complete book for this config, in this version's formats.
+
+    ``design`` is ``directory``'s record as :func:`read_design` gives it, read once by a
+    caller that needs it too.
+    """
     files = all(gain_file(directory, v).is_file() for v in config.network.vehicles)
     current = design.get("fingerprint") == config.design_fingerprint()
     return files and current and design.get("gains_format") == GAINS_FORMAT
