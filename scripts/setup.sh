@@ -13,7 +13,8 @@ fi
 # Debian packages, each with how to tell it is there: docker-compose validates docker-compose.yml
 # offline; mesa-vulkan-drivers is the software Vulkan driver the Rerun viewer renders with; xvfb is
 # the screen a viewer window opens on in the tests, and the X client libraries are what the
-# viewer's window loads; podman, runc and mmdebstrap run the compose file in containers
+# viewer's window loads; podman, runc and mmdebstrap run the compose file in containers, and
+# iptables is what netavark sets up their network with (Debian's netavark does not depend on it)
 # (scripts/compose-local.sh); iproute2 (ip) makes the emulated hosts of a [hosts] layout. Only what is missing is installed, only as root with apt
 # (PLATOON_SYSTEM_PACKAGES=0 leaves the system alone); elsewhere the tests that need a package are
 # skipped and name it. tests/system.py holds the same checks.
@@ -21,7 +22,7 @@ has_library() { { ldconfig -p 2>/dev/null || /sbin/ldconfig -p; } | grep -q "$1"
 install_system_packages() {
   local missing=() library
   command -v docker-compose >/dev/null || missing+=(docker-compose)
-  for tool in podman runc mmdebstrap; do command -v "$tool" >/dev/null || missing+=("$tool"); done
+  for tool in podman runc mmdebstrap iptables; do command -v "$tool" >/dev/null || missing+=("$tool"); done
   for tool in netavark aardvark-dns; do [ -x "/usr/lib/podman/$tool" ] || missing+=("$tool"); done
   command -v ip >/dev/null || missing+=(iproute2)
   compgen -G "/usr/share/vulkan/icd.d/*.json" >/dev/null || compgen -G "/etc/vulkan/icd.d/*.json" >/dev/null \

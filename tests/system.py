@@ -66,8 +66,9 @@ needs_docker_compose = pytest.mark.skipif(
     shutil.which("docker-compose") is None, reason="no docker-compose (Debian: docker-compose)"
 )
 
-#: What scripts/compose-local.sh runs the compose file with, where no registry or Docker engine is.
-CONTAINER_TOOLS = ("podman", "runc", "mmdebstrap", "docker-compose")
+#: What scripts/compose-local.sh runs the compose file with, where no registry or Docker engine is
+#: (iptables: netavark sets up the containers' network with it; without it no container starts).
+CONTAINER_TOOLS = ("podman", "runc", "mmdebstrap", "docker-compose", "iptables")
 #: podman's network backend with DNS between containers (the CNI plugins it falls back to have none).
 NETWORK_TOOLS = ("/usr/lib/podman/netavark", "/usr/lib/podman/aardvark-dns")
 
@@ -92,7 +93,8 @@ needs_containers = pytest.mark.skipif(
     or not all(os.access(tool, os.X_OK) for tool in NETWORK_TOOLS)
     or not podman_works(),
     reason="running containers here needs root, a working podman, and runc, mmdebstrap, docker-compose, "
-    "netavark, aardvark-dns (Debian: podman runc mmdebstrap docker-compose netavark aardvark-dns)",
+    "iptables, netavark, aardvark-dns (Debian: podman runc mmdebstrap docker-compose iptables netavark "
+    "aardvark-dns)",
 )
 
 

@@ -18,7 +18,7 @@ import pytest
 
 from platoon.deploy.launcher import free_loopback_port
 from platoon.deploy.security import credentials_path
-from platoon.deploy.transport import SessionFiles, open_session, zenoh_config
+from platoon.deploy.transport import SessionFiles, TransportError, open_session, zenoh_config
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_run_records
 from platoon_logger.traffic import RunTraffic
@@ -90,7 +90,12 @@ def test_compose_runs_the_paper_platoon_and_a_killed_or_stopped_container_is_a_n
         files = SessionFiles(credentials=credentials_path(project / "secrets", "operator"))
         endpoint = f"tcp/127.0.0.1:{port}"
         config = zenoh_config("client", 500, connect=[endpoint], connect_timeout_ms=120_000, files=files)
-        with open_session(config, [endpoint]) as session:
+        try:
+            session = open_session(config, [endpoint])
+        except TransportError as error:  # compose up says why (a container that would not start)
+            ended = up.poll() is not None
+            pytest.fail(f"{error}; compose up: {up.communicate()[1] if ended else 'still running'}")
+        with session:
             plant = PlantStep(session, keys)
             for due, action in EVENTS:
                 while plant.k < due:
