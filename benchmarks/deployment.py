@@ -191,10 +191,10 @@ def step_times(mcap: Path) -> tuple[dict[int, int], dict[int, int], list[float]]
     records, _ = read_records(mcap)
     measured, estimated = {}, {}  # (k, vehicle) -> stamp
     for record in records:
-        if "/plant/meas/" in record.topic:
-            measured[msgpack.unpackb(record.data)["k"], record.topic.rsplit("/", 1)[1]] = record.sent_time
-        elif "/est/" in record.topic:
-            estimated[msgpack.unpackb(record.data)["k"], record.topic.rsplit("/", 1)[1]] = record.sent_time
+        topic = record.topic
+        stamps = measured if "/plant/meas/" in topic else estimated if "/est/" in topic else None
+        if stamps is not None:
+            stamps[msgpack.unpackb(record.data)["k"], topic.rsplit("/", 1)[1]] = record.sent_time
     first_measurement, last_estimate = {}, {}
     for (k, _), stamp in measured.items():
         first_measurement[k] = min(first_measurement.get(k, stamp), stamp)
