@@ -3,6 +3,11 @@
 Every user mistake (bad config, missing gain book, unknown scenario) ends with
 one ``platoon: error: ...`` line and exit status 2; a design that finds no gain
 exits with 1. Nothing a user can get wrong prints a traceback.
+
+The commands that design, simulate, plot or show a run import what does it
+(cvxpy, scipy, matplotlib, rerun: 3 s of a start) where they need it, so the
+others start in a fraction of a second: ``platoon fault`` is timed against a
+running platoon, by an operator or a test.
 """
 
 from __future__ import annotations
@@ -19,8 +24,6 @@ from contextlib import nullcontext
 from dataclasses import replace
 from pathlib import Path
 
-from tqdm import tqdm
-
 from platoon import versions
 from platoon.core.config import (
     CONSENSUS,
@@ -32,9 +35,8 @@ from platoon.core.config import (
     load_config,
     parse_config,
 )
-from platoon.core.errors import PlatoonError
-from platoon.core.estimation import DesignError
-from platoon.core.gainbook import (
+from platoon.core.errors import DesignError, PlatoonError
+from platoon.core.gainfile import (
     DESIGN_FILE,
     GAINS_FORMAT,
     GainBookError,
@@ -44,12 +46,8 @@ from platoon.core.gainbook import (
     load_vehicle_gains,
     read_design,
     scenario_network,
-    write_gain_book,
 )
 from platoon.core.graph import NetworkError
-from platoon.core.plots import MsePanel, plot_mse
-from platoon.core.simulation import PAPER_RHO, predicted_mse, simulate, summarize
-from platoon.core.survivable import check_network, design_network
 from platoon.deploy.compose import render_compose
 from platoon.deploy.launcher import (
     RunPlan,
@@ -80,10 +78,7 @@ from platoon.deploy.wire import FAULT_ACTIONS, MAX_DELAY_MS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import read_metadata, read_run_records, segments
 from platoon_logger.replay import RecordedRun, open_recorded_run, republish
-from platoon_logger.report import write_report, write_run_outputs
-from platoon_logger.rerun_view import stream_recording, write_recording
 from platoon_logger.traffic import RunTraffic
-from platoon_logger.viewer import require_display, require_viewer_at, spawn_viewer
 
 __all__ = ["main"]
 
@@ -155,12 +150,16 @@ def ensure_gain_book(
         return chosen
     directory = chosen or default_gains_dir(config)
     if not is_current(config, directory):
+        from platoon.core.gainbook import write_gain_book
+
         _say(f"designing gains for every failure scenario into {directory} ...")
         write_gain_book(config, directory, progress=progress, workers=workers)
     return directory
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
+    from platoon.core.gainbook import write_gain_book
+
     config = _load_with_design(args)
     out = args.out or default_gains_dir(config)
     designed = write_gain_book(
@@ -186,6 +185,8 @@ def _cmd_design(args: argparse.Namespace) -> int:
 def _scenario_summary(
     config: Config, gains: Path, scenario_id: str, steps: int, seed: int, runs: int, progress=None
 ):
+    from platoon.core.simulation import predicted_mse, simulate, summarize
+
     records = {record["id"]: record for record in read_design(gains)["scenarios"]}
     if scenario_id not in records:
         raise GainBookError(f"scenario {scenario_id!r} is not in the gain book; it has {', '.join(records)}")
@@ -199,6 +200,9 @@ def _scenario_summary(
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    from platoon.core.plots import MsePanel, plot_mse
+    from platoon.core.simulation import PAPER_RHO
+
     config = _load_with_design(args)
     gains = ensure_gain_book(config, args.gains, args.workers, _progress("designing", args, "scenario"))
     steps = args.steps or config.simulation.steps
@@ -274,6 +278,8 @@ def _run_hosts(config: Config, why_not_emulated: str | None) -> tuple[tuple[Host
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
+    from platoon_logger.report import write_run_outputs
+
     config = load_config(args.config)
     if args.security is not None:
         config = parse_config({**config.to_dict(), "security": {"mode": args.security}}, str(args.config))
@@ -404,21 +410,23 @@ def _cmd_fault(args: argparse.Namespace) -> int:
         try:
             run = json.loads((args.run_dir / "run.json").read_text())
         except (OSError, json.JSONDecodeError):
-            raise GainBookError(f"{args.run_dir}: no run.json of a running platoon here") from None
+            raise ConfigError(f"{args.run_dir}: no run.json of a running platoon here") from None
         run_name, endpoint = run["run"], run["endpoint"]
+        if args.action in HOST_ACTIONS:
+            return _host_fault(args, run)
         if args.credentials is None and "secrets" in run:
             args.credentials = credentials_path(run["secrets"], "operator")
         namespace = run.get("network_namespace")
-        if namespace is not None and not _in_network_of(namespace):
-            # The run's routers and devices are in the launcher's private network namespace.
+        if namespace is not None and _launcher_network(namespace) != os.readlink("/proc/self/ns/net"):
+            # The run's routers are in the launcher's private network namespace.
             command = [sys.executable, "-m", "platoon.cli", *args.argv]
             os.execvp("nsenter", ["nsenter", f"--net=/proc/{namespace}/ns/net", "--", *command])
+    elif args.action in HOST_ACTIONS:
+        raise ConfigError(f"{args.action} needs the run's directory: --run-dir DIR")
     elif args.run and args.connect:
-        run, run_name, endpoint = {}, args.run, args.connect
+        run_name, endpoint = args.run, args.connect
     else:
         raise ConfigError("say which run: --run-dir DIR, or --run NAME --connect ENDPOINT")
-    if args.action in HOST_ACTIONS:
-        return _host_fault(args, run)
     if len(args.target) != 2 or not all(part.isdigit() and int(part) > 0 for part in args.target):
         raise ConfigError(f"{args.action} takes a link: SRC DST, two vehicle ids")
     src, dst = (int(part) for part in args.target)
@@ -438,16 +446,19 @@ def _cmd_fault(args: argparse.Namespace) -> int:
     return 0
 
 
-def _in_network_of(pid: int) -> bool:
-    """Whether this process is in the network namespace of process ``pid``."""
+def _launcher_network(pid: int) -> str:
+    """The network namespace of the run's launcher, process ``pid``, as ``/proc`` names it."""
     try:
-        return os.readlink("/proc/self/ns/net") == os.readlink(f"/proc/{pid}/ns/net")
+        return os.readlink(f"/proc/{pid}/ns/net")
     except OSError:
         raise ConfigError(f"the run's launcher (pid {pid}) is gone") from None
 
 
 def _host_fault(args: argparse.Namespace, run: dict) -> int:
-    """``host-down NAME`` / ``host-up NAME``: set the emulated host's network device down or up."""
+    """``host-down NAME`` / ``host-up NAME``: set the emulated host's network device down or up.
+
+    The device is in the launcher's private network namespace: ``ip`` runs there.
+    """
     if len(args.target) != 1:
         raise ConfigError(f"{args.action} takes one host's name")
     host = args.target[0]
@@ -458,7 +469,10 @@ def _host_fault(args: argparse.Namespace, run: dict) -> int:
         )
     if host not in run["hosts"]:
         raise ConfigError(f"no host {host!r} in the run; its hosts are {', '.join(run['hosts'])}")
-    run_ip("link", "set", EmulatedHosts.device(host), "down" if args.action == "host-down" else "up")
+    launcher = run["network_namespace"]
+    _launcher_network(launcher)  # or say that it is gone
+    state = "down" if args.action == "host-down" else "up"
+    run_ip("link", "set", EmulatedHosts.device(host), state, namespace_of=launcher)
     print(f"{args.action} {host}: done in run {run['run']!r}")
     return 0
 
@@ -469,6 +483,8 @@ def _progress(label: str, args: argparse.Namespace, unit: str = "it") -> Callabl
     On a terminal a tqdm bar, with each ``line`` printed above it; elsewhere (a
     log file) each ``line`` and, at every quarter, tqdm's one-line summary.
     """
+    from tqdm import tqdm
+
     bar: list[tqdm] = []
     began, quarter = time.monotonic(), [-1]
 
@@ -495,6 +511,8 @@ def _progress(label: str, args: argparse.Namespace, unit: str = "it") -> Callabl
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
+    from platoon_logger.viewer import require_display, require_viewer_at
+
     if args.screenshot is not None and args.rerun != SPAWN:
         raise ConfigError("--screenshot goes with --rerun and no URL: the viewer it spawns takes the picture")
     # Checked before the log is decoded, which takes a while for a long run.
@@ -536,6 +554,9 @@ def _replay_onto_zenoh(args: argparse.Namespace, recorded: RecordedRun) -> int:
 
 
 def _replay_into_rerun(args: argparse.Namespace, recorded: RecordedRun) -> int:
+    from platoon_logger.rerun_view import stream_recording, write_recording
+    from platoon_logger.viewer import spawn_viewer
+
     traffic = RunTraffic.from_records(
         Keys(recorded.run), recorded.records, _progress("decoding", args, "msg"), recorded.gaps
     )
@@ -570,6 +591,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
+    from platoon_logger.report import write_report
+
     mcap = args.run / "traffic.mcap" if args.run.is_dir() else args.run
     recorded = open_recorded_run(mcap, args.config)
     if recorded.recovered:
@@ -605,6 +628,8 @@ def _cmd_compose(args: argparse.Namespace) -> int:
 
 
 def _cmd_network_check(args: argparse.Namespace) -> int:
+    from platoon.core.survivable import check_network
+
     config = load_config(args.config)
     report = check_network(config.network, config.model)
     if args.json:
@@ -623,6 +648,8 @@ def _cmd_network_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_network_design(args: argparse.Namespace) -> int:
+    from platoon.core.survivable import design_network
+
     try:
         network = design_network(args.vehicles, args.kappa)
     except ValueError as error:

@@ -8,6 +8,8 @@ offline ones: the tests check that convergence, not just "it keeps running".
 from __future__ import annotations
 
 import json
+import os
+import re
 import subprocess
 import sys
 import time
@@ -571,6 +573,8 @@ def test_platoon_fault_cuts_a_link_of_a_running_platoon(fast_config_path, fast_g
         (["link-down", "1", "3"], "say which run"),
         (["link-down", "1", "3", "--run", "x", "--connect", "tcp/127.0.0.1:1"], "cannot open a session"),
         (["loss", "1", "3", "--run", "x", "--connect", "tcp/127.0.0.1:1", "--p", "2"], "must lie in"),
+        (["host-down", "b", "--run", "x", "--connect", "tcp/127.0.0.1:1"], "needs the run's directory"),
+        (["host-up", "b", "--run-dir", "/nonexistent"], "no run.json of a running platoon"),
     ],
 )
 def test_platoon_fault_mistakes_are_one_line(arguments, message):
@@ -582,6 +586,37 @@ def test_platoon_fault_mistakes_are_one_line(arguments, message):
         check=False,
     )
     assert done.returncode in (1, 2) and "Traceback" not in done.stderr and message in done.stderr
+
+
+def _ended_pid() -> int:
+    process = subprocess.Popen(["true"])
+    process.wait()
+    return process.pid
+
+
+@pytest.mark.parametrize(
+    ("run", "target", "message"),
+    [
+        ({}, "a", "this run does not emulate its hosts"),
+        ({"network_namespace": "ended"}, "a", r"the run's launcher \(pid \d+\) is gone"),
+        ({"network_namespace": "mine"}, "z", "no host 'z' in the run; its hosts are a, b"),
+    ],
+)
+def test_a_host_fault_that_cannot_be_done_says_why(tmp_path, run, target, message):
+    pids = {"ended": _ended_pid(), "mine": os.getpid()}
+    run = {"run": "x", "endpoint": "tcp/127.0.0.1:1", "hosts": ["a", "b"]} | {
+        key: pids[value] for key, value in run.items()
+    }
+    (tmp_path / "run.json").write_text(json.dumps(run))
+    done = subprocess.run(
+        [sys.executable, "-m", "platoon.cli", "fault", "host-down", target, "--run-dir", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    assert re.search(message, done.stderr), done.stderr
 
 
 def test_a_split_platoon_says_so_and_each_vehicle_keeps_tracking_itself(

@@ -46,6 +46,14 @@ def test_the_command_line_says_its_version_and_what_it_runs_on(command):
     assert f"eclipse-zenoh {importlib.metadata.version('eclipse-zenoh')}" in done.stdout
 
 
+def test_the_command_line_loads_no_design_plotting_or_viewer_library_before_a_command_needs_it():
+    """``platoon fault`` is timed against a running platoon: it must start in a fraction of a second."""
+    heavy = ("cvxpy", "scipy", "matplotlib", "rerun", "networkx", "tqdm")
+    probe = f"import sys, platoon.cli; print(*sorted(set({heavy!r}) & set(sys.modules)))"
+    done = _run("-c", probe)
+    assert done.returncode == 0 and done.stdout.split() == [], done.stdout + done.stderr
+
+
 @pytest.mark.parametrize("module", ["plant_sim", "vehicle_agent", "platoon_logger"])
 def test_a_bad_config_is_one_line_and_status_2(module, tmp_path):
     bad = tmp_path / "bad.toml"

@@ -39,7 +39,8 @@ from dataclasses import dataclass
 import cvxpy as cp
 import numpy as np
 
-from platoon.core.estimation import RHO_TOLERANCE, DesignError, ErrorModel, spectral_radius
+from platoon.core.errors import DesignError
+from platoon.core.estimation import RHO_TOLERANCE, ErrorModel, spectral_radius
 
 __all__ = ["CCLResult", "design_ccl", "design_ccl_min_rho", "design_ccl_per_target"]
 

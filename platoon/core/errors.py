@@ -8,8 +8,12 @@ went wrong while running), so callers may catch either.
 
 from __future__ import annotations
 
-__all__ = ["PlatoonError"]
+__all__ = ["DesignError", "PlatoonError"]
 
 
 class PlatoonError(Exception):
     """Base of every error of this project that is meant for a user to read."""
+
+
+class DesignError(PlatoonError, RuntimeError):
+    """The gain design found no gain meeting its target (``platoon`` exits with 1, not 2)."""

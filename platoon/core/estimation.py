@@ -49,7 +49,6 @@ from platoon.core.model import VehicleModel, selection_rows
 __all__ = [
     "RHO_TOLERANCE",
     "CentralizedKalman",
-    "DesignError",
     "ErrorModel",
     "FixedModeError",
     "information_limit_mse",
@@ -61,10 +60,6 @@ __all__ = [
 #: Eigenvalues within this distance of the unit circle count as on it. The double
 #: integrator makes ``W kron A_g`` report ``1 + 4.5e-9`` in floating point.
 RHO_TOLERANCE = 1e-6
-
-
-class DesignError(PlatoonError, RuntimeError):
-    """The gain design found no gain meeting its target."""
 
 
 class FixedModeError(PlatoonError, ValueError):

@@ -42,8 +42,8 @@ import msgpack
 import numpy as np
 
 from platoon.core.config import Config
+from platoon.core.errors import DesignError
 from platoon.core.estimation import (
-    DesignError,
     ErrorModel,
     FixedModeError,
     information_limit_mse,

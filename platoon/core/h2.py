@@ -51,9 +51,9 @@ import scipy.linalg
 import scipy.optimize
 
 from platoon.core.config import CONSENSUS
+from platoon.core.errors import DesignError
 from platoon.core.estimation import (
     RHO_TOLERANCE,
-    DesignError,
     ErrorModel,
     per_vehicle_filter,
     spectral_radius,
