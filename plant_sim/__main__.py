@@ -37,7 +37,15 @@ from platoon.deploy.scenario import Event, load_scenario
 from platoon.deploy.transport import NO_FILES, LivelinessWatch, Node, SessionFiles, open_node, stop_on_signals
 from platoon.deploy.wire import Estimate, Fault, Keys, Measurement, Stop, Truth
 
-__all__ = ["main"]
+__all__ = ["FAULT_LEAD_STEPS", "main"]
+
+#: A scenario's link fault is published this many steps before its own, and takes effect at it.
+#: A vehicle takes faults and measurements on subscriptions of their own, each with its own
+#: callback thread, so a fault is in force at its step only if it came first. With one step of
+#: lead (100 ms in real time) a loaded CI machine applied the last of nine faults of one step
+#: late: the sender's links failed after the others, and the platoon passed through a scenario
+#: that was never played.
+FAULT_LEAD_STEPS = 10
 
 log = logging.getLogger("platoon")
 
@@ -120,9 +128,10 @@ def main(
 ) -> int:
     """Run the plant for ``steps`` samples; returns the exit status.
 
-    The link events of a scenario (``events``) are published a step ahead as
-    faults that take effect at their step, so they hit the same sample in every
-    run whatever the order in which a vehicle's subscriptions deliver.
+    The link events of a scenario (``events``) are published
+    ``FAULT_LEAD_STEPS`` ahead as faults that take effect at their step, so
+    they hit the same sample in every run whatever the order in which a
+    vehicle's subscriptions deliver.
     """
     faults: dict[int, list[Fault]] = defaultdict(list)
     for event in events:
@@ -130,7 +139,7 @@ def main(
             fault = Fault(
                 event.action, *event.link, event.p, event.p_bad, event.step, event.ms, event.jitter_ms
             )
-            faults[max(event.step - 1, 0)].append(fault)
+            faults[max(event.step - FAULT_LEAD_STEPS, 0)].append(fault)
     keys = Keys(run)
     vehicles = config.network.vehicles
     measured = set(measured_vehicles(config))
@@ -163,7 +172,7 @@ def main(
         logged = "logger" in watch.roles()  # in lockstep, the run waits for a restarted logger
         plant = Plant(config, seed)
         node.put(keys.truth, Truth(0, 0.0, vehicles, plant.x))
-        for fault in faults.get(0, []):  # due at step 1: sent now, before its measurements
+        for fault in faults.get(0, []):  # due within the lead: sent now, before any measurement
             node.put(keys.fault, fault)
         start = time.monotonic()
         published = 0

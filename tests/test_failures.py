@@ -16,6 +16,7 @@ import time
 from collections import defaultdict
 from collections.abc import Iterator
 from contextlib import contextmanager
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -175,7 +176,10 @@ def test_every_link_late_for_two_seconds_then_on_time_again(fast_config_path, fa
 
     Every receiver declares its in-links down, the platoon splits into vehicles alone on their
     stopgaps, and once the messages are on time again every in-link comes back and every vehicle
-    returns to the nominal gains, and tracks as designed again.
+    returns to the nominal gains, and tracks as designed again. A receiver judges lateness by its
+    own clock: one that runs late on a loaded machine may take its links for down, or back, a
+    step after the others, so the platoon can pass through a scenario in between, never one with
+    a link that was not late.
     """
     config = load_config(fast_config_path)
     fade = [
@@ -190,11 +194,20 @@ def test_every_link_late_for_two_seconds_then_on_time_again(fast_config_path, fa
     )  # fmt: skip
     deployment = summary["scenarios"][0]["deployment"]
     switches = [e for e in deployment["events"] if e["reason"] != "announce"]
-    alone = {(e["vehicle"], e["scenario"], e["reason"]) for e in switches if e["scenario"] != "nominal"}
-    everything_down = "+".join(f"link-{src}-{dst}" for src, dst in sorted(config.links))
-    assert alone == {(v, everything_down, "old gains over the survivors, no gain exists") for v in ALL}
+    everything = {tuple(link) for link in config.links}
+    alone = set()
+    for v in ALL:
+        mine = [e for e in switches if e["vehicle"] == v]
+        downs = [{tuple(link) for link in e["down"]} for e in mine]
+        assert not any(e["dead"] for e in mine)
+        # Links fail one receiver at a time up to all of them, then come back to none.
+        worst = downs.index(everything)
+        assert all(a < b for a, b in pairwise(downs[: worst + 1])), downs
+        assert all(a > b for a, b in pairwise(downs[worst:])) and downs[-1] == set(), downs
+        alone.add((v, mine[worst]["reason"]))
+    assert alone == {(v, "old gains over the survivors, no gain exists") for v in ALL}
     back = [e for e in switches if e["scenario"] == "nominal"]
-    assert sorted(e["vehicle"] for e in back) == list(ALL) and len(switches) == 2 * len(ALL)
+    assert sorted(e["vehicle"] for e in back) == list(ALL)
     silence = config.faults.silence_steps
     assert max(e["k"] for e in back) <= 120 + silence + SWITCH_DELAY + 3
     last = summary["scenarios"][0]["phases"][-1]
