@@ -135,6 +135,17 @@ def wait_for_file(path: Path, launcher: subprocess.Popen, timeout: float) -> dic
     raise AssertionError(f"{path} did not appear within {timeout} s")
 
 
+def wait_for_line(path: Path, text: str, launcher: subprocess.Popen, timeout: float) -> None:
+    """Return once a line of the log at ``path`` holds ``text``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.is_file() and text in path.read_text():
+            return
+        assert launcher.poll() is None, f"launcher exited early: {launcher.communicate()}"
+        time.sleep(0.05)
+    raise AssertionError(f"no line of {path} says {text!r} within {timeout} s")
+
+
 def _rerun_rrd(*arguments: str) -> subprocess.CompletedProcess:
     """``rerun rrd ...``, the CLI shipped in the rerun-sdk wheel."""
     rerun = Path(sys.executable).with_name("rerun")

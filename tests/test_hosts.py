@@ -34,7 +34,7 @@ from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.checks import expected_counts, misses_that_explain
 from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
-from tests.launch import PlantStep, platoon_up, run_platoon, wait_for_file
+from tests.launch import PlantStep, platoon_up, run_platoon, wait_for_file, wait_for_line
 from tests.system import needs_docker_compose, needs_network_namespaces
 
 THREE_HOSTS = {
@@ -332,6 +332,9 @@ def test_platoon_fault_cuts_a_host_off_and_sets_a_links_delay_from_outside_the_n
         assert fault("host-down", "b") == "host-down b: done in run 'fast'\n"
         time.sleep(4)
         fault("host-up", "b")
+        # The delay comes once the platoon is whole again, however long the routers took to
+        # find each other: else 1 -> 4 would fail while b is still cut off.
+        wait_for_line(out / "logs" / "vehicle-4.log", "switching to nominal", up, timeout=60)
         assert "sent to run 'fast'" in fault("delay", "1", "4", "--ms", "80")
         _, stderr = up.communicate(timeout=120)
     assert up.returncode == 0, stderr
