@@ -8,6 +8,7 @@ offline ones: the tests check that convergence, not just "it keeps running".
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import subprocess
@@ -238,11 +239,14 @@ def test_every_vehicle_frozen_past_the_lease_comes_back(fast_config_path, fast_g
     keys = Keys("f")
     assert traffic.topics[keys.truth] == steps + 1
     assert all(traffic.topics[keys.meas(v)] == steps for v in ALL)
-    # What a vehicle put as it froze can die with its session, which the router closes after the
-    # lease: at most one estimate and one step's link messages; everything else is in the log.
+    # The router closes a frozen vehicle's session after the lease, and until the thawed vehicle
+    # has noticed, what it puts dies with that session: at most the steps whose inputs reached it
+    # before the router gave up, a lease's worth, each an estimate and a message per out-link
+    # (a loaded CI machine lost 5 of vehicle 2's, one step's worth and more). The rest is logged.
     config = load_config(fast_config_path)
+    lease_steps = math.ceil(config.zenoh.lease_ms / 1000 / config.platoon.T)
     for v in ALL:
-        assert 0 <= _unlogged(traffic, v) <= 1 + len(config.network.out_neighbors(v)), v
+        assert 0 <= _unlogged(traffic, v) <= lease_steps * (1 + len(config.network.out_neighbors(v))), v
     assert summary["scenarios"][0]["phases"][-1]["scenario"] == "nominal"
     # Long after the thaw the estimates are as good as those of a run that never froze.
     _, reference = simulated_reference(fast_config_path, fast_gain_book, steps)  # the plant's seed
