@@ -70,6 +70,7 @@ from platoon.deploy.security import client_roles, credentials_path, read_manifes
 from platoon.deploy.transport import (
     LivelinessWatch,
     SessionFiles,
+    TransportError,
     check_endpoints,
     open_session,
     zenoh_config,
@@ -434,11 +435,25 @@ def _cmd_fault(args: argparse.Namespace) -> int:
         raise ConfigError("--p and --p-bad must lie in [0, 1]")
     if not (0 <= args.ms <= MAX_DELAY_MS and 0 <= args.jitter_ms <= MAX_DELAY_MS):
         raise ConfigError(f"--ms and --jitter-ms must lie in [0, {MAX_DELAY_MS:.0f}]")
+    if not args.timeout > 0:
+        raise ConfigError("--timeout must be positive")
     keys = Keys(run_name)
     files = SessionFiles(credentials=args.credentials)
     config = zenoh_config("client", 500, connect=[endpoint], connect_timeout_ms=3000, files=files)
     fault = Fault(args.action, src, dst, args.p, args.p_bad, ms=args.ms, jitter_ms=args.jitter_ms)
     with open_session(config, [endpoint]) as session:
+        # Nobody keeps a fault for later: put before its sender has subscribed (a run that has
+        # just started, a vehicle restarting) it reaches nobody. A role's token follows its
+        # subscriptions, so the fault waits for its sender's, and for the logger's to record it.
+        needed, watch = {f"vehicle-{src}", "logger"}, LivelinessWatch(session, keys)
+        running = watch.wait_for(needed, args.timeout)
+        missing = sorted(needed - watch.roles())
+        watch.undeclare()
+        if not running:
+            raise TransportError(
+                f"{' and '.join(missing)} of run {run_name!r} not running after {args.timeout:g} s:"
+                " the fault was not sent"
+            )
         publisher = session.declare_publisher(keys.fault)
         publisher.put(encode(fault))
         publisher.undeclare()
@@ -813,6 +828,12 @@ def _parser() -> argparse.ArgumentParser:
     fault.add_argument("--connect", help="router endpoint of the run")
     fault.add_argument(
         "--credentials", type=Path, help="the operator's file from platoon secrets (default: the run's)"
+    )
+    fault.add_argument(
+        "--timeout",
+        type=float,
+        default=30.0,
+        help="seconds to wait for the link's sender and the logger to be running (default: 30)",
     )
     fault.set_defaults(run_command=_cmd_fault)
 

@@ -30,7 +30,7 @@ from platoon.core.plant import planned_formation
 from platoon.core.simulation import simulate
 from platoon.deploy.scenario import load_scenario
 from platoon.deploy.transport import LivelinessWatch
-from platoon.deploy.wire import Keys, LinkMessage, Measurement, Stop, decode, encode
+from platoon.deploy.wire import Fault, Keys, LinkMessage, Measurement, Stop, decode, encode
 from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
@@ -584,6 +584,53 @@ def test_platoon_fault_cuts_a_link_of_a_running_platoon(fast_config_path, fast_g
     assert {e["scenario"] for e in switches} == {"link-1-3"} and len({e["k"] for e in switches}) == 1
 
 
+def test_platoon_fault_waits_for_the_links_sender_and_the_logger(tmp_path):
+    """A fault put before its sender subscribed reaches nobody (nothing keeps it), yet was "sent".
+
+    Right after ``platoon up`` wrote run.json, the vehicles were still starting: the test plays
+    them, and is the fault's subscriber before its tokens, as a vehicle is.
+    """
+    keys = Keys("wait")
+    command = [sys.executable, "-m", "platoon.cli", "fault", "link-down", "1", "3", "--run", keys.run]
+    with loopback_router() as endpoint, client_session(endpoint) as session:
+        faults = []
+        subscriber = session.declare_subscriber(keys.fault, faults.append)
+        fault = subprocess.Popen([*command, "--connect", endpoint], stdout=subprocess.PIPE, text=True)
+        try:
+            time.sleep(2.0)  # it is connected in a fraction of that
+            assert fault.poll() is None and faults == []
+            tokens = [
+                session.liveliness().declare_token(keys.alive(role)) for role in ("vehicle-1", "logger")
+            ]
+            stdout, _ = fault.communicate(timeout=60)
+        finally:
+            if fault.poll() is None:
+                fault.kill()
+                fault.communicate()
+        assert fault.returncode == 0 and "link-down 1 -> 3 sent to run 'wait'" in stdout
+        deadline = time.monotonic() + 5
+        while not faults and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert [decode(keys, str(s.key_expr), s.payload.to_bytes()) for s in faults] == [
+            Fault("link-down", 1, 3)
+        ]
+        given_up = subprocess.run(
+            [*command[:-1], "nobody", "--connect", endpoint, "--timeout", "1"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+        assert given_up.returncode == 2 and "Traceback" not in given_up.stderr
+        assert (
+            "logger and vehicle-1 of run 'nobody' not running after 1 s: the fault was not sent"
+            in given_up.stderr
+        )
+        for token in tokens:
+            token.undeclare()
+        subscriber.undeclare()
+
+
 @pytest.mark.parametrize(
     ("arguments", "message"),
     [
@@ -592,6 +639,7 @@ def test_platoon_fault_cuts_a_link_of_a_running_platoon(fast_config_path, fast_g
         (["loss", "1", "3", "--run", "x", "--connect", "tcp/127.0.0.1:1", "--p", "2"], "must lie in"),
         (["host-down", "b", "--run", "x", "--connect", "tcp/127.0.0.1:1"], "needs the run's directory"),
         (["host-up", "b", "--run-dir", "/nonexistent"], "no run.json of a running platoon"),
+        (["link-down", "1", "3", "--run", "x", "--connect", "tcp/127.0.0.1:1", "--timeout", "0"], "positive"),
     ],
 )
 def test_platoon_fault_mistakes_are_one_line(arguments, message):
