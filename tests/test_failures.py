@@ -406,7 +406,11 @@ class LoneVehicle:
         self._tokens[0].undeclare()  # the plant has gone: the vehicle ends
         _, stderr = self.process.communicate(timeout=60)
         assert self.process.returncode == 0, stderr
-        (stats,) = self.heard[self.keys.stats(f"vehicle-{self.vehicle}")]
+        # Its last message, which this session's callback may take after the process has ended.
+        counters, ends = self.heard[self.keys.stats(f"vehicle-{self.vehicle}")], time.monotonic() + 10
+        while not counters and time.monotonic() < ends:
+            time.sleep(0.01)
+        (stats,) = counters
         return stats.counts
 
 
