@@ -323,6 +323,14 @@ def _open_config(tmp_path: Path) -> Path:
     return write_toml(tmp_path / "open.toml", data)
 
 
+def _once_heard(received: list, timeout: float = 10) -> list:
+    """``received``, which a subscriber's callback fills, once it holds something or after ``timeout`` s."""
+    ends = time.monotonic() + timeout
+    while not received and time.monotonic() < ends:
+        time.sleep(0.01)
+    return received
+
+
 class LoneVehicle:
     """Vehicle 3's real process on a real router, with the test as its plant and its neighbours.
 
@@ -407,10 +415,7 @@ class LoneVehicle:
         _, stderr = self.process.communicate(timeout=60)
         assert self.process.returncode == 0, stderr
         # Its last message, which this session's callback may take after the process has ended.
-        counters, ends = self.heard[self.keys.stats(f"vehicle-{self.vehicle}")], time.monotonic() + 10
-        while not counters and time.monotonic() < ends:
-            time.sleep(0.01)
-        (stats,) = counters
+        (stats,) = _once_heard(self.heard[self.keys.stats(f"vehicle-{self.vehicle}")])
         return stats.counts
 
 
@@ -612,10 +617,7 @@ def test_platoon_fault_waits_for_the_links_sender_and_the_logger(tmp_path):
                 fault.kill()
                 fault.communicate()
         assert fault.returncode == 0 and "link-down 1 -> 3 sent to run 'wait'" in stdout
-        deadline = time.monotonic() + 5
-        while not faults and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert [decode(keys, str(s.key_expr), s.payload.to_bytes()) for s in faults] == [
+        assert [decode(keys, str(s.key_expr), s.payload.to_bytes()) for s in _once_heard(faults)] == [
             Fault("link-down", 1, 3)
         ]
         given_up = subprocess.run(
