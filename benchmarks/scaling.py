@@ -23,7 +23,8 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
   and, ``own``, from a vehicle's measurement to its own estimate (over every vehicle and step),
   CPU per step by role (from ``/proc``, between the first and the last step), peak resident
   memory per vehicle process, start-up (from ``platoon up`` to the first measurement in the
-  log) and messages the logger lost (every key's count against what the run sent).
+  log), messages the logger lost (every key's count against what the run sent) and the gaps
+  it marked itself (``gaps``: its router closed its session, or it was restarted).
 - **a kill** in real time: ``--kill-steps`` at 10 Hz with vehicle 1's process SIGKILLed half way
   (as ``configs/scenarios/kill-7.toml`` does to a 32-vehicle platoon): the worst latency of the
   ten steps after it, how many of them missed the deadline, the switches (one a survivor is
@@ -215,9 +216,10 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: 
     }
     per_step["vehicle"] = statistics.mean(1000 * cpu[role] / (len(done) - 1) for role in vehicles)
     per_step["all"] = 1000 * sum(cpu.values()) / (len(done) - 1)
-    summary = json.loads((out / "summary.json").read_text())["scenarios"][0]["deployment"]
+    summary = json.loads((out / "summary.json").read_text())
+    deployment = summary["scenarios"][0]["deployment"]
     expected = expected_counts(config, steps, Keys(config.name))
-    lost = sum(max(count - summary["messages"].get(key, 0), 0) for key, count in expected.items())
+    lost = sum(max(count - deployment["messages"].get(key, 0), 0) for key, count in expected.items())
     row = {
         "steps": len(done),
         "steps_per_s": (len(done) - 1) / ((first_measurement[done[-1]] - start_ns) / 1e9),
@@ -225,11 +227,12 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: 
         "latency_p99_ms": _percentile(latency, 0.99),
         "own_latency_p50_ms": _percentile(own, 0.5),
         "own_latency_p99_ms": _percentile(own, 0.99),
-        "missed": sum(stats.get("missed", 0) for stats in summary["stats"].values()),
+        "missed": sum(stats.get("missed", 0) for stats in deployment["stats"].values()),
         "cpu_ms_per_step": per_step,
         "vehicle_peak_mb": max(sampler.peak_kb[role] for role in vehicles) / 1024,
         "startup_s": (first_measurement[done[0]] - launched) / 1e9,
         "logger_lost": lost,
+        "logger_gaps": summary["logger_gaps"],  # where the logger knows it lost them
     }
     if kill_at is None:
         return row
@@ -241,8 +244,8 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: 
         "step": kill_at,
         "worst_ms_after": max(after),
         "late_steps_after": sum(ms > 1000 * config.deployment.deadline for ms in after),
-        "switches": sum(event["reason"] != "announce" for event in summary["events"]),
-        "links_down": len({tuple(link) for event in summary["events"] for link in event["down"]}),
+        "switches": sum(event["reason"] != "announce" for event in deployment["events"]),
+        "links_down": len({tuple(link) for event in deployment["events"] for link in event["down"]}),
     }
     return row
 
@@ -280,7 +283,7 @@ def _print(rows: list[dict]) -> None:
     print(
         f"{'n':>3} {'book':>8} {'MB':>5} | {'h2':>6} {'ICF':>6} {'CCL':>6} {'limit':>6} | "
         f"{'lock/s':>6} {'RT us':>5} {'trips':>5} | "
-        f"{'missed':>6} {'p50':>6} {'p99':>6} {'own50':>6} {'own99':>6} {'start':>5} {'lost':>4} "
+        f"{'missed':>6} {'p50':>6} {'p99':>6} {'own50':>6} {'own99':>6} {'start':>5} {'lost':>4} {'gaps':>4} "
         f"| CPU ms/step: vehicle plant router logger all | vehicle MB | kill: worst late switches down"
     )
     for row in rows:
@@ -300,7 +303,8 @@ def _print(rows: list[dict]) -> None:
             f"{lock['steps_per_s']:6.0f} {row['round_trip_us']:5.0f} {trips:5.1f} | {real['missed']:6d} "
             f"{real['latency_p50_ms']:6.1f} {real['latency_p99_ms']:6.1f} "
             f"{real['own_latency_p50_ms']:6.1f} {real['own_latency_p99_ms']:6.1f} {real['startup_s']:5.1f} "
-            f"{real['logger_lost']:4d} | {cpu['vehicle']:7.2f} {cpu.get('plant', 0):5.2f} "
+            f"{real['logger_lost']:4d} {len(real['logger_gaps']):4d} | "
+            f"{cpu['vehicle']:7.2f} {cpu.get('plant', 0):5.2f} "
             f"{cpu.get('router', 0):6.2f} {cpu.get('logger', 0):6.2f} {cpu['all']:5.1f} | "
             f"{real['vehicle_peak_mb']:5.0f} | {kill['worst_ms_after']:5.0f} {kill['late_steps_after']:4d} "
             f"{kill['switches']:8d} {kill['links_down']:4d}"

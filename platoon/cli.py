@@ -77,7 +77,7 @@ from platoon.deploy.transport import (
 )
 from platoon.deploy.wire import FAULT_ACTIONS, MAX_DELAY_MS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
-from platoon_logger.mcap_log import read_metadata, read_run_records, segments
+from platoon_logger.mcap_log import GAP_CAUSES, read_metadata, read_run_records, segments
 from platoon_logger.replay import RecordedRun, open_recorded_run, republish
 from platoon_logger.traffic import RunTraffic
 
@@ -352,8 +352,9 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if recovered:
         _say(f"{mcap} was not finished (logger killed?): recovered {len(records)} messages")
     for gap in traffic.logger_gaps:
+        why = GAP_CAUSES[gap["cause"]]
         _say(
-            f"the log has a gap of {gap['seconds']:.2f} s (the logger was restarted) between steps "
+            f"the log has a gap of {gap['seconds']:.2f} s ({why}) between steps "
             f"{gap['last_step_before']} and {gap['first_step_after']}"
         )
     if 0 not in traffic.truth:

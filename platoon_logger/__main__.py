@@ -36,7 +36,7 @@ from platoon.deploy.process_args import (
 from platoon.deploy.transport import (
     NO_FILES,
     LivelinessWatch,
-    Recorder,
+    RouterOutages,
     SessionFiles,
     open_node,
     stop_on_signals,
@@ -44,7 +44,14 @@ from platoon.deploy.transport import (
 from platoon.deploy.wire import Keys, Stop, Truth, WireError, decode
 from platoon_logger.ending import RunEnd
 from platoon_logger.hosts import HostWatch
-from platoon_logger.mcap_log import McapLog, Record, next_segment, read_run_records
+from platoon_logger.mcap_log import (
+    McapLog,
+    Record,
+    next_segment,
+    read_run_records,
+    session_gaps,
+    session_mark,
+)
 from platoon_logger.traffic import RunTraffic
 
 __all__ = ["main"]
@@ -75,6 +82,18 @@ def _decoded(keys: Keys, record: Record) -> object:
         return None
 
 
+def _lost_sessions(outages: Sequence[tuple[int, int]], step: int) -> list[Record]:
+    """The marks of the sessions the router closed (:meth:`RouterOutages.take`), each logged."""
+    for lost, back in outages:
+        log.warning(
+            "the router closed the logger's session after step %d (it took the logger for dead), and a"
+            " new one opened %.2f s later: what was routed to the logger until then is not in the log",
+            step,
+            (back - lost) / 1e9,
+        )
+    return [session_mark(lost, back) for lost, back in outages]
+
+
 def main(
     config: Config,
     config_text: str,
@@ -101,18 +120,21 @@ def main(
             log.warning("%s holds the run's earlier segments: recording into %s", mcap, segment.name)
         mcap_log = McapLog(segment, metadata)
         try:
-            recorder = Recorder()
             stats_prefix = keys.stats("")
             recorded_counters: set[str] = set()  # whose counters are in the recorder, for Node.close
 
-            def record(sample) -> None:
-                key = recorder(sample)  # first: a process told its counters are in may leave at once
+            def note_counters(key: str) -> None:
                 if key.startswith(stats_prefix):
                     recorded_counters.add(key[len(stats_prefix) :])
 
-            node.subscribe_samples(keys.everything, record)
-            node.serve_recorded(recorded_counters.__contains__)
+            def has_counters(role: str) -> bool:
+                recorder.take()  # what the process sent before its query: its counters too
+                return role in recorded_counters
+
+            recorder = node.record(keys.everything, note_counters)
+            node.serve_recorded(has_counters)
             watch, hosts = LivelinessWatch(node.session, keys), HostWatch(config)
+            outages = RouterOutages(node.session)
             freeze_startup_heap()
             node.announce()
             _lower_this_threads_priority()  # after Zenoh's threads started: they keep theirs
@@ -134,17 +156,20 @@ def main(
                         elif isinstance(message, Truth):
                             step = max(step, message.k)
                 node.counts["received"] += len(batch)
+                marks = _lost_sessions(outages.take(), step)
                 if end.stopped_at is None:  # at the end every host's processes leave: no partition
-                    marks = hosts.marks(alive, step)
-                    for mark in marks:
+                    for mark in hosts.marks(alive, step):
                         log.warning("hosts: %s", mark.data.decode())
-                        mcap_log.write(mark)
-                    batch += marks
+                        marks.append(mark)
+                for mark in marks:
+                    mcap_log.write(mark)
+                batch += marks
                 records += batch
                 if batch:
                     last_message = now
                 if end.is_over(now, alive, last_message):
                     break
+            outages.undeclare()
             watch.undeclare()
         finally:
             mcap_log.close()
@@ -156,9 +181,10 @@ def main(
         # restarted during a run must be recording again before then.
         from platoon_logger.rerun_view import write_recording
 
-        gaps = []
         if segment != mcap:  # a later segment: the recording covers the run so far
             records, _, gaps = read_run_records(mcap)
+        else:
+            gaps = session_gaps(records)
         write_recording(rrd, run, config, RunTraffic.from_records(keys, records, gaps=gaps))
     return 0
 

@@ -17,12 +17,12 @@ from dataclasses import dataclass
 
 from platoon.core.config import Config
 from platoon.deploy.layout import sensor_roles
-from platoon_logger.mcap_log import Record
+from platoon_logger.mcap_log import LOGGER_MARKS, Record
 
 __all__ = ["HOSTS_TOPIC", "HostMark", "HostWatch", "decode_mark"]
 
-#: The MCAP channel of the logger's marks (not a key expression: nobody else can publish on it).
-HOSTS_TOPIC = "logger:hosts"
+#: The MCAP channel of the logger's marks of hosts lost and back (nobody else can publish on it).
+HOSTS_TOPIC = LOGGER_MARKS + "hosts"
 
 
 @dataclass(frozen=True)

@@ -7,13 +7,17 @@ nearly every message (with the non-seeking reader, in file order).
 A logger restarted during a run (the launcher restarts one that died) records
 into the next segment of the run: ``traffic.mcap``, ``traffic-2.mcap``, ...
 (:func:`next_segment`); :func:`read_run_records` reads them as one run, and
-says where the gaps between them are.
+says where the gaps between them are, and where a logger's session with its
+router was lost (:func:`session_mark`).
 """
 
 from __future__ import annotations
 
+import json
 import struct
-from collections.abc import Mapping
+import time
+from bisect import bisect_left, bisect_right
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
@@ -24,7 +28,12 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
 __all__ = [
+    "GAP_CAUSES",
+    "LOGGER_MARKS",
     "MESSAGE_ENCODING",
+    "RESTARTED",
+    "SESSION_LOST",
+    "SESSION_TOPIC",
     "LogGap",
     "McapLog",
     "Record",
@@ -34,9 +43,21 @@ __all__ = [
     "read_run_records",
     "segment_path",
     "segments",
+    "session_gaps",
+    "session_mark",
 ]
 
 MESSAGE_ENCODING = "msgpack"
+#: Prefix of the MCAP channels of the logger's own marks: outside the run's key space, which is
+#: all the logger records from the bus, so no message on the bus can forge one.
+LOGGER_MARKS = "logger:"
+#: The channel of the logger's marks of a lost session with its router (:func:`session_mark`).
+SESSION_TOPIC = LOGGER_MARKS + "session"
+#: Causes of a :class:`LogGap`: a logger was restarted (a new segment), or the logger's router
+#: closed its session (it took the logger for dead) and what it held for it was lost.
+RESTARTED, SESSION_LOST = "restart", "session"
+#: Each cause of a gap, as a reader is told it.
+GAP_CAUSES = {RESTARTED: "the logger was restarted", SESSION_LOST: "the router closed the logger's session"}
 #: What the mcap reader raises on a file whose writer died mid-record (a torn tail).
 _TORN = (McapError, EOFError, ValueError, KeyError, struct.error, zstandard.ZstdError)
 #: A killed writer loses its open chunk and what the file buffer holds: 4 KiB is about 30 of the
@@ -167,18 +188,51 @@ def next_segment(first: str | Path) -> Path:
 
 @dataclass(frozen=True)
 class LogGap:
-    """Time no logger recorded: between the last message of a segment and the first of the next [ns]."""
+    """Time no logger recorded [ns since the epoch], and why (:data:`RESTARTED` or :data:`SESSION_LOST`).
+
+    After a restart, ``after`` and ``before`` are the receive times of the last
+    message of a segment and of the first of the next. After a lost session they
+    are the routed times of the last message recorded before the loss and of
+    the first after it: what the routers carried in between did not reach the log.
+    """
 
     after: int
     before: int
+    cause: str = RESTARTED
 
     @property
     def seconds(self) -> float:
         return (self.before - self.after) / 1e9
 
 
+def session_mark(lost: int, back: int) -> Record:
+    """The logger's mark that its session with its router was lost at ``lost`` and back at ``back`` [ns].
+
+    A JSON ``{"lost", "back"}`` on :data:`SESSION_TOPIC`.
+    """
+    return Record(SESSION_TOPIC, time.time_ns(), json.dumps({"lost": lost, "back": back}).encode())
+
+
+def session_gaps(records: Sequence[Record]) -> list[LogGap]:
+    """The gaps of the sessions lost that ``records`` mark, between the messages routed either side."""
+    marks = [json.loads(r.data) for r in records if r.topic == SESSION_TOPIC]
+    if not marks:
+        return []
+    routed = sorted(r.sent_time for r in records if not r.topic.startswith(LOGGER_MARKS))
+    gaps = []
+    for mark in marks:
+        before_loss, after_return = bisect_right(routed, mark["lost"]), bisect_left(routed, mark["back"])
+        after = routed[before_loss - 1] if before_loss else mark["lost"]
+        before = routed[after_return] if after_return < len(routed) else mark["back"]
+        gaps.append(LogGap(after, before, SESSION_LOST))
+    return gaps
+
+
 def read_run_records(first: str | Path) -> tuple[list[Record], bool, list[LogGap]]:
-    """Every message of a run's segments as one log; whether any was recovered; the gaps between them."""
+    """Every message of a run's segments as one log; whether any was recovered; its gaps, in order.
+
+    The gaps are those between segments and those of lost sessions (:func:`session_gaps`).
+    """
     records: list[Record] = []
     recovered, gaps = False, []
     for path in segments(first):
@@ -188,4 +242,4 @@ def read_run_records(first: str | Path) -> tuple[list[Record], bool, list[LogGap
             gaps.append(LogGap(records[-1].log_time, part[0].log_time))
         records += part
     records.sort(key=lambda r: r.log_time)  # a segment's tail may overlap the next one's head
-    return records, recovered, gaps
+    return records, recovered, sorted(gaps + session_gaps(records), key=lambda gap: gap.after)

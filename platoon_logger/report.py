@@ -31,7 +31,7 @@ from platoon.core.plots import MsePanel, legend_below, plot_mse, scenario_label,
 from platoon.core.simulation import PAPER_RHO, SimulationResult, by_state_kind, summarize
 from platoon.deploy.layout import host_plans, sensor_roles
 from platoon.deploy.wire import Keys
-from platoon_logger.mcap_log import LogGap, Record
+from platoon_logger.mcap_log import GAP_CAUSES, LogGap, Record
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic
 
@@ -438,7 +438,7 @@ def write_report(
         + (" (recovered from an unfinished MCAP: the logger was killed)" if recovered else "")
         + "".join(
             f"; no logger recorded for {gap['seconds']:.2f} s between steps {gap['last_step_before']}"
-            f" and {gap['first_step_after']}"
+            f" and {gap['first_step_after']} ({GAP_CAUSES[gap['cause']]})"
             for gap in traffic.logger_gaps
         )
         + "".join(

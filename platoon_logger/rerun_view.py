@@ -28,6 +28,7 @@ from platoon.core.config import Config
 from platoon.core.errors import PlatoonError
 from platoon.core.graph import Network, surviving_network
 from platoon.core.model import state_indices
+from platoon_logger.mcap_log import GAP_CAUSES
 from platoon_logger.traffic import RunTraffic
 
 __all__ = ["series_style", "stream_recording", "write_recording"]
@@ -236,7 +237,8 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
         recording.log(
             "events/logger",
             rr.TextLog(
-                f"no logger recorded for {gap['seconds']:.2f} s, until step {gap['first_step_after']}",
+                f"no logger recorded for {gap['seconds']:.2f} s, until step {gap['first_step_after']}"
+                f" ({GAP_CAUSES[gap['cause']]})",
                 level=rr.TextLogLevel.ERROR,
             ),
         )

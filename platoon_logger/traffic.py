@@ -30,7 +30,7 @@ from platoon.deploy.wire import (
     parse_key,
 )
 from platoon_logger.hosts import HOSTS_TOPIC, HostMark, decode_mark
-from platoon_logger.mcap_log import LogGap, Record
+from platoon_logger.mcap_log import LOGGER_MARKS, SESSION_LOST, LogGap, Record
 
 __all__ = ["RunTraffic"]
 
@@ -61,9 +61,11 @@ class RunTraffic:
     events : list of Topology
         Every topology switch, in the order logged.
     logger_gaps : list of dict
-        Each time no logger recorded (one died, another took over), between two
-        segments of the log: ``seconds``, ``last_step_before``, ``first_step_after``
-        (the true states recorded on either side; None where there was none).
+        Each time no logger recorded: ``cause`` (``restart``: one died, another
+        took over, between two segments of the log; ``session``: the router
+        closed the logger's session), ``seconds``, ``last_step_before``,
+        ``first_step_after`` (the true states recorded on either side; None
+        where there was none).
     hosts : list of HostMark
         Each time the logger's side lost or regained a host (a partition, a
         host that died), as the logger marked it.
@@ -104,17 +106,21 @@ class RunTraffic:
         ``gaps`` are the gaps between the log's segments (:func:`read_run_records`).
         """
         traffic = cls()
-        truth_times: list[tuple[int, int]] = []  # (receive time, step) of each true state
+        truths: list[tuple[Record, int]] = []  # each true state's record and step
         for index, record in enumerate(records):
             if isinstance(message := traffic.add(keys, record), Truth):
-                truth_times.append((record.log_time, message.k))
+                truths.append((record, message.k))
             if progress is not None:
                 progress(index + 1, len(records))
         for gap in gaps:
-            before = [k for t, k in truth_times if t <= gap.after]
-            after = [k for t, k in truth_times if t >= gap.before]
+            # A gap's times are those of its cause (LogGap): receive times, or routed ones.
+            routed = gap.cause == SESSION_LOST
+            times = [(record.sent_time if routed else record.log_time, k) for record, k in truths]
+            before = [k for t, k in times if t <= gap.after]
+            after = [k for t, k in times if t >= gap.before]
             traffic.logger_gaps.append(
                 {
+                    "cause": gap.cause,
                     "seconds": gap.seconds,
                     "last_step_before": max(before, default=None),
                     "first_step_after": min(after, default=None),
@@ -125,10 +131,13 @@ class RunTraffic:
     def add(self, keys: Keys, record: Record) -> Message | None:
         """Decode one record into the arrays; the message, or None for one that fails to decode (counted).
 
-        The logger's own marks (:data:`HOSTS_TOPIC`) are not messages: they go to ``hosts``.
+        The logger's own marks are not messages: those of hosts (:data:`HOSTS_TOPIC`) go to
+        ``hosts``; those of lost sessions are gaps (:func:`~platoon_logger.mcap_log.session_gaps`).
         """
         if record.topic == HOSTS_TOPIC:
             self.hosts.append(decode_mark(record))
+            return None
+        if record.topic.startswith(LOGGER_MARKS):
             return None
         self.topics[record.topic] += 1
         try:

@@ -21,7 +21,13 @@ import zenoh
 
 from platoon.deploy.launcher import LOWEST_FREE_PORT, free_loopback_port
 from platoon.deploy.security import credentials_path, write_secrets
-from platoon.deploy.transport import COUNTER_ATTEMPTS, Node, confirm_recorded, zenoh_config
+from platoon.deploy.transport import (
+    CLIENT_RUNTIME,
+    COUNTER_ATTEMPTS,
+    Node,
+    confirm_recorded,
+    zenoh_config,
+)
 from platoon.deploy.wire import Keys, Measurement
 from platoon_logger.mcap_log import McapLog, Record, read_records
 from tests.conftest import write_toml
@@ -306,6 +312,59 @@ def test_a_crashed_vehicle_makes_the_launcher_fail(fast_config_path, fast_gain_b
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["processes"]["vehicle-2"]["returncode"] == 1
     assert summary["scenarios"][0]["steps"] == 50  # the others ran the platoon without it
+
+
+#: The logger's receive path in a process of its own, on the logger's Zenoh runtime, whose reader
+#: then keeps the interpreter lock to itself for 2.5 s (five leases) before it takes anything.
+_STALLED_READER = """
+import sys, time
+from platoon.deploy.transport import Recorder, open_session, zenoh_config
+endpoint = sys.argv[1]
+with open_session(zenoh_config("client", 500, connect=[endpoint]), [endpoint]) as session:
+    recorder = Recorder(session, "stall/**")
+    print("ready", flush=True)
+    sys.stdin.readline()
+    sys.setswitchinterval(10.0)  # no other Python thread of this process runs meanwhile
+    end = time.monotonic() + 2.5
+    while time.monotonic() < end:
+        pass
+    sys.setswitchinterval(0.005)
+    sys.stdin.readline()
+    print(*(int.from_bytes(payload[:4], "big") for _, _, payload, _ in recorder.drain()), flush=True)
+"""
+
+
+def test_a_recorder_whose_reader_holds_the_interpreter_past_the_lease_loses_nothing():
+    """On a Python subscriber callback, 700 of these 1500 messages were lost, and nobody said so.
+
+    The callback's queue filled, Zenoh's network thread waited on it and sent
+    no keep-alives, and the router closed the session after its lease.
+    """
+    sent = 1500
+    with router_process() as (endpoint, _):
+        env = {**os.environ, "ZENOH_RUNTIME": CLIENT_RUNTIME}
+        command = [sys.executable, "-c", _STALLED_READER, endpoint]
+        reader = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+        try:
+            assert reader.stdout.readline() == "ready\n"
+            with client_session(endpoint) as session:
+                publisher = session.declare_publisher(
+                    "stall/data", congestion_control=zenoh.CongestionControl.BLOCK
+                )
+                while not publisher.matching_status.matching:
+                    time.sleep(0.01)
+                reader.stdin.write("stall\n")
+                reader.stdin.flush()
+                for n in range(sent):  # 3 s, past the stall
+                    publisher.put(n.to_bytes(4, "big") + bytes(996))
+                    time.sleep(0.002)
+                reader.stdin.write("drain\n")
+                reader.stdin.flush()
+                received = [int(n) for n in reader.stdout.readline().split()]
+            assert received == list(range(sent))
+        finally:
+            reader.kill()
+            reader.wait()
 
 
 @pytest.mark.parametrize("logger_has_them", [True, False])

@@ -26,7 +26,7 @@ import zenoh
 from cryptography import x509
 from cryptography.hazmat.primitives.asymmetric import ec
 
-from platoon.core.config import ConfigError
+from platoon.core.config import ConfigError, load_config
 from platoon.deploy.security import (
     SecretsError,
     access_control,
@@ -415,6 +415,57 @@ def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_
     assert done.returncode == 0, done.stderr
     assert "no logger recorded for" in (out / "report" / "report.md").read_text()
     assert json.loads((out / "report" / "summary.json").read_text())["logger_gaps"] == [gap]
+
+
+@pytest.mark.processes
+def test_a_logger_frozen_past_its_lease_marks_where_the_router_closed_its_session(
+    fast_config_path, fast_gain_book, tmp_path
+):
+    """The logger hangs for 1.5 s (SIGSTOP), three leases: the router takes it for dead.
+
+    Its session is closed, and what the router had for it until its new session
+    opened is lost: that gap must be marked where it is, said at the end and kept
+    in the summary, and nothing outside it may be missing.
+    """
+    run, out, steps, frozen_at = "frozen", tmp_path / "out", 200, 60
+    arguments = ["--steps", str(steps), "--gains", str(fast_gain_book), "--run", run, "--pace", "realtime"]
+    keys = Keys(run)
+    with platoon_up(fast_config_path, out, *arguments) as up:
+        started = wait_for_file(out / "run.json", up, timeout=60)
+        with client_session(started["endpoint"], credentials_path(started["secrets"], "operator")) as session:
+            plant = PlantStep(session, keys)
+            while plant.k < frozen_at and up.poll() is None:
+                time.sleep(0.005)
+            logger = json.loads((out / "processes.json").read_text())["logger"]
+            os.kill(logger, signal.SIGSTOP)
+            try:
+                time.sleep(1.5)
+            finally:
+                os.kill(logger, signal.SIGCONT)
+            plant.undeclare()
+        _, stderr = up.communicate(timeout=240)
+    assert up.returncode == 0, stderr
+    records, recovered, gaps = read_run_records(out / "traffic.mcap")
+    assert not recovered and [gap.cause for gap in gaps] == ["session"]
+    traffic = RunTraffic.from_records(keys, records, gaps=gaps)
+    (gap,) = traffic.logger_gaps
+    before, after = gap["last_step_before"], gap["first_step_after"]
+    assert frozen_at <= before < after <= frozen_at + 30, gap
+    # The steps lost lie in the gap (the last one before it may have lost its later messages);
+    # of every other step each message is in the log.
+    config = load_config(fast_config_path)
+    logged = {"truth": set(traffic.truth)}
+    for v in config.network.vehicles:
+        logged |= {f"meas {v}": set(traffic.measurements[v]), f"est {v}": set(traffic.estimates[v])}
+    missing = {name: set(range(1, steps)) - ks for name, ks in logged.items()}
+    in_gap = set(range(before, after))
+    assert before + 1 in missing["truth"]
+    assert all(lost <= in_gap for lost in missing.values()), (gap, missing)
+    assert all(steps - traffic.links[keys.link(s, d)] <= len(in_gap) for s, d in config.links)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["logger_gaps"] == [gap]
+    assert f"between steps {before} and {after}" in stderr and "closed the logger's session" in stderr
+    assert "the router closed the logger's session after step" in (out / "logs" / "logger.log").read_text()
 
 
 @pytest.mark.processes

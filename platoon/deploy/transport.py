@@ -14,7 +14,7 @@ import os
 import signal
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -32,6 +32,7 @@ __all__ = [
     "LivelinessWatch",
     "Node",
     "Recorder",
+    "RouterOutages",
     "SessionFiles",
     "ThrottledLog",
     "TransportError",
@@ -53,6 +54,10 @@ RECORDED_TIMEOUT = 2.0
 COUNTER_ATTEMPTS = 3
 #: Seconds the logger gives a process's counters to reach its subscriber before it says they are not in.
 COUNTER_PATIENCE = 0.5
+
+#: Samples a :class:`Recorder`'s subscription holds until taken: about 50 s of a 32-vehicle
+#: platoon's traffic (some 130 messages a step at 10 Hz, most under 1 KiB each).
+RECORDER_CAPACITY = 1 << 16
 
 #: Seconds a process waits, before it says it is alive, for its publishers to meet a subscriber.
 PUBLISHER_MATCH_TIMEOUT = 2.0
@@ -252,29 +257,65 @@ def open_session(config: zenoh.Config, routers: Sequence[str]) -> zenoh.Session:
 
 
 class Recorder:
-    """Keeps each sample received as ``(key, receive time, payload, routed time)``; a subscriber callback.
+    """Every sample on a key expression, held by Zenoh until taken, as ``(key, received, payload, routed)``.
 
-    Times are ns since the epoch. The routed time is the Zenoh timestamp the
-    first router on the sample's way gave it (:func:`routed_time_ns`): it does
-    not wait on the recorder's own scheduling, so it times the platoon even when
-    the recorder runs behind. For a reader that takes samples in batches (the
-    logger): nothing wakes it per sample, which on a busy machine costs more
-    than the sample itself.
+    The samples wait in a queue of Zenoh's own (a Rust channel of
+    :data:`RECORDER_CAPACITY` samples), which Zenoh's network thread fills
+    without Python. A Python subscriber callback runs on a thread that needs
+    the interpreter lock; while it cannot run (another thread holds the lock,
+    the machine is saturated), its queue of 256 samples fills in two steps of
+    a 32-vehicle platoon, then the network thread waits on it and sends no
+    keep-alives. Past the lease the router closes the session and drops what it
+    held for it, and the session reopens without a word: a logger fed that way
+    lost 373 messages (three steps of everything) of a 10-minute 32-vehicle run
+    on two saturated cores. Here the reader may be seconds late.
+
+    Times are ns since the epoch. The receive time is when :meth:`take` took
+    the sample from Zenoh's queue: within a batch of its arrival while the
+    reader keeps up. The routed time is the Zenoh timestamp the first router on
+    the sample's way gave it (:func:`routed_time_ns`): it does not wait on the
+    reader, so it times the platoon even when the reader runs behind.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    key : str
+        Key expression to record.
+    on_take : callable, optional
+        Called with each sample's key as it is taken, under the recorder's lock.
+    capacity : int
+        Samples Zenoh holds before its network thread waits for a :meth:`take`.
     """
 
-    def __init__(self) -> None:
-        self._samples: deque[tuple[str, int, bytes, int]] = deque()
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        on_take: Callable[[str], object] = lambda key: None,
+        capacity: int = RECORDER_CAPACITY,
+    ) -> None:
+        self._subscriber = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self._on_take = on_take
+        self._taken: list[tuple[str, int, bytes, int]] = []
+        self._taking = threading.Lock()  # the reader's loop and a query's answer both take
 
-    def __call__(self, sample: zenoh.Sample) -> str:
-        """Keep ``sample``; returns its key."""
-        key, received = str(sample.key_expr), time.time_ns()
-        self._samples.append((key, received, sample.payload.to_bytes(), routed_time_ns(sample, received)))
-        return key
+    def take(self) -> None:
+        """Move every sample Zenoh holds into this recorder; safe from any thread."""
+        with self._taking:
+            while (sample := self._subscriber.try_recv()) is not None:
+                key, payload, received = str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()
+                self._taken.append((key, received, payload, routed_time_ns(sample, received)))
+                self._on_take(key)
 
     def drain(self) -> list[tuple[str, int, bytes, int]]:
         """Every sample received since the last call, in arrival order."""
-        samples = self._samples
-        return [samples.popleft() for _ in range(len(samples))]
+        self.take()
+        with self._taking:
+            taken, self._taken = self._taken, []
+        return taken
+
+    def undeclare(self) -> None:
+        self._subscriber.undeclare()
 
 
 def routed_time_ns(sample: zenoh.Sample, default: int) -> int:
@@ -336,6 +377,46 @@ class LivelinessWatch:
 
     def undeclare(self) -> None:
         self._subscriber.undeclare()
+
+
+class RouterOutages:
+    """The times a client session lost its router and got one back, from Zenoh's transport events.
+
+    A router that takes a client for dead (nothing heard from it for a lease)
+    closes its session and drops what it held for it; the client opens a new
+    one by itself and declares its subscriptions again. Nothing in Zenoh's API
+    fails meanwhile, so what was sent to the client in between is lost without
+    a word, unless it asks here.
+    """
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._lost: int | None = None  # when the router went, while it is gone [ns since the epoch]
+        self._ended: list[tuple[int, int]] = []
+        self._lock = threading.Lock()
+        self._listener = session.info.declare_transport_events_listener(self._on_event, history=False)
+
+    def _on_event(self, event: zenoh.TransportEvent) -> None:
+        if event.transport.whatami != zenoh.WhatAmI.ROUTER:
+            return
+        now = time.time_ns()
+        with self._lock:
+            if event.kind == zenoh.SampleKind.DELETE:
+                self._lost = now if self._lost is None else self._lost
+            elif self._lost is not None:
+                self._ended.append((self._lost, now))
+                self._lost = None
+
+    def take(self) -> list[tuple[int, int]]:
+        """Each outage ended since the last call, as ``(lost, back)`` in ns since the epoch.
+
+        One still going on is not among them: with no router there is no run to miss.
+        """
+        with self._lock:
+            ended, self._ended = self._ended, []
+        return ended
+
+    def undeclare(self) -> None:
+        self._listener.undeclare()
 
 
 class ThrottledLog:
@@ -428,17 +509,20 @@ class Node:
         """Call ``on_message(key, payload)`` for every sample on ``key`` (a key expression).
 
         It runs on one of Zenoh's threads, possibly beside the callbacks of the
-        node's other subscriptions.
+        node's other subscriptions. Zenoh queues 256 samples for it, a vehicle's
+        inputs of dozens of steps; a reader of everything uses :meth:`record`.
         """
 
         def deliver(sample: zenoh.Sample) -> None:
             on_message(str(sample.key_expr), sample.payload.to_bytes())
 
-        self.subscribe_samples(key, deliver)
+        self._declared.append(self.session.declare_subscriber(key, deliver))
 
-    def subscribe_samples(self, key: str, on_sample: Callable[[zenoh.Sample], object]) -> None:
-        """Call ``on_sample(sample)`` for every Zenoh sample on ``key`` (a :class:`Recorder`, say)."""
-        self._declared.append(self.session.declare_subscriber(key, on_sample))
+    def record(self, key: str, on_take: Callable[[str], object] = lambda key: None) -> Recorder:
+        """A :class:`Recorder` of every sample on ``key``, undeclared when the node closes."""
+        recorder = Recorder(self.session, key, on_take)
+        self._declared.append(recorder)
+        return recorder
 
     def announce(self, publishes: Iterable[str] = ()) -> None:
         """Declare this role's liveliness token; call it once the subscriptions are in place.
