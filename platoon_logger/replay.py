@@ -17,7 +17,14 @@ import zenoh
 from platoon.core.config import Config, ConfigError, load_config, parse_config
 from platoon.deploy.transport import confirm_recorded
 from platoon.deploy.wire import ENCODING, Keys
-from platoon_logger.mcap_log import LogGap, Record, read_metadata, read_run_records, segments
+from platoon_logger.mcap_log import (
+    LOGGER_MARKS,
+    LogGap,
+    Record,
+    read_metadata,
+    read_run_records,
+    segments,
+)
 
 __all__ = ["RecordedRun", "open_recorded_run", "republish"]
 
@@ -75,13 +82,16 @@ def republish(
     """Put every record back on its key (run ``source`` renamed to ``target``) at its recorded pace.
 
     ``speed`` scales time (2 replays twice as fast; 0 as fast as possible). The
-    payloads are the recorded bytes, unchanged. Returns the number of messages.
+    payloads are the recorded bytes, unchanged. The logger's own marks
+    (:data:`~platoon_logger.mcap_log.LOGGER_MARKS`) were never on the bus and
+    stay off it. Returns the number of messages put.
     """
     publishers: dict[str, zenoh.Publisher] = {}
     prefix = source.root + "/"
-    started, first = time.monotonic(), records[0].log_time if records else 0
+    messages = [record for record in records if not record.topic.startswith(LOGGER_MARKS)]
+    started, first = time.monotonic(), messages[0].log_time if messages else 0
     try:
-        for index, record in enumerate(records):
+        for index, record in enumerate(messages):
             if speed > 0:
                 due = started + (record.log_time - first) / 1e9 / speed
                 time.sleep(max(0.0, due - time.monotonic()))
@@ -96,9 +106,9 @@ def republish(
                 )
             publishers[key].put(record.data)
             if progress is not None:
-                progress(index + 1, len(records))
+                progress(index + 1, len(messages))
     finally:
         confirm_recorded(session, target)  # a session closed at once may drop its tail
         for publisher in publishers.values():
             publisher.undeclare()
-    return len(records)
+    return len(messages)

@@ -24,9 +24,11 @@ from platoon.deploy.launcher import free_loopback_port, listens
 from platoon.deploy.security import credentials_path, write_secrets
 from platoon.deploy.wire import Keys
 from platoon_logger.foxglove import export_foxglove
-from platoon_logger.mcap_log import Record, read_records
+from platoon_logger.hosts import HOSTS_TOPIC
+from platoon_logger.mcap_log import Record, read_records, session_mark
+from platoon_logger.replay import republish
 from platoon_logger.viewer import grpc_url
-from tests.launch import assert_rrd_verifies, rrd_entities, run_platoon
+from tests.launch import assert_rrd_verifies, client_session, loopback_router, rrd_entities, run_platoon
 from tests.system import needs_viewer_window, needs_vulkan
 
 pytestmark = pytest.mark.processes
@@ -122,6 +124,23 @@ def test_replay_onto_zenoh_and_record_again_gives_the_same_streams(
     assert set(copy) == set(original)
     for key, payloads in original.items():
         assert copy[key] == payloads, key  # same messages, same order per key, same bytes
+
+
+def test_republish_leaves_the_loggers_own_marks_off_the_bus():
+    keys = Keys("orig")
+    message = Record(keys.truth, 1_000, b"\x80")
+    marks = [session_mark(2_000, 3_000), Record(HOSTS_TOPIC, 4_000, b"{}")]
+    heard = []
+    with loopback_router() as endpoint, client_session(endpoint) as listener:
+        subscriber = listener.declare_subscriber("**", lambda sample: heard.append(str(sample.key_expr)))
+        with client_session(endpoint) as session:
+            assert republish(session, [message, *marks], keys, Keys("copy"), speed=0) == 1
+        deadline = time.monotonic() + 10
+        while not heard and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)  # anything else on its way arrives meanwhile
+        subscriber.undeclare()
+    assert heard == [Keys("copy").truth]
 
 
 def test_replay_save_writes_a_recording_that_verifies(recorded, tmp_path):
