@@ -2,7 +2,8 @@
 
 Foxglove decodes JSON (with a ``jsonschema`` schema), protobuf, flatbuffers and ROS formats,
 not msgpack, so the export transcodes every message that decodes; the ones that do not (a
-hostile sender's bytes) are counted and left out.
+hostile sender's bytes) are counted and left out. The logger's own marks, JSON already, go
+as they are.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import msgpack
 from mcap.writer import CompressionType, Writer
 
 from platoon.deploy.wire import JSON_SCHEMAS, Keys, WireError, decode, message_kind
-from platoon_logger.mcap_log import Record
+from platoon_logger.mcap_log import LOGGER_MARKS, Record
 
 __all__ = ["export_foxglove"]
 
@@ -28,21 +29,24 @@ def export_foxglove(records: list[Record], keys: Keys, path: str | Path) -> tupl
         writer = Writer(stream, compression=CompressionType.ZSTD)
         writer.start(profile="", library="platoon-export")
         for record in records:
-            try:
-                decode(keys, record.topic, record.data)  # the same checks as every receiver
-                kind = message_kind(keys, record.topic)
-            except WireError:
-                skipped += 1
-                continue
-            if kind not in schemas:
-                schemas[kind] = writer.register_schema(
-                    name=f"platoon.{kind}",
-                    encoding="jsonschema",
-                    data=json.dumps(JSON_SCHEMAS[kind]).encode(),
-                )
+            if record.topic.startswith(LOGGER_MARKS):
+                schema, payload = 0, record.data  # the logger's own marks: JSON already, no schema
+            else:
+                try:
+                    decode(keys, record.topic, record.data)  # the same checks as every receiver
+                    kind = message_kind(keys, record.topic)
+                except WireError:
+                    skipped += 1
+                    continue
+                if kind not in schemas:
+                    schemas[kind] = writer.register_schema(
+                        name=f"platoon.{kind}",
+                        encoding="jsonschema",
+                        data=json.dumps(JSON_SCHEMAS[kind]).encode(),
+                    )
+                schema, payload = schemas[kind], json.dumps(msgpack.unpackb(record.data)).encode()
             if record.topic not in channels:
-                channels[record.topic] = writer.register_channel(record.topic, "json", schemas[kind])
-            payload = json.dumps(msgpack.unpackb(record.data)).encode()
+                channels[record.topic] = writer.register_channel(record.topic, "json", schema)
             writer.add_message(
                 channels[record.topic], record.log_time, payload, record.sent_time, sequence=written
             )

@@ -363,8 +363,12 @@ def test_foxglove_export_validates_every_message_against_its_schema(recorded, tm
 def test_export_leaves_out_what_does_not_decode(recorded, tmp_path):
     records, _ = read_records(recorded)
     hostile = [*records, Record("platoon/orig/link/2/1", records[-1].log_time + 1, b"\xc1 garbage")]
-    written, skipped = export_foxglove(hostile, Keys("orig"), tmp_path / "x.mcap")
-    assert (written, skipped) == (len(records), 1)
+    mark = session_mark(records[-1].log_time + 2, records[-1].log_time + 3)
+    written, skipped = export_foxglove([*hostile, mark], Keys("orig"), tmp_path / "x.mcap")
+    assert (written, skipped) == (len(records) + 1, 1)  # the logger's mark is no hostile message
+    with open(tmp_path / "x.mcap", "rb") as stream:
+        (exported,) = [m.data for _, c, m in make_reader(stream).iter_messages() if c.topic == mark.topic]
+    assert json.loads(exported) == json.loads(mark.data)
 
 
 def test_report_of_a_run_and_of_a_killed_loggers_mcap(recorded, fast_config_path, tmp_path):
