@@ -36,7 +36,6 @@ from platoon.deploy.process_args import (
 from platoon.deploy.transport import (
     NO_FILES,
     LivelinessWatch,
-    RouterOutages,
     SessionFiles,
     open_node,
     stop_on_signals,
@@ -82,18 +81,6 @@ def _decoded(keys: Keys, record: Record) -> object:
         return None
 
 
-def _lost_sessions(outages: Sequence[tuple[int, int]], step: int) -> list[Record]:
-    """The marks of the sessions the router closed (:meth:`RouterOutages.take`), each logged."""
-    for lost, back in outages:
-        log.warning(
-            "the router closed the logger's session after step %d (it took the logger for dead), and a"
-            " new one opened %.2f s later: what was routed to the logger until then is not in the log",
-            step,
-            (back - lost) / 1e9,
-        )
-    return [session_mark(lost, back) for lost, back in outages]
-
-
 def main(
     config: Config,
     config_text: str,
@@ -134,7 +121,6 @@ def main(
             recorder = node.record(keys.everything, note_counters)
             node.serve_recorded(has_counters)
             watch, hosts = LivelinessWatch(node.session, keys), HostWatch(config)
-            outages = RouterOutages(node.session)
             freeze_startup_heap()
             node.announce()
             _lower_this_threads_priority()  # after Zenoh's threads started: they keep theirs
@@ -156,7 +142,7 @@ def main(
                         elif isinstance(message, Truth):
                             step = max(step, message.k)
                 node.counts["received"] += len(batch)
-                marks = _lost_sessions(outages.take(), step)
+                marks = [session_mark(lost, back) for lost, back in node.outages.take()]
                 if end.stopped_at is None:  # at the end every host's processes leave: no partition
                     for mark in hosts.marks(alive, step):
                         log.warning("hosts: %s", mark.data.decode())
@@ -169,7 +155,6 @@ def main(
                     last_message = now
                 if end.is_over(now, alive, last_message):
                     break
-            outages.undeclare()
             watch.undeclare()
         finally:
             mcap_log.close()

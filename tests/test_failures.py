@@ -247,6 +247,7 @@ def test_every_vehicle_frozen_past_the_lease_comes_back(fast_config_path, fast_g
     lease_steps = math.ceil(config.zenoh.lease_ms / 1000 / config.platoon.T)
     for v in ALL:
         assert 0 <= _unlogged(traffic, v) <= lease_steps * (1 + len(config.network.out_neighbors(v))), v
+        assert traffic.stats[f"vehicle-{v}"]["sessions lost"] == 1  # and its log says so
     assert summary["scenarios"][0]["phases"][-1]["scenario"] == "nominal"
     # Long after the thaw the estimates are as good as those of a run that never froze.
     _, reference = simulated_reference(fast_config_path, fast_gain_book, steps)  # the plant's seed

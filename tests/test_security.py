@@ -465,7 +465,7 @@ def test_a_logger_frozen_past_its_lease_marks_where_the_router_closed_its_sessio
     summary = json.loads((out / "summary.json").read_text())
     assert summary["logger_gaps"] == [gap]
     assert f"between steps {before} and {after}" in stderr and "closed the logger's session" in stderr
-    assert "the router closed the logger's session after step" in (out / "logs" / "logger.log").read_text()
+    assert "logger: the router closed this process's session" in (out / "logs" / "logger.log").read_text()
 
 
 @pytest.mark.processes

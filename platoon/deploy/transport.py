@@ -389,22 +389,28 @@ class RouterOutages:
     a word, unless it asks here.
     """
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(
+        self, session: zenoh.Session, on_back: Callable[[int, int], object] = lambda lost, back: None
+    ) -> None:
+        """Follow ``session``; ``on_back(lost, back)`` is called as each outage ends."""
         self._lost: int | None = None  # when the router went, while it is gone [ns since the epoch]
         self._ended: list[tuple[int, int]] = []
         self._lock = threading.Lock()
+        self._on_back = on_back
         self._listener = session.info.declare_transport_events_listener(self._on_event, history=False)
 
     def _on_event(self, event: zenoh.TransportEvent) -> None:
         if event.transport.whatami != zenoh.WhatAmI.ROUTER:
             return
-        now = time.time_ns()
+        now, ended = time.time_ns(), None
         with self._lock:
             if event.kind == zenoh.SampleKind.DELETE:
                 self._lost = now if self._lost is None else self._lost
             elif self._lost is not None:
-                self._ended.append((self._lost, now))
-                self._lost = None
+                ended, self._lost = (self._lost, now), None
+                self._ended.append(ended)
+        if ended is not None:
+            self._on_back(*ended)
 
     def take(self) -> list[tuple[int, int]]:
         """Each outage ended since the last call, as ``(lost, back)`` in ns since the epoch.
@@ -458,10 +464,11 @@ class Node:
     """One process's presence on the platoon network: publishers, subscriptions, counters.
 
     ``counts`` holds ``sent``, ``received``, ``rejected`` and ``rejected:<why>``
-    (and whatever the process adds), and ``rejected on <key>`` for the keys named
-    in :meth:`count_rejections_on` (a fixed set, so no sender can grow it); it
-    is published on ``stats/<role>`` when the node closes, so the logger records
-    it beside the traffic.
+    (and whatever the process adds), ``rejected on <key>`` for the keys named
+    in :meth:`count_rejections_on` (a fixed set, so no sender can grow it), and
+    ``sessions lost`` (:attr:`outages`, each one logged too); it is published on
+    ``stats/<role>`` when the node closes, so the logger records it beside the
+    traffic.
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys, role: str) -> None:
@@ -472,6 +479,17 @@ class Node:
         self._publishing = threading.Lock()  # publishers and the sent counter, for several threads
         self._keys_counted: frozenset[str] = frozenset()
         self._rejections = ThrottledLog(REJECTION_LOG_PERIOD)
+        self.outages = RouterOutages(session, self._session_back)
+        self._declared.append(self.outages)
+
+    def _session_back(self, lost: int, back: int) -> None:
+        self.counts["sessions lost"] += 1
+        log.warning(
+            "%s: the router closed this process's session (it took it for dead), and a new one opened"
+            " %.2f s later: what was sent to it or by it in between is lost",
+            self.role,
+            (back - lost) / 1e9,
+        )
 
     def count_rejections_on(self, keys: frozenset[str]) -> None:
         """Also count rejections per key for these keys (a vehicle's in-links, say)."""
