@@ -640,7 +640,8 @@ KINDS: tuple[MessageKind, ...] = (
             Field(
                 "counts",
                 _Counts(),
-                "sent, received, rejected and rejected:<why>, missed and missed:<src>, dropped...",
+                "sent, received, rejected and rejected:<why>, missed and missed:<src>, sessions lost,"
+                " dropped...",
             ),
         ),
         check=_stats_check,
