@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import importlib.metadata
 import json
 import os
@@ -230,6 +231,20 @@ def test_a_router_that_will_not_exit_is_killed_and_shows_where_its_threads_were(
     with hung, router_process() as (_, router):
         os.kill(router.pid, signal.SIGSTOP)  # deaf to SIGTERM until SIGCONT
     assert router.poll() is not None
+
+
+def test_a_router_ends_on_a_sigterm_that_one_of_zenohs_threads_takes():
+    """The kernel may hand a process's SIGTERM to any of its threads; a router must end anyway.
+
+    It used to wait for its stop without a timeout, and nothing woke it to run
+    Python's handler: it hung until killed (seen once in a fresh-clone run).
+    """
+    with router_process() as (_, router):
+        zenoh_threads = [
+            int(task) for task in os.listdir(f"/proc/{router.pid}/task") if int(task) != router.pid
+        ]
+        assert ctypes.CDLL(None, use_errno=True).tgkill(router.pid, zenoh_threads[0], signal.SIGTERM) == 0
+        assert router.wait(timeout=5) == 0
 
 
 def test_free_loopback_ports_are_below_the_ephemeral_ones_and_not_handed_out_twice():

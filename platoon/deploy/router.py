@@ -44,6 +44,9 @@ SIZE_FILTER = {
 }
 
 
+#: Seconds between the router's looks at whether a signal asked it to stop.
+SIGNAL_POLL = 0.2
+
 #: What the router says on stderr once Zenoh listens on every endpoint (the launcher waits for it).
 ROUTER_LISTENING = "router listening on "
 
@@ -85,7 +88,10 @@ def main(
     config.insert_json5("connect/retry", json.dumps(MESH_RETRY))
     with stop_on_signals() as stop, open_router_session(config, listen):
         print(ROUTER_LISTENING + ", ".join(listen), file=sys.stderr, flush=True)
-        stop.wait()
+        # Never an untimed wait: the kernel may hand SIGTERM to one of Zenoh's threads, and
+        # then nothing wakes the main thread to run Python's handler (a router hung so).
+        while not stop.wait(SIGNAL_POLL):
+            pass
     return 0
 
 
