@@ -204,6 +204,10 @@ class LogGap:
     def seconds(self) -> float:
         return (self.before - self.after) / 1e9
 
+    def time_of(self, record: Record) -> int:
+        """``record``'s time on this gap's clock: routed for a lost session, else received."""
+        return record.sent_time if self.cause == SESSION_LOST else record.log_time
+
 
 def session_mark(lost: int, back: int) -> Record:
     """The logger's mark that its session with its router was lost at ``lost`` and back at ``back`` [ns].

@@ -30,7 +30,7 @@ from platoon.deploy.wire import (
     parse_key,
 )
 from platoon_logger.hosts import HOSTS_TOPIC, HostMark, decode_mark
-from platoon_logger.mcap_log import LOGGER_MARKS, SESSION_LOST, LogGap, Record
+from platoon_logger.mcap_log import LOGGER_MARKS, LogGap, Record
 
 __all__ = ["RunTraffic"]
 
@@ -103,7 +103,7 @@ class RunTraffic:
     ) -> RunTraffic:
         """Decode ``records`` in order; ``progress(done, total)`` is told as it goes, if given.
 
-        ``gaps`` are the gaps between the log's segments (:func:`read_run_records`).
+        ``gaps`` are the log's gaps (:func:`read_run_records`: between segments, and of lost sessions).
         """
         traffic = cls()
         truths: list[tuple[Record, int]] = []  # each true state's record and step
@@ -113,9 +113,7 @@ class RunTraffic:
             if progress is not None:
                 progress(index + 1, len(records))
         for gap in gaps:
-            # A gap's times are those of its cause (LogGap): receive times, or routed ones.
-            routed = gap.cause == SESSION_LOST
-            times = [(record.sent_time if routed else record.log_time, k) for record, k in truths]
+            times = [(gap.time_of(record), k) for record, k in truths]
             before = [k for t, k in times if t <= gap.after]
             after = [k for t, k in times if t >= gap.before]
             traffic.logger_gaps.append(
