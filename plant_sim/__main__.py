@@ -107,11 +107,9 @@ def _logger_back(watch: LivelinessWatch, k: int, timeout: float, stop: threading
     if "logger" in watch.roles():
         return True
     log.warning("step %d: the logger is gone: waiting up to %.0f s for another", k, timeout)
-    deadline = time.monotonic() + timeout
-    while not stop.is_set() and time.monotonic() < deadline:
-        if watch.wait_for({"logger"}, 0.1):
-            log.warning("step %d: a logger is back", k)
-            return True
+    if watch.wait_for({"logger"}, timeout, stop):
+        log.warning("step %d: a logger is back", k)
+        return True
     log.error("step %d: no logger came back: the rest of the run goes unrecorded", k)
     return False
 

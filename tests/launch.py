@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import re
@@ -113,6 +114,32 @@ def loopback_router(credentials: Path | None = None, tls: bool = False) -> Itera
     arguments = () if credentials is None else ("--credentials", str(credentials))
     with router_process("tls" if tls else "tcp", arguments) as (endpoint, _):
         yield endpoint
+
+
+def sigterm_on_a_zenoh_thread(pid: int, timeout: float = 30) -> None:
+    """SIGTERM to one of the Zenoh threads of process ``pid``, once it has one.
+
+    The kernel may hand a process's signal to any of its threads that does not
+    block it; this makes it one of Zenoh's, the case a main thread's wait misses.
+    """
+    ends = time.monotonic() + timeout
+    while not (threads := list(zenoh_threads(pid))):
+        assert time.monotonic() < ends, f"process {pid} opened no Zenoh session within {timeout} s"
+        time.sleep(0.05)
+    assert ctypes.CDLL(None, use_errno=True).tgkill(pid, threads[0], signal.SIGTERM) == 0
+
+
+def zenoh_threads(pid: int) -> dict[int, str]:
+    """Zenoh's threads in process ``pid``: thread id -> its runtime (rx, tx, app, acc or net)."""
+    threads = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            name = (task / "comm").read_text().strip()
+        except FileNotFoundError:  # a thread that has just ended
+            continue
+        if match := re.fullmatch(r"(rx|tx|app|acc|net)-\d+", name):
+            threads[int(task.name)] = match[1]
+    return threads
 
 
 def client_session(endpoint: str, credentials: Path | None = None) -> zenoh.Session:

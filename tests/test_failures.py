@@ -35,7 +35,14 @@ from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.conftest import REPO, paper_data, simulated_reference, write_toml
-from tests.launch import client_session, loopback_router, platoon_up, run_platoon, wait_for_file
+from tests.launch import (
+    client_session,
+    loopback_router,
+    platoon_up,
+    run_platoon,
+    sigterm_on_a_zenoh_thread,
+    wait_for_file,
+)
 from vehicle_agent.agent import STEP_WINDOW
 from vehicle_agent.gain_selection import design_local_observer
 from vehicle_agent.link_health import SWITCH_DELAY
@@ -356,17 +363,7 @@ class LoneVehicle:
         with loopback_router() as endpoint, client_session(endpoint) as self.session:
             everything = self.session.declare_subscriber(keys.everything, self._on_sample)
             self._tokens = [self.session.liveliness().declare_token(keys.alive(role)) for role in roles]
-            command = [
-                sys.executable,
-                "-m",
-                "vehicle_agent",
-                "--config",
-                str(self.config_path),
-                "--run",
-                keys.run,
-            ]
-            command += ["--id", str(self.vehicle), "--gains", str(self.gains), "--connect", endpoint]
-            self.process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+            self.process = subprocess.Popen(self.command(endpoint), stderr=subprocess.PIPE, text=True)
             try:
                 assert LivelinessWatch(self.session, keys).wait_for({f"vehicle-{self.vehicle}"}, timeout=60)
                 yield self
@@ -375,6 +372,20 @@ class LoneVehicle:
                     self.process.kill()
                     self.process.communicate()
             everything.undeclare()
+
+    def command(self, endpoint: str) -> list[str]:
+        """The vehicle's command line, its router at ``endpoint``."""
+        run = ("--config", str(self.config_path), "--run", self.keys.run, "--connect", endpoint)
+        return [
+            sys.executable,
+            "-m",
+            "vehicle_agent",
+            *run,
+            "--id",
+            str(self.vehicle),
+            "--gains",
+            str(self.gains),
+        ]
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -431,6 +442,29 @@ def test_a_vehicle_is_ready_once_it_has_seen_every_vehicle_alive(fast_gain_book,
         ready.undeclare()
         lone.stop(0)
         vehicle_4.undeclare()
+
+
+def test_a_vehicle_waiting_for_the_plant_ends_on_a_sigterm_that_one_of_zenohs_threads_takes(
+    fast_gain_book, tmp_path
+):
+    """It waits up to ``startup_timeout`` (30 s) for the plant; a signal must end that wait.
+
+    The kernel may hand the signal to one of Zenoh's threads, and then only the
+    main thread's own wake-up runs Python's handler: it used to be acted on once
+    the wait was over, 30 s on.
+    """
+    lone = LoneVehicle(fast_gain_book, tmp_path, "early")
+    assert lone.config.deployment.startup_timeout >= 30
+    with loopback_router() as endpoint:  # and no plant
+        vehicle = subprocess.Popen(lone.command(endpoint), stderr=subprocess.PIPE, text=True)
+        try:
+            sigterm_on_a_zenoh_thread(vehicle.pid)
+            _, stderr = vehicle.communicate(timeout=10)
+        finally:
+            if vehicle.poll() is None:
+                vehicle.kill()
+                vehicle.communicate()
+    assert vehicle.returncode == 0, stderr
 
 
 def test_the_plant_starts_once_every_vehicle_is_ready_not_only_alive(tmp_path):

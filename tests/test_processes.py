@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import ctypes
 import importlib.metadata
 import json
 import os
-import re
 import shutil
 import signal
 import socket
@@ -32,7 +30,14 @@ from platoon.deploy.transport import (
 from platoon.deploy.wire import Keys, Measurement
 from platoon_logger.mcap_log import McapLog, Record, read_records
 from tests.conftest import write_toml
-from tests.launch import client_session, platoon_up, router_process, wait_for_file
+from tests.launch import (
+    client_session,
+    platoon_up,
+    router_process,
+    sigterm_on_a_zenoh_thread,
+    wait_for_file,
+    zenoh_threads,
+)
 
 pytestmark = pytest.mark.processes
 
@@ -173,12 +178,6 @@ def test_sigterm_to_the_launcher_stops_every_process(fast_config_path, fast_gain
     assert summary["scenarios"][0]["steps"] > 10  # it ran, and the summary covers what ran
 
 
-def _zenoh_threads(pid: int) -> Counter[str]:
-    """Zenoh's runtime (rx, tx, app, acc, net) -> its threads in process ``pid``."""
-    names = (Path(task, "comm").read_text().strip() for task in Path(f"/proc/{pid}/task").iterdir())
-    return Counter(match[1] for name in names if (match := re.fullmatch(r"(rx|tx|app|acc|net)-\d+", name)))
-
-
 @pytest.mark.skipif(sys.platform != "linux", reason="reads thread names from /proc")
 @pytest.mark.parametrize(
     ("environment", "client_runtimes"),
@@ -194,7 +193,7 @@ def test_the_clients_run_zenoh_on_one_thread_unless_told_otherwise(
     with platoon_up(fast_config_path, tmp_path, "--steps", "100000", "--gains", str(fast_gain_book)) as up:
         pids = wait_for_file(tmp_path / "processes.json", up, timeout=60)
         _wait_until_logged(tmp_path, up, 20_000)  # every session open, and working
-        runtimes = {role: set(_zenoh_threads(pid)) for role, pid in pids.items()}
+        runtimes = {role: set(zenoh_threads(pid).values()) for role, pid in pids.items()}
     router = runtimes.pop("router")
     assert runtimes == {role: client_runtimes for role in runtimes}
     assert {"rx", "tx"} <= router  # the router keeps Zenoh's own pools
@@ -218,10 +217,10 @@ def test_a_router_has_a_receive_thread_for_every_link_to_another_router_beyond_z
     # Zenoh starts its receive pool with the first link it receives on: a client's.
     with router_process(arguments=arguments, env=env) as (endpoint, router), client_session(endpoint):
         deadline = time.monotonic() + 10
-        while not _zenoh_threads(router.pid)["rx"] and time.monotonic() < deadline:
+        while not Counter(zenoh_threads(router.pid).values())["rx"] and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.2)  # Tokio starts a pool's threads together: a moment for any straggler
-        assert _zenoh_threads(router.pid)["rx"] == receive_threads
+        assert Counter(zenoh_threads(router.pid).values())["rx"] == receive_threads
 
 
 def test_a_router_that_will_not_exit_is_killed_and_shows_where_its_threads_were(monkeypatch):
@@ -240,10 +239,7 @@ def test_a_router_ends_on_a_sigterm_that_one_of_zenohs_threads_takes():
     Python's handler: it hung until killed (seen once in a fresh-clone run).
     """
     with router_process() as (_, router):
-        zenoh_threads = [
-            int(task) for task in os.listdir(f"/proc/{router.pid}/task") if int(task) != router.pid
-        ]
-        assert ctypes.CDLL(None, use_errno=True).tgkill(router.pid, zenoh_threads[0], signal.SIGTERM) == 0
+        sigterm_on_a_zenoh_thread(router.pid)
         assert router.wait(timeout=5) == 0
 
 

@@ -56,7 +56,7 @@ def main(
         )
         watch = LivelinessWatch(node.session, keys)
         # The tokens already declared arrive as the watch's history: wait for them before the first step.
-        watch.wait_for({"plant"}, config.deployment.startup_timeout)
+        watch.wait_for({"plant"}, config.deployment.startup_timeout, stop)
         agent = VehicleAgent(node, config, book, prior, watch, wait, gaps=pace == "lockstep")
         for key in (keys.meas(vehicle), keys.links_to(vehicle), keys.stop, keys.all_topology, keys.fault):
             node.subscribe(key, agent.on_message)

@@ -24,6 +24,7 @@ from pathlib import Path
 from platoon.deploy.process_args import exit_with, int_at_least, session_arguments
 from platoon.deploy.transport import (
     NO_FILES,
+    SIGNAL_POLL,
     SessionFiles,
     open_router_session,
     stop_on_signals,
@@ -43,9 +44,6 @@ SIZE_FILTER = {
     "size_limit": MAX_PAYLOAD,
 }
 
-
-#: Seconds between the router's looks at whether a signal asked it to stop.
-SIGNAL_POLL = 0.2
 
 #: What the router says on stderr once Zenoh listens on every endpoint (the launcher waits for it).
 ROUTER_LISTENING = "router listening on "
@@ -88,9 +86,7 @@ def main(
     config.insert_json5("connect/retry", json.dumps(MESH_RETRY))
     with stop_on_signals() as stop, open_router_session(config, listen):
         print(ROUTER_LISTENING + ", ".join(listen), file=sys.stderr, flush=True)
-        # Never an untimed wait: the kernel may hand SIGTERM to one of Zenoh's threads, and
-        # then nothing wakes the main thread to run Python's handler (a router hung so).
-        while not stop.wait(SIGNAL_POLL):
+        while not stop.wait(SIGNAL_POLL):  # never untimed (see SIGNAL_POLL)
             pass
     return 0
 

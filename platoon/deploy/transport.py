@@ -29,6 +29,7 @@ from platoon.deploy.wire import ENCODING, Keys, Message, Stats, WireError, decod
 __all__ = [
     "CLIENT_RUNTIME",
     "NO_FILES",
+    "SIGNAL_POLL",
     "LivelinessWatch",
     "Node",
     "Recorder",
@@ -61,6 +62,11 @@ RECORDER_CAPACITY = 1 << 16
 
 #: Seconds a process waits, before it says it is alive, for its publishers to meet a subscriber.
 PUBLISHER_MATCH_TIMEOUT = 2.0
+
+#: Seconds a process waits at most before it looks whether a signal asked it to stop. The kernel
+#: may hand SIGTERM to one of Zenoh's threads; Python's handler then runs only once the main
+#: thread wakes by itself, so no wait of a main thread is longer (a router hung so, untimed).
+SIGNAL_POLL = 0.2
 
 #: Seconds between two logged rejections on one key (the counters count every one).
 REJECTION_LOG_PERIOD = 1.0
@@ -370,10 +376,20 @@ class LivelinessWatch:
         """The roles alive now; the same object until the next change."""
         return self._roles
 
-    def wait_for(self, roles: set[str], timeout: float) -> bool:
-        """Wait until every role in ``roles`` is alive; False after ``timeout`` seconds."""
+    def wait_for(self, roles: set[str], timeout: float, stop: threading.Event | None = None) -> bool:
+        """Wait until every role in ``roles`` is alive; False after ``timeout`` seconds or on ``stop``.
+
+        With ``stop`` (a main thread's, from :func:`stop_on_signals`) it looks at
+        it every :data:`SIGNAL_POLL` seconds, so a signal ends the wait.
+        """
+        deadline = time.monotonic() + timeout
         with self._changed:
-            return self._changed.wait_for(lambda: roles <= self._roles, timeout=timeout)
+            while not roles <= self._roles:
+                left = deadline - time.monotonic()
+                if left <= 0 or (stop is not None and stop.is_set()):
+                    return False
+                self._changed.wait(left if stop is None else min(left, SIGNAL_POLL))
+            return True
 
     def undeclare(self) -> None:
         self._subscriber.undeclare()
