@@ -374,8 +374,17 @@ class LoneVehicle:
             everything.undeclare()
 
     def command(self, endpoint: str) -> list[str]:
-        """The vehicle's command line, its router at ``endpoint``."""
-        run = ("--config", str(self.config_path), "--run", self.keys.run, "--connect", endpoint)
+        """The vehicle's command line, its router at ``endpoint``, logging its start's phases (DEBUG)."""
+        run = (
+            "--config",
+            str(self.config_path),
+            "--run",
+            self.keys.run,
+            "--connect",
+            endpoint,
+            "--log-level",
+            "DEBUG",
+        )
         return [
             sys.executable,
             "-m",
@@ -424,8 +433,8 @@ class LoneVehicle:
         """The plant's stop after step ``k``; its counters once it has ended."""
         self.session.put(self.keys.stop, encode(Stop(k)))
         self._tokens[0].undeclare()  # the plant has gone: the vehicle ends
-        _, stderr = self.process.communicate(timeout=60)
-        assert self.process.returncode == 0, stderr
+        _, self.stderr = self.process.communicate(timeout=60)
+        assert self.process.returncode == 0, self.stderr
         # Its last message, which this session's callback may take after the process has ended.
         (stats,) = _once_heard(self.heard[self.keys.stats(f"vehicle-{self.vehicle}")])
         return stats.counts
@@ -442,6 +451,10 @@ def test_a_vehicle_is_ready_once_it_has_seen_every_vehicle_alive(fast_gain_book,
         ready.undeclare()
         lone.stop(0)
         vehicle_4.undeclare()
+    # Where a start's time went, for `platoon -v up`: each phase once, in order.
+    phases = ["session open in", "the plant is alive", "alive, after", "ready"]
+    said = [phase for line in lone.stderr.splitlines() for phase in phases if f"DEBUG {phase}" in line]
+    assert said == phases, lone.stderr
 
 
 def test_a_vehicle_waiting_for_the_plant_ends_on_a_sigterm_that_one_of_zenohs_threads_takes(

@@ -8,6 +8,7 @@ and ends on the plant's stop message, SIGINT or SIGTERM.
 
 from __future__ import annotations
 
+import logging
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
@@ -29,6 +30,8 @@ from platoon.deploy.wire import Keys
 from vehicle_agent.agent import VehicleAgent
 
 __all__ = ["main"]
+
+log = logging.getLogger("platoon")
 
 
 def main(
@@ -56,7 +59,8 @@ def main(
         )
         watch = LivelinessWatch(node.session, keys)
         # The tokens already declared arrive as the watch's history: wait for them before the first step.
-        watch.wait_for({"plant"}, config.deployment.startup_timeout, stop)
+        if watch.wait_for({"plant"}, config.deployment.startup_timeout, stop):
+            log.debug("the plant is alive")
         agent = VehicleAgent(node, config, book, prior, watch, wait, gaps=pace == "lockstep")
         for key in (keys.meas(vehicle), keys.links_to(vehicle), keys.stop, keys.all_topology, keys.fault):
             node.subscribe(key, agent.on_message)

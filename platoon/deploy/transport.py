@@ -570,14 +570,24 @@ class Node:
         """
         with self._publishing:
             publishers = [self._publisher(key) for key in (*publishes, self.keys.stats(self.role))]
-        deadline = time.monotonic() + PUBLISHER_MATCH_TIMEOUT
-        while not all(p.matching_status.matching for p in publishers) and time.monotonic() < deadline:
+        start = time.monotonic()
+        deadline = start + PUBLISHER_MATCH_TIMEOUT
+        while (
+            not (matched := all(p.matching_status.matching for p in publishers))
+            and time.monotonic() < deadline
+        ):
             time.sleep(0.005)
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.role)))
+        log.debug(
+            "alive, after %.2f s for its publishers to meet a subscriber%s",
+            time.monotonic() - start,
+            "" if matched else " (not all did)",
+        )
 
     def declare_ready(self) -> None:
         """Declare this role's readiness token (:meth:`Keys.ready`); it lives as long as the node."""
         self._declared.append(self.session.liveliness().declare_token(self.keys.ready(self.role)))
+        log.debug("ready")
 
     def decode(self, key: str, payload: bytes) -> Message | None:
         """Decode a received message, or count and log its rejection and return None."""
@@ -698,7 +708,9 @@ def open_node(
     if settings.mode == "client":
         os.environ.setdefault("ZENOH_RUNTIME", CLIENT_RUNTIME)
     config = process_session_config(settings.mode, settings.lease_ms, connect, int(timeout * 1000), files)
+    opening = time.monotonic()
     with open_session(config, connect) as session:
+        log.debug("session open in %.2f s", time.monotonic() - opening)
         node = Node(session, keys, role)
         try:
             yield node
