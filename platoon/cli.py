@@ -279,8 +279,6 @@ def _run_hosts(config: Config, why_not_emulated: str | None) -> tuple[tuple[Host
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
-    from platoon_logger.report import write_run_outputs
-
     config = load_config(args.config)
     if args.security is not None:
         config = parse_config({**config.to_dict(), "security": {"mode": args.security}}, str(args.config))
@@ -363,6 +361,9 @@ def _cmd_up(args: argparse.Namespace) -> int:
     shutil.copyfile(gains / DESIGN_FILE, out / DESIGN_FILE)  # the run's rho per topology
     rhos = design_rhos(out)
     processes = {o.role: {"pid": o.pid, "returncode": o.returncode} for o in outcomes}
+    # Imported once the run is over: its matplotlib and Rerun are 2 s of CPU before the first step.
+    from platoon_logger.report import write_run_outputs
+
     summary = write_run_outputs(
         out,
         Keys(plan.run),

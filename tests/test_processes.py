@@ -66,6 +66,17 @@ def test_the_command_line_loads_no_design_plotting_or_viewer_library_before_a_co
     assert done.returncode == 0 and done.stdout.split() == [], done.stdout + done.stderr
 
 
+@pytest.mark.skipif(sys.platform != "linux", reason="reads the launcher's memory map from /proc")
+def test_platoon_up_starts_the_platoon_before_it_loads_the_report_s_plotting_and_viewer(
+    fast_config_path, fast_gain_book, tmp_path
+):
+    """matplotlib and Rerun are for the report at the end; loaded first, they were 2 s of the start."""
+    with platoon_up(fast_config_path, tmp_path, "--steps", "100000", "--gains", str(fast_gain_book)) as up:
+        wait_for_file(tmp_path / "processes.json", up, timeout=60)
+        libraries = Path(f"/proc/{up.pid}/maps").read_text()
+    assert "site-packages/matplotlib/" not in libraries and "site-packages/rerun" not in libraries
+
+
 @pytest.mark.parametrize("module", ["plant_sim", "vehicle_agent", "platoon_logger"])
 def test_a_bad_config_is_one_line_and_status_2(module, tmp_path):
     bad = tmp_path / "bad.toml"
