@@ -14,7 +14,7 @@ import os
 import signal
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -405,12 +405,15 @@ class RouterOutages:
     a word, unless it asks here.
     """
 
+    KEPT = 1024  # ended outages held until taken
+
     def __init__(
         self, session: zenoh.Session, on_back: Callable[[int, int], object] = lambda lost, back: None
     ) -> None:
         """Follow ``session``; ``on_back(lost, back)`` is called as each outage ends."""
         self._lost: int | None = None  # when the router went, while it is gone [ns since the epoch]
-        self._ended: list[tuple[int, int]] = []
+        # The logger takes them every batch; a process that never does keeps only the latest.
+        self._ended: deque[tuple[int, int]] = deque(maxlen=self.KEPT)
         self._lock = threading.Lock()
         self._on_back = on_back
         self._listener = session.info.declare_transport_events_listener(self._on_event, history=False)
@@ -432,9 +435,11 @@ class RouterOutages:
         """Each outage ended since the last call, as ``(lost, back)`` in ns since the epoch.
 
         One still going on is not among them: with no router there is no run to miss.
+        Of more than :attr:`KEPT` since the last call, the latest.
         """
         with self._lock:
-            ended, self._ended = self._ended, []
+            ended = list(self._ended)
+            self._ended.clear()
         return ended
 
     def undeclare(self) -> None:
