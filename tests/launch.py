@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import zenoh
@@ -140,6 +141,18 @@ def zenoh_threads(pid: int) -> dict[int, str]:
         if match := re.fullmatch(r"(rx|tx|app|acc|net)-\d+", name):
             threads[int(task.name)] = match[1]
     return threads
+
+
+@contextmanager
+def started(command: Sequence[str], **popen: Any) -> Iterator[subprocess.Popen]:
+    """``command`` running (stderr piped unless ``popen`` says otherwise), killed at exit if it runs."""
+    process = subprocess.Popen(command, text=True, **{"stderr": subprocess.PIPE, **popen})
+    try:
+        yield process
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
 
 
 def client_session(endpoint: str, credentials: Path | None = None) -> zenoh.Session:

@@ -41,6 +41,7 @@ from tests.launch import (
     platoon_up,
     run_platoon,
     sigterm_on_a_zenoh_thread,
+    started,
     wait_for_file,
 )
 from vehicle_agent.agent import STEP_WINDOW
@@ -363,14 +364,9 @@ class LoneVehicle:
         with loopback_router() as endpoint, client_session(endpoint) as self.session:
             everything = self.session.declare_subscriber(keys.everything, self._on_sample)
             self._tokens = [self.session.liveliness().declare_token(keys.alive(role)) for role in roles]
-            self.process = subprocess.Popen(self.command(endpoint), stderr=subprocess.PIPE, text=True)
-            try:
+            with started(self.command(endpoint)) as self.process:
                 assert LivelinessWatch(self.session, keys).wait_for({f"vehicle-{self.vehicle}"}, timeout=60)
                 yield self
-            finally:
-                if self.process.poll() is None:
-                    self.process.kill()
-                    self.process.communicate()
             everything.undeclare()
 
     def command(self, endpoint: str) -> list[str]:
@@ -468,15 +464,9 @@ def test_a_vehicle_waiting_for_the_plant_ends_on_a_sigterm_that_one_of_zenohs_th
     """
     lone = LoneVehicle(fast_gain_book, tmp_path, "early")
     assert lone.config.deployment.startup_timeout >= 30
-    with loopback_router() as endpoint:  # and no plant
-        vehicle = subprocess.Popen(lone.command(endpoint), stderr=subprocess.PIPE, text=True)
-        try:
-            sigterm_on_a_zenoh_thread(vehicle.pid)
-            _, stderr = vehicle.communicate(timeout=10)
-        finally:
-            if vehicle.poll() is None:
-                vehicle.kill()
-                vehicle.communicate()
+    with loopback_router() as endpoint, started(lone.command(endpoint)) as vehicle:  # and no plant
+        sigterm_on_a_zenoh_thread(vehicle.pid)
+        _, stderr = vehicle.communicate(timeout=10)
     assert vehicle.returncode == 0, stderr
 
 
@@ -493,16 +483,11 @@ def test_the_plant_starts_once_every_vehicle_is_ready_not_only_alive(tmp_path):
         tokens += [session.liveliness().declare_token(keys.ready(role)) for role in fleet[:-1]]
         command = [sys.executable, "-m", "plant_sim", "--config", str(config_path), "--run", keys.run]
         command += ["--connect", endpoint, "--pace", "realtime", "--steps", "3"]
-        plant = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
-        try:
+        with started(command) as plant:
             time.sleep(3.0)  # it sees every token in a fraction of that
             assert measured == [] and plant.poll() is None  # vehicle 4 is alive, not ready
             tokens.append(session.liveliness().declare_token(keys.ready(fleet[-1])))
             _, stderr = plant.communicate(timeout=60)
-        finally:
-            if plant.poll() is None:
-                plant.kill()
-                plant.communicate()
         assert plant.returncode == 0, stderr
         assert [decode(keys, str(s.key_expr), s.payload.to_bytes()).k for s in measured] == [1, 2, 3]
         assert "starting without" not in stderr
@@ -652,18 +637,13 @@ def test_platoon_fault_waits_for_the_links_sender_and_the_logger(tmp_path):
     with loopback_router() as endpoint, client_session(endpoint) as session:
         faults = []
         subscriber = session.declare_subscriber(keys.fault, faults.append)
-        fault = subprocess.Popen([*command, "--connect", endpoint], stdout=subprocess.PIPE, text=True)
-        try:
+        with started([*command, "--connect", endpoint], stdout=subprocess.PIPE, stderr=None) as fault:
             time.sleep(2.0)  # it is connected in a fraction of that
             assert fault.poll() is None and faults == []
             tokens = [
                 session.liveliness().declare_token(keys.alive(role)) for role in ("vehicle-1", "logger")
             ]
             stdout, _ = fault.communicate(timeout=60)
-        finally:
-            if fault.poll() is None:
-                fault.kill()
-                fault.communicate()
         assert fault.returncode == 0 and "link-down 1 -> 3 sent to run 'wait'" in stdout
         assert [decode(keys, str(s.key_expr), s.payload.to_bytes()) for s in _once_heard(faults)] == [
             Fault("link-down", 1, 3)
