@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -74,7 +75,7 @@ def test_platoon_up_starts_the_platoon_before_it_loads_the_report_s_plotting_and
     with platoon_up(fast_config_path, tmp_path, "--steps", "100000", "--gains", str(fast_gain_book)) as up:
         wait_for_file(tmp_path / "processes.json", up, timeout=60)
         libraries = Path(f"/proc/{up.pid}/maps").read_text()
-    assert "site-packages/matplotlib/" not in libraries and "site-packages/rerun" not in libraries
+    assert re.search(r"/(matplotlib|rerun|rerun_bindings)/", libraries) is None
 
 
 @pytest.mark.parametrize("module", ["plant_sim", "vehicle_agent", "platoon_logger"])
