@@ -371,26 +371,9 @@ class LoneVehicle:
 
     def command(self, endpoint: str) -> list[str]:
         """The vehicle's command line, its router at ``endpoint``, logging its start's phases (DEBUG)."""
-        run = (
-            "--config",
-            str(self.config_path),
-            "--run",
-            self.keys.run,
-            "--connect",
-            endpoint,
-            "--log-level",
-            "DEBUG",
-        )
-        return [
-            sys.executable,
-            "-m",
-            "vehicle_agent",
-            *run,
-            "--id",
-            str(self.vehicle),
-            "--gains",
-            str(self.gains),
-        ]
+        vehicle = ("--id", str(self.vehicle), "--gains", str(self.gains), "--log-level", "DEBUG")
+        run = ("--config", str(self.config_path), "--run", self.keys.run, "--connect", endpoint)
+        return [sys.executable, "-m", "vehicle_agent", *run, *vehicle]
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
