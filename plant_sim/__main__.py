@@ -146,7 +146,9 @@ def main(
     T = config.platoon.T
     with (
         stop_on_signals() as stop,
-        open_node(keys, "plant", config.zenoh, connect, config.deployment.startup_timeout, files) as node,
+        open_node(
+            keys, "plant", config.zenoh, connect, config.deployment.startup_timeout, files, stop
+        ) as node,
     ):
         watch = LivelinessWatch(node.session, keys)
         ready = LivelinessWatch(node.session, keys, keys.all_ready)

@@ -96,7 +96,7 @@ def main(
     clock = PlantClock(config.platoon.T)
     with (
         stop_on_signals() as stop,
-        open_node(keys, role, config.zenoh, connect, config.deployment.startup_timeout, files) as node,
+        open_node(keys, role, config.zenoh, connect, config.deployment.startup_timeout, files, stop) as node,
     ):
 
         def on_plant(key: str, payload: bytes) -> None:

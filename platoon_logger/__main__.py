@@ -99,7 +99,9 @@ def main(
     segment = next_segment(mcap)
     with (
         stop_on_signals() as stop,
-        open_node(keys, "logger", config.zenoh, connect, config.deployment.startup_timeout, files) as node,
+        open_node(
+            keys, "logger", config.zenoh, connect, config.deployment.startup_timeout, files, stop
+        ) as node,
     ):
         # The segment is begun once the session is open: a logger that cannot reach the router
         # leaves no empty one behind.

@@ -28,6 +28,7 @@ from platoon.core.config import dump_toml, load_config
 from platoon.core.gainbook import load_vehicle_gains, read_design
 from platoon.core.plant import planned_formation
 from platoon.core.simulation import simulate
+from platoon.deploy.launcher import free_loopback_port
 from platoon.deploy.scenario import load_scenario
 from platoon.deploy.transport import LivelinessWatch
 from platoon.deploy.wire import Fault, Keys, LinkMessage, Measurement, Stop, decode, encode
@@ -451,6 +452,28 @@ def test_a_vehicle_waiting_for_the_plant_ends_on_a_sigterm_that_one_of_zenohs_th
         sigterm_on_a_zenoh_thread(vehicle.pid)
         _, stderr = vehicle.communicate(timeout=10)
     assert vehicle.returncode == 0, stderr
+
+
+@pytest.mark.parametrize("process", ["vehicle", "plant", "logger"])
+def test_a_process_whose_router_is_not_there_ends_at_once_on_a_sigterm(process, fast_gain_book, tmp_path):
+    """It retries its router up to ``startup_timeout`` (30 s), inside ``zenoh.open``, which holds up
+    Python's signal handler: a stop (``podman compose down``, Ctrl-C) used to wait that out."""
+    lone = LoneVehicle(fast_gain_book, tmp_path, "unrouted")
+    assert lone.config.deployment.startup_timeout >= 30
+    nobody = f"tcp/127.0.0.1:{free_loopback_port()}"
+    run = ("--config", str(lone.config_path), "--run", lone.keys.run, "--connect", nobody)
+    mcap = tmp_path / "traffic.mcap"
+    commands = {
+        "vehicle": lone.command(nobody),
+        "plant": [sys.executable, "-m", "plant_sim", *run],
+        "logger": [sys.executable, "-m", "platoon_logger", *run, "--mcap", str(mcap)],
+    }
+    with started(commands[process]) as stopped:
+        sigterm_on_a_zenoh_thread(stopped.pid)  # it has them once it is opening its session
+        _, stderr = stopped.communicate(timeout=10)
+    assert stopped.returncode == 0, stderr
+    assert f"stopped before a session with the router at {nobody} opened" in stderr
+    assert not mcap.exists()  # nor did the logger begin a log
 
 
 def test_the_plant_starts_once_every_vehicle_is_ready_not_only_alive(tmp_path):

@@ -51,7 +51,7 @@ def main(
     with (
         stop_on_signals() as stop,
         open_node(
-            keys, f"vehicle-{vehicle}", config.zenoh, connect, config.deployment.startup_timeout, files
+            keys, f"vehicle-{vehicle}", config.zenoh, connect, config.deployment.startup_timeout, files, stop
         ) as node,
     ):
         node.count_rejections_on(

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from platoon.core.config import Config, ConfigError, LinkLoss, load_config
 from platoon.core.errors import PlatoonError
-from platoon.deploy.transport import SessionFiles, check_endpoints
+from platoon.deploy.transport import SessionFiles, StoppedBeforeOpen, check_endpoints
 from platoon.deploy.wire import validate_run_name
 
 __all__ = [
@@ -170,12 +170,20 @@ def setup_logging(role: str, level: str = "INFO") -> None:
 
 def exit_with(role: str, main: Callable[[], int]) -> None:
     """Exit with ``main()``'s status; a :class:`PlatoonError` (no router, no gain book...) is one line and
-    status 1."""
+    status 1; a stop before the session opened is status 0, as any other stop."""
     try:
         status = main()
     except PlatoonError as error:
         print(f"{role}: error: {error}", file=sys.stderr)
         status = 1
+    except StoppedBeforeOpen as stopped:
+        logging.getLogger("platoon").info("%s", stopped)
+        # Not through the interpreter's shutdown: should zenoh.open, still running on its own
+        # thread, return during it, Python 3.11 ends that thread under Rust's frames, and the
+        # process aborts ("FATAL: exception not rethrown", status 134; 3 exits in 10 did so,
+        # timed to meet the open's end).
+        logging.shutdown()
+        os._exit(0)
     sys.exit(status)
 
 

@@ -11,6 +11,7 @@ import json
 import logging
 import math
 import os
+import queue
 import signal
 import threading
 import time
@@ -35,6 +36,7 @@ __all__ = [
     "Recorder",
     "RouterOutages",
     "SessionFiles",
+    "StoppedBeforeOpen",
     "ThrottledLog",
     "TransportError",
     "check_endpoints",
@@ -245,14 +247,58 @@ def open_router_session(config: zenoh.Config, listen: Sequence[str]) -> zenoh.Se
         raise TransportError(f"cannot listen on {', '.join(listen)}: {_zenoh_reason(error)}") from None
 
 
-def open_session(config: zenoh.Config, routers: Sequence[str]) -> zenoh.Session:
+class StoppedBeforeOpen(Exception):  # noqa: N818 (a stop asked for, not an error)
+    """A signal asked the process to stop while its session was still opening.
+
+    The process opened nothing, so it has nothing to close; but a thread of its
+    is still inside ``zenoh.open`` (see :func:`open_session`), so it ends with
+    ``os._exit``, not through the interpreter's shutdown
+    (:func:`platoon.deploy.process_args.exit_with`).
+    """
+
+
+def open_session(
+    config: zenoh.Config, routers: Sequence[str], stop: threading.Event | None = None
+) -> zenoh.Session:
     """Open a session, or say in one line why the router at ``routers`` would not have it.
+
+    ``zenoh.open`` retries a router that is not there for the config's
+    ``connect.timeout_ms`` (a process's ``startup_timeout``, 30 s), in Rust: a
+    signal's Python handler runs only once it returns. With ``stop``, it runs on
+    a thread of its own while this one looks at ``stop`` every
+    :data:`SIGNAL_POLL` seconds, so a stop (``podman compose down``, Ctrl-C)
+    ends the wait at once.
 
     Raises
     ------
     TransportError
         No router answered, or the router refused the session (credentials, certificate).
+    StoppedBeforeOpen
+        ``stop`` was set before the session opened.
     """
+    if stop is None:
+        return _open_session(config, routers)
+    opened: queue.SimpleQueue[zenoh.Session | TransportError] = queue.SimpleQueue()
+
+    def opening() -> None:
+        try:
+            opened.put(_open_session(config, routers))
+        except TransportError as error:
+            opened.put(error)
+
+    threading.Thread(target=opening, name="session-open", daemon=True).start()
+    while not stop.is_set():
+        try:
+            session = opened.get(timeout=SIGNAL_POLL)
+        except queue.Empty:
+            continue
+        if isinstance(session, TransportError):
+            raise session
+        return session
+    raise StoppedBeforeOpen(f"stopped before a session with the router at {', '.join(routers)} opened")
+
+
+def _open_session(config: zenoh.Config, routers: Sequence[str]) -> zenoh.Session:
     try:
         return zenoh.open(config)
     except zenoh.ZError:
@@ -695,11 +741,13 @@ def open_node(
     connect: Sequence[str],
     timeout: float,
     files: SessionFiles = NO_FILES,
+    stop: threading.Event | None = None,
 ) -> Iterator[Node]:
     """Open a session to the router at ``connect`` for ``role``; publish stats and clean up after.
 
     The session is opened here, inside the running process: Zenoh does not
-    survive ``fork``. Connecting is retried for ``timeout`` seconds.
+    survive ``fork``. Connecting is retried for ``timeout`` seconds, or until
+    ``stop`` is set (:func:`open_session`).
 
     In client mode the process's Zenoh runs on :data:`CLIENT_RUNTIME`, unless
     ``ZENOH_RUNTIME`` is set in its environment (Zenoh reads it once, at the
@@ -709,12 +757,14 @@ def open_node(
     ------
     TransportError
         No router answered at ``connect`` in time, or it refused the session.
+    StoppedBeforeOpen
+        ``stop`` was set before the session opened.
     """
     if settings.mode == "client":
         os.environ.setdefault("ZENOH_RUNTIME", CLIENT_RUNTIME)
     config = process_session_config(settings.mode, settings.lease_ms, connect, int(timeout * 1000), files)
     opening = time.monotonic()
-    with open_session(config, connect) as session:
+    with open_session(config, connect, stop) as session:
         log.debug("session open in %.2f s", time.monotonic() - opening)
         node = Node(session, keys, role)
         try:
