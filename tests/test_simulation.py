@@ -56,26 +56,15 @@ def test_platoon_starts_in_formation(fast_config, fast_gain_book):
     np.testing.assert_allclose(gaps, fast_config.platoon.h * prior[:-1, 1] + fast_config.platoon.D)
 
 
+def _simulate(*arguments: object) -> subprocess.CompletedProcess:
+    """``platoon simulate`` with ``arguments`` as its own process, its output captured."""
+    command = [sys.executable, "-m", "platoon.cli", "simulate", *map(str, arguments)]
+    return subprocess.run(command, capture_output=True, text=True, check=False)
+
+
 def test_simulate_all_writes_the_three_experiments(fast_config_path, fast_gain_book, tmp_path):
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "platoon.cli",
-            "simulate",
-            str(fast_config_path),
-            "--scenario",
-            "all",
-            "--gains",
-            str(fast_gain_book),
-            "--out",
-            str(tmp_path),
-            "--steps",
-            "200",
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
+    done = _simulate(
+        fast_config_path, "--scenario", "all", "--gains", fast_gain_book, "--out", tmp_path, "--steps", "200"
     )
     assert done.returncode == 0, done.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
@@ -94,36 +83,14 @@ def test_simulate_all_writes_the_three_experiments(fast_config_path, fast_gain_b
 
 
 def test_unknown_scenario_is_a_clear_error(fast_config_path, fast_gain_book, tmp_path):
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "platoon.cli",
-            "simulate",
-            str(fast_config_path),
-            "--scenario",
-            "node-9",
-            "--gains",
-            str(fast_gain_book),
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    done = _simulate(fast_config_path, "--scenario", "node-9", "--gains", fast_gain_book, "--out", tmp_path)
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert "scenario 'node-9' is not in the gain book" in done.stderr
 
 
 @pytest.mark.parametrize("steps", ["0", "-3", "many"])
 def test_bad_step_counts_are_refused(fast_config_path, steps):
-    done = subprocess.run(
-        [sys.executable, "-m", "platoon.cli", "simulate", str(fast_config_path), "--steps", steps],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    done = _simulate(fast_config_path, "--steps", steps)
     assert done.returncode == 2 and "Traceback" not in done.stderr
 
 
