@@ -1,11 +1,14 @@
 """The wire schema: round trips, and every malformed message rejected with its reason."""
 
+import contextlib
 import math
 
 import jsonschema
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from platoon.deploy.wire import (
     JSON_SCHEMAS,
@@ -133,3 +136,39 @@ def test_a_topology_with_an_unknown_reason_is_refused():
     data = msgpack.unpackb(encode(EXAMPLES[-1][1]))
     with pytest.raises(WireError, match="'reason' must be one of"):
         decode(KEYS, KEYS.topology(2), msgpack.packb({**data, "reason": "because I say so"}))
+
+
+#: Anything msgpack can carry: what a hostile sender may put in a message, nested.
+_MSGPACK_INT = st.integers(min_value=-(2**63), max_value=2**64 - 1)
+_ANY_VALUE = st.recursive(
+    st.none() | st.booleans() | _MSGPACK_INT | st.floats() | st.text(max_size=8) | st.binary(max_size=64),
+    lambda inner: (
+        st.lists(inner, max_size=8) | st.dictionaries(st.text(max_size=8) | _MSGPACK_INT, inner, max_size=8)
+    ),
+    max_leaves=24,
+)
+_FUZZ = settings(max_examples=300, deadline=None, derandomize=True)
+
+
+def _decoded_or_refused(key: str, payload: bytes) -> None:
+    """``decode`` returns a message or raises WireError, and nothing else, whatever it is given."""
+    with contextlib.suppress(WireError):
+        decode(KEYS, key, payload)
+
+
+@_FUZZ
+@given(st.sampled_from(EXAMPLES), st.data())
+def test_a_real_message_with_any_one_field_forged_is_decoded_or_refused(example, data):
+    key, message = example
+    fields = msgpack.unpackb(encode(message))
+    fields[data.draw(st.sampled_from([*sorted(fields), "unasked"]))] = data.draw(_ANY_VALUE)
+    _decoded_or_refused(key, msgpack.packb(fields))
+
+
+@_FUZZ
+@given(
+    st.sampled_from([key for key, _ in EXAMPLES]) | st.text(max_size=24).map(f"{KEYS.root}/".__add__),
+    st.binary(max_size=256) | _ANY_VALUE.map(msgpack.packb),
+)
+def test_any_payload_on_any_key_of_the_run_is_decoded_or_refused(key, payload):
+    _decoded_or_refused(key, payload)
