@@ -89,6 +89,24 @@ def test_other_receivers_speak_only_for_their_own_in_links():
     assert health.down_at(15) == {(2, 3)} and health.down_at(20) == set()
 
 
+def test_a_flapping_link_s_announcements_are_forgotten_once_superseded():
+    """A vehicle asks every step which links are down; a link that flaps all run must not make
+    that question, and the vehicle's memory, grow with the run."""
+    kept, forgetting = _health(), _health()
+    for k in range(1, 2001):
+        heard = {4} if k % (4 * SILENCE) < 2 * SILENCE else {2, 4}  # down and up every 12 steps
+        for health in (kept, forgetting):
+            if change := health.after_step(k, ALIVE, heard):
+                start, down = change
+                health.announced(3, start, {(2, 3) for _ in down})  # vehicle 3's link 2 -> 3 flaps too
+        forgetting.forget_superseded(k + 1)
+        later = range(k + 1, k + 2 * SWITCH_DELAY + 2)
+        assert [forgetting.down_at(j) for j in later] == [kept.down_at(j) for j in later]
+        assert forgetting.is_down(2) == kept.is_down(2)
+    assert len(kept._reports[1]) > 300
+    assert max(len(reports) for reports in forgetting._reports.values()) <= 2
+
+
 def test_the_book_has_the_nominal_and_single_failure_gains(fast_config, fast_gain_book):
     book = load_vehicle_gains(fast_gain_book, 1, fast_config.model)
     selection = GainSelection(fast_config, 1, book)

@@ -473,6 +473,7 @@ class VehicleAgent:
             del self._measurements[old]
         for old in [s for s in self._deadlines if s <= k - STEP_WINDOW]:
             del self._deadlines[old]
+        self.links.forget_superseded(k + 1)  # the next step is the first to ask which links are down
 
     def _project(self, message: LinkMessage) -> np.ndarray:
         """A neighbour's estimate carried over to this vehicle's current set of vehicles."""

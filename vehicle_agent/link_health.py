@@ -87,6 +87,19 @@ class LinkHealth:
                 down |= in_force[-1]
         return down
 
+    def forget_superseded(self, k: int) -> None:
+        """Drop the announcements that none of steps ``k`` on reads in :meth:`down_at`.
+
+        Those are, per receiver, the ones announced before the last in force by
+        ``k``: from ``k`` on that one or a later one rules. Otherwise a flapping
+        link would add two a cycle for the whole run, and :meth:`down_at`, asked
+        every step, would read them all.
+        """
+        for reports in self._reports.values():
+            in_force = [index for index, (start, _) in enumerate(reports) if start <= k]
+            if in_force:
+                del reports[: in_force[-1]]
+
     def heard_late(self, src: int, k: int) -> None:
         """A message of step ``k`` came on the down link ``src -> vehicle`` after its step."""
         self._heard_on_down[src].add(k)
