@@ -17,7 +17,7 @@ A default blueprint lays out one panel per vehicle, then MSE, network and events
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +31,7 @@ from platoon.core.model import state_indices
 from platoon_logger.mcap_log import GAP_CAUSES
 from platoon_logger.traffic import RunTraffic
 
-__all__ = ["series_style", "stream_recording", "write_recording"]
+__all__ = ["series_style", "stream_recording", "vehicle_series", "write_recording"]
 
 #: One colour per vehicle, matplotlib's tab10 (as in the PNG figures), as RGB.
 _PALETTE = (
@@ -126,6 +126,53 @@ def _columns(steps: np.ndarray, T: float) -> list:
     return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=steps * T)]
 
 
+def vehicle_series(
+    vehicle: int,
+    estimates: Mapping[int, tuple[tuple[int, ...], np.ndarray]],
+    truth: Mapping[int, np.ndarray],
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The time series of vehicle ``vehicle``'s estimates, as ``entity -> (steps, values)``.
+
+    For each vehicle ``m`` it estimated: ``vehicle/<i>/position/<m>/estimate``
+    (``xhat^{i,m}_p``), ``.../truth`` (``x^m_p``) and ``vehicle/<i>/error/<m>``
+    (their difference); and ``mse/vehicle/<i>``, ``log10 max(mean((x - xhat)^2),
+    floor)`` over the states it estimated. Steps ascend; only steps with a true
+    state count.
+
+    Parameters
+    ----------
+    vehicle : int
+    estimates : mapping of step -> (vehicles, (3 len(vehicles),) array)
+        Its estimates (``RunTraffic.estimates[vehicle]``). After a failure an
+        estimate covers fewer vehicles: the steps of each set are computed together.
+    truth : mapping of step -> (3n,) array
+        The true state of the whole configured platoon.
+    """
+    by_vehicles: dict[tuple[int, ...], list[int]] = defaultdict(list)
+    for k in sorted(estimates):
+        if k in truth:
+            by_vehicles[estimates[k][0]].append(k)
+    parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
+    for vehicles, steps in by_vehicles.items():
+        k = np.array(steps)
+        xhat = np.array([estimates[step][1] for step in steps])  # (steps, 3 len(vehicles))
+        x = np.array([truth[step] for step in steps])[:, state_indices(vehicles)]
+        for slot, other in enumerate(vehicles):
+            p_hat, p = xhat[:, 3 * slot], x[:, 3 * slot]
+            parts[f"vehicle/{vehicle}/position/{other}/estimate"].append((k, p_hat))
+            parts[f"vehicle/{vehicle}/position/{other}/truth"].append((k, p))
+            parts[f"vehicle/{vehicle}/error/{other}"].append((k, p_hat - p))
+        parts[f"mse/vehicle/{vehicle}"].append(
+            (k, np.log10(np.maximum(np.mean((x - xhat) ** 2, axis=1), _MSE_FLOOR)))
+        )
+    series = {}
+    for entity, pieces in parts.items():
+        steps, values = (np.concatenate(column) for column in zip(*pieces, strict=True))
+        order = np.argsort(steps, kind="stable")  # a set of vehicles may come back (a heal)
+        series[entity] = (steps[order], values[order])
+    return series
+
+
 def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraffic) -> Path:
     """Write ``traffic`` as a Rerun recording (``.rrd``) at ``path``."""
     path = Path(path)
@@ -176,31 +223,15 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
     _log_network(recording, network, frozenset(), frozenset(), step=0, T=T)
     last_step = 0
     for vehicle, by_step in sorted(traffic.estimates.items()):
-        # After a failure an estimate covers fewer vehicles, so build each series on its own steps.
-        series: dict[str, tuple[list[int], list[float]]] = defaultdict(lambda: ([], []))
-        for k in sorted(by_step):
-            if k not in traffic.truth:
-                continue
-            vehicles, xhat = by_step[k]
-            x = traffic.truth[k][state_indices(vehicles)]
-            for slot, other in enumerate(vehicles):
-                for entity, value in (
-                    (f"vehicle/{vehicle}/position/{other}/estimate", xhat[3 * slot]),
-                    (f"vehicle/{vehicle}/position/{other}/truth", x[3 * slot]),
-                    (f"vehicle/{vehicle}/error/{other}", xhat[3 * slot] - x[3 * slot]),
-                ):
-                    steps, values = series[entity]
-                    steps.append(k)
-                    values.append(value)
-            steps, values = series[f"mse/vehicle/{vehicle}"]
-            steps.append(k)
-            values.append(float(np.log10(max(np.mean((x - xhat) ** 2), _MSE_FLOOR))))
+        series = vehicle_series(vehicle, by_step, traffic.truth)
         switches = sorted({e.k for e in traffic.events if e.vehicle == vehicle and e.is_switch})
-        mse = dict(zip(*series[f"mse/vehicle/{vehicle}"], strict=True))
+        mse = dict(
+            zip(*(column.tolist() for column in series.get(f"mse/vehicle/{vehicle}", ())), strict=True)
+        )
         last_step = max([last_step, *mse])
         marked = [k for k in switches if k in mse]
         if marked:
-            series[f"mse/switch/{vehicle}"] = (marked, [mse[k] for k in marked])
+            series[f"mse/switch/{vehicle}"] = (np.array(marked), np.array([mse[k] for k in marked]))
             recording.log(
                 f"mse/switch/{vehicle}",
                 rr.SeriesPoints(
@@ -216,7 +247,7 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
             if style is not None:
                 recording.log(entity, style, static=True)
             recording.send_columns(
-                entity, indexes=_columns(np.array(steps), T), columns=rr.Scalars.columns(scalars=values)
+                entity, indexes=_columns(steps, T), columns=rr.Scalars.columns(scalars=values)
             )
     for event in traffic.events:
         last_step = max(last_step, event.k)

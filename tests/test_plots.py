@@ -13,7 +13,7 @@ from platoon.core.plots import (
     scenario_label,
     vehicle_colour,
 )
-from platoon_logger.rerun_view import series_style
+from platoon_logger.rerun_view import series_style, vehicle_series
 
 
 @pytest.mark.parametrize(
@@ -42,6 +42,30 @@ def test_in_rerun_an_estimate_and_its_truth_share_the_colour_of_the_vehicle_they
     assert truth != estimate and all(t >= e for t, e in zip(truth, estimate, strict=True))  # lighter
     assert colour("mse/vehicle/3") == estimate and colour("vehicle/1/position/2/estimate") != estimate
     assert series_style("network") is None
+
+
+def test_in_rerun_a_vehicle_s_series_follow_its_estimate_through_a_failure_and_back():
+    """Vehicle 1 of 3 loses vehicle 3 at step 2, and has it back at 4 (a heal): each series holds
+    the steps of the vehicles it is about, in order; a step with no true state is left out."""
+    truth = {k: np.arange(9.0) + 10 * k for k in range(1, 6)}
+    full, without_3 = (1, 2, 3), (1, 2)
+    estimates = {k: (full, truth[k] + 0.5) for k in (1, 4, 5)}
+    estimates |= {k: (without_3, truth[k][:6] - 1.0) for k in (2, 3)}
+    estimates[6] = (full, np.zeros(9))  # a step with no true state
+    estimates[5][1][6] = np.nan  # vehicle 3 only placed in formation: not an estimate
+    series = vehicle_series(1, estimates, truth)
+    steps, values = series["vehicle/1/position/3/estimate"]
+    np.testing.assert_array_equal(steps, [1, 4, 5])
+    np.testing.assert_array_equal(values, [truth[1][6] + 0.5, truth[4][6] + 0.5, np.nan])
+    steps, values = series["vehicle/1/error/2"]
+    np.testing.assert_array_equal(steps, [1, 2, 3, 4, 5])
+    np.testing.assert_array_equal(values, [0.5, -1.0, -1.0, 0.5, 0.5])
+    steps, values = series["vehicle/1/position/2/truth"]
+    np.testing.assert_array_equal(values, [truth[k][3] for k in range(1, 6)])
+    steps, values = series["mse/vehicle/1"]
+    np.testing.assert_array_equal(steps, [1, 2, 3, 4, 5])
+    np.testing.assert_allclose(values[:4], np.log10([0.25, 1.0, 1.0, 0.25]))
+    assert np.isnan(values[4])
 
 
 def test_an_mse_figure_of_two_panels_with_a_switch_is_written(tmp_path):
