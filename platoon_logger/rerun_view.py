@@ -174,9 +174,17 @@ def vehicle_series(
 
 
 def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraffic) -> Path:
-    """Write ``traffic`` as a Rerun recording (``.rrd``) at ``path``."""
+    """Write ``traffic`` as a Rerun recording (``.rrd``) at ``path``.
+
+    It is written beside ``path`` and renamed once complete, so a writer killed
+    meanwhile (a logger the launcher stopped) leaves no torn recording there,
+    only ``<path>.partial``: the launcher writes the run's recording itself
+    when the logger's is missing.
+    """
     path = Path(path)
-    _record(run, config, traffic, lambda recording: recording.save(path))
+    partial = path.with_name(path.name + ".partial")
+    _record(run, config, traffic, lambda recording: recording.save(partial))
+    partial.replace(path)
     return path
 
 

@@ -157,6 +157,30 @@ def test_a_killed_writer_leaves_a_recoverable_mcap(tmp_path):
     assert [r.log_time for r in records] == list(range(len(records)))  # a prefix, in order
 
 
+def test_a_recording_writer_killed_midway_leaves_no_torn_recording(fast_config_path, tmp_path):
+    """The launcher stops a logger that takes too long to finish; its ``.rrd`` must not be torn
+    (it was, without its footer), so that the launcher's report writes a whole one instead."""
+    path = tmp_path / "traffic.rrd"
+    script = (
+        "import os, signal\n"
+        "import numpy as np\n"
+        "from platoon.core.config import load_config\n"
+        "from platoon_logger import rerun_view\n"
+        "from platoon_logger.traffic import RunTraffic\n"
+        "traffic = RunTraffic()\n"
+        "for k in range(1, 301):\n"
+        "    traffic.truth[k] = np.zeros(12)\n"
+        "    for v in (1, 2, 3, 4):\n"
+        "        traffic.estimates[v][k] = ((1, 2, 3, 4), np.ones(12))\n"
+        "# killed once every series is out, before the blueprint and the footer\n"
+        "rerun_view._blueprint = lambda vehicles: os.kill(os.getpid(), signal.SIGKILL)\n"
+        f"rerun_view.write_recording({str(path)!r}, 'r', load_config({str(fast_config_path)!r}), traffic)\n"
+    )
+    assert _run("-c", script).returncode == -signal.SIGKILL
+    assert not path.exists()
+    assert path.with_name("traffic.rrd.partial").stat().st_size > 0  # it was killed while writing
+
+
 def test_a_finished_mcap_reads_back_unrecovered(tmp_path):
     log = McapLog(tmp_path / "ok.mcap", {})
     for i in range(10):
