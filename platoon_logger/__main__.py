@@ -48,7 +48,6 @@ from platoon_logger.mcap_log import (
     Record,
     next_segment,
     read_run_records,
-    session_gaps,
     session_mark,
 )
 from platoon_logger.traffic import RunTraffic
@@ -93,7 +92,6 @@ def main(
 ) -> int:
     """Record run ``run`` until it stops; returns the exit status."""
     keys = Keys(run)
-    records: list[Record] = []
     end = RunEnd()
     metadata = {"config": {"toml": config_text, "run": run, "pace": pace}, "versions": versions()}
     segment = next_segment(mcap)
@@ -130,7 +128,7 @@ def main(
             while not stop.wait(BATCH_PERIOD):
                 now, alive = time.monotonic(), watch.roles() - {"logger"}
                 end.saw_alive(alive)
-                # Decoding waits for the end: during the run the logger only stores bytes (and
+                # Decoding waits for the end: during the run the logger only writes bytes (and
                 # follows the plant's step and stop).
                 batch = [Record(*sample) for sample in recorder.drain()]
                 for record in batch:
@@ -151,9 +149,7 @@ def main(
                         marks.append(mark)
                 for mark in marks:
                     mcap_log.write(mark)
-                batch += marks
-                records += batch
-                if batch:
+                if batch or marks:
                     last_message = now
                 if end.is_over(now, alive, last_message):
                     break
@@ -168,10 +164,9 @@ def main(
         # restarted during a run must be recording again before then.
         from platoon_logger.rerun_view import write_recording
 
-        if segment != mcap:  # a later segment: the recording covers the run so far
-            records, _, gaps = read_run_records(mcap)
-        else:
-            gaps = session_gaps(records)
+        # Read back from the log, not kept from the run: at 1 KB a message, a 32-vehicle run's
+        # logger grew by 87 MB a minute. The recording covers every segment of the run so far.
+        records, _, gaps = read_run_records(mcap)
         write_recording(rrd, run, config, RunTraffic.from_records(keys, records, gaps=gaps))
     return 0
 

@@ -51,8 +51,12 @@ __all__ = [
     "with_free_port",
 ]
 
-#: How long the other processes may take to finish after the plant has.
+#: How long the other processes may take to finish after the plant has...
 _SHUTDOWN_GRACE = 15.0
+#: ... and the logger this much more per MB of its log: after the run it decodes the whole log
+#: and writes the Rerun recording, about 0.1 s a MB here (8 s after a 2-minute 32-vehicle run
+#: that logged 83 MB, where 15 s alone ran out and it was stopped mid-recording).
+_RECORDING_GRACE_PER_MB = 0.5
 #: How many times a run's logger that died is started again (each into a new segment of the log).
 LOGGER_RESTARTS = 3
 
@@ -428,10 +432,13 @@ def run_processes(
                 processes[role].kill()
                 processes[role].wait()
         deadline = time.monotonic() + _SHUTDOWN_GRACE
+        logged = sum(segment.stat().st_size for segment in Path(plan.out).glob("traffic*.mcap"))
+        recording = _RECORDING_GRACE_PER_MB * logged / 1e6
         for role, process in processes.items():
             if role not in routers and process.poll() is None:
+                ends = deadline + (recording if role == "logger" else 0.0)
                 try:
-                    process.wait(timeout=max(0.0, deadline - time.monotonic()))
+                    process.wait(timeout=max(0.0, ends - time.monotonic()))
                 except subprocess.TimeoutExpired:
                     say(f"{role} did not finish: stopping it")
                     _stop(processes, [role], timeout=5.0)
