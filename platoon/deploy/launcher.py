@@ -53,9 +53,9 @@ __all__ = [
 
 #: How long the other processes may take to finish after the plant has...
 _SHUTDOWN_GRACE = 15.0
-#: ... and the logger this much more per MB of its log: after the run it decodes the whole log
-#: and writes the Rerun recording, about 0.1 s a MB here (8 s after a 2-minute 32-vehicle run
-#: that logged 83 MB, where 15 s alone ran out and it was stopped mid-recording).
+#: ... and the logger this much more per MB of its log: after the run it reads the whole log
+#: back, decodes it and writes the Rerun recording, about 0.15 s a MB here (13 s after a 2-minute
+#: 32-vehicle run that logged 83 MB; with 15 s in all it was once stopped mid-recording).
 _RECORDING_GRACE_PER_MB = 0.5
 #: How many times a run's logger that died is started again (each into a new segment of the log).
 LOGGER_RESTARTS = 3
