@@ -1,8 +1,9 @@
 """MCAP capture of a run's traffic: one channel per key expression, the exact wire bytes.
 
-Chunks are small and the file is flushed often, so a logger killed before it
-could finish still leaves a file from which :func:`read_records` recovers
-nearly every message (with the non-seeking reader, in file order).
+Chunks span 20 ms of messages and go to the file as they end, so a logger
+killed before it could finish still leaves a file from which
+:func:`read_records` recovers all but its last 20 ms (with the non-seeking
+reader, in file order).
 
 A logger restarted during a run (the launcher restarts one that died) records
 into the next segment of the run: ``traffic.mcap``, ``traffic-2.mcap``, ...
@@ -60,11 +61,14 @@ RESTARTED, SESSION_LOST = "restart", "session"
 GAP_CAUSES = {RESTARTED: "the logger was restarted", SESSION_LOST: "the router closed the logger's session"}
 #: What the mcap reader raises on a file whose writer died mid-record (a torn tail).
 _TORN = (McapError, EOFError, ValueError, KeyError, struct.error, zstandard.ZstdError)
-#: A killed writer loses its open chunk and what the file buffer holds: 4 KiB is about 30 of the
-#: platoon's messages (two steps of the paper's platoon, a fraction of one at 16 vehicles), where
-#: 32 KiB lost 16 steps' worth when a test killed the logger.
-_CHUNK_SIZE = 4 * 1024
-_FLUSH_EVERY = 20
+#: A killed writer loses the chunk it has open: a chunk ends, and goes to the file, once its
+#: messages span this long [ns] (a fifth of a real-time step at any size of platoon, eight steps
+#: of the paper's platoon in lockstep)...
+_CHUNK_SPAN = 20_000_000
+#: ... or once it holds this many bytes. Chunks of 4 KiB instead were 1.6 steps of the paper's
+#: platoon but 200 a second of a 32-vehicle one, each compressed on its own and each an entry of
+#: the index the writer keeps until the end: that logger grew by 0.13 MB a second.
+_CHUNK_SIZE = 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -107,6 +111,7 @@ class McapLog:
             self._writer.add_metadata(name, dict(data))
         self._channels: dict[str, int] = {}
         self._count = 0
+        self._chunk_began: int | None = None  # the log time of the open chunk's first message
 
     def write(self, record: Record) -> None:
         """Append one message on the channel of its topic (registered on first use)."""
@@ -118,8 +123,11 @@ class McapLog:
             channel, record.log_time, record.data, record.sent_time, sequence=self._count
         )
         self._count += 1
-        if self._count % _FLUSH_EVERY == 0:
-            self._file.flush()
+        if self._chunk_began is None:
+            self._chunk_began = record.log_time
+        elif record.log_time - self._chunk_began >= _CHUNK_SPAN:
+            self._writer.flush()  # ends the chunk and writes it through to the file
+            self._chunk_began = None
 
     def close(self) -> None:
         """Write the summary section and close the file."""

@@ -141,20 +141,21 @@ def test_a_missing_gain_file_and_an_unreachable_router_are_clear_errors(
 
 
 def test_a_killed_writer_leaves_a_recoverable_mcap(tmp_path):
+    """It loses the chunk it had open: at most 20 ms of messages, here 1 ms apart."""
     path = tmp_path / "killed.mcap"
     script = (
         "import os, signal\n"
         "from platoon_logger.mcap_log import McapLog, Record\n"
         f"log = McapLog({str(path)!r}, {{'config': {{'toml': 'x'}}}})\n"
         "for i in range(20000):\n"
-        "    log.write(Record(f'platoon/r/est/{i % 4 + 1}', i, bytes(100 + i % 7)))\n"
+        "    log.write(Record(f'platoon/r/est/{i % 4 + 1}', i * 1_000_000, bytes(100 + i % 7)))\n"
         "os.kill(os.getpid(), signal.SIGKILL)\n"
     )
     assert _run("-c", script).returncode == -signal.SIGKILL
     records, recovered = read_records(path)
     assert recovered
-    assert 0.97 * 20000 <= len(records) < 20000
-    assert [r.log_time for r in records] == list(range(len(records)))  # a prefix, in order
+    assert 20000 - 21 <= len(records) < 20000
+    assert [r.log_time for r in records] == [i * 1_000_000 for i in range(len(records))]  # a prefix
 
 
 def test_a_recording_writer_killed_midway_leaves_no_torn_recording(fast_config_path, tmp_path):
