@@ -22,8 +22,9 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
   ahead without), p50/p99 from a step's first measurement to its last estimate (as the router stamped them)
   and, ``own``, from a vehicle's measurement to its own estimate (over every vehicle and step),
   CPU per step by role (from ``/proc``, between the first and the last step), peak resident
-  memory per vehicle process, start-up (from ``platoon up`` to the first measurement in the
-  log), messages the logger lost (every key's count against what the run sent) and the gaps
+  memory per vehicle process, the logger's resident memory at the last step (it keeps none of
+  the messages it writes), start-up (from ``platoon up`` to the first measurement in the log),
+  messages the logger lost (every key's count against what the run sent) and the gaps
   it marked itself (``gaps``: its router closed its session, or it was restarted).
 - **a kill** in real time: ``--kill-steps`` at 10 Hz with vehicle 1's process SIGKILLed half way
   (as ``configs/scenarios/kill-7.toml`` does to a 32-vehicle platoon): the worst latency of the
@@ -144,12 +145,13 @@ def accuracy(config: Config, gains: Path, ccl_limit: int, ccl_timeout: float) ->
 
 
 class ProcessSampler(threading.Thread):
-    """Samples the CPU time and peak memory of a run's processes (``processes.json``) every 0.2 s."""
+    """Samples the CPU time and memory of a run's processes (``processes.json``) every 0.2 s."""
 
     def __init__(self, out: Path) -> None:
         super().__init__(daemon=True)
         self.out, self.done = out, threading.Event()
-        self.samples: list[tuple[int, dict[str, float]]] = []  # (ns since the epoch, role -> CPU s)
+        # (ns since the epoch, role -> CPU s, role -> resident kB)
+        self.samples: list[tuple[int, dict[str, float], dict[str, int]]] = []
         self.peak_kb: dict[str, int] = {}
 
     def run(self) -> None:
@@ -159,7 +161,7 @@ class ProcessSampler(threading.Thread):
                 pids = json.loads(listing.read_text())
             except (OSError, ValueError):  # not written yet, or being written
                 continue
-            cpu = {}
+            cpu, resident = {}, {}
             for role, pid in pids.items():
                 try:
                     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -170,13 +172,19 @@ class ProcessSampler(threading.Thread):
                 for line in status.splitlines():  # a process that has just ended has no memory left
                     if line.startswith("VmHWM"):
                         self.peak_kb[role] = max(self.peak_kb.get(role, 0), int(line.split()[1]))
-            self.samples.append((time.time_ns(), cpu))
+                    elif line.startswith("VmRSS"):
+                        resident[role] = int(line.split()[1])
+            self.samples.append((time.time_ns(), cpu, resident))
 
     def cpu_between(self, start_ns: int, end_ns: int) -> dict[str, float]:
         """CPU seconds each role used between two instants (the nearest samples inside them)."""
-        inside = [cpu for t, cpu in self.samples if start_ns <= t <= end_ns]
+        inside = [cpu for t, cpu, _ in self.samples if start_ns <= t <= end_ns]
         first, last = inside[0], inside[-1]
         return {role: last[role] - first[role] for role in last if role in first}
+
+    def resident_mb_at(self, role: str, end_ns: int) -> float:
+        """``role``'s resident memory [MB] at the last sample up to ``end_ns``."""
+        return next(kb for t, _, kb in reversed(self.samples) if t <= end_ns and role in kb)[role] / 1024
 
 
 def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: int | None = None) -> dict:
@@ -230,6 +238,7 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: 
         "missed": sum(stats.get("missed", 0) for stats in deployment["stats"].values()),
         "cpu_ms_per_step": per_step,
         "vehicle_peak_mb": max(sampler.peak_kb[role] for role in vehicles) / 1024,
+        "logger_mb_at_end": sampler.resident_mb_at("logger", end_ns),  # before it reads its log back
         "startup_s": (first_measurement[done[0]] - launched) / 1e9,
         "logger_lost": lost,
         "logger_gaps": summary["logger_gaps"],  # where the logger knows it lost them
@@ -284,7 +293,8 @@ def _print(rows: list[dict]) -> None:
         f"{'n':>3} {'book':>8} {'MB':>5} | {'h2':>6} {'ICF':>6} {'CCL':>6} {'limit':>6} | "
         f"{'lock/s':>6} {'RT us':>5} {'trips':>5} | "
         f"{'missed':>6} {'p50':>6} {'p99':>6} {'own50':>6} {'own99':>6} {'start':>5} {'lost':>4} {'gaps':>4} "
-        f"| CPU ms/step: vehicle plant router logger all | vehicle MB | kill: worst late switches down"
+        "| CPU ms/step: vehicle plant router logger all | MB: vehicle logger "
+        "| kill: worst late switches down"
     )
     for row in rows:
         book, acc, lock, real, kill = (
@@ -306,7 +316,8 @@ def _print(rows: list[dict]) -> None:
             f"{real['logger_lost']:4d} {len(real['logger_gaps']):4d} | "
             f"{cpu['vehicle']:7.2f} {cpu.get('plant', 0):5.2f} "
             f"{cpu.get('router', 0):6.2f} {cpu.get('logger', 0):6.2f} {cpu['all']:5.1f} | "
-            f"{real['vehicle_peak_mb']:5.0f} | {kill['worst_ms_after']:5.0f} {kill['late_steps_after']:4d} "
+            f"{real['vehicle_peak_mb']:5.0f} {real['logger_mb_at_end']:5.0f} | "
+            f"{kill['worst_ms_after']:5.0f} {kill['late_steps_after']:4d} "
             f"{kill['switches']:8d} {kill['links_down']:4d}"
         )
 
