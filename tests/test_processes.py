@@ -215,6 +215,31 @@ def test_sigterm_to_the_launcher_stops_every_process(fast_config_path, fast_gain
     assert summary["scenarios"][0]["steps"] > 10  # it ran, and the summary covers what ran
 
 
+@pytest.mark.skipif(sys.platform != "linux", reason="follows the plant's process in /proc")
+def test_a_signal_to_the_launcher_ends_its_wait_for_a_logger_that_does_not_finish(
+    fast_config_path, fast_gain_book, tmp_path
+):
+    """After the plant, the launcher waits for the logger's recording: 15 s and 0.5 s a MB of its
+    log. A signal then must cut the wait short; it was taken only once the wait ran out."""
+    arguments = ("--steps", "30", "--pace", "realtime", "--gains", str(fast_gain_book))
+    with platoon_up(fast_config_path, tmp_path, *arguments) as up:
+        pids = wait_for_file(tmp_path / "processes.json", up, timeout=60)
+        _wait_until_logged(tmp_path, up, 5_000)
+        os.kill(pids["logger"], signal.SIGSTOP)  # it will not finish by itself
+        deadline = time.monotonic() + 60
+        while Path(f"/proc/{pids['plant']}").exists():  # until the launcher has seen the plant end
+            assert time.monotonic() < deadline and up.poll() is None
+            time.sleep(0.05)
+        time.sleep(1.0)  # the launcher is waiting for the rest
+        signalled = time.monotonic()
+        up.send_signal(signal.SIGTERM)
+        _, stderr = up.communicate(timeout=60)
+        took = time.monotonic() - signalled
+    assert "logger did not finish: stopping it" in stderr
+    assert took < 12, f"{took:.1f} s after the signal"
+    assert up.returncode == 0, stderr
+
+
 @pytest.mark.skipif(sys.platform != "linux", reason="reads thread names from /proc")
 @pytest.mark.parametrize(
     ("environment", "client_runtimes"),

@@ -434,12 +434,13 @@ def run_processes(
         deadline = time.monotonic() + _SHUTDOWN_GRACE
         logged = sum(segment.stat().st_size for segment in Path(plan.out).glob("traffic*.mcap"))
         recording = _RECORDING_GRACE_PER_MB * logged / 1e6
+        signalled = len(interrupted)  # a signal from here on cuts the wait short
         for role, process in processes.items():
             if role not in routers and process.poll() is None:
                 ends = deadline + (recording if role == "logger" else 0.0)
-                try:
-                    process.wait(timeout=max(0.0, ends - time.monotonic()))
-                except subprocess.TimeoutExpired:
+                while process.poll() is None and time.monotonic() < ends and len(interrupted) == signalled:
+                    time.sleep(0.05)
+                if process.poll() is None:
                     say(f"{role} did not finish: stopping it")
                     _stop(processes, [role], timeout=5.0)
     finally:
