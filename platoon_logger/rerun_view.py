@@ -233,9 +233,8 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
     for vehicle, by_step in sorted(traffic.estimates.items()):
         series = vehicle_series(vehicle, by_step, traffic.truth)
         switches = sorted({e.k for e in traffic.events if e.vehicle == vehicle and e.is_switch})
-        mse = dict(
-            zip(*(column.tolist() for column in series.get(f"mse/vehicle/{vehicle}", ())), strict=True)
-        )
+        mse_steps, mse_values = series.get(f"mse/vehicle/{vehicle}", (np.array([], int), np.array([])))
+        mse = dict(zip(mse_steps.tolist(), mse_values.tolist(), strict=True))
         last_step = max([last_step, *mse])
         marked = [k for k in switches if k in mse]
         if marked:
