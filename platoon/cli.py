@@ -77,7 +77,7 @@ from platoon.deploy.transport import (
 )
 from platoon.deploy.wire import FAULT_ACTIONS, MAX_DELAY_MS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
-from platoon_logger.mcap_log import GAP_CAUSES, read_metadata, read_run_records, segments
+from platoon_logger.mcap_log import GAP_CAUSES, read_metadata, segments
 from platoon_logger.replay import RecordedRun, open_recorded_run, republish
 from platoon_logger.traffic import RunTraffic
 
@@ -345,10 +345,9 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if not mcap.is_file():
         _say(f"platoon: error: the logger wrote no {mcap}; see {out / 'logs' / 'logger.log'}")
         return 1
-    records, recovered, gaps = read_run_records(mcap)
-    traffic = RunTraffic.from_records(Keys(plan.run), records, gaps=gaps)
+    traffic, recovered = RunTraffic.from_log(Keys(plan.run), mcap)
     if recovered:
-        _say(f"{mcap} was not finished (logger killed?): recovered {len(records)} messages")
+        _say(f"{mcap} was not finished (logger killed?): recovered {traffic.topics.total()} messages")
     for gap in traffic.logger_gaps:
         why = GAP_CAUSES[gap["cause"]]
         _say(

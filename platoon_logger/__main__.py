@@ -47,7 +47,6 @@ from platoon_logger.mcap_log import (
     McapLog,
     Record,
     next_segment,
-    read_run_records,
     session_mark,
 )
 from platoon_logger.traffic import RunTraffic
@@ -164,10 +163,10 @@ def main(
         # restarted during a run must be recording again before then.
         from platoon_logger.rerun_view import write_recording
 
-        # Read back from the log, not kept from the run: at 1 KB a message, a 32-vehicle run's
-        # logger grew by 87 MB a minute. The recording covers every segment of the run so far.
-        records, _, gaps = read_run_records(mcap)
-        write_recording(rrd, run, config, RunTraffic.from_records(keys, records, gaps=gaps))
+        # Read back from the log, not kept from the run (at 1 KB a message, a 32-vehicle run's
+        # logger grew by 87 MB a minute), a message at a time. It covers every segment so far.
+        traffic, _ = RunTraffic.from_log(keys, mcap)
+        write_recording(rrd, run, config, traffic)
     return 0
 
 

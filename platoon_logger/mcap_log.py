@@ -3,29 +3,34 @@
 Chunks span 20 ms of messages and go to the file as they end, so a logger
 killed before it could finish still leaves a file from which
 :func:`read_records` recovers all but its last 20 ms (with the non-seeking
-reader, in file order).
+reader, in file order). A finished file is read a chunk at a time.
 
 A logger restarted during a run (the launcher restarts one that died) records
 into the next segment of the run: ``traffic.mcap``, ``traffic-2.mcap``, ...
-(:func:`next_segment`); :func:`read_run_records` reads them as one run, and
+(:func:`next_segment`); :func:`read_run_log` reads them as one run, and
 says where the gaps between them are, and where a logger's session with its
 router was lost (:func:`session_mark`).
 """
 
 from __future__ import annotations
 
+import heapq
 import json
 import struct
 import time
-from bisect import bisect_left, bisect_right
-from collections.abc import Mapping, Sequence
+from array import array
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from itertools import pairwise
+from operator import attrgetter
 from pathlib import Path
 from typing import BinaryIO
 
+import numpy as np
 import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import Channel, Message
 from mcap.writer import CompressionType, Writer
 
 __all__ = [
@@ -41,10 +46,10 @@ __all__ = [
     "next_segment",
     "read_metadata",
     "read_records",
+    "read_run_log",
     "read_run_records",
     "segment_path",
     "segments",
-    "session_gaps",
     "session_mark",
 ]
 
@@ -135,31 +140,78 @@ class McapLog:
         self._file.close()
 
 
+def _record(channel: Channel, message: Message) -> Record:
+    return Record(channel.topic, message.log_time, message.data, message.publish_time)
+
+
+class _Segment:
+    """One segment's messages, read lazily in log-time order; what reading it found.
+
+    A finished file is read through its chunk index, a chunk at a time, so
+    memory does not grow with the file. A file whose writer never finished
+    (killed logger) fails the indexed reader; the non-seeking reader then
+    recovers the messages of every complete chunk, in file order, sorted here
+    by log time (all at once: such a file is the rare one).
+
+    Attributes
+    ----------
+    recovered : bool
+        Whether it had to be recovered (set once it has been read).
+    first, last : int or None
+        Log times of its first and last message (None until read, or when empty).
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.recovered = False
+        self.first: int | None = None
+        self.last: int | None = None
+
+    def __iter__(self) -> Iterator[Record]:
+        for record in self._messages():
+            if self.first is None:
+                self.first = record.log_time
+            self.last = record.log_time
+            yield record
+
+    def _messages(self) -> Iterator[Record]:
+        with open(self.path, "rb") as stream:
+            try:
+                reader = make_reader(stream)
+                indexed = reader.get_summary() is not None
+            except _TORN:
+                indexed = False
+            if indexed:
+                try:
+                    for _, channel, message in reader.iter_messages():
+                        yield _record(channel, message)
+                    return
+                except _TORN:
+                    # A chunk the index names is not whole: the file was damaged after it was
+                    # finished. Chunks go in log-time order, so what came before it is all there is.
+                    self.recovered = True
+                    return
+            self.recovered = True
+            stream.seek(0)
+            records = []
+            try:
+                for _, channel, message in NonSeekingReader(stream).iter_messages(log_time_order=False):
+                    records.append(_record(channel, message))
+            except _TORN:
+                pass  # the torn tail of a killed writer: keep what came before it
+            records.sort(key=lambda r: r.log_time)
+            yield from records
+
+
 def read_records(path: str | Path) -> tuple[list[Record], bool]:
     """Every message of an MCAP file, in log-time order, and whether it had to be recovered.
 
-    A file whose writer never finished (killed logger) fails the indexed
-    reader; the non-seeking reader then recovers the messages of every
-    complete chunk, in file order (sorted here by log time).
+    A file whose writer never finished (killed logger) is recovered: the
+    messages of every complete chunk (:class:`_Segment`).
     """
-    with open(path, "rb") as stream:
-        try:
-            reader = make_reader(stream)
-            records = [
-                Record(c.topic, m.log_time, m.data, m.publish_time) for _, c, m in reader.iter_messages()
-            ]
-            return records, False
-        except _TORN:
-            pass
-    records = []
-    with open(path, "rb") as stream:
-        try:
-            for _, channel, message in NonSeekingReader(stream).iter_messages(log_time_order=False):
-                records.append(Record(channel.topic, message.log_time, message.data, message.publish_time))
-        except _TORN:
-            pass  # the torn tail of a killed writer: keep what came before it
-    records.sort(key=lambda r: r.log_time)
-    return records, True
+    segment = _Segment(Path(path))
+    records = list(segment)
+    return records, segment.recovered
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
@@ -225,33 +277,59 @@ def session_mark(lost: int, back: int) -> Record:
     return Record(SESSION_TOPIC, time.time_ns(), json.dumps({"lost": lost, "back": back}).encode())
 
 
-def session_gaps(records: Sequence[Record]) -> list[LogGap]:
-    """The gaps of the sessions lost that ``records`` mark, between the messages routed either side."""
-    marks = [json.loads(r.data) for r in records if r.topic == SESSION_TOPIC]
-    if not marks:
-        return []
-    routed = sorted(r.sent_time for r in records if not r.topic.startswith(LOGGER_MARKS))
+def _session_gaps(marks: Sequence[dict[str, int]], routed: array) -> list[LogGap]:
+    """The gaps of the lost sessions ``marks`` name, between the routed times either side of each.
+
+    ``routed`` holds the routed time of every message of the run (the logger's marks left out).
+    """
+    times = np.sort(np.frombuffer(routed, dtype=np.int64))
     gaps = []
     for mark in marks:
-        before_loss, after_return = bisect_right(routed, mark["lost"]), bisect_left(routed, mark["back"])
-        after = routed[before_loss - 1] if before_loss else mark["lost"]
-        before = routed[after_return] if after_return < len(routed) else mark["back"]
+        before_loss = int(np.searchsorted(times, mark["lost"], side="right"))
+        after_return = int(np.searchsorted(times, mark["back"], side="left"))
+        after = int(times[before_loss - 1]) if before_loss else mark["lost"]
+        before = int(times[after_return]) if after_return < len(times) else mark["back"]
         gaps.append(LogGap(after, before, SESSION_LOST))
     return gaps
 
 
-def read_run_records(first: str | Path) -> tuple[list[Record], bool, list[LogGap]]:
-    """Every message of a run's segments as one log; whether any was recovered; its gaps, in order.
+def read_run_log(first: str | Path, take: Callable[[Record], object]) -> tuple[bool, list[LogGap]]:
+    """Hand every message of a run's segments to ``take``, one at a time, in log-time order.
 
-    The gaps are those between segments and those of lost sessions (:func:`session_gaps`).
+    The segments are merged as they are read, so what this holds grows with the
+    run's number of messages (8 bytes each, their routed times), not with the
+    log: ``take`` decides what is kept.
+
+    Returns
+    -------
+    recovered : bool
+        Whether any segment had to be recovered (its logger was killed).
+    gaps : list of LogGap
+        In order: those between segments (a logger restarted) and those of
+        lost sessions (the logger's :func:`session_mark`).
+    """
+    parts = [_Segment(path) for path in segments(first)]
+    marks: list[dict[str, int]] = []
+    routed = array("q")
+    # heapq.merge keeps the segments' order among equal times: a segment's tail may overlap
+    # the next one's head.
+    for record in heapq.merge(*parts, key=attrgetter("log_time")):
+        take(record)
+        if record.topic == SESSION_TOPIC:
+            marks.append(json.loads(record.data))
+        elif not record.topic.startswith(LOGGER_MARKS):
+            routed.append(record.sent_time)
+    read = [part for part in parts if part.first is not None]
+    gaps = [LogGap(before.last, after.first) for before, after in pairwise(read)]
+    recovered = any(part.recovered for part in parts)
+    return recovered, sorted(gaps + _session_gaps(marks, routed), key=lambda gap: gap.after)
+
+
+def read_run_records(first: str | Path) -> tuple[list[Record], bool, list[LogGap]]:
+    """Every message of a run's segments as one list, whether any was recovered, and the gaps.
+
+    As :func:`read_run_log`, keeping every message.
     """
     records: list[Record] = []
-    recovered, gaps = False, []
-    for path in segments(first):
-        part, torn = read_records(path)
-        recovered |= torn
-        if records and part:
-            gaps.append(LogGap(records[-1].log_time, part[0].log_time))
-        records += part
-    records.sort(key=lambda r: r.log_time)  # a segment's tail may overlap the next one's head
-    return records, recovered, sorted(gaps + session_gaps(records), key=lambda gap: gap.after)
+    recovered, gaps = read_run_log(first, records.append)
+    return records, recovered, gaps

@@ -1,7 +1,7 @@
 """A run's traffic decoded into arrays: truth, measurements, every vehicle's estimates, counters.
 
-Built from :class:`platoon_logger.mcap_log.Record` lists, whether live in the
-logger or read back from an MCAP file, so the Rerun recording and the run's
+Built from :class:`platoon_logger.mcap_log.Record` lists, or read straight from
+a run's MCAP files one message at a time, so the Rerun recording and the run's
 summary are computed the same way from the same bytes.
 """
 
@@ -9,7 +9,8 @@ from __future__ import annotations
 
 from collections import Counter, defaultdict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,7 +31,7 @@ from platoon.deploy.wire import (
     parse_key,
 )
 from platoon_logger.hosts import HOSTS_TOPIC, HostMark, decode_mark
-from platoon_logger.mcap_log import LOGGER_MARKS, LogGap, Record
+from platoon_logger.mcap_log import LOGGER_MARKS, LogGap, Record, read_run_log
 
 __all__ = ["RunTraffic"]
 
@@ -92,6 +93,8 @@ class RunTraffic:
     logger_gaps: list[dict[str, Any]] = field(default_factory=list)
     hosts: list[HostMark] = field(default_factory=list)
     _plant_finished: bool = field(default=False, repr=False)
+    _truth_records: list[tuple[Record, int]] = field(default_factory=list, repr=False)  # payloads dropped
+    _vehicle_sets: dict[tuple[int, ...], tuple[int, ...]] = field(default_factory=dict, repr=False)
 
     @classmethod
     def from_records(
@@ -106,17 +109,32 @@ class RunTraffic:
         ``gaps`` are the log's gaps (:func:`read_run_records`: between segments, and of lost sessions).
         """
         traffic = cls()
-        truths: list[tuple[Record, int]] = []  # each true state's record and step
         for index, record in enumerate(records):
-            if isinstance(message := traffic.add(keys, record), Truth):
-                truths.append((record, message.k))
+            traffic.add(keys, record)
             if progress is not None:
                 progress(index + 1, len(records))
+        traffic._place_gaps(gaps)
+        return traffic
+
+    @classmethod
+    def from_log(cls, keys: Keys, first: str | Path) -> tuple[RunTraffic, bool]:
+        """Decode a run's log, every segment from ``first`` on, a message at a time; whether it was recovered.
+
+        Nothing but the decoded traffic is kept (:func:`read_run_log`): the
+        records of a 10-minute 32-vehicle run would be some 700 MB.
+        """
+        traffic = cls()
+        recovered, gaps = read_run_log(first, lambda record: traffic.add(keys, record))
+        traffic._place_gaps(gaps)
+        return traffic, recovered
+
+    def _place_gaps(self, gaps: Sequence[LogGap]) -> None:
+        """Put each of the log's ``gaps`` into ``logger_gaps``, with the steps either side of it."""
         for gap in gaps:
-            times = [(gap.time_of(record), k) for record, k in truths]
+            times = [(gap.time_of(record), k) for record, k in self._truth_records]
             before = [k for t, k in times if t <= gap.after]
             after = [k for t, k in times if t >= gap.before]
-            traffic.logger_gaps.append(
+            self.logger_gaps.append(
                 {
                     "cause": gap.cause,
                     "seconds": gap.seconds,
@@ -124,13 +142,12 @@ class RunTraffic:
                     "first_step_after": min(after, default=None),
                 }
             )
-        return traffic
 
     def add(self, keys: Keys, record: Record) -> Message | None:
         """Decode one record into the arrays; the message, or None for one that fails to decode (counted).
 
         The logger's own marks are not messages: those of hosts (:data:`HOSTS_TOPIC`) go to
-        ``hosts``; those of lost sessions are gaps (:func:`~platoon_logger.mcap_log.session_gaps`).
+        ``hosts``; those of lost sessions are gaps (:func:`~platoon_logger.mcap_log.read_run_log`).
         """
         if record.topic == HOSTS_TOPIC:
             self.hosts.append(decode_mark(record))
@@ -146,6 +163,7 @@ class RunTraffic:
         match message:
             case Truth(k=k, x=x):
                 self.truth[k] = x
+                self._truth_records.append((replace(record, data=b""), k))
             case Measurement(k=k, y=y):
                 self.measurements[int(parse_key(keys, record.topic)[1]["i"])][k] = y
             case Estimate(k=k, vehicle=vehicle, vehicles=vehicles, xhat=xhat, placed=placed):
@@ -153,7 +171,8 @@ class RunTraffic:
                     xhat = xhat.copy()
                     for v in placed:
                         xhat[3 * vehicles.index(v) : 3 * vehicles.index(v) + 3] = np.nan
-                self.estimates[vehicle][k] = (vehicles, xhat)
+                # One tuple per set of vehicles, not per message: 312 bytes a 32-vehicle estimate.
+                self.estimates[vehicle][k] = (self._vehicle_sets.setdefault(vehicles, vehicles), xhat)
             case LinkMessage():
                 self.links[record.topic] += 1
             case LinkGap():

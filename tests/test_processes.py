@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 import tomllib
+import weakref
 from collections import Counter
 from pathlib import Path
 
@@ -29,7 +30,7 @@ from platoon.deploy.transport import (
     zenoh_config,
 )
 from platoon.deploy.wire import Keys, Measurement
-from platoon_logger.mcap_log import McapLog, Record, read_records
+from platoon_logger.mcap_log import LogGap, McapLog, Record, read_records, read_run_log, segment_path
 from tests.conftest import write_toml
 from tests.launch import (
     client_session,
@@ -189,6 +190,31 @@ def test_a_finished_mcap_reads_back_unrecovered(tmp_path):
     log.close()
     records, recovered = read_records(tmp_path / "ok.mcap")
     assert not recovered and len(records) == 10
+
+
+def test_a_finished_log_is_handed_over_as_it_is_read_not_held(tmp_path):
+    """The logger and the launcher decode a run's whole log at its end: holding its records
+    first was some 700 MB after 10 minutes at 32 vehicles. Two segments of 10,000 records
+    each: at no time may more than a few of those handed over still be alive."""
+    first = tmp_path / "traffic.mcap"
+    for index, start in ((1, 0), (2, 15_000)):  # a logger restarted: 5 s nobody recorded
+        log = McapLog(segment_path(first, index), {})
+        for i in range(start, start + 10_000):
+            log.write(Record(f"platoon/r/est/{i % 4 + 1}", i * 1_000_000, bytes(100)))
+        log.close()
+    handed: list[weakref.ref] = []
+    most_alive = 0
+
+    def take(record: Record) -> None:
+        nonlocal most_alive
+        handed.append(weakref.ref(record))
+        if len(handed) % 500 == 0:
+            most_alive = max(most_alive, sum(ref() is not None for ref in handed))
+
+    recovered, gaps = read_run_log(first, take)
+    assert not recovered and len(handed) == 20_000
+    assert most_alive <= 5
+    assert gaps == [LogGap(9_999_000_000, 15_000_000_000)]
 
 
 def _wait_until_logged(out: Path, up: subprocess.Popen, size: int, timeout: float = 60) -> None:
