@@ -363,7 +363,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     # Imported once the run is over: its matplotlib and Rerun are 2 s of CPU before the first step.
     from platoon_logger.report import write_run_outputs
 
-    summary = write_run_outputs(
+    summary, _ = write_run_outputs(
         out,
         Keys(plan.run),
         config,

@@ -143,7 +143,13 @@ def phase_summary(
 
 
 def run_summary(
-    config: Config, keys: Keys, traffic: RunTraffic, rhos: dict[str, float], pace: str, recovered: bool
+    config: Config,
+    keys: Keys,
+    traffic: RunTraffic,
+    result: SimulationResult,
+    rhos: dict[str, float],
+    pace: str,
+    recovered: bool,
 ) -> dict[str, Any]:
     """The ``summary.json`` of a deployed run (the schema of ``platoon simulate``, plus counters).
 
@@ -163,7 +169,6 @@ def run_summary(
     the processes of the config (plant, vehicles) whose counters the log lacks: a
     killed process's, or those the logger stopped waiting for.
     """
-    result = traffic_result(config, traffic)
     steady_from = min(config.simulation.steady_from, (result.truth.shape[1] - 1) // 2)
     phases = run_phases(config, traffic)
     label = " -> ".join(phase.scenario for phase in phases)
@@ -250,10 +255,15 @@ def write_run_outputs(
     processes: dict[str, Any] | None = None,
     seed: int | None = None,
     recording: bool = False,
-) -> dict[str, Any]:
-    """``summary.json`` and ``mse.png`` of a run into ``out`` (and, if asked, ``traffic.rrd`` if missing)."""
+) -> tuple[dict[str, Any], SimulationResult]:
+    """``summary.json`` and ``mse.png`` of a run into ``out`` (and, if asked, ``traffic.rrd`` if missing).
+
+    Returns the summary and the run's trajectories (:func:`traffic_result`).
+    """
     out.mkdir(parents=True, exist_ok=True)
-    entry = run_summary(config, keys, traffic, rhos, pace, recovered)
+    # Once: with the centralized filter over every step, 7 s for 10 minutes of 32 vehicles.
+    result = traffic_result(config, traffic)
+    entry = run_summary(config, keys, traffic, result, rhos, pace, recovered)
     summary = {
         "format": "platoon-summary/1",
         "config": config.name,
@@ -265,7 +275,6 @@ def write_run_outputs(
     if processes is not None:
         summary["processes"] = processes
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    result = traffic_result(config, traffic)
     phases = [
         scenario_label(phase["scenario"]) + (f" (rho {phase['rho']:.3f})" if phase["rho"] is not None else "")
         for phase in entry["phases"]
@@ -285,7 +294,7 @@ def write_run_outputs(
     plot_mse([panel], out / "mse.png")
     if recording and not (out / "traffic.rrd").is_file():  # the logger writes it; not if it was killed
         write_recording(out / "traffic.rrd", keys.run, config, traffic)
-    return summary
+    return summary, result
 
 
 def step_latencies(keys: Keys, records: list[Record]) -> np.ndarray:
@@ -423,9 +432,8 @@ def write_report(
     those between the log's segments (a logger restarted).
     """
     traffic = RunTraffic.from_records(keys, records, progress, gaps)
-    summary = write_run_outputs(out, keys, config, traffic, rhos, pace, recovered)
+    summary, result = write_run_outputs(out, keys, config, traffic, rhos, pace, recovered)
     entry = summary["scenarios"][0]
-    result = traffic_result(config, traffic)
     _plot_estimates(result, config.platoon.T, out / "estimates.png")
     _plot_topology(traffic, config, out / "topology.png")
     if config.hosts:
