@@ -52,7 +52,7 @@ from platoon.core.survivable import ring_with_chords  # noqa: E402
 from platoon.deploy.launcher import free_loopback_port  # noqa: E402
 from platoon.deploy.netns import can_emulate_hosts  # noqa: E402
 from platoon.deploy.transport import process_session_config, zenoh_config  # noqa: E402
-from platoon_logger.mcap_log import Record, read_run_log  # noqa: E402
+from platoon_logger.mcap_log import RunLog  # noqa: E402
 from tests.conftest import write_toml  # noqa: E402
 
 #: The secured modes measured beside ``open``.
@@ -189,14 +189,11 @@ def step_times(mcap: Path) -> tuple[dict[int, int], dict[int, int], list[float]]
     scheduling, which runs behind the platoon on a busy machine.
     """
     measured, estimated = {}, {}  # (k, vehicle) -> stamp
-
-    def stamp(record: Record) -> None:
+    for record in RunLog(mcap):  # a message at a time: a 10-minute 32-vehicle log is 700 MB of records
         topic = record.topic
         stamps = measured if "/plant/meas/" in topic else estimated if "/est/" in topic else None
         if stamps is not None:
             stamps[msgpack.unpackb(record.data)["k"], topic.rsplit("/", 1)[1]] = record.sent_time
-
-    read_run_log(mcap, stamp)  # a message at a time: a 10-minute 32-vehicle log is 700 MB of records
     first_measurement, last_estimate = {}, {}
     for (k, _), stamp in measured.items():
         first_measurement[k] = min(first_measurement.get(k, stamp), stamp)

@@ -77,7 +77,7 @@ from platoon.deploy.transport import (
 )
 from platoon.deploy.wire import FAULT_ACTIONS, MAX_DELAY_MS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
-from platoon_logger.mcap_log import GAP_CAUSES, read_metadata, segments
+from platoon_logger.mcap_log import GAP_CAUSES, RunLog, read_metadata, segments
 from platoon_logger.replay import RecordedRun, open_recorded_run, republish
 from platoon_logger.traffic import RunTraffic
 
@@ -345,7 +345,9 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if not mcap.is_file():
         _say(f"platoon: error: the logger wrote no {mcap}; see {out / 'logs' / 'logger.log'}")
         return 1
-    traffic, recovered = RunTraffic.from_log(Keys(plan.run), mcap)
+    log = RunLog(mcap)
+    traffic = RunTraffic.from_log(Keys(plan.run), log)
+    recovered = log.recovered
     if recovered:
         _say(f"{mcap} was not finished (logger killed?): recovered {traffic.topics.total()} messages")
     for gap in traffic.logger_gaps:
@@ -538,8 +540,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     elif args.rerun is not None:
         require_viewer_at(args.rerun)
     recorded = open_recorded_run(args.mcap, args.config)
-    if recorded.recovered:
-        _say(f"{args.mcap} was not finished (killed logger?): recovered {len(recorded.records)} messages")
+    if recorded.log.recovered:
+        _say(f"{args.mcap} was not finished (killed logger?): recovered {len(recorded.log)} messages")
     if args.zenoh:
         return _replay_onto_zenoh(args, recorded)
     return _replay_into_rerun(args, recorded)
@@ -559,7 +561,7 @@ def _replay_onto_zenoh(args: argparse.Namespace, recorded: RecordedRun) -> int:
             watch.undeclare()
         count = republish(
             session,
-            recorded.records,
+            recorded.log,
             Keys(recorded.run),
             target,
             args.speed,
@@ -573,9 +575,7 @@ def _replay_into_rerun(args: argparse.Namespace, recorded: RecordedRun) -> int:
     from platoon_logger.rerun_view import stream_recording, write_recording
     from platoon_logger.viewer import spawn_viewer
 
-    traffic = RunTraffic.from_records(
-        Keys(recorded.run), recorded.records, _progress("decoding", args, "msg"), recorded.gaps
-    )
+    traffic = RunTraffic.from_log(Keys(recorded.run), recorded.log, _progress("decoding", args, "msg"))
     if args.save:
         write_recording(args.save, recorded.run, recorded.config, traffic)
         print(f"wrote {args.save}")
@@ -600,7 +600,7 @@ def _replay_into_rerun(args: argparse.Namespace, recorded: RecordedRun) -> int:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     recorded = open_recorded_run(args.mcap, args.config)
-    written, skipped = export_foxglove(recorded.records, Keys(recorded.run), args.foxglove)
+    written, skipped = export_foxglove(recorded.log, Keys(recorded.run), args.foxglove)
     note = f" ({skipped} that do not decode left out)" if skipped else ""
     print(f"wrote {args.foxglove}: {written} messages as JSON{note}")
     return 0
@@ -611,8 +611,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     mcap = args.run / "traffic.mcap" if args.run.is_dir() else args.run
     recorded = open_recorded_run(mcap, args.config)
-    if recorded.recovered:
-        _say(f"{mcap} was not finished (killed logger?): recovered {len(recorded.records)} messages")
+    if recorded.log.recovered:
+        _say(f"{mcap} was not finished (killed logger?): recovered {len(recorded.log)} messages")
     rhos = design_rhos(mcap.parent) if (mcap.parent / DESIGN_FILE).is_file() else {}
     pace = read_metadata(mcap).get("config", {}).get("pace", "unknown")
     out = args.out or mcap.parent / "report"
@@ -620,12 +620,10 @@ def _cmd_report(args: argparse.Namespace) -> int:
         out,
         Keys(recorded.run),
         recorded.config,
-        recorded.records,
-        recorded.recovered,
+        recorded.log,
         rhos,
         pace,
         progress=_progress("decoding", args, "msg"),
-        gaps=recorded.gaps,
     )
     print(f"wrote {path} (with summary.json, mse.png, estimates.png, topology.png)")
     return 0

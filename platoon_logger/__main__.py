@@ -46,6 +46,7 @@ from platoon_logger.hosts import HostWatch
 from platoon_logger.mcap_log import (
     McapLog,
     Record,
+    RunLog,
     next_segment,
     session_mark,
 )
@@ -165,8 +166,7 @@ def main(
 
         # Read back from the log, not kept from the run (at 1 KB a message, a 32-vehicle run's
         # logger grew by 87 MB a minute), a message at a time. It covers every segment so far.
-        traffic, _ = RunTraffic.from_log(keys, mcap)
-        write_recording(rrd, run, config, traffic)
+        write_recording(rrd, run, config, RunTraffic.from_log(keys, RunLog(mcap)))
     return 0
 
 

@@ -9,6 +9,7 @@ as they are.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
 
 import msgpack
@@ -20,7 +21,7 @@ from platoon_logger.mcap_log import LOGGER_MARKS, Record
 __all__ = ["export_foxglove"]
 
 
-def export_foxglove(records: list[Record], keys: Keys, path: str | Path) -> tuple[int, int]:
+def export_foxglove(records: Iterable[Record], keys: Keys, path: str | Path) -> tuple[int, int]:
     """Write ``records`` as JSON messages to a new MCAP at ``path``; returns (written, skipped)."""
     written = skipped = 0
     schemas: dict[str, int] = {}

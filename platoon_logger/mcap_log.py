@@ -7,7 +7,7 @@ reader, in file order). A finished file is read a chunk at a time.
 
 A logger restarted during a run (the launcher restarts one that died) records
 into the next segment of the run: ``traffic.mcap``, ``traffic-2.mcap``, ...
-(:func:`next_segment`); :func:`read_run_log` reads them as one run, and
+(:func:`next_segment`); :class:`RunLog` reads them as one run, and
 says where the gaps between them are, and where a logger's session with its
 router was lost (:func:`session_mark`).
 """
@@ -19,7 +19,7 @@ import json
 import struct
 import time
 from array import array
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import pairwise
 from operator import attrgetter
@@ -43,10 +43,10 @@ __all__ = [
     "LogGap",
     "McapLog",
     "Record",
+    "RunLog",
     "next_segment",
     "read_metadata",
     "read_records",
-    "read_run_log",
     "read_run_records",
     "segment_path",
     "segments",
@@ -156,16 +156,29 @@ class _Segment:
     Attributes
     ----------
     recovered : bool
-        Whether it had to be recovered (set once it has been read).
+        Whether it has to be recovered (or, found while read, a finished file was damaged).
     first, last : int or None
         Log times of its first and last message (None until read, or when empty).
     """
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.recovered = False
         self.first: int | None = None
         self.last: int | None = None
+        self._count: int | None = None  # as the summary says; None: not known without reading
+        with open(path, "rb") as stream:
+            try:
+                summary = make_reader(stream).get_summary()
+            except _TORN:
+                summary = None
+        self.recovered = summary is None
+        if summary is not None and summary.statistics is not None:
+            self._count = summary.statistics.message_count
+
+    def __len__(self) -> int:
+        if self._count is None:
+            self._count = sum(1 for _ in self._messages())
+        return self._count
 
     def __iter__(self) -> Iterator[Record]:
         for record in self._messages():
@@ -176,23 +189,15 @@ class _Segment:
 
     def _messages(self) -> Iterator[Record]:
         with open(self.path, "rb") as stream:
-            try:
-                reader = make_reader(stream)
-                indexed = reader.get_summary() is not None
-            except _TORN:
-                indexed = False
-            if indexed:
+            if not self.recovered:
                 try:
-                    for _, channel, message in reader.iter_messages():
+                    for _, channel, message in make_reader(stream).iter_messages():
                         yield _record(channel, message)
-                    return
                 except _TORN:
                     # A chunk the index names is not whole: the file was damaged after it was
                     # finished. Chunks go in log-time order, so what came before it is all there is.
                     self.recovered = True
-                    return
-            self.recovered = True
-            stream.seek(0)
+                return
             records = []
             try:
                 for _, channel, message in NonSeekingReader(stream).iter_messages(log_time_order=False):
@@ -293,43 +298,69 @@ def _session_gaps(marks: Sequence[dict[str, int]], routed: array) -> list[LogGap
     return gaps
 
 
-def read_run_log(first: str | Path, take: Callable[[Record], object]) -> tuple[bool, list[LogGap]]:
-    """Hand every message of a run's segments to ``take``, one at a time, in log-time order.
+class RunLog:
+    """A run's log: its segments from ``first`` on, read as one, a message at a time.
 
-    The segments are merged as they are read, so what this holds grows with the
-    run's number of messages (8 bytes each, their routed times), not with the
-    log: ``take`` decides what is kept.
+    Iterating yields every message in log-time order, the segments merged as
+    they are read: what it holds grows with the run's number of messages (8
+    bytes each, their routed times), not with the log. ``len`` is the number
+    of messages (from the files' summaries; a killed logger's segment is read
+    to count it).
 
-    Returns
-    -------
-    recovered : bool
-        Whether any segment had to be recovered (its logger was killed).
-    gaps : list of LogGap
-        In order: those between segments (a logger restarted) and those of
-        lost sessions (the logger's :func:`session_mark`).
+    Attributes
+    ----------
+    first : Path
+        The first segment.
     """
-    parts = [_Segment(path) for path in segments(first)]
-    marks: list[dict[str, int]] = []
-    routed = array("q")
-    # heapq.merge keeps the segments' order among equal times: a segment's tail may overlap
-    # the next one's head.
-    for record in heapq.merge(*parts, key=attrgetter("log_time")):
-        take(record)
-        if record.topic == SESSION_TOPIC:
-            marks.append(json.loads(record.data))
-        elif not record.topic.startswith(LOGGER_MARKS):
-            routed.append(record.sent_time)
-    read = [part for part in parts if part.first is not None]
-    gaps = [LogGap(before.last, after.first) for before, after in pairwise(read)]
-    recovered = any(part.recovered for part in parts)
-    return recovered, sorted(gaps + _session_gaps(marks, routed), key=lambda gap: gap.after)
+
+    def __init__(self, first: str | Path) -> None:
+        self.first = Path(first)
+        self._segments = [_Segment(path) for path in segments(first)]
+        self._gaps: list[LogGap] | None = None
+
+    def __len__(self) -> int:
+        return sum(len(segment) for segment in self._segments)
+
+    def __iter__(self) -> Iterator[Record]:
+        marks: list[dict[str, int]] = []
+        routed = array("q")
+        # heapq.merge keeps the segments' order among equal times: a segment's tail may overlap
+        # the next one's head.
+        for record in heapq.merge(*self._segments, key=attrgetter("log_time")):
+            yield record
+            if record.topic == SESSION_TOPIC:
+                marks.append(json.loads(record.data))
+            elif not record.topic.startswith(LOGGER_MARKS):
+                routed.append(record.sent_time)
+        read = [segment for segment in self._segments if segment.first is not None]
+        restarts = [LogGap(before.last, after.first) for before, after in pairwise(read)]
+        self._gaps = sorted(restarts + _session_gaps(marks, routed), key=lambda gap: gap.after)
+
+    @property
+    def recovered(self) -> bool:
+        """Whether any segment had to be recovered (its logger was killed)."""
+        return any(segment.recovered for segment in self._segments)
+
+    @property
+    def gaps(self) -> list[LogGap]:
+        """In order, those between segments (a logger restarted) and those of lost sessions
+        (the logger's :func:`session_mark`); known once the log has been read through.
+
+        Raises
+        ------
+        RuntimeError
+            The log has not been read to its end.
+        """
+        if self._gaps is None:
+            raise RuntimeError(f"{self.first}: the gaps of a log are known once it has been read through")
+        return self._gaps
 
 
 def read_run_records(first: str | Path) -> tuple[list[Record], bool, list[LogGap]]:
     """Every message of a run's segments as one list, whether any was recovered, and the gaps.
 
-    As :func:`read_run_log`, keeping every message.
+    As :class:`RunLog`, keeping every message.
     """
-    records: list[Record] = []
-    recovered, gaps = read_run_log(first, records.append)
-    return records, recovered, gaps
+    log = RunLog(first)
+    records = list(log)
+    return records, log.recovered, log.gaps

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import time
 import tomllib
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Collection
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
@@ -17,27 +17,18 @@ import zenoh
 from platoon.core.config import Config, ConfigError, load_config, parse_config
 from platoon.deploy.transport import confirm_recorded
 from platoon.deploy.wire import ENCODING, Keys
-from platoon_logger.mcap_log import (
-    LOGGER_MARKS,
-    LogGap,
-    Record,
-    read_metadata,
-    read_run_records,
-    segments,
-)
+from platoon_logger.mcap_log import LOGGER_MARKS, Record, RunLog, read_metadata, segments
 
 __all__ = ["RecordedRun", "open_recorded_run", "republish"]
 
 
 @dataclass(frozen=True)
 class RecordedRun:
-    """What an MCAP file holds: its run name, config, messages, and whether it had to be recovered."""
+    """What an MCAP file holds: its run name, config, and its log (read as it is used)."""
 
     run: str
     config: Config
-    records: list[Record]
-    recovered: bool
-    gaps: list[LogGap] = field(default_factory=list)  # between the log's segments (a logger restarted)
+    log: RunLog
 
 
 def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -> RecordedRun:
@@ -53,8 +44,8 @@ def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such MCAP file")
-    records, recovered, gaps = read_run_records(path)
-    if not records:
+    log = RunLog(path)
+    if (first := next(iter(log), None)) is None:
         raise ConfigError(f"{path}: holds no messages")
     # The first segment a logger finished holds the config (a killed logger's has none).
     metadata = next((m for m in map(read_metadata, segments(path)) if "config" in m), {}).get("config", {})
@@ -64,16 +55,16 @@ def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -
         config = parse_config(tomllib.loads(metadata["toml"]), f"{path} (metadata)")
     else:
         raise ConfigError(f"{path}: the file has no config (a killed logger's?): pass --config")
-    parts = records[0].topic.split("/")
+    parts = first.topic.split("/")
     run = metadata.get("run") or (parts[1] if len(parts) > 1 and parts[0] == "platoon" else "")
     if not run:
-        raise ConfigError(f"{path}: cannot tell the run name from {records[0].topic!r}")
-    return RecordedRun(run, config, records, recovered, gaps)
+        raise ConfigError(f"{path}: cannot tell the run name from {first.topic!r}")
+    return RecordedRun(run, config, log)
 
 
 def republish(
     session: zenoh.Session,
-    records: Sequence[Record],
+    records: Collection[Record],
     source: Keys,
     target: Keys,
     speed: float,
@@ -84,14 +75,22 @@ def republish(
     ``speed`` scales time (2 replays twice as fast; 0 as fast as possible). The
     payloads are the recorded bytes, unchanged. The logger's own marks
     (:data:`~platoon_logger.mcap_log.LOGGER_MARKS`) were never on the bus and
-    stay off it. Returns the number of messages put.
+    stay off it. ``progress(done, total)`` counts the records read. Returns the
+    number of messages put.
     """
     publishers: dict[str, zenoh.Publisher] = {}
     prefix = source.root + "/"
-    messages = [record for record in records if not record.topic.startswith(LOGGER_MARKS)]
-    started, first = time.monotonic(), messages[0].log_time if messages else 0
+    total = len(records) if progress is not None else 0
+    started = first = None
+    put = 0
     try:
-        for index, record in enumerate(messages):
+        for index, record in enumerate(records):
+            if progress is not None:
+                progress(index + 1, total)
+            if record.topic.startswith(LOGGER_MARKS):
+                continue
+            if first is None:
+                started, first = time.monotonic(), record.log_time
             if speed > 0:
                 due = started + (record.log_time - first) / 1e9 / speed
                 time.sleep(max(0.0, due - time.monotonic()))
@@ -105,10 +104,9 @@ def republish(
                     key, encoding=zenoh.Encoding(ENCODING), congestion_control=zenoh.CongestionControl.BLOCK
                 )
             publishers[key].put(record.data)
-            if progress is not None:
-                progress(index + 1, len(messages))
+            put += 1
     finally:
         confirm_recorded(session, target)  # a session closed at once may drop its tail
         for publisher in publishers.values():
             publisher.undeclare()
-    return len(messages)
+    return put

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib
-import msgpack
 
 matplotlib.use("Agg")
 
@@ -31,7 +30,7 @@ from platoon.core.plots import MsePanel, legend_below, plot_mse, scenario_label,
 from platoon.core.simulation import PAPER_RHO, SimulationResult, by_state_kind, summarize
 from platoon.deploy.layout import host_plans, sensor_roles
 from platoon.deploy.wire import Keys
-from platoon_logger.mcap_log import GAP_CAUSES, LogGap, Record
+from platoon_logger.mcap_log import GAP_CAUSES, RunLog
 from platoon_logger.rerun_view import write_recording
 from platoon_logger.traffic import RunTraffic
 
@@ -297,24 +296,10 @@ def write_run_outputs(
     return summary, result
 
 
-def step_latencies(keys: Keys, records: list[Record]) -> np.ndarray:
+def step_latencies(traffic: RunTraffic) -> np.ndarray:
     """Per step, ms from the true state passing the router to the last estimate passing it (their stamps)."""
-    truth_at: dict[int, int] = {}
-    last_estimate: dict[int, int] = {}
-    for record in records:
-        is_truth, is_estimate = record.topic == keys.truth, record.topic.startswith(keys.root + "/est/")
-        if not (is_truth or is_estimate):
-            continue
-        try:
-            k = int(msgpack.unpackb(record.data)["k"])
-        except (ValueError, KeyError, TypeError, msgpack.UnpackException):
-            continue  # the traffic's own counters say what did not decode
-        if is_truth:
-            truth_at.setdefault(k, record.sent_time)
-        else:
-            last_estimate[k] = max(last_estimate.get(k, 0), record.sent_time)
-    steps = sorted(k for k in last_estimate if k in truth_at)
-    return np.array([(last_estimate[k] - truth_at[k]) / 1e6 for k in steps])
+    steps = sorted(k for k in traffic.estimates_routed if k in traffic.truth_routed)
+    return np.array([(traffic.estimates_routed[k] - traffic.truth_routed[k]) / 1e6 for k in steps])
 
 
 def _plot_estimates(result: SimulationResult, T: float, path: Path) -> None:
@@ -419,30 +404,28 @@ def write_report(
     out: Path,
     keys: Keys,
     config: Config,
-    records: list[Record],
-    recovered: bool,
+    log: RunLog,
     rhos: dict[str, float],
     pace: str,
     progress: Callable[[int, int], None] | None = None,
-    gaps: Sequence[LogGap] = (),
 ) -> Path:
     """Plots, ``summary.json`` and a one-page ``report.md`` of a recorded run into ``out``.
 
-    ``rhos`` are the gain book's, by scenario id (empty: not known); ``gaps`` are
-    those between the log's segments (a logger restarted).
+    ``rhos`` are the gain book's, by scenario id (empty: not known).
     """
-    traffic = RunTraffic.from_records(keys, records, progress, gaps)
+    traffic = RunTraffic.from_log(keys, log, progress)
+    recovered = log.recovered
     summary, result = write_run_outputs(out, keys, config, traffic, rhos, pace, recovered)
     entry = summary["scenarios"][0]
     _plot_estimates(result, config.platoon.T, out / "estimates.png")
     _plot_topology(traffic, config, out / "topology.png")
     if config.hosts:
         plot_hosts(config, entry["deployment"]["partitions"], out / "hosts.png")
-    latency = step_latencies(keys, records)
+    latency = step_latencies(traffic)
     lines = [
         f"# Run `{keys.run}`",
         "",
-        f"{traffic.steps} steps, pace {pace}, {len(records)} messages"
+        f"{traffic.steps} steps, pace {pace}, {len(log)} messages"
         + (" (recovered from an unfinished MCAP: the logger was killed)" if recovered else "")
         + "".join(
             f"; no logger recorded for {gap['seconds']:.2f} s between steps {gap['last_step_before']}"

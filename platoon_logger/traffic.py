@@ -8,9 +8,8 @@ summary are computed the same way from the same bytes.
 from __future__ import annotations
 
 from collections import Counter, defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,7 +30,7 @@ from platoon.deploy.wire import (
     parse_key,
 )
 from platoon_logger.hosts import HOSTS_TOPIC, HostMark, decode_mark
-from platoon_logger.mcap_log import LOGGER_MARKS, LogGap, Record, read_run_log
+from platoon_logger.mcap_log import LOGGER_MARKS, LogGap, Record, RunLog
 
 __all__ = ["RunTraffic"]
 
@@ -70,6 +69,10 @@ class RunTraffic:
     hosts : list of HostMark
         Each time the logger's side lost or regained a host (a partition, a
         host that died), as the logger marked it.
+    truth_routed : dict k -> int
+        When the first router stamped each step's true state [ns since the epoch].
+    estimates_routed : dict k -> int
+        When it stamped each step's last estimate (of any vehicle).
     last_step : int or None
         Step of the plant's stop message, if it was recorded: the last stop
         before the plant's counters (the plant sends them right after its stop)
@@ -89,6 +92,8 @@ class RunTraffic:
     links: Counter = field(default_factory=Counter)
     gaps: Counter = field(default_factory=Counter)
     events: list[Topology] = field(default_factory=list)
+    truth_routed: dict[int, int] = field(default_factory=dict)
+    estimates_routed: dict[int, int] = field(default_factory=dict)
     last_step: int | None = None
     logger_gaps: list[dict[str, Any]] = field(default_factory=list)
     hosts: list[HostMark] = field(default_factory=list)
@@ -100,33 +105,35 @@ class RunTraffic:
     def from_records(
         cls,
         keys: Keys,
-        records: Sequence[Record],
+        records: Collection[Record],
         progress: Callable[[int, int], None] | None = None,
         gaps: Sequence[LogGap] = (),
     ) -> RunTraffic:
         """Decode ``records`` in order; ``progress(done, total)`` is told as it goes, if given.
 
-        ``gaps`` are the log's gaps (:func:`read_run_records`: between segments, and of lost sessions).
+        ``gaps`` are the log's gaps (:attr:`RunLog.gaps`: between segments, and of lost sessions).
         """
         traffic = cls()
+        total = len(records) if progress is not None else 0
         for index, record in enumerate(records):
             traffic.add(keys, record)
             if progress is not None:
-                progress(index + 1, len(records))
+                progress(index + 1, total)
         traffic._place_gaps(gaps)
         return traffic
 
     @classmethod
-    def from_log(cls, keys: Keys, first: str | Path) -> tuple[RunTraffic, bool]:
-        """Decode a run's log, every segment from ``first`` on, a message at a time; whether it was recovered.
+    def from_log(
+        cls, keys: Keys, log: RunLog, progress: Callable[[int, int], None] | None = None
+    ) -> RunTraffic:
+        """Decode a run's whole log a message at a time, as :meth:`from_records`.
 
-        Nothing but the decoded traffic is kept (:func:`read_run_log`): the
-        records of a 10-minute 32-vehicle run would be some 700 MB.
+        Nothing but the decoded traffic is kept: the records of a 10-minute
+        32-vehicle run would be some 700 MB.
         """
-        traffic = cls()
-        recovered, gaps = read_run_log(first, lambda record: traffic.add(keys, record))
-        traffic._place_gaps(gaps)
-        return traffic, recovered
+        traffic = cls.from_records(keys, log, progress)
+        traffic._place_gaps(log.gaps)
+        return traffic
 
     def _place_gaps(self, gaps: Sequence[LogGap]) -> None:
         """Put each of the log's ``gaps`` into ``logger_gaps``, with the steps either side of it."""
@@ -147,7 +154,7 @@ class RunTraffic:
         """Decode one record into the arrays; the message, or None for one that fails to decode (counted).
 
         The logger's own marks are not messages: those of hosts (:data:`HOSTS_TOPIC`) go to
-        ``hosts``; those of lost sessions are gaps (:func:`~platoon_logger.mcap_log.read_run_log`).
+        ``hosts``; those of lost sessions are gaps (:attr:`~platoon_logger.mcap_log.RunLog.gaps`).
         """
         if record.topic == HOSTS_TOPIC:
             self.hosts.append(decode_mark(record))
@@ -163,10 +170,12 @@ class RunTraffic:
         match message:
             case Truth(k=k, x=x):
                 self.truth[k] = x
+                self.truth_routed.setdefault(k, record.sent_time)
                 self._truth_records.append((replace(record, data=b""), k))
             case Measurement(k=k, y=y):
                 self.measurements[int(parse_key(keys, record.topic)[1]["i"])][k] = y
             case Estimate(k=k, vehicle=vehicle, vehicles=vehicles, xhat=xhat, placed=placed):
+                self.estimates_routed[k] = max(self.estimates_routed.get(k, 0), record.sent_time)
                 if placed:  # states the vehicle only guessed are no estimate: NaN, like those it lacks
                     xhat = xhat.copy()
                     for v in placed:

@@ -30,7 +30,7 @@ from platoon.deploy.transport import (
     zenoh_config,
 )
 from platoon.deploy.wire import Keys, Measurement
-from platoon_logger.mcap_log import LogGap, McapLog, Record, read_records, read_run_log, segment_path
+from platoon_logger.mcap_log import LogGap, McapLog, Record, RunLog, read_records, segment_path
 from tests.conftest import write_toml
 from tests.launch import (
     client_session,
@@ -202,19 +202,18 @@ def test_a_finished_log_is_handed_over_as_it_is_read_not_held(tmp_path):
         for i in range(start, start + 10_000):
             log.write(Record(f"platoon/r/est/{i % 4 + 1}", i * 1_000_000, bytes(100)))
         log.close()
+    run_log = RunLog(first)
+    assert len(run_log) == 20_000 and not run_log.recovered
+    with pytest.raises(RuntimeError, match="known once it has been read through"):
+        _ = run_log.gaps
     handed: list[weakref.ref] = []
     most_alive = 0
-
-    def take(record: Record) -> None:
-        nonlocal most_alive
+    for record in run_log:
         handed.append(weakref.ref(record))
         if len(handed) % 500 == 0:
             most_alive = max(most_alive, sum(ref() is not None for ref in handed))
-
-    recovered, gaps = read_run_log(first, take)
-    assert not recovered and len(handed) == 20_000
-    assert most_alive <= 5
-    assert gaps == [LogGap(9_999_000_000, 15_000_000_000)]
+    assert len(handed) == 20_000 and most_alive <= 5
+    assert run_log.gaps == [LogGap(9_999_000_000, 15_000_000_000)]
 
 
 def _wait_until_logged(out: Path, up: subprocess.Popen, size: int, timeout: float = 60) -> None:
