@@ -63,8 +63,15 @@ class SimulationResult:
 
         A step a vehicle has no estimate for (NaN, in a deployed run) stays NaN.
         """
-        squared = (self.truth[:, :, None, :] - self.estimates) ** 2
-        return mse_by_state(squared.mean(axis=0), self.n)
+        # A vehicle at a time: the squared errors of all of them at once, and nanmean's copies of
+        # them, were three more arrays the size of ``estimates`` (95 MB for 2 minutes of 32).
+        return np.stack(
+            [
+                mse_by_state(((self.truth - self.estimates[:, :, slot]) ** 2).mean(axis=0), self.n)
+                for slot in range(self.n)
+            ],
+            axis=1,
+        )
 
     def kalman_mse(self) -> np.ndarray:
         """(steps + 1, 4) squared error of the centralized filter, averaged over runs."""
