@@ -65,6 +65,7 @@ from platoon.deploy.netns import (
     run_ip,
 )
 from platoon.deploy.process_args import LOG_LEVELS, PACES, int_at_least, parse_loss, run_name_argument
+from platoon.deploy.run_files import RECORDING, TRAFFIC_LOG, segments
 from platoon.deploy.scenario import HOST_ACTIONS, load_scenario
 from platoon.deploy.security import client_roles, credentials_path, read_manifest, write_secrets
 from platoon.deploy.transport import (
@@ -77,7 +78,7 @@ from platoon.deploy.transport import (
 )
 from platoon.deploy.wire import FAULT_ACTIONS, MAX_DELAY_MS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
-from platoon_logger.mcap_log import GAP_CAUSES, RunLog, read_metadata, segments
+from platoon_logger.mcap_log import GAP_CAUSES, RunLog, read_metadata
 from platoon_logger.replay import RecordedRun, open_recorded_run, republish
 from platoon_logger.traffic import RunTraffic
 
@@ -335,7 +336,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         _say(f"not emulating the {len(hosts)} hosts ({why_not_emulated}): each host's router on loopback")
     if emulated:
         _say(f"emulating {len(hosts)} hosts, each its own network namespace (private to pid {os.getpid()})")
-    mcap = out / "traffic.mcap"
+    mcap = out / TRAFFIC_LOG
     for old in segments(mcap):  # a logger writes the first segment not yet written: none of them
         old.unlink()
     with EmulatedHosts(config.hosts) if emulated else nullcontext() as emulation:
@@ -395,7 +396,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     for outcome in outcomes:
         if outcome.returncode not in (0, None):
             _say(f"{outcome.role} (pid {outcome.pid}) exited with {outcome.returncode}; see {out / 'logs'}")
-    print(f"wrote {out}/summary.json, traffic.mcap, traffic.rrd, mse.png")
+    print(f"wrote {out}/summary.json, {TRAFFIC_LOG}, {RECORDING}, mse.png")
     return 1 if crashed else 0
 
 
@@ -609,7 +610,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from platoon_logger.report import write_report
 
-    mcap = args.run / "traffic.mcap" if args.run.is_dir() else args.run
+    mcap = args.run / TRAFFIC_LOG if args.run.is_dir() else args.run
     recorded = open_recorded_run(mcap, args.config)
     if recorded.log.recovered:
         _say(f"{mcap} was not finished (killed logger?): recovered {len(recorded.log)} messages")

@@ -33,6 +33,7 @@ from platoon.deploy.process_args import (
     process_parser,
     setup_logging,
 )
+from platoon.deploy.run_files import next_segment
 from platoon.deploy.transport import (
     NO_FILES,
     LivelinessWatch,
@@ -47,7 +48,6 @@ from platoon_logger.mcap_log import (
     McapLog,
     Record,
     RunLog,
-    next_segment,
     session_mark,
 )
 from platoon_logger.traffic import RunTraffic

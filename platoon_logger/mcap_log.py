@@ -7,7 +7,7 @@ reader, in file order). A finished file is read a chunk at a time.
 
 A logger restarted during a run (the launcher restarts one that died) records
 into the next segment of the run: ``traffic.mcap``, ``traffic-2.mcap``, ...
-(:func:`next_segment`); :class:`RunLog` reads them as one run, and
+(:func:`platoon.deploy.run_files.next_segment`); :class:`RunLog` reads them as one run, and
 says where the gaps between them are, and where a logger's session with its
 router was lost (:func:`session_mark`).
 """
@@ -33,6 +33,8 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Channel, Message
 from mcap.writer import CompressionType, Writer
 
+from platoon.deploy.run_files import segments
+
 __all__ = [
     "GAP_CAUSES",
     "LOGGER_MARKS",
@@ -44,12 +46,9 @@ __all__ = [
     "McapLog",
     "Record",
     "RunLog",
-    "next_segment",
     "read_metadata",
     "read_records",
     "read_run_records",
-    "segment_path",
-    "segments",
     "session_mark",
 ]
 
@@ -226,29 +225,6 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
             return {m.name: dict(m.metadata) for m in make_reader(stream).iter_metadata()}
         except _TORN:
             return {}
-
-
-def segment_path(first: str | Path, index: int) -> Path:
-    """Segment ``index`` (1-based) of the run whose first segment is ``first``."""
-    first = Path(first)
-    return first if index == 1 else first.with_name(f"{first.stem}-{index}{first.suffix}")
-
-
-def segments(first: str | Path) -> list[Path]:
-    """The run's segments that exist, in order (stopping at the first one missing)."""
-    found = []
-    while (path := segment_path(first, len(found) + 1)).is_file():
-        found.append(path)
-    return found
-
-
-def next_segment(first: str | Path) -> Path:
-    """Where a logger of the run starting now writes: the first segment not yet written.
-
-    Nothing is ever overwritten; ``platoon up`` clears a directory's old
-    segments before it starts a run.
-    """
-    return segment_path(first, len(segments(first)) + 1)
 
 
 @dataclass(frozen=True)

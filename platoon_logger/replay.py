@@ -15,9 +15,10 @@ from pathlib import Path
 import zenoh
 
 from platoon.core.config import Config, ConfigError, load_config, parse_config
+from platoon.deploy.run_files import segments
 from platoon.deploy.transport import confirm_recorded
 from platoon.deploy.wire import ENCODING, Keys
-from platoon_logger.mcap_log import LOGGER_MARKS, Record, RunLog, read_metadata, segments
+from platoon_logger.mcap_log import LOGGER_MARKS, Record, RunLog, read_metadata
 
 __all__ = ["RecordedRun", "open_recorded_run", "republish"]
 

@@ -29,6 +29,7 @@ from platoon.core.plant import planned_formation
 from platoon.core.plots import MsePanel, legend_below, plot_mse, scenario_label, vehicle_colour
 from platoon.core.simulation import PAPER_RHO, SimulationResult, by_state_kind, summarize
 from platoon.deploy.layout import host_plans, sensor_roles
+from platoon.deploy.run_files import RECORDING
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import GAP_CAUSES, RunLog
 from platoon_logger.rerun_view import write_recording
@@ -255,7 +256,7 @@ def write_run_outputs(
     seed: int | None = None,
     recording: bool = False,
 ) -> tuple[dict[str, Any], SimulationResult]:
-    """``summary.json`` and ``mse.png`` of a run into ``out`` (and, if asked, ``traffic.rrd`` if missing).
+    """``summary.json`` and ``mse.png`` of a run into ``out`` (and, if asked, the recording if missing).
 
     Returns the summary and the run's trajectories (:func:`traffic_result`).
     """
@@ -291,8 +292,8 @@ def write_run_outputs(
         ],
     )
     plot_mse([panel], out / "mse.png")
-    if recording and not (out / "traffic.rrd").is_file():  # the logger writes it; not if it was killed
-        write_recording(out / "traffic.rrd", keys.run, config, traffic)
+    if recording and not (out / RECORDING).is_file():  # the logger writes it; not if it was killed
+        write_recording(out / RECORDING, keys.run, config, traffic)
     return summary, result
 
 

@@ -21,6 +21,7 @@ import pytest
 import zenoh
 
 from platoon.deploy.launcher import LOWEST_FREE_PORT, free_loopback_port
+from platoon.deploy.run_files import segment_path
 from platoon.deploy.security import credentials_path, write_secrets
 from platoon.deploy.transport import (
     CLIENT_RUNTIME,
@@ -30,7 +31,7 @@ from platoon.deploy.transport import (
     zenoh_config,
 )
 from platoon.deploy.wire import Keys, Measurement
-from platoon_logger.mcap_log import LogGap, McapLog, Record, RunLog, read_records, segment_path
+from platoon_logger.mcap_log import LogGap, McapLog, Record, RunLog, read_records
 from tests.conftest import write_toml
 from tests.launch import (
     client_session,

@@ -27,6 +27,7 @@ from cryptography import x509
 from cryptography.hazmat.primitives.asymmetric import ec
 
 from platoon.core.config import ConfigError, load_config
+from platoon.deploy.run_files import segments
 from platoon.deploy.security import (
     SecretsError,
     access_control,
@@ -44,7 +45,7 @@ from platoon.deploy.transport import (
     zenoh_config,
 )
 from platoon.deploy.wire import MAX_PAYLOAD, Fault, Keys, LinkMessage, Measurement, Stop, encode
-from platoon_logger.mcap_log import read_records, read_run_records, segments
+from platoon_logger.mcap_log import read_records, read_run_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.checks import expected_counts

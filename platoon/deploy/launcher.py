@@ -34,6 +34,7 @@ from platoon.core.threads import child_environment
 from platoon.deploy.layout import HostPlan
 from platoon.deploy.netns import EmulatedHosts
 from platoon.deploy.router import ROUTER_LISTENING
+from platoon.deploy.run_files import RECORDING, TRAFFIC_LOG, segments
 from platoon.deploy.scenario import HOST_ACTIONS, Event
 from platoon.deploy.security import credentials_path
 from platoon.deploy.transport import SessionFiles, open_session, zenoh_config
@@ -195,9 +196,9 @@ def process_commands(plan: RunPlan) -> dict[str, list[str]]:
         "platoon_logger",
         *common("logger"),
         "--mcap",
-        f"{plan.out}/traffic.mcap",
+        f"{plan.out}/{TRAFFIC_LOG}",
         "--rrd",
-        f"{plan.out}/traffic.rrd",
+        f"{plan.out}/{RECORDING}",
     ]
     losses = [argument for loss in plan.losses for argument in ("--loss", loss)]
     for vehicle in plan.vehicles:
@@ -432,7 +433,7 @@ def run_processes(
                 processes[role].kill()
                 processes[role].wait()
         deadline = time.monotonic() + _SHUTDOWN_GRACE
-        logged = sum(segment.stat().st_size for segment in Path(plan.out).glob("traffic*.mcap"))
+        logged = sum(segment.stat().st_size for segment in segments(Path(plan.out) / TRAFFIC_LOG))
         recording = _RECORDING_GRACE_PER_MB * logged / 1e6
         signalled = len(interrupted)  # a signal from here on cuts the wait short
         for role, process in processes.items():
