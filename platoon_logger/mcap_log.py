@@ -180,11 +180,14 @@ class _Segment:
         return self._count
 
     def __iter__(self) -> Iterator[Record]:
+        count = 0
         for record in self._messages():
             if self.first is None:
                 self.first = record.log_time
             self.last = record.log_time
+            count += 1
             yield record
+        self._count = count  # what a torn segment holds is known now, without reading it again
 
     def _messages(self) -> Iterator[Record]:
         with open(self.path, "rb") as stream:

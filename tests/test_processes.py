@@ -157,6 +157,7 @@ def test_a_killed_writer_leaves_a_recoverable_mcap(tmp_path):
     records, recovered = read_records(path)
     assert recovered
     assert 20000 - 21 <= len(records) < 20000
+    assert len(RunLog(path)) == len(records)  # no summary to say it: counted by reading
     assert [r.log_time for r in records] == [i * 1_000_000 for i in range(len(records))]  # a prefix
 
 
