@@ -94,6 +94,15 @@ def _say(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
+def _say_if_recovered(mcap: Path, log: RunLog) -> None:
+    """Tell the user a log was read back from an unfinished file, and how many messages it held.
+
+    The count is every recorded message, the logger's own marks too, once ``log`` has been read.
+    """
+    if log.recovered:
+        _say(f"{mcap} was not finished (logger killed?): recovered {len(log)} messages")
+
+
 def default_gains_dir(config: Config) -> Path:
     """Where a config's gain book lives unless ``--gains`` says otherwise (one per design method)."""
     design = config.design
@@ -349,8 +358,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     log = RunLog(mcap)
     traffic = RunTraffic.from_log(Keys(plan.run), log)
     recovered = log.recovered
-    if recovered:
-        _say(f"{mcap} was not finished (logger killed?): recovered {traffic.topics.total()} messages")
+    _say_if_recovered(mcap, log)
     for gap in traffic.logger_gaps:
         why = GAP_CAUSES[gap["cause"]]
         _say(
@@ -541,8 +549,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     elif args.rerun is not None:
         require_viewer_at(args.rerun)
     recorded = open_recorded_run(args.mcap, args.config)
-    if recorded.log.recovered:
-        _say(f"{args.mcap} was not finished (killed logger?): recovered {len(recorded.log)} messages")
+    _say_if_recovered(args.mcap, recorded.log)
     if args.zenoh:
         return _replay_onto_zenoh(args, recorded)
     return _replay_into_rerun(args, recorded)
@@ -612,8 +619,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     mcap = args.run / TRAFFIC_LOG if args.run.is_dir() else args.run
     recorded = open_recorded_run(mcap, args.config)
-    if recorded.log.recovered:
-        _say(f"{mcap} was not finished (killed logger?): recovered {len(recorded.log)} messages")
+    _say_if_recovered(mcap, recorded.log)
     rhos = design_rhos(mcap.parent) if (mcap.parent / DESIGN_FILE).is_file() else {}
     pace = read_metadata(mcap).get("config", {}).get("pace", "unknown")
     out = args.out or mcap.parent / "report"

@@ -335,7 +335,7 @@ def test_a_killed_loggers_mcap_replays_with_the_config_given(kept, recorded, fas
     assert done.returncode == 2 and "pass --config" in done.stderr and "Traceback" not in done.stderr
     done = _cli("replay", str(torn), "--save", str(tmp_path / "x.rrd"), "--config", str(fast_config_path))
     assert done.returncode == 0, done.stderr
-    assert "recovered" in done.stderr
+    assert f"recovered {len(records)} messages" in done.stderr
 
 
 def test_foxglove_export_validates_every_message_against_its_schema(recorded, tmp_path):

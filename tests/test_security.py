@@ -385,6 +385,7 @@ def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_
     assert [path.name for path in segments(out / "traffic.mcap")] == ["traffic.mcap", "traffic-2.mcap"]
     records, recovered, gaps = read_run_records(out / "traffic.mcap")
     assert recovered and len(gaps) == 1  # the killed logger's segment was not finished
+    assert f"recovered {len(records)} messages" in stderr  # every record, the logger's marks too
     traffic = RunTraffic.from_records(keys, records, gaps=gaps)
     # At most a second of the run is missing: what the dead logger had not yet written, and what
     # went by until its successor listened. In real time that is 10 steps; in lockstep, where the
