@@ -9,9 +9,11 @@ grace period that grows with the run's size (:mod:`platoon_logger.ending`; the
 processes whose counters are missing then are logged), then writes the Rerun
 recording. SIGINT or SIGTERM end it cleanly too.
 
-A logger started while ``FILE`` already holds a segment of the run (the one
-before it died) records into the next segment, ``FILE-2.mcap`` and so on, and
-its Rerun recording covers all of them.
+The log goes into segments, ``FILE``, ``FILE-2.mcap`` and so on: a new one every
+``[deployment] log_segment_messages`` messages, so that the MCAP writer's
+index does not grow all run, and a logger started while ``FILE``
+already holds a segment of the run (the one before it died) records into the
+next one. Its Rerun recording covers all of them.
 """
 
 from __future__ import annotations
@@ -33,7 +35,6 @@ from platoon.deploy.process_args import (
     process_parser,
     setup_logging,
 )
-from platoon.deploy.run_files import next_segment
 from platoon.deploy.transport import (
     NO_FILES,
     LivelinessWatch,
@@ -45,9 +46,9 @@ from platoon.deploy.wire import Keys, Stop, Truth, WireError, decode
 from platoon_logger.ending import RunEnd
 from platoon_logger.hosts import HostWatch
 from platoon_logger.mcap_log import (
-    McapLog,
     Record,
     RunLog,
+    RunLogWriter,
     session_mark,
 )
 from platoon_logger.traffic import RunTraffic
@@ -94,7 +95,6 @@ def main(
     keys = Keys(run)
     end = RunEnd()
     metadata = {"config": {"toml": config_text, "run": run, "pace": pace}, "versions": versions()}
-    segment = next_segment(mcap)
     with (
         stop_on_signals() as stop,
         open_node(
@@ -103,9 +103,9 @@ def main(
     ):
         # The segment is begun once the session is open: a logger that cannot reach the router
         # leaves no empty one behind.
-        if segment != mcap:
-            log.warning("%s holds the run's earlier segments: recording into %s", mcap, segment.name)
-        mcap_log = McapLog(segment, metadata)
+        mcap_log = RunLogWriter(mcap, metadata, config.deployment.log_segment_messages)
+        if mcap_log.path != mcap:
+            log.warning("%s holds the run's earlier segments: recording into %s", mcap, mcap_log.path.name)
         try:
             stats_prefix = keys.stats("")
             recorded_counters: set[str] = set()  # whose counters are in the recorder, for Node.close

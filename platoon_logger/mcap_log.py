@@ -5,17 +5,20 @@ killed before it could finish still leaves a file from which
 :func:`read_records` recovers all but its last 20 ms (with the non-seeking
 reader, in file order). A finished file is read a chunk at a time.
 
-A logger restarted during a run (the launcher restarts one that died) records
-into the next segment of the run: ``traffic.mcap``, ``traffic-2.mcap``, ...
-(:func:`platoon.deploy.run_files.next_segment`); :class:`RunLog` reads them as one run, and
-says where the gaps between them are, and where a logger's session with its
-router was lost (:func:`session_mark`).
+A run's log is a sequence of segments: ``traffic.mcap``, ``traffic-2.mcap``, ...
+(:func:`platoon.deploy.run_files.next_segment`). A logger begins a new one every
+so many messages (:class:`RunLogWriter`), and a logger restarted
+during a run (the launcher restarts one that died) records into the next one.
+:class:`RunLog` reads them as one run, and says where the gaps are: between a dead
+logger's segment and its successor's, and where a logger's session with its router
+was lost (:func:`session_mark`).
 """
 
 from __future__ import annotations
 
 import heapq
 import json
+import logging
 import struct
 import time
 from array import array
@@ -30,10 +33,12 @@ import numpy as np
 import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
-from mcap.records import Channel, Message
+from mcap.records import Channel, Chunk, DataEnd, Message, Metadata
+from mcap.stream_reader import StreamReader
+from mcap.summary import Summary
 from mcap.writer import CompressionType, Writer
 
-from platoon.deploy.run_files import segments
+from platoon.deploy.run_files import next_segment, segments
 
 __all__ = [
     "GAP_CAUSES",
@@ -46,6 +51,7 @@ __all__ = [
     "McapLog",
     "Record",
     "RunLog",
+    "RunLogWriter",
     "read_metadata",
     "read_records",
     "read_run_records",
@@ -53,6 +59,8 @@ __all__ = [
 ]
 
 MESSAGE_ENCODING = "msgpack"
+log = logging.getLogger("platoon")
+
 #: Prefix of the MCAP channels of the logger's own marks: outside the run's key space, which is
 #: all the logger records from the bus, so no message on the bus can forge one.
 LOGGER_MARKS = "logger:"
@@ -73,6 +81,9 @@ _CHUNK_SPAN = 20_000_000
 #: platoon but 200 a second of a 32-vehicle one, each compressed on its own and each an entry of
 #: the index the writer keeps until the end: that logger grew by 0.13 MB a second.
 _CHUNK_SIZE = 1024 * 1024
+#: Metadata record of a segment that continues the one before it, written by the same logger
+#: (``{"previous": its file name}``): no time went unrecorded between the two.
+_CONTINUES = "continues"
 
 
 @dataclass(frozen=True)
@@ -117,6 +128,10 @@ class McapLog:
         self._count = 0
         self._chunk_began: int | None = None  # the log time of the open chunk's first message
 
+    def __len__(self) -> int:
+        """Messages written so far."""
+        return self._count
+
     def write(self, record: Record) -> None:
         """Append one message on the channel of its topic (registered on first use)."""
         channel = self._channels.get(record.topic)
@@ -139,6 +154,91 @@ class McapLog:
         self._file.close()
 
 
+class RunLogWriter:
+    """One logger's writer of a run's log: a new segment every ``segment_messages`` messages.
+
+    The MCAP writer keeps an index entry for every channel of every chunk
+    until it finishes a file (for its summary: the offsets of the chunk's
+    message indexes), about 70 bytes a message; a logger that runs for hours
+    writes many files, so that its memory does not grow with the run. Each
+    one after the first says in its metadata that it continues the one
+    before: :class:`RunLog` sees no gap there, as it does between a dead
+    logger's segment and its successor's.
+
+    Parameters
+    ----------
+    first : path
+        The run's first segment. The logger begins at the first segment not yet
+        written (:func:`~platoon.deploy.run_files.next_segment`): a restarted
+        logger never overwrites its predecessor's.
+    metadata : mapping of str to mapping of str to str
+        Metadata records (the run's config, say), written first in every segment.
+    segment_messages : int
+        Messages per segment (``[deployment] log_segment_messages``).
+
+    Attributes
+    ----------
+    path : Path
+        The segment being written.
+    """
+
+    def __init__(
+        self,
+        first: str | Path,
+        metadata: Mapping[str, Mapping[str, str]],
+        segment_messages: int,
+    ) -> None:
+        self.first = Path(first)
+        self.path = next_segment(first)
+        self._metadata = metadata
+        self._segment_messages = segment_messages
+        self._log = McapLog(self.path, metadata)
+
+    def write(self, record: Record) -> None:
+        """Append one message, to a new segment if this one is full."""
+        if len(self._log) >= self._segment_messages:
+            self._log.close()
+            previous, self.path = self.path, next_segment(self.first)
+            self._log = McapLog(self.path, {**self._metadata, _CONTINUES: {"previous": previous.name}})
+            log.info(
+                "%s is full (%d messages): recording on into %s",
+                previous.name,
+                self._segment_messages,
+                self.path.name,
+            )
+        self._log.write(record)
+
+    def close(self) -> None:
+        """Finish the segment being written."""
+        self._log.close()
+
+
+def _summary_and_metadata(stream: BinaryIO) -> tuple[Summary | None, dict[str, dict[str, str]]]:
+    """An MCAP file's summary (None for a killed writer's torn file) and its metadata records.
+
+    A torn file's metadata are read from its head: the writer puts them there
+    before any message.
+    """
+    reader = make_reader(stream)
+    try:
+        summary = reader.get_summary()
+        if summary is not None:
+            return summary, {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    except _TORN:
+        pass
+    stream.seek(0)
+    metadata = {}
+    try:
+        for record in StreamReader(stream, emit_chunks=True).records:
+            if isinstance(record, Metadata):
+                metadata[record.name] = dict(record.metadata)
+            elif isinstance(record, (Chunk, Message, DataEnd)):
+                break
+    except _TORN:
+        pass  # torn within its head
+    return None, metadata
+
+
 def _record(channel: Channel, message: Message) -> Record:
     return Record(channel.topic, message.log_time, message.data, message.publish_time)
 
@@ -158,6 +258,8 @@ class _Segment:
         Whether it has to be recovered (or, found while read, a finished file was damaged).
     first, last : int or None
         Log times of its first and last message (None until read, or when empty).
+    continues : bool
+        Whether the logger that wrote the segment before it wrote it too (no gap between them).
     """
 
     def __init__(self, path: Path) -> None:
@@ -166,11 +268,9 @@ class _Segment:
         self.last: int | None = None
         self._count: int | None = None  # as the summary says; None: not known without reading
         with open(path, "rb") as stream:
-            try:
-                summary = make_reader(stream).get_summary()
-            except _TORN:
-                summary = None
+            summary, metadata = _summary_and_metadata(stream)
         self.recovered = summary is None
+        self.continues = _CONTINUES in metadata
         if summary is not None and summary.statistics is not None:
             self._count = summary.statistics.message_count
 
@@ -222,12 +322,9 @@ def read_records(path: str | Path) -> tuple[list[Record], bool]:
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
-    """Metadata records of a finished MCAP file (empty for a recovered one)."""
+    """Metadata records of an MCAP file, finished or a killed writer's."""
     with open(path, "rb") as stream:
-        try:
-            return {m.name: dict(m.metadata) for m in make_reader(stream).iter_metadata()}
-        except _TORN:
-            return {}
+        return _summary_and_metadata(stream)[1]
 
 
 @dataclass(frozen=True)
@@ -312,7 +409,9 @@ class RunLog:
             elif not record.topic.startswith(LOGGER_MARKS):
                 routed.append(record.sent_time)
         read = [segment for segment in self._segments if segment.first is not None]
-        restarts = [LogGap(before.last, after.first) for before, after in pairwise(read)]
+        restarts = [
+            LogGap(before.last, after.first) for before, after in pairwise(read) if not after.continues
+        ]
         self._gaps = sorted(restarts + _session_gaps(marks, routed), key=lambda gap: gap.after)
 
     @property
@@ -322,7 +421,7 @@ class RunLog:
 
     @property
     def gaps(self) -> list[LogGap]:
-        """In order, those between segments (a logger restarted) and those of lost sessions
+        """In order, those between a dead logger's segment and its successor's, and those of lost sessions
         (the logger's :func:`session_mark`); known once the log has been read through.
 
         Raises

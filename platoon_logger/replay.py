@@ -35,7 +35,8 @@ class RecordedRun:
 def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -> RecordedRun:
     """Read a run's MCAP; its config comes from the file's metadata, or ``config_path``.
 
-    A file left by a killed logger has no metadata: then ``config_path`` is needed.
+    A killed logger's file holds it too (at its head); ``config_path`` is needed
+    for a file that has none.
 
     Raises
     ------
@@ -48,14 +49,14 @@ def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -
     log = RunLog(path)
     if (first := next(iter(log), None)) is None:
         raise ConfigError(f"{path}: holds no messages")
-    # The first segment a logger finished holds the config (a killed logger's has none).
+    # Every segment holds the config, unless it was torn within its head.
     metadata = next((m for m in map(read_metadata, segments(path)) if "config" in m), {}).get("config", {})
     if config_path is not None:
         config = load_config(config_path)
     elif "toml" in metadata:
         config = parse_config(tomllib.loads(metadata["toml"]), f"{path} (metadata)")
     else:
-        raise ConfigError(f"{path}: the file has no config (a killed logger's?): pass --config")
+        raise ConfigError(f"{path}: the file has no config (torn within its head?): pass --config")
     parts = first.topic.split("/")
     run = metadata.get("run") or (parts[1] if len(parts) > 1 and parts[0] == "platoon" else "")
     if not run:

@@ -111,7 +111,7 @@ class RunTraffic:
     ) -> RunTraffic:
         """Decode ``records`` in order; ``progress(done, total)`` is told as it goes, if given.
 
-        ``gaps`` are the log's gaps (:attr:`RunLog.gaps`: between segments, and of lost sessions).
+        ``gaps`` are the log's gaps (:attr:`RunLog.gaps`: of restarted loggers, and of lost sessions).
         """
         traffic = cls()
         total = len(records) if progress is not None else 0

@@ -13,8 +13,9 @@ import pytest
 from platoon.core.config import parse_config
 from platoon.core.gainbook import write_gain_book
 from platoon.core.survivable import design_network
+from platoon.deploy.run_files import segments
 from platoon.deploy.wire import Keys
-from platoon_logger.mcap_log import read_metadata, read_records
+from platoon_logger.mcap_log import read_metadata, read_run_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.checks import misses_that_explain
@@ -25,15 +26,21 @@ pytestmark = pytest.mark.processes
 
 
 def _traffic(out, run):
-    records, recovered = read_records(out / "traffic.mcap")
-    assert not recovered
+    records, recovered, gaps = read_run_records(out / "traffic.mcap")
+    assert not recovered and gaps == []  # every segment finished, and no gap between them
     return records, RunTraffic.from_records(Keys(run), records)
 
 
 @pytest.fixture(scope="module")
-def lockstep_run(fast_config_path, fast_gain_book, tmp_path_factory):
+def lockstep_run(fast_gain_book, tmp_path_factory):
+    """120 steps of the paper's platoon, its log in segments of 1000 messages (about 20 a step)."""
+    config_path = write_toml(
+        tmp_path_factory.mktemp("config") / "segmented.toml",
+        paper_data(design=FAST_DESIGN, name="fast", deployment={"log_segment_messages": 1000}),
+    )
     out = tmp_path_factory.mktemp("lockstep")
-    run_platoon(fast_config_path, out, "--steps", "120", "--gains", str(fast_gain_book), "--run", "lock")
+    run_platoon(config_path, out, "--steps", "120", "--gains", str(fast_gain_book), "--run", "lock")
+    assert len(segments(out / "traffic.mcap")) >= 2
     return out
 
 

@@ -21,7 +21,7 @@ import pytest
 import zenoh
 
 from platoon.deploy.launcher import LOWEST_FREE_PORT, free_loopback_port
-from platoon.deploy.run_files import segment_path
+from platoon.deploy.run_files import segment_path, segments
 from platoon.deploy.security import credentials_path, write_secrets
 from platoon.deploy.transport import (
     CLIENT_RUNTIME,
@@ -31,7 +31,15 @@ from platoon.deploy.transport import (
     zenoh_config,
 )
 from platoon.deploy.wire import Keys, Measurement
-from platoon_logger.mcap_log import LogGap, McapLog, Record, RunLog, read_records
+from platoon_logger.mcap_log import (
+    LogGap,
+    McapLog,
+    Record,
+    RunLog,
+    RunLogWriter,
+    read_metadata,
+    read_records,
+)
 from tests.conftest import write_toml
 from tests.launch import (
     client_session,
@@ -143,22 +151,57 @@ def test_a_missing_gain_file_and_an_unreachable_router_are_clear_errors(
 
 
 def test_a_killed_writer_leaves_a_recoverable_mcap(tmp_path):
-    """It loses the chunk it had open: at most 20 ms of messages, here 1 ms apart."""
-    path = tmp_path / "killed.mcap"
+    """It loses the chunk it had open: at most 20 ms of messages, here 1 ms apart. Killed in
+    its third segment, whose head still says it continues the second: no gap there."""
+    first = tmp_path / "traffic.mcap"
     script = (
         "import os, signal\n"
-        "from platoon_logger.mcap_log import McapLog, Record\n"
-        f"log = McapLog({str(path)!r}, {{'config': {{'toml': 'x'}}}})\n"
+        "from platoon_logger.mcap_log import Record, RunLogWriter\n"
+        f"log = RunLogWriter({str(first)!r}, {{'config': {{'toml': 'x'}}}}, segment_messages=8000)\n"
         "for i in range(20000):\n"
         "    log.write(Record(f'platoon/r/est/{i % 4 + 1}', i * 1_000_000, bytes(100 + i % 7)))\n"
         "os.kill(os.getpid(), signal.SIGKILL)\n"
     )
     assert _run("-c", script).returncode == -signal.SIGKILL
-    records, recovered = read_records(path)
-    assert recovered
-    assert 20000 - 21 <= len(records) < 20000
-    assert len(RunLog(path)) == len(records)  # no summary to say it: counted by reading
-    assert [r.log_time for r in records] == [i * 1_000_000 for i in range(len(records))]  # a prefix
+    *finished, torn = segments(first)
+    assert len(finished) == 2 and not any(read_records(path)[1] for path in finished)
+    records, recovered = read_records(torn)
+    assert recovered and 4000 - 21 <= len(records) < 4000
+    assert read_metadata(torn)["config"] == {"toml": "x"}  # read from the torn file's head
+    run_log = RunLog(first)
+    logged = list(run_log)
+    assert run_log.recovered and run_log.gaps == [] and len(run_log) == len(logged)
+    assert [r.log_time for r in logged] == [i * 1_000_000 for i in range(len(logged))]  # a prefix
+
+
+def test_a_long_run_is_logged_in_segments_read_back_as_one(tmp_path):
+    """One file for a whole run grew its logger all run (the MCAP writer's index): a logger
+    begins a new segment every so many messages, which a reader must not take for a restart."""
+    first = tmp_path / "traffic.mcap"
+
+    def logged(start: int, count: int) -> list[Record]:
+        """``count`` records 1 ms apart from ``start`` ms; publish time as read back."""
+        times = [(start + i) * 1_000_000 for i in range(count)]
+        return [Record(f"platoon/r/est/{t % 4 + 1}", t, bytes(t % 7), t) for t in times]
+
+    def log_by_one_logger(records: list[Record]) -> None:
+        log = RunLogWriter(first, {"config": {"toml": "x"}}, segment_messages=1_000)
+        for record in records:
+            log.write(record)
+        log.close()
+
+    written = logged(0, 3_500)
+    log_by_one_logger(written)
+    assert [path.name for path in segments(first)] == [f"traffic{s}.mcap" for s in ("", "-2", "-3", "-4")]
+    assert all(read_metadata(path)["config"] == {"toml": "x"} for path in segments(first))
+    run_log = RunLog(first)
+    assert list(run_log) == written and run_log.gaps == [] and len(run_log) == 3_500
+    restarted = logged(8_500, 1_500)  # a second logger, 5 s after the first stopped
+    log_by_one_logger(restarted)
+    assert len(segments(first)) == 6
+    run_log = RunLog(first)
+    assert list(run_log) == written + restarted
+    assert run_log.gaps == [LogGap(3_499_000_000, 8_500_000_000)]  # between the loggers only
 
 
 def test_a_recording_writer_killed_midway_leaves_no_torn_recording(fast_config_path, tmp_path):

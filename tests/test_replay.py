@@ -25,7 +25,7 @@ from platoon.deploy.security import credentials_path, write_secrets
 from platoon.deploy.wire import Keys
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.hosts import HOSTS_TOPIC
-from platoon_logger.mcap_log import Record, read_records, session_mark
+from platoon_logger.mcap_log import McapLog, Record, read_records, session_mark
 from platoon_logger.replay import republish
 from platoon_logger.viewer import grpc_url
 from tests.launch import assert_rrd_verifies, client_session, loopback_router, rrd_entities, run_platoon
@@ -323,7 +323,7 @@ def test_replay_rerun_mistakes_get_a_clear_error_before_decoding(recorded, tmp_p
 
 
 @pytest.mark.parametrize("kept", [0.3, 0.55, 0.7, 0.85, 0.97])
-def test_a_killed_loggers_mcap_replays_with_the_config_given(kept, recorded, fast_config_path, tmp_path):
+def test_a_killed_loggers_mcap_replays_with_its_own_config(kept, recorded, tmp_path):
     torn = tmp_path / "torn.mcap"
     data = recorded.read_bytes()
     torn.write_bytes(
@@ -331,11 +331,21 @@ def test_a_killed_loggers_mcap_replays_with_the_config_given(kept, recorded, fas
     )  # what a SIGKILL mid-run leaves: no summary, a torn record
     records, recovered = read_records(torn)
     assert recovered and (kept - 0.25) * len(read_records(recorded)[0]) < len(records)
-    done = _cli("replay", str(torn), "--save", str(tmp_path / "x.rrd"))
-    assert done.returncode == 2 and "pass --config" in done.stderr and "Traceback" not in done.stderr
-    done = _cli("replay", str(torn), "--save", str(tmp_path / "x.rrd"), "--config", str(fast_config_path))
+    done = _cli("replay", str(torn), "--save", str(tmp_path / "x.rrd"))  # the config at the file's head
     assert done.returncode == 0, done.stderr
     assert f"recovered {len(records)} messages" in done.stderr
+
+
+def test_a_log_without_its_config_replays_with_the_config_given(recorded, fast_config_path, tmp_path):
+    bare = tmp_path / "bare.mcap"
+    log = McapLog(bare, {})  # a file torn within its head would have no config either
+    for record in read_records(recorded)[0]:
+        log.write(record)
+    log.close()
+    done = _cli("replay", str(bare), "--save", str(tmp_path / "x.rrd"))
+    assert done.returncode == 2 and "pass --config" in done.stderr and "Traceback" not in done.stderr
+    done = _cli("replay", str(bare), "--save", str(tmp_path / "x.rrd"), "--config", str(fast_config_path))
+    assert done.returncode == 0, done.stderr
 
 
 def test_foxglove_export_validates_every_message_against_its_schema(recorded, tmp_path):

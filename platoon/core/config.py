@@ -242,6 +242,7 @@ class DeploymentSettings:
     step_timeout: float
     deadline: float
     startup_timeout: float
+    log_segment_messages: int
 
 
 @dataclass(frozen=True)
@@ -580,6 +581,17 @@ SCHEMA: dict[str, dict[str, Key]] = {
             _positive,
             "must be > 0",
             doc="how long a process waits for the router and the others at start [s]",
+        ),
+        # The MCAP writer keeps an entry for every channel of every chunk until it finishes a
+        # file: about one entry, 70 bytes, a message. One file for a whole run grew the logger
+        # by 5.6 MB a minute at 32 vehicles; a segment of 500,000 messages holds some 35 MB of
+        # it, and is 6.5 minutes at 32 vehicles, half an hour of the paper's platoon in real time.
+        "log_segment_messages": Key(
+            int,
+            500_000,
+            lambda v: v >= 1000,
+            "must be >= 1000",
+            doc="messages the logger writes into one MCAP file before it begins the next segment",
         ),
     },
     "faults": {
