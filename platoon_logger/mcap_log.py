@@ -58,9 +58,9 @@ __all__ = [
     "session_mark",
 ]
 
-MESSAGE_ENCODING = "msgpack"
 log = logging.getLogger("platoon")
 
+MESSAGE_ENCODING = "msgpack"
 #: Prefix of the MCAP channels of the logger's own marks: outside the run's key space, which is
 #: all the logger records from the bus, so no message on the bus can forge one.
 LOGGER_MARKS = "logger:"
