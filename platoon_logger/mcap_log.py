@@ -219,12 +219,12 @@ def _summary_and_metadata(stream: BinaryIO) -> tuple[Summary | None, dict[str, d
     A torn file's metadata are read from its head: the writer puts them there
     before any message.
     """
-    reader = make_reader(stream)
     try:
+        reader = make_reader(stream)
         summary = reader.get_summary()
         if summary is not None:
             return summary, {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-    except _TORN:
+    except (*_TORN, OSError):  # OSError: shorter than a footer, the reader seeks before its start
         pass
     stream.seek(0)
     metadata = {}

@@ -174,6 +174,22 @@ def test_a_killed_writer_leaves_a_recoverable_mcap(tmp_path):
     assert [r.log_time for r in logged] == [i * 1_000_000 for i in range(len(logged))]  # a prefix
 
 
+@pytest.mark.parametrize("size", [0, 30])
+def test_a_segment_killed_before_its_first_chunk_is_read_as_an_empty_one(size, tmp_path):
+    """A logger killed within its first 20 ms can leave its segment's head unwritten (still in
+    its file's buffer) or torn: a segment with nothing in it, not a crash of every reader."""
+    first = tmp_path / "traffic.mcap"
+    log = McapLog(first, {"config": {"toml": "x"}})
+    written = [Record("platoon/r/plant/truth", i, b"\x80", i) for i in range(10)]
+    for record in written:
+        log.write(record)
+    log.close()
+    segment_path(first, 2).write_bytes(first.read_bytes()[:size])
+    run_log = RunLog(first)
+    assert list(run_log) == written and len(run_log) == 10 and run_log.recovered and run_log.gaps == []
+    assert read_metadata(segment_path(first, 2)) == {}
+
+
 def test_a_long_run_is_logged_in_segments_read_back_as_one(tmp_path):
     """One file for a whole run grew its logger all run (the MCAP writer's index): a logger
     begins a new segment every so many messages, which a reader must not take for a restart."""

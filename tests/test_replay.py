@@ -336,6 +336,16 @@ def test_a_killed_loggers_mcap_replays_with_its_own_config(kept, recorded, tmp_p
     assert f"recovered {len(records)} messages" in done.stderr
 
 
+@pytest.mark.parametrize("size", [0, 30])
+def test_a_log_killed_before_its_first_chunk_is_a_clear_error(size, recorded, tmp_path):
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(recorded.read_bytes()[:size])
+    for command in (["replay", str(empty), "--save", str(tmp_path / "x.rrd")], ["report", str(empty)]):
+        done = _cli(*command)
+        assert done.returncode == 2 and "holds no messages" in done.stderr, done.stderr
+        assert "Traceback" not in done.stderr
+
+
 def test_a_log_without_its_config_replays_with_the_config_given(recorded, fast_config_path, tmp_path):
     bare = tmp_path / "bare.mcap"
     log = McapLog(bare, {})  # a file torn within its head would have no config either
