@@ -25,7 +25,10 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
   memory per vehicle process, the logger's resident memory at the last step (it keeps none of
   the messages it writes), start-up (from ``platoon up`` to the first measurement in the log),
   messages the logger lost (every key's count against what the run sent) and the gaps
-  it marked itself (``gaps``: its router closed its session, or it was restarted).
+  it marked itself (``gaps``: its router closed its session, or it was restarted); and the
+  run's **end**: the seconds from its last estimate until ``platoon up`` returns, and the peak
+  resident memory of the logger (its Rerun recording) and of ``platoon up`` (its summary and
+  plot), each of which reads the whole log back.
 - **a kill** in real time: ``--kill-steps`` at 10 Hz with vehicle 1's process SIGKILLed half way
   (as ``configs/scenarios/kill-7.toml`` does to a 32-vehicle platoon): the worst latency of the
   ten steps after it, how many of them missed the deadline, the switches (one a survivor is
@@ -145,11 +148,12 @@ def accuracy(config: Config, gains: Path, ccl_limit: int, ccl_timeout: float) ->
 
 
 class ProcessSampler(threading.Thread):
-    """Samples the CPU time and memory of a run's processes (``processes.json``) every 0.2 s."""
+    """Samples the CPU time and memory of a run's processes (``processes.json``) every 0.2 s,
+    and the peak memory of the launcher (``platoon up``, process ``launcher``)."""
 
-    def __init__(self, out: Path) -> None:
+    def __init__(self, out: Path, launcher: int) -> None:
         super().__init__(daemon=True)
-        self.out, self.done = out, threading.Event()
+        self.out, self.launcher, self.done = out, launcher, threading.Event()
         # (ns since the epoch, role -> CPU s, role -> resident kB)
         self.samples: list[tuple[int, dict[str, float], dict[str, int]]] = []
         self.peak_kb: dict[str, int] = {}
@@ -157,6 +161,7 @@ class ProcessSampler(threading.Thread):
     def run(self) -> None:
         listing = self.out / "processes.json"
         while not self.done.wait(0.2):
+            self._note_peak("launcher", self.launcher)
             try:
                 pids = json.loads(listing.read_text())
             except (OSError, ValueError):  # not written yet, or being written
@@ -175,6 +180,15 @@ class ProcessSampler(threading.Thread):
                     elif line.startswith("VmRSS"):
                         resident[role] = int(line.split()[1])
             self.samples.append((time.time_ns(), cpu, resident))
+
+    def _note_peak(self, role: str, pid: int) -> None:
+        try:
+            status = Path(f"/proc/{pid}/status").read_text()
+        except OSError:  # it has ended
+            return
+        for line in status.splitlines():
+            if line.startswith("VmHWM"):
+                self.peak_kb[role] = max(self.peak_kb.get(role, 0), int(line.split()[1]))
 
     def cpu_between(self, start_ns: int, end_ns: int) -> dict[str, float]:
         """CPU seconds each role used between two instants (the nearest samples inside them)."""
@@ -202,16 +216,20 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: 
             {"event": [{"step": kill_at, "action": "kill", "vehicle": KILLED}]},
         )
         command += ["--scenario", str(scenario)]
-    sampler = ProcessSampler(out)
     if (out / "processes.json").exists():
         (out / "processes.json").unlink()  # the last run's
     launched = time.time_ns()
-    sampler.start()
-    try:
-        subprocess.run(command, check=True, capture_output=True, cwd=REPO)
-    finally:
-        sampler.done.set()
-        sampler.join()
+    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO) as up:
+        sampler = ProcessSampler(out, up.pid)
+        sampler.start()
+        try:
+            stdout, stderr = up.communicate()
+        finally:
+            sampler.done.set()
+            sampler.join()
+    returned = time.time_ns()
+    if up.returncode != 0:
+        raise subprocess.CalledProcessError(up.returncode, command, stdout, stderr)
     first_measurement, last_estimate, own = step_times(out / "traffic.mcap")
     done = sorted(k for k in last_estimate if k in first_measurement)
     latency = sorted((last_estimate[k] - first_measurement[k]) / 1e6 for k in done)
@@ -242,6 +260,9 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: 
         "startup_s": (first_measurement[done[0]] - launched) / 1e9,
         "logger_lost": lost,
         "logger_gaps": summary["logger_gaps"],  # where the logger knows it lost them
+        "end_s": (returned - end_ns) / 1e9,
+        "logger_peak_mb": sampler.peak_kb["logger"] / 1024,
+        "launcher_peak_mb": sampler.peak_kb["launcher"] / 1024,
     }
     if kill_at is None:
         return row
@@ -294,7 +315,7 @@ def _print(rows: list[dict]) -> None:
         f"{'lock/s':>6} {'RT us':>5} {'trips':>5} | "
         f"{'missed':>6} {'p50':>6} {'p99':>6} {'own50':>6} {'own99':>6} {'start':>5} {'lost':>4} {'gaps':>4} "
         "| CPU ms/step: vehicle plant router logger all | MB: vehicle logger "
-        "| kill: worst late switches down"
+        "| end: s logger-MB up-MB | kill: worst late switches down"
     )
     for row in rows:
         book, acc, lock, real, kill = (
@@ -317,6 +338,7 @@ def _print(rows: list[dict]) -> None:
             f"{cpu['vehicle']:7.2f} {cpu.get('plant', 0):5.2f} "
             f"{cpu.get('router', 0):6.2f} {cpu.get('logger', 0):6.2f} {cpu['all']:5.1f} | "
             f"{real['vehicle_peak_mb']:5.0f} {real['logger_mb_at_end']:5.0f} | "
+            f"{real['end_s']:4.0f} {real['logger_peak_mb']:9.0f} {real['launcher_peak_mb']:5.0f} | "
             f"{kill['worst_ms_after']:5.0f} {kill['late_steps_after']:4d} "
             f"{kill['switches']:8d} {kill['links_down']:4d}"
         )
