@@ -585,7 +585,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         # The MCAP writer keeps an entry for every channel of every chunk until it finishes a
         # file: about one entry, 70 bytes, a message. One file for a whole run grew the logger
         # by 5.6 MB a minute at 32 vehicles; a segment of 500,000 messages holds some 35 MB of
-        # it, and is 6.5 minutes at 32 vehicles, half an hour of the paper's platoon in real time.
+        # it, and is 6.5 minutes at 32 vehicles, 46 minutes of the paper's platoon in real time
+        # (18 messages a step).
         "log_segment_messages": Key(
             int,
             500_000,
