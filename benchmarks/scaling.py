@@ -170,25 +170,26 @@ class ProcessSampler(threading.Thread):
             for role, pid in pids.items():
                 try:
                     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-                    status = Path(f"/proc/{pid}/status").read_text()
                 except OSError:  # it has ended
                     continue
                 cpu[role] = (int(fields[11]) + int(fields[12])) / _TICK  # utime + stime
-                for line in status.splitlines():  # a process that has just ended has no memory left
-                    if line.startswith("VmHWM"):
-                        self.peak_kb[role] = max(self.peak_kb.get(role, 0), int(line.split()[1]))
-                    elif line.startswith("VmRSS"):
-                        resident[role] = int(line.split()[1])
+                if (rss := self._note_peak(role, pid)) is not None:
+                    resident[role] = rss
             self.samples.append((time.time_ns(), cpu, resident))
 
-    def _note_peak(self, role: str, pid: int) -> None:
+    def _note_peak(self, role: str, pid: int) -> int | None:
+        """Note ``role``'s peak resident memory so far; its resident memory now [kB], if any."""
         try:
             status = Path(f"/proc/{pid}/status").read_text()
         except OSError:  # it has ended
-            return
-        for line in status.splitlines():
+            return None
+        resident = None
+        for line in status.splitlines():  # a process that has just ended has no memory left
             if line.startswith("VmHWM"):
                 self.peak_kb[role] = max(self.peak_kb.get(role, 0), int(line.split()[1]))
+            elif line.startswith("VmRSS"):
+                resident = int(line.split()[1])
+        return resident
 
     def cpu_between(self, start_ns: int, end_ns: int) -> dict[str, float]:
         """CPU seconds each role used between two instants (the nearest samples inside them)."""

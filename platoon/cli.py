@@ -78,7 +78,7 @@ from platoon.deploy.transport import (
 )
 from platoon.deploy.wire import FAULT_ACTIONS, MAX_DELAY_MS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
-from platoon_logger.mcap_log import GAP_CAUSES, RunLog, read_metadata
+from platoon_logger.mcap_log import GAP_CAUSES, RunLog
 from platoon_logger.replay import RecordedRun, open_recorded_run, republish
 from platoon_logger.traffic import RunTraffic
 
@@ -621,7 +621,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
     recorded = open_recorded_run(mcap, args.config)
     _say_if_recovered(mcap, recorded.log)
     rhos = design_rhos(mcap.parent) if (mcap.parent / DESIGN_FILE).is_file() else {}
-    pace = read_metadata(mcap).get("config", {}).get("pace", "unknown")
+    pace = recorded.log.metadata.get("config", {}).get("pace", "unknown")
     out = args.out or mcap.parent / "report"
     path = write_report(
         out,

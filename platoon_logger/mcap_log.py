@@ -258,8 +258,8 @@ class _Segment:
         Whether it has to be recovered (or, found while read, a finished file was damaged).
     first, last : int or None
         Log times of its first and last message (None until read, or when empty).
-    continues : bool
-        Whether the logger that wrote the segment before it wrote it too (no gap between them).
+    metadata : dict of str to dict of str to str
+        Its metadata records.
     """
 
     def __init__(self, path: Path) -> None:
@@ -268,11 +268,15 @@ class _Segment:
         self.last: int | None = None
         self._count: int | None = None  # as the summary says; None: not known without reading
         with open(path, "rb") as stream:
-            summary, metadata = _summary_and_metadata(stream)
+            summary, self.metadata = _summary_and_metadata(stream)
         self.recovered = summary is None
-        self.continues = _CONTINUES in metadata
         if summary is not None and summary.statistics is not None:
             self._count = summary.statistics.message_count
+
+    @property
+    def continues(self) -> bool:
+        """Whether the logger that wrote the segment before it wrote it too (no gap between them)."""
+        return _CONTINUES in self.metadata
 
     def __len__(self) -> int:
         if self._count is None:
@@ -413,6 +417,12 @@ class RunLog:
             LogGap(before.last, after.first) for before, after in pairwise(read) if not after.continues
         ]
         self._gaps = sorted(restarts + _session_gaps(marks, routed), key=lambda gap: gap.after)
+
+    @property
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """The metadata of the first segment that holds the run's config (every segment does,
+        unless it was torn within its head); empty if none does."""
+        return next((segment.metadata for segment in self._segments if "config" in segment.metadata), {})
 
     @property
     def recovered(self) -> bool:

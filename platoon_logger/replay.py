@@ -15,10 +15,9 @@ from pathlib import Path
 import zenoh
 
 from platoon.core.config import Config, ConfigError, load_config, parse_config
-from platoon.deploy.run_files import segments
 from platoon.deploy.transport import confirm_recorded
 from platoon.deploy.wire import ENCODING, Keys
-from platoon_logger.mcap_log import LOGGER_MARKS, Record, RunLog, read_metadata
+from platoon_logger.mcap_log import LOGGER_MARKS, Record, RunLog
 
 __all__ = ["RecordedRun", "open_recorded_run", "republish"]
 
@@ -49,8 +48,7 @@ def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -
     log = RunLog(path)
     if (first := next(iter(log), None)) is None:
         raise ConfigError(f"{path}: holds no messages")
-    # Every segment holds the config, unless it was torn within its head.
-    metadata = next((m for m in map(read_metadata, segments(path)) if "config" in m), {}).get("config", {})
+    metadata = log.metadata.get("config", {})  # read with each segment's summary, not again
     if config_path is not None:
         config = load_config(config_path)
     elif "toml" in metadata:
