@@ -356,7 +356,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         _say(f"platoon: error: the logger wrote no {mcap}; see {out / 'logs' / 'logger.log'}")
         return 1
     log = RunLog(mcap)
-    traffic = RunTraffic.from_log(Keys(plan.run), log)
+    traffic = RunTraffic.from_log(Keys(plan.run), config.network.vehicles, log)
     recovered = log.recovered
     _say_if_recovered(mcap, log)
     for gap in traffic.logger_gaps:
@@ -583,7 +583,9 @@ def _replay_into_rerun(args: argparse.Namespace, recorded: RecordedRun) -> int:
     from platoon_logger.rerun_view import stream_recording, write_recording
     from platoon_logger.viewer import spawn_viewer
 
-    traffic = RunTraffic.from_log(Keys(recorded.run), recorded.log, _progress("decoding", args, "msg"))
+    traffic = RunTraffic.from_log(
+        Keys(recorded.run), recorded.config.network.vehicles, recorded.log, _progress("decoding", args, "msg")
+    )
     if args.save:
         write_recording(args.save, recorded.run, recorded.config, traffic)
         print(f"wrote {args.save}")

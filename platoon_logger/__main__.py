@@ -166,7 +166,7 @@ def main(
 
         # Read back from the log, not kept from the run (at 1 KB a message, a 32-vehicle run's
         # logger grew by 87 MB a minute), a message at a time. It covers every segment so far.
-        write_recording(rrd, run, config, RunTraffic.from_log(keys, RunLog(mcap)))
+        write_recording(rrd, run, config, RunTraffic.from_log(keys, config.network.vehicles, RunLog(mcap)))
     return 0
 
 

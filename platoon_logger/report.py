@@ -62,17 +62,15 @@ def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
     steps = min([traffic.steps] + [max(traffic.measurements.get(v, {0: 0})) for v in vehicles])
     states = state_indices(vehicles)
     truth = np.full((1, steps + 1, 3 * n), np.nan)
-    estimates = np.full((1, steps + 1, n, 3 * n), np.nan)
     kalman = np.full((1, steps + 1, 3 * n), np.nan)
     for k in range(steps + 1):
         if k in traffic.truth:  # not in a gap of the log (a logger restarted)
             truth[0, k] = traffic.truth[k][states]
     prior = planned_formation(config)[states]
+    # The traffic's own array, not a copy: after a failure an estimate covers fewer vehicles, and
+    # the rest of its row is NaN.
+    estimates = traffic.estimates.array(steps)[None]
     estimates[0, 0, :] = prior
-    for slot, vehicle in enumerate(vehicles):
-        for k, (estimated, xhat) in traffic.estimates.get(vehicle, {}).items():
-            if k <= steps:  # after a failure an estimate covers fewer vehicles: the rest stays NaN
-                estimates[0, k, slot, state_indices(estimated)] = xhat
     filter_ = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
     kalman[0, 0] = prior
     for k in range(1, steps + 1):
@@ -121,10 +119,19 @@ def phase_summary(
     window = slice(phase.first + settle, phase.last + 1)
     slots = [result.vehicles.index(v) for v in phase.vehicles]
     truth = result.truth[0, window][:, states]
-    squared = (result.estimates[0, window][:, slots][:, :, states] - truth[:, None, :]) ** 2
     with warnings.catch_warnings():  # a vehicle that published nothing in the window: NaN
         warnings.simplefilter("ignore", RuntimeWarning)
-        mse = mse_by_state(np.nanmean(squared, axis=0), len(phase.vehicles))
+        # A vehicle at a time, as SimulationResult.mse: the squared errors of all of them at once,
+        # and nanmean's copies of them, were three arrays the size of the run's estimates.
+        mse = np.stack(
+            [
+                mse_by_state(
+                    np.nanmean((result.estimates[0, window, slot][:, states] - truth) ** 2, axis=0),
+                    len(phase.vehicles),
+                )
+                for slot in slots
+            ]
+        )
     kalman = mse_by_state(
         ((result.kalman[0, window][:, states] - truth) ** 2).mean(axis=0), len(phase.vehicles)
     )
@@ -414,7 +421,7 @@ def write_report(
 
     ``rhos`` are the gain book's, by scenario id (empty: not known).
     """
-    traffic = RunTraffic.from_log(keys, log, progress)
+    traffic = RunTraffic.from_log(keys, config.network.vehicles, log, progress)
     recovered = log.recovered
     summary, result = write_run_outputs(out, keys, config, traffic, rhos, pace, recovered)
     entry = summary["scenarios"][0]

@@ -28,6 +28,7 @@ from platoon.core.config import Config
 from platoon.core.errors import PlatoonError
 from platoon.core.graph import Network, surviving_network
 from platoon.core.model import state_indices
+from platoon_logger.estimates import EstimateStore
 from platoon_logger.mcap_log import GAP_CAUSES
 from platoon_logger.traffic import RunTraffic
 
@@ -127,9 +128,7 @@ def _columns(steps: np.ndarray, T: float) -> list:
 
 
 def vehicle_series(
-    vehicle: int,
-    estimates: Mapping[int, tuple[tuple[int, ...], np.ndarray]],
-    truth: Mapping[int, np.ndarray],
+    vehicle: int, estimates: EstimateStore, truth: Mapping[int, np.ndarray]
 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """The time series of vehicle ``vehicle``'s estimates, as ``entity -> (steps, values)``.
 
@@ -142,21 +141,22 @@ def vehicle_series(
     Parameters
     ----------
     vehicle : int
-    estimates : mapping of step -> (vehicles, (3 len(vehicles),) array)
-        Its estimates (``RunTraffic.estimates[vehicle]``). After a failure an
+    estimates : EstimateStore
+        Every vehicle's estimates (``RunTraffic.estimates``). After a failure an
         estimate covers fewer vehicles: the steps of each set are computed together.
     truth : mapping of step -> (3n,) array
         The true state of the whole configured platoon.
     """
-    by_vehicles: dict[tuple[int, ...], list[int]] = defaultdict(list)
-    for k in sorted(estimates):
-        if k in truth:
-            by_vehicles[estimates[k][0]].append(k)
+    steps, sets, rows = estimates.track(vehicle)
+    known = np.array([k in truth for k in steps.tolist()], dtype=bool)
+    steps, sets, rows = steps[known], sets[known], rows[known]
+    x_all = np.array([truth[k] for k in steps.tolist()]).reshape(len(steps), rows.shape[1])
     parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
-    for vehicles, steps in by_vehicles.items():
-        k = np.array(steps)
-        xhat = np.array([estimates[step][1] for step in steps])  # (steps, 3 len(vehicles))
-        x = np.array([truth[step] for step in steps])[:, state_indices(vehicles)]
+    for index in np.unique(sets).tolist():
+        vehicles, chosen = estimates.vehicle_sets[index], sets == index
+        k = steps[chosen]
+        states = state_indices(vehicles)
+        xhat, x = rows[chosen][:, states], x_all[chosen][:, states]  # (steps, 3 len(vehicles))
         for slot, other in enumerate(vehicles):
             p_hat, p = xhat[:, 3 * slot], x[:, 3 * slot]
             parts[f"vehicle/{vehicle}/position/{other}/estimate"].append((k, p_hat))
@@ -167,9 +167,9 @@ def vehicle_series(
         )
     series = {}
     for entity, pieces in parts.items():
-        steps, values = (np.concatenate(column) for column in zip(*pieces, strict=True))
-        order = np.argsort(steps, kind="stable")  # a set of vehicles may come back (a heal)
-        series[entity] = (steps[order], values[order])
+        steps_, values = (np.concatenate(column) for column in zip(*pieces, strict=True))
+        order = np.argsort(steps_, kind="stable")  # a set of vehicles may come back (a heal)
+        series[entity] = (steps_[order], values[order])
     return series
 
 
@@ -230,8 +230,8 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
     network = config.network
     _log_network(recording, network, frozenset(), frozenset(), step=0, T=T)
     last_step = 0
-    for vehicle, by_step in sorted(traffic.estimates.items()):
-        series = vehicle_series(vehicle, by_step, traffic.truth)
+    for vehicle in traffic.estimates:
+        series = vehicle_series(vehicle, traffic.estimates, traffic.truth)
         switches = sorted({e.k for e in traffic.events if e.vehicle == vehicle and e.is_switch})
         mse_steps, mse_values = series.get(f"mse/vehicle/{vehicle}", (np.array([], int), np.array([])))
         mse = dict(zip(mse_steps.tolist(), mse_values.tolist(), strict=True))
@@ -256,6 +256,7 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
             recording.send_columns(
                 entity, indexes=_columns(steps, T), columns=rr.Scalars.columns(scalars=values)
             )
+        recording.flush()
     for event in traffic.events:
         last_step = max(last_step, event.k)
         if event.is_switch:

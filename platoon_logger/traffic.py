@@ -29,6 +29,7 @@ from platoon.deploy.wire import (
     decode,
     parse_key,
 )
+from platoon_logger.estimates import EstimateStore
 from platoon_logger.hosts import HOSTS_TOPIC, HostMark, decode_mark
 from platoon_logger.mcap_log import LOGGER_MARKS, LogGap, Record, RunLog
 
@@ -41,17 +42,22 @@ class RunTraffic:
 
     Attributes
     ----------
+    vehicles : tuple of int
+        The configured platoon (``config.network.vehicles``).
     truth : dict k -> (3n,) array
         True platoon state per step (all configured vehicles).
     measurements : dict vehicle -> dict k -> float
         Every position measurement the plant published.
-    estimates : dict vehicle -> dict k -> (vehicles, (N,) array)
-        Every estimate each vehicle published (NaN for the vehicles it said it
-        only placed in formation, a step or two after a partition healed).
+    estimates : EstimateStore
+        Every estimate each vehicle published, ``estimates[vehicle][k] ->
+        (vehicles, (N,) array)`` (NaN for the vehicles it said it only placed
+        in formation, a step or two after a partition healed).
     topics : Counter
         Messages per key expression.
     rejected : Counter
-        Messages that failed to decode, by key expression.
+        Messages that failed to decode, or that name vehicles outside the
+        platoon (a true state of other vehicles, an estimate by or of one that
+        is not in it), by key expression.
     stats : dict role -> counts
         The counters each process published at its end.
     links : Counter
@@ -81,11 +87,10 @@ class RunTraffic:
         rule does not move it.
     """
 
+    vehicles: tuple[int, ...]
     truth: dict[int, np.ndarray] = field(default_factory=dict)
     measurements: dict[int, dict[int, float]] = field(default_factory=lambda: defaultdict(dict))
-    estimates: dict[int, dict[int, tuple[tuple[int, ...], np.ndarray]]] = field(
-        default_factory=lambda: defaultdict(dict)
-    )
+    estimates: EstimateStore = field(init=False)
     topics: Counter = field(default_factory=Counter)
     rejected: Counter = field(default_factory=Counter)
     stats: dict[str, dict[str, int]] = field(default_factory=dict)
@@ -99,21 +104,25 @@ class RunTraffic:
     hosts: list[HostMark] = field(default_factory=list)
     _plant_finished: bool = field(default=False, repr=False)
     _truth_records: list[tuple[Record, int]] = field(default_factory=list, repr=False)  # payloads dropped
-    _vehicle_sets: dict[tuple[int, ...], tuple[int, ...]] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        self.estimates = EstimateStore(self.vehicles)
 
     @classmethod
     def from_records(
         cls,
         keys: Keys,
+        vehicles: tuple[int, ...],
         records: Collection[Record],
         progress: Callable[[int, int], None] | None = None,
         gaps: Sequence[LogGap] = (),
     ) -> RunTraffic:
-        """Decode ``records`` in order; ``progress(done, total)`` is told as it goes, if given.
+        """Decode the ``records`` of the platoon of ``vehicles`` in order; ``progress(done, total)`` is
+        told as it goes, if given.
 
         ``gaps`` are the log's gaps (:attr:`RunLog.gaps`: of restarted loggers, and of lost sessions).
         """
-        traffic = cls()
+        traffic = cls(vehicles)
         total = len(records) if progress is not None else 0
         for index, record in enumerate(records):
             traffic.add(keys, record)
@@ -124,14 +133,18 @@ class RunTraffic:
 
     @classmethod
     def from_log(
-        cls, keys: Keys, log: RunLog, progress: Callable[[int, int], None] | None = None
+        cls,
+        keys: Keys,
+        vehicles: tuple[int, ...],
+        log: RunLog,
+        progress: Callable[[int, int], None] | None = None,
     ) -> RunTraffic:
         """Decode a run's whole log a message at a time, as :meth:`from_records`.
 
         Nothing but the decoded traffic is kept: the records of a 10-minute
         32-vehicle run would be some 700 MB.
         """
-        traffic = cls.from_records(keys, log, progress)
+        traffic = cls.from_records(keys, vehicles, log, progress)
         traffic._place_gaps(log.gaps)
         return traffic
 
@@ -167,9 +180,13 @@ class RunTraffic:
         except WireError:
             self.rejected[record.topic] += 1
             return None
+        if not self._in_platoon(message):
+            self.rejected[record.topic] += 1
+            return None
         match message:
             case Truth(k=k, x=x):
                 self.truth[k] = x
+                self.estimates.saw_step(k)
                 self.truth_routed.setdefault(k, record.sent_time)
                 self._truth_records.append((replace(record, data=b""), k))
             case Measurement(k=k, y=y):
@@ -180,8 +197,7 @@ class RunTraffic:
                     xhat = xhat.copy()
                     for v in placed:
                         xhat[3 * vehicles.index(v) : 3 * vehicles.index(v) + 3] = np.nan
-                # One tuple per set of vehicles, not per message: 312 bytes a 32-vehicle estimate.
-                self.estimates[vehicle][k] = (self._vehicle_sets.setdefault(vehicles, vehicles), xhat)
+                self.estimates.put(vehicle, k, vehicles, xhat)
             case LinkMessage():
                 self.links[record.topic] += 1
             case LinkGap():
@@ -194,6 +210,15 @@ class RunTraffic:
             case Topology():
                 self.events.append(message)
         return message
+
+    def _in_platoon(self, message: Message) -> bool:
+        """Whether ``message`` names only vehicles of the platoon (a true state: every one of them)."""
+        match message:
+            case Truth(vehicles=vehicles):
+                return vehicles == self.vehicles
+            case Estimate(vehicle=vehicle, vehicles=vehicles):
+                return self.estimates.covers((vehicle, *vehicles))
+        return True
 
     @property
     def steps(self) -> int:

@@ -7,10 +7,19 @@ from collections import Counter
 
 import numpy as np
 
+from platoon.core.config import load_config
 from platoon.core.gainbook import load_vehicle_gains
 from platoon.core.observer import observer_step
 from platoon.core.plant import planned_formation
 from platoon.deploy.wire import Keys
+from platoon_logger.traffic import RunTraffic
+
+
+def recorded_traffic(out, keys, records, gaps=()) -> RunTraffic:
+    """The decoded ``records`` of the run in ``out``, for the platoon of the config it ran."""
+    return RunTraffic.from_records(
+        keys, load_config(out / "config.toml").network.vehicles, records, gaps=gaps
+    )
 
 
 def misses_that_explain(config, gains, traffic, vehicle, steps) -> int:

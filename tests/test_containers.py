@@ -113,7 +113,7 @@ def test_compose_runs_the_paper_platoon_and_a_killed_or_stopped_container_is_a_n
         _compose_local(environment, "down", "--volumes", timeout=300)
     out = project / "runs" / "paper" / "compose"
     records, _, _ = read_run_records(out / "traffic.mcap")
-    traffic = RunTraffic.from_records(keys, records)
+    traffic = RunTraffic.from_records(keys, (1, 2, 3, 4), records)  # the paper's platoon
     kill_at = EVENTS[0][0]
     for vehicle in (1, 2, 3, 4):  # everyone estimated until the kill
         assert all(k in traffic.estimates[vehicle] for k in range(1, kill_at)), vehicle

@@ -17,8 +17,7 @@ from platoon.deploy.run_files import segments
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_metadata, read_run_records
 from platoon_logger.report import traffic_result
-from platoon_logger.traffic import RunTraffic
-from tests.checks import misses_that_explain
+from tests.checks import misses_that_explain, recorded_traffic
 from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
 from tests.launch import assert_rrd_verifies, platoon_up, run_platoon
 
@@ -28,7 +27,7 @@ pytestmark = pytest.mark.processes
 def _traffic(out, run):
     records, recovered, gaps = read_run_records(out / "traffic.mcap")
     assert not recovered and gaps == []  # every segment finished, and no gap between them
-    return records, RunTraffic.from_records(Keys(run), records)
+    return records, recorded_traffic(out, Keys(run), records)
 
 
 @pytest.fixture(scope="module")

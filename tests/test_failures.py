@@ -34,7 +34,7 @@ from platoon.deploy.transport import LivelinessWatch
 from platoon.deploy.wire import Fault, Keys, LinkMessage, Measurement, Stop, decode, encode
 from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
-from platoon_logger.traffic import RunTraffic
+from tests.checks import recorded_traffic
 from tests.conftest import REPO, paper_data, simulated_reference, write_toml
 from tests.launch import (
     client_session,
@@ -59,7 +59,7 @@ def _run(config_path, gains, out, steps, *arguments):
     records, recovered = read_records(out / "traffic.mcap")
     assert not recovered
     summary = json.loads((out / "summary.json").read_text())
-    return RunTraffic.from_records(Keys("f"), records), summary
+    return recorded_traffic(out, Keys("f"), records), summary
 
 
 def _offline(config, gains, scenario, steps):

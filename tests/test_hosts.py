@@ -32,7 +32,7 @@ from platoon.deploy.wire import Fault, Keys, Measurement, decode, encode
 from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
-from tests.checks import expected_counts, misses_that_explain
+from tests.checks import expected_counts, misses_that_explain, recorded_traffic
 from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
 from tests.launch import PlantStep, platoon_up, run_platoon, wait_for_file, wait_for_line
 from tests.system import needs_docker_compose, needs_network_namespaces
@@ -216,7 +216,7 @@ def _lockstep_equals_simulate(config_path, gains, out, steps, *arguments) -> tup
     config, reference = simulated_reference(config_path, gains, steps)
     records, recovered = read_records(out / "traffic.mcap")
     assert not recovered
-    traffic = RunTraffic.from_records(Keys("fast"), records)
+    traffic = RunTraffic.from_records(Keys("fast"), config.network.vehicles, records)
     deployed = traffic_result(config, traffic).estimates
     np.testing.assert_allclose(deployed, reference.estimates, rtol=0, atol=1e-9)
     # Every message crossed the mesh to the logger: the sensors' measurements like the plant's.
@@ -260,7 +260,7 @@ def _scenario(path, *events: dict):
 def _record(out, run="fast"):
     records, recovered = read_records(out / "traffic.mcap")
     assert not recovered
-    return records, RunTraffic.from_records(Keys(run), records)
+    return records, recorded_traffic(out, Keys(run), records)
 
 
 @pytest.mark.processes
@@ -515,7 +515,7 @@ def test_a_router_without_the_runs_certificate_is_refused_by_the_mesh(certificat
         return
     assert not forged
     config, reference = simulated_reference(config_path, fast_gain_book, steps)
-    traffic = RunTraffic.from_records(Keys("fast"), records)
+    traffic = RunTraffic.from_records(Keys("fast"), config.network.vehicles, records)
     np.testing.assert_allclose(
         traffic_result(config, traffic).estimates, reference.estimates, rtol=0, atol=1e-9
     )

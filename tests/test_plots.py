@@ -13,6 +13,7 @@ from platoon.core.plots import (
     scenario_label,
     vehicle_colour,
 )
+from platoon_logger.estimates import EstimateStore
 from platoon_logger.rerun_view import series_style, vehicle_series
 
 
@@ -49,10 +50,15 @@ def test_in_rerun_a_vehicle_s_series_follow_its_estimate_through_a_failure_and_b
     the steps of the vehicles it is about, in order; a step with no true state is left out."""
     truth = {k: np.arange(9.0) + 10 * k for k in range(1, 6)}
     full, without_3 = (1, 2, 3), (1, 2)
-    estimates = {k: (full, truth[k] + 0.5) for k in (1, 4, 5)}
-    estimates |= {k: (without_3, truth[k][:6] - 1.0) for k in (2, 3)}
-    estimates[6] = (full, np.zeros(9))  # a step with no true state
-    estimates[5][1][6] = np.nan  # vehicle 3 only placed in formation: not an estimate
+    estimates = EstimateStore(full)
+    for k in (1, 4, 5):
+        estimates.put(1, k, full, truth[k] + 0.5)
+    for k in (2, 3):
+        estimates.put(1, k, without_3, truth[k][:6] - 1.0)
+    estimates.put(1, 6, full, np.zeros(9))  # a step with no true state
+    placed = truth[5] + 0.5
+    placed[6] = np.nan  # vehicle 3 only placed in formation: not an estimate
+    estimates.put(1, 5, full, placed)
     series = vehicle_series(1, estimates, truth)
     steps, values = series["vehicle/1/position/3/estimate"]
     np.testing.assert_array_equal(steps, [1, 4, 5])

@@ -16,16 +16,17 @@ from pathlib import Path
 
 import jsonschema
 import matplotlib.image
+import numpy as np
 import pytest
 import rerun
 from mcap.reader import make_reader
 
 from platoon.deploy.launcher import free_loopback_port, listens
 from platoon.deploy.security import credentials_path, write_secrets
-from platoon.deploy.wire import Keys
+from platoon.deploy.wire import Estimate, Keys, Truth, encode
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.hosts import HOSTS_TOPIC
-from platoon_logger.mcap_log import McapLog, Record, read_records, session_mark
+from platoon_logger.mcap_log import McapLog, Record, read_metadata, read_records, session_mark
 from platoon_logger.replay import republish
 from platoon_logger.viewer import grpc_url
 from tests.launch import assert_rrd_verifies, client_session, loopback_router, rrd_entities, run_platoon
@@ -415,3 +416,32 @@ def test_report_of_a_run_and_of_a_killed_loggers_mcap(recorded, fast_config_path
     done = _cli("report", str(torn), "--config", str(fast_config_path), "--out", str(tmp_path / "torn"))
     assert done.returncode == 0, done.stderr
     assert "recovered from an unfinished MCAP" in (tmp_path / "torn" / "report.md").read_text()
+
+
+def test_a_message_of_vehicles_outside_the_platoon_is_counted_and_changes_nothing(recorded, tmp_path):
+    """A well-formed estimate or true state of vehicles the platoon does not have (a forgery) made
+    the run's end, ``report`` and the recording fail with an IndexError. Now each is a rejection
+    in the log, and the report is that of the run without them."""
+    records, _ = read_records(recorded)
+    keys, last = Keys("orig"), records[-1].log_time
+    forged = [
+        Record(keys.est(1), last + 1, encode(Estimate(5, 1, (1, 99), np.zeros(6)))),
+        Record(keys.est(99), last + 2, encode(Estimate(5, 99, (1, 2, 3, 4), np.zeros(12)))),
+        Record(keys.truth, last + 3, encode(Truth(5, 0.5, (1, 2), np.zeros(6)))),
+        Record(keys.est(2), last + 4, encode(Estimate(10**12, 2, (1, 2, 3, 4), np.zeros(12)))),
+    ]
+    reports = {}
+    for name, kept in (("clean", records), ("hostile", [*records, *forged])):
+        log = McapLog(tmp_path / f"{name}.mcap", read_metadata(recorded))
+        for record in kept:
+            log.write(record)
+        log.close()
+        done = _cli("report", str(tmp_path / f"{name}.mcap"), "--out", str(tmp_path / name))
+        assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+        done = _cli("replay", str(tmp_path / f"{name}.mcap"), "--save", str(tmp_path / f"{name}.rrd"))
+        assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+        reports[name] = json.loads((tmp_path / name / "summary.json").read_text())["scenarios"][0]
+    clean, hostile = (reports[name].pop("deployment") for name in ("clean", "hostile"))
+    assert reports["hostile"] == reports["clean"]  # every estimate, phase and ratio
+    assert hostile["rejected_in_log"] == {keys.est(1): 1, keys.est(99): 1, keys.truth: 1}
+    assert clean["rejected_in_log"] == {}

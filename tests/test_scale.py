@@ -16,7 +16,7 @@ from platoon.core.gainbook import read_design, write_gain_book
 from platoon.core.survivable import design_network
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_records
-from platoon_logger.traffic import RunTraffic
+from tests.checks import recorded_traffic
 from tests.conftest import PAPER, write_toml
 from tests.launch import run_platoon
 
@@ -82,7 +82,7 @@ def test_32_vehicles_in_real_time_survive_a_kill_and_the_log_holds_every_message
     records, recovered = read_records(out / "traffic.mcap")
     assert not recovered
     keys = Keys("s32")
-    traffic = RunTraffic.from_records(keys, records)
+    traffic = recorded_traffic(out, keys, records)
     for role, counts in traffic.stats.items():
         if role == "logger":
             continue

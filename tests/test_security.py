@@ -48,7 +48,7 @@ from platoon.deploy.wire import MAX_PAYLOAD, Fault, Keys, LinkMessage, Measureme
 from platoon_logger.mcap_log import read_records, read_run_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
-from tests.checks import expected_counts
+from tests.checks import expected_counts, recorded_traffic
 from tests.conftest import paper_data, simulated_reference, write_toml
 from tests.launch import PlantStep, client_session, loopback_router, platoon_up, rrd_entities, wait_for_file
 
@@ -320,7 +320,7 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
     config, reference = simulated_reference(config_path, fast_gain_book, steps)
     records, recovered = read_records(tmp_path / "out" / "traffic.mcap")
     assert not recovered
-    traffic = RunTraffic.from_records(keys, records)
+    traffic = RunTraffic.from_records(keys, config.network.vehicles, records)
     # The estimates are exactly the simulation's, every step to the last: no forged stop ended it.
     np.testing.assert_allclose(
         traffic_result(config, traffic).estimates, reference.estimates, rtol=0, atol=1e-9
@@ -386,7 +386,7 @@ def test_a_killed_logger_is_restarted_into_a_new_segment_and_the_run_is_read_as_
     records, recovered, gaps = read_run_records(out / "traffic.mcap")
     assert recovered and len(gaps) == 1  # the killed logger's segment was not finished
     assert f"recovered {len(records)} messages" in stderr  # every record, the logger's marks too
-    traffic = RunTraffic.from_records(keys, records, gaps=gaps)
+    traffic = recorded_traffic(out, keys, records, gaps)
     # At most a second of the run is missing: what the dead logger had not yet written, and what
     # went by until its successor listened. In real time that is 10 steps; in lockstep, where the
     # plant waits for the new logger, the steps around the kill whose messages are incomplete
@@ -449,7 +449,7 @@ def test_a_logger_frozen_past_its_lease_marks_where_the_router_closed_its_sessio
     assert up.returncode == 0, stderr
     records, recovered, gaps = read_run_records(out / "traffic.mcap")
     assert not recovered and [gap.cause for gap in gaps] == ["session"]
-    traffic = RunTraffic.from_records(keys, records, gaps=gaps)
+    traffic = recorded_traffic(out, keys, records, gaps)
     (gap,) = traffic.logger_gaps
     before, after = gap["last_step_before"], gap["first_step_after"]
     assert frozen_at <= before < after <= frozen_at + 30, gap
@@ -484,5 +484,7 @@ def test_the_platoon_runs_over_any_endpoint_zenoh_supports(endpoint, fast_gain_b
     assert json.loads((out / "run.json").read_text())["endpoint"].startswith(endpoint.split(":0")[0])
     config, reference = simulated_reference(config_path, fast_gain_book, 40)
     records, _ = read_records(out / "traffic.mcap")
-    estimates = traffic_result(config, RunTraffic.from_records(Keys("ep"), records)).estimates
+    estimates = traffic_result(
+        config, RunTraffic.from_records(Keys("ep"), config.network.vehicles, records)
+    ).estimates
     np.testing.assert_allclose(estimates, reference.estimates, rtol=0, atol=1e-9)
