@@ -18,6 +18,7 @@ a block.
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
+from numbers import Integral
 
 import numpy as np
 
@@ -51,14 +52,14 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
         self._slots = {vehicle: slot for slot, vehicle in enumerate(self.vehicles)}
         self._shape = (len(self.vehicles), 3 * len(self.vehicles))
         self._rows: dict[int, np.ndarray] = {}  # block -> (BLOCK_STEPS, n, 3n)
-        self._covers: dict[int, np.ndarray] = {}  # block -> (BLOCK_STEPS, n) index into _sets
+        self._row_sets: dict[int, np.ndarray] = {}  # block -> (BLOCK_STEPS, n) index into _sets
         self._sets: list[tuple[int, ...]] = []
         self._set_index: dict[tuple[int, ...], int] = {}
         self._ahead: dict[tuple[int, int], tuple[int, np.ndarray]] = {}  # (vehicle, k) -> (set, xhat)
         self._estimated: set[int] = set()  # the vehicles with an estimate
         self._frontier = BLOCK_STEPS - 1  # the last step kept in rows
 
-    def covers(self, vehicles: tuple[int, ...]) -> bool:
+    def in_platoon(self, vehicles: tuple[int, ...]) -> bool:
         """Whether every one of ``vehicles`` is in the platoon (an estimate of others is no estimate)."""
         return all(vehicle in self._slots for vehicle in vehicles)
 
@@ -70,7 +71,7 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
         """Keep ``vehicle``'s estimate ``xhat`` (3 len(vehicles),) of ``vehicles`` after step ``k``.
 
         NaN entries are states it has no estimate of. ``vehicle`` and ``vehicles`` must be in the
-        platoon (:meth:`covers`).
+        platoon (:meth:`in_platoon`).
         """
         self._estimated.add(vehicle)
         if k > self._frontier:
@@ -82,17 +83,17 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
         """(steps + 1, n, 3n) every estimate of steps ``0..steps`` (NaN where there is none).
 
         One array from now on, not a copy: the store's blocks become views of it,
-        each copied in and let go in turn. Row 0 holds no estimate (steps count
-        from 1) and is the caller's to fill.
+        each copied in and let go in turn (the array's pages are touched only as
+        it is filled, so the two are never held whole at once). Row 0 holds no
+        estimate (steps count from 1) and is the caller's to fill.
         """
         blocks = steps // BLOCK_STEPS + 1
-        whole = np.full((blocks * BLOCK_STEPS, *self._shape), np.nan)
-        whole_covers = np.full((blocks * BLOCK_STEPS, self._shape[0]), _NONE, dtype=np.int32)
+        whole = np.empty((blocks * BLOCK_STEPS, *self._shape))
+        whole_sets = np.empty((blocks * BLOCK_STEPS, self._shape[0]), dtype=np.int32)
         for block in range(blocks):
             span = slice(block * BLOCK_STEPS, (block + 1) * BLOCK_STEPS)
-            if block in self._rows:
-                whole[span], whole_covers[span] = self._rows[block], self._covers[block]
-            self._rows[block], self._covers[block] = whole[span], whole_covers[span]
+            whole[span], whole_sets[span] = self._block(block)
+            self._rows[block], self._row_sets[block] = whole[span], whole_sets[span]
         for vehicle, k in [key for key in self._ahead if key[1] <= steps]:
             self._write(vehicle, k, *self._ahead.pop((vehicle, k)))
         return whole[: steps + 1]
@@ -109,12 +110,14 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
         steps, sets, rows = [], [], []
         for block, found in self._rows_of(slot):
             steps.append(block * BLOCK_STEPS + found)
-            sets.append(self._covers[block][found, slot])
+            sets.append(self._row_sets[block][found, slot])
             rows.append(self._rows[block][found, slot])
         for k, (index, xhat) in self._ahead_of(vehicle):
             row = np.full((1, self._shape[1]), np.nan)
             row[0, state_indices(self._sets[index])] = xhat
-            steps.append(np.array([k])), sets.append(np.array([index])), rows.append(row)
+            steps.append(np.array([k]))
+            sets.append(np.array([index]))
+            rows.append(row)
         if not steps:
             return np.zeros(0, int), np.zeros(0, int), np.zeros((0, self._shape[1]))
         order = np.argsort(np.concatenate(steps), kind="stable")  # a step kept ahead may come earlier
@@ -142,9 +145,9 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
             index, xhat = self._ahead[vehicle, k]
             return self._sets[index], xhat
         block, row = divmod(k, BLOCK_STEPS)
-        if block not in self._covers:
+        if block not in self._row_sets:
             return None
-        index = int(self._covers[block][row, self._slots[vehicle]])
+        index = int(self._row_sets[block][row, self._slots[vehicle]])
         if index == _NONE:
             return None
         vehicles = self._sets[index]
@@ -169,7 +172,7 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
 
     def _rows_of(self, slot: int) -> Iterator[tuple[int, np.ndarray]]:
         """Each block, in order, with the rows in it that hold an estimate of the vehicle in ``slot``."""
-        for block, covers in sorted(self._covers.items()):
+        for block, covers in sorted(self._row_sets.items()):
             yield block, np.flatnonzero(covers[:, slot] != _NONE)
 
     def _ahead_of(self, vehicle: int) -> list[tuple[int, tuple[int, np.ndarray]]]:
@@ -179,8 +182,8 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
     def _block(self, block: int) -> tuple[np.ndarray, np.ndarray]:
         if block not in self._rows:
             self._rows[block] = np.full((BLOCK_STEPS, *self._shape), np.nan)
-            self._covers[block] = np.full((BLOCK_STEPS, self._shape[0]), _NONE, dtype=np.int32)
-        return self._rows[block], self._covers[block]
+            self._row_sets[block] = np.full((BLOCK_STEPS, self._shape[0]), _NONE, dtype=np.int32)
+        return self._rows[block], self._row_sets[block]
 
 
 class VehicleEstimates(Mapping[int, tuple[tuple[int, ...], np.ndarray]]):
@@ -190,7 +193,7 @@ class VehicleEstimates(Mapping[int, tuple[tuple[int, ...], np.ndarray]]):
         self._store, self._vehicle = store, vehicle
 
     def __getitem__(self, k: int) -> tuple[tuple[int, ...], np.ndarray]:
-        found = self._store.estimate(self._vehicle, k) if isinstance(k, int) and k >= 0 else None
+        found = self._store.estimate(self._vehicle, int(k)) if isinstance(k, Integral) and k >= 0 else None
         if found is None:
             raise KeyError(k)
         return found

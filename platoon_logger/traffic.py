@@ -217,7 +217,7 @@ class RunTraffic:
             case Truth(vehicles=vehicles):
                 return vehicles == self.vehicles
             case Estimate(vehicle=vehicle, vehicles=vehicles):
-                return self.estimates.covers((vehicle, *vehicles))
+                return self.estimates.in_platoon((vehicle, *vehicles))
         return True
 
     @property

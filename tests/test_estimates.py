@@ -83,4 +83,4 @@ def test_a_flood_of_far_future_estimates_allocates_no_rows():
     ("vehicles", "fits"), [((1, 2, 3, 4), True), ((2, 4), True), ((1, 99), False), ((5,), False)]
 )
 def test_only_estimates_of_the_platoon_s_vehicles_fit(vehicles, fits):
-    assert EstimateStore(PLATOON).covers(vehicles) is fits
+    assert EstimateStore(PLATOON).in_platoon(vehicles) is fits
