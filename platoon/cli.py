@@ -348,6 +348,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     mcap = out / TRAFFIC_LOG
     for old in segments(mcap):  # a logger writes the first segment not yet written: none of them
         old.unlink()
+    (out / RECORDING).unlink(missing_ok=True)  # an earlier run's, which a failed end would leave
     with EmulatedHosts(config.hosts) if emulated else nullcontext() as emulation:
         outcomes = run_processes(
             plan, out, say=_say, events=events, progress=_progress("running", args, "step"), hosts=emulation

@@ -263,7 +263,7 @@ def write_run_outputs(
     seed: int | None = None,
     recording: bool = False,
 ) -> tuple[dict[str, Any], SimulationResult]:
-    """``summary.json`` and ``mse.png`` of a run into ``out`` (and, if asked, the recording if missing).
+    """``summary.json`` and ``mse.png`` of a run into ``out``, and if asked its Rerun recording.
 
     Returns the summary and the run's trajectories (:func:`traffic_result`).
     """
@@ -299,7 +299,7 @@ def write_run_outputs(
         ],
     )
     plot_mse([panel], out / "mse.png")
-    if recording and not (out / RECORDING).is_file():  # the logger writes it; not if it was killed
+    if recording:
         write_recording(out / RECORDING, keys.run, config, traffic)
     return summary, result
 

@@ -72,6 +72,7 @@ def compose_plan(
         out=f"runs/{config.name}/compose",
         lease_ms=config.zenoh.lease_ms,
         secrets=None if config.security.mode == "open" else COMPOSE_SECRETS[1],
+        logger_writes_recording=True,
     )
 
 

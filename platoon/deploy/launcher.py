@@ -34,7 +34,7 @@ from platoon.core.threads import child_environment
 from platoon.deploy.layout import HostPlan
 from platoon.deploy.netns import EmulatedHosts
 from platoon.deploy.router import ROUTER_LISTENING
-from platoon.deploy.run_files import RECORDING, TRAFFIC_LOG, segments
+from platoon.deploy.run_files import RECORDING, TRAFFIC_LOG
 from platoon.deploy.scenario import HOST_ACTIONS, Event
 from platoon.deploy.security import credentials_path
 from platoon.deploy.transport import SessionFiles, open_session, zenoh_config
@@ -52,12 +52,8 @@ __all__ = [
     "with_free_port",
 ]
 
-#: How long the other processes may take to finish after the plant has...
+#: How long the other processes may take to finish after the plant has.
 _SHUTDOWN_GRACE = 15.0
-#: ... and the logger this much more per MB of its log: after the run it reads the whole log
-#: back, decodes it and writes the Rerun recording, about 0.15 s a MB here (13 s after a 2-minute
-#: 32-vehicle run that logged 83 MB; with 15 s in all it was once stopped mid-recording).
-_RECORDING_GRACE_PER_MB = 0.5
 #: How many times a run's logger that died is started again (each into a new segment of the log).
 LOGGER_RESTARTS = 3
 
@@ -139,6 +135,10 @@ class RunPlan:
     scenario: str | None = None  # timed events; the plant plays the link events at their exact step
     log_level: str = "INFO"  # of the plant, the vehicles and the logger
     secrets: str | None = None  # directory of the roles' credentials (platoon secrets); None: open
+    # Whether the logger writes the Rerun recording at its end, read back from its log: in compose,
+    # where nothing else is left to. `platoon up` writes it from the decode of its own summary, so
+    # that a run's log is decoded once, not by the logger and then again by the launcher.
+    logger_writes_recording: bool = False
 
     def host_of(self, role: str) -> HostPlan:
         """The host that runs ``role`` (a router, or a process)."""
@@ -197,8 +197,7 @@ def process_commands(plan: RunPlan) -> dict[str, list[str]]:
         *common("logger"),
         "--mcap",
         f"{plan.out}/{TRAFFIC_LOG}",
-        "--rrd",
-        f"{plan.out}/{RECORDING}",
+        *(("--rrd", f"{plan.out}/{RECORDING}") if plan.logger_writes_recording else ()),
     ]
     losses = [argument for loss in plan.losses for argument in ("--loss", loss)]
     for vehicle in plan.vehicles:
@@ -433,13 +432,12 @@ def run_processes(
                 processes[role].kill()
                 processes[role].wait()
         deadline = time.monotonic() + _SHUTDOWN_GRACE
-        logged = sum(segment.stat().st_size for segment in segments(Path(plan.out) / TRAFFIC_LOG))
-        recording = _RECORDING_GRACE_PER_MB * logged / 1e6
         signalled = len(interrupted)  # a signal from here on cuts the wait short
         for role, process in processes.items():
             if role not in routers and process.poll() is None:
-                ends = deadline + (recording if role == "logger" else 0.0)
-                while process.poll() is None and time.monotonic() < ends and len(interrupted) == signalled:
+                while (
+                    process.poll() is None and time.monotonic() < deadline and len(interrupted) == signalled
+                ):
                     time.sleep(0.05)
                 if process.poll() is None:
                     say(f"{role} did not finish: stopping it")

@@ -1,8 +1,8 @@
 """The files of a run's output directory that two layers name: the log, its segments, the recording.
 
-The launcher names them on the logger's command line and waits for the logger
-in proportion to the log; the logger writes them; the command line reads them
-back. A logger restarted during a run (the launcher restarts one that died)
+The launcher names them on the logger's command line; the logger writes the
+log (and in compose the recording); the command line reads them back and
+writes the recording of ``platoon up``. A logger restarted during a run (the launcher restarts one that died)
 records into the next segment: ``traffic.mcap``, ``traffic-2.mcap``, ...
 """
 
@@ -14,7 +14,7 @@ __all__ = ["RECORDING", "TRAFFIC_LOG", "next_segment", "segment_path", "segments
 
 #: The run's MCAP log: its first segment.
 TRAFFIC_LOG = "traffic.mcap"
-#: The Rerun recording the logger writes at the run's end.
+#: The Rerun recording of the run, written at its end.
 RECORDING = "traffic.rrd"
 
 
