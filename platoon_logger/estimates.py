@@ -58,6 +58,7 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
         self._ahead: dict[tuple[int, int], tuple[int, np.ndarray]] = {}  # (vehicle, k) -> (set, xhat)
         self._estimated: set[int] = set()  # the vehicles with an estimate
         self._frontier = BLOCK_STEPS - 1  # the last step kept in rows
+        self._whole: np.ndarray | None = None  # the rows of the first blocks, once array() joined them
 
     def in_platoon(self, vehicles: tuple[int, ...]) -> bool:
         """Whether every one of ``vehicles`` is in the platoon (an estimate of others is no estimate)."""
@@ -84,19 +85,21 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
 
         One array from now on, not a copy: the store's blocks become views of it,
         each copied in and let go in turn (the array's pages are touched only as
-        it is filled, so the two are never held whole at once). Row 0 holds no
-        estimate (steps count from 1) and is the caller's to fill.
+        it is filled, so the two are never held whole at once), and a second call
+        that it covers returns it again. Row 0 holds no estimate (steps count
+        from 1) and is the caller's to fill.
         """
-        blocks = steps // BLOCK_STEPS + 1
-        whole = np.empty((blocks * BLOCK_STEPS, *self._shape))
-        whole_sets = np.empty((blocks * BLOCK_STEPS, self._shape[0]), dtype=np.int32)
-        for block in range(blocks):
-            span = slice(block * BLOCK_STEPS, (block + 1) * BLOCK_STEPS)
-            whole[span], whole_sets[span] = self._block(block)
-            self._rows[block], self._row_sets[block] = whole[span], whole_sets[span]
+        if self._whole is None or len(self._whole) <= steps:
+            blocks = steps // BLOCK_STEPS + 1
+            self._whole = np.empty((blocks * BLOCK_STEPS, *self._shape))
+            whole_sets = np.empty((blocks * BLOCK_STEPS, self._shape[0]), dtype=np.int32)
+            for block in range(blocks):
+                span = slice(block * BLOCK_STEPS, (block + 1) * BLOCK_STEPS)
+                self._whole[span], whole_sets[span] = self._block(block)
+                self._rows[block], self._row_sets[block] = self._whole[span], whole_sets[span]
         for vehicle, k in [key for key in self._ahead if key[1] <= steps]:
             self._write(vehicle, k, *self._ahead.pop((vehicle, k)))
-        return whole[: steps + 1]
+        return self._whole[: steps + 1]
 
     @property
     def vehicle_sets(self) -> list[tuple[int, ...]]:

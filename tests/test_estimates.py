@@ -43,6 +43,7 @@ def test_the_array_is_the_store_itself_not_a_copy():
     np.testing.assert_array_equal(store[1][7][1], np.zeros(12))
     np.testing.assert_array_equal(whole[steps, 0], _xhat(steps, PLATOON))
     assert np.isnan(whole[:, 1:]).all()  # nobody else estimated
+    assert np.shares_memory(store.array(steps - 1), whole)  # asked again: the same array
 
 
 def test_an_estimate_past_the_frontier_is_kept_aside_then_read_in_step_order():
