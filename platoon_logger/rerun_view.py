@@ -167,9 +167,9 @@ def vehicle_series(
         )
     series = {}
     for entity, pieces in parts.items():
-        steps_, values = (np.concatenate(column) for column in zip(*pieces, strict=True))
-        order = np.argsort(steps_, kind="stable")  # a set of vehicles may come back (a heal)
-        series[entity] = (steps_[order], values[order])
+        k, values = (np.concatenate(column) for column in zip(*pieces, strict=True))
+        order = np.argsort(k, kind="stable")  # a set of vehicles may come back (a heal)
+        series[entity] = (k[order], values[order])
     return series
 
 
