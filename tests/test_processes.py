@@ -221,8 +221,8 @@ def test_a_long_run_is_logged_in_segments_read_back_as_one(tmp_path):
 
 
 def test_a_recording_writer_killed_midway_leaves_no_torn_recording(fast_config_path, tmp_path):
-    """The launcher stops a logger that takes too long to finish; its ``.rrd`` must not be torn
-    (it was, without its footer), so that the launcher's report writes a whole one instead."""
+    """A recording's writer stopped midway (compose's logger, an interrupted ``platoon up``) must
+    leave no torn ``.rrd`` (it did, without its footer) where a reader takes it for whole."""
     path = tmp_path / "traffic.rrd"
     script = (
         "import os, signal\n"
