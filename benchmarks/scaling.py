@@ -27,8 +27,8 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
   messages the logger lost (every key's count against what the run sent) and the gaps
   it marked itself (``gaps``: its router closed its session, or it was restarted); and the
   run's **end**: the seconds from its last estimate until ``platoon up`` returns, and the peak
-  resident memory of the logger (its Rerun recording) and of ``platoon up`` (its summary and
-  plot), each of which reads the whole log back.
+  resident memory of the logger and of ``platoon up``, which reads the whole log back once for
+  the summary, the plot and the Rerun recording.
 - **a kill** in real time: ``--kill-steps`` at 10 Hz with vehicle 1's process SIGKILLed half way
   (as ``configs/scenarios/kill-7.toml`` does to a 32-vehicle platoon): the worst latency of the
   ten steps after it, how many of them missed the deadline, the switches (one a survivor is

@@ -2,8 +2,9 @@
 
 The launcher names them on the logger's command line; the logger writes the
 log (and in compose the recording); the command line reads them back and
-writes the recording of ``platoon up``. A logger restarted during a run (the launcher restarts one that died)
-records into the next segment: ``traffic.mcap``, ``traffic-2.mcap``, ...
+writes the recording of ``platoon up``. A logger restarted during a run (the
+launcher restarts one that died) records into the next segment:
+``traffic.mcap``, ``traffic-2.mcap``, ...
 """
 
 from __future__ import annotations
