@@ -55,6 +55,9 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
         self._row_sets: dict[int, np.ndarray] = {}  # block -> (BLOCK_STEPS, n) index into _sets
         self._sets: list[tuple[int, ...]] = []
         self._set_index: dict[tuple[int, ...], int] = {}
+        # Per set, where its states go in a row: all of it, in the usual case. Worked out per
+        # estimate, that was a tenth of the time of reading a log.
+        self._set_states: list[np.ndarray | slice] = []
         self._ahead: dict[tuple[int, int], tuple[int, np.ndarray]] = {}  # (vehicle, k) -> (set, xhat)
         self._estimated: set[int] = set()  # the vehicles with an estimate
         self._frontier = BLOCK_STEPS - 1  # the last step kept in rows
@@ -117,7 +120,7 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
             rows.append(self._rows[block][found, slot])
         for k, (index, xhat) in self._ahead_of(vehicle):
             row = np.full((1, self._shape[1]), np.nan)
-            row[0, state_indices(self._sets[index])] = xhat
+            row[0, self._set_states[index]] = xhat
             steps.append(np.array([k]))
             sets.append(np.array([index]))
             rows.append(row)
@@ -154,13 +157,14 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
         if index == _NONE:
             return None
         vehicles = self._sets[index]
-        return vehicles, self._rows[block][row, self._slots[vehicle], state_indices(vehicles)]
+        return vehicles, self._rows[block][row, self._slots[vehicle], self._set_states[index]]
 
     def _set(self, vehicles: tuple[int, ...]) -> int:
         """The index of ``vehicles`` among the sets of vehicles estimates have covered."""
         index = self._set_index.setdefault(vehicles, len(self._sets))
         if index == len(self._sets):
             self._sets.append(vehicles)
+            self._set_states.append(slice(None) if vehicles == self.vehicles else state_indices(vehicles))
         return index
 
     def _write(self, vehicle: int, k: int, index: int, xhat: np.ndarray) -> None:
@@ -168,8 +172,10 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
         block, row = divmod(k, BLOCK_STEPS)
         rows, covers = self._block(block)
         slot = self._slots[vehicle]
-        rows[row, slot] = np.nan
-        rows[row, slot, state_indices(self._sets[index])] = xhat
+        states = self._set_states[index]
+        if isinstance(states, np.ndarray):
+            rows[row, slot] = np.nan  # at the states it does not cover
+        rows[row, slot, states] = xhat
         covers[row, slot] = index
         self._ahead.pop((vehicle, k), None)
 

@@ -2,8 +2,8 @@
 
 Chunks span 20 ms of messages and go to the file as they end, so a logger
 killed before it could finish still leaves a file from which
-:func:`read_records` recovers all but its last 20 ms (with the non-seeking
-reader, in file order). A finished file is read a chunk at a time.
+:func:`read_records` recovers all but its last 20 ms. Every file is read a
+chunk at a time, in file order.
 
 A run's log is a sequence of segments: ``traffic.mcap``, ``traffic-2.mcap``, ...
 (:func:`platoon.deploy.run_files.next_segment`). A logger begins a new one every
@@ -19,9 +19,11 @@ from __future__ import annotations
 import heapq
 import json
 import logging
+import math
 import struct
 import time
 from array import array
+from bisect import bisect_right
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import pairwise
@@ -31,10 +33,11 @@ from typing import BinaryIO
 
 import numpy as np
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, make_reader
+from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, DataEnd, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.summary import Summary
 from mcap.writer import CompressionType, Writer
 
@@ -84,6 +87,7 @@ _CHUNK_SIZE = 1024 * 1024
 #: Metadata record of a segment that continues the one before it, written by the same logger
 #: (``{"previous": its file name}``): no time went unrecorded between the two.
 _CONTINUES = "continues"
+_LOG_TIME = attrgetter("log_time")
 
 
 @dataclass(frozen=True)
@@ -239,18 +243,14 @@ def _summary_and_metadata(stream: BinaryIO) -> tuple[Summary | None, dict[str, d
     return None, metadata
 
 
-def _record(channel: Channel, message: Message) -> Record:
-    return Record(channel.topic, message.log_time, message.data, message.publish_time)
-
-
 class _Segment:
     """One segment's messages, read lazily in log-time order; what reading it found.
 
-    A finished file is read through its chunk index, a chunk at a time, so
-    memory does not grow with the file. A file whose writer never finished
-    (killed logger) fails the indexed reader; the non-seeking reader then
-    recovers the messages of every complete chunk, in file order, sorted here
-    by log time (all at once: such a file is the rare one).
+    A file is read a chunk at a time, in file order. A finished file's chunk
+    index says when a message can go (:meth:`_messages`), so memory does not
+    grow with the file. A file whose writer never finished (killed logger) has
+    no index: the messages of every complete chunk are recovered and sorted by
+    log time all at once (such a file is the rare one).
 
     Attributes
     ----------
@@ -270,6 +270,7 @@ class _Segment:
         with open(path, "rb") as stream:
             summary, self.metadata = _summary_and_metadata(stream)
         self.recovered = summary is None
+        self._chunks = None if summary is None else _ChunkPlaces.of(summary)
         if summary is not None and summary.statistics is not None:
             self._count = summary.statistics.message_count
 
@@ -294,24 +295,93 @@ class _Segment:
         self._count = count  # what a torn segment holds is known now, without reading it again
 
     def _messages(self) -> Iterator[Record]:
+        """The file's messages in log-time order, its chunks read in file order.
+
+        A message is handed over once no chunk still unread can hold an earlier
+        one (:class:`_ChunkPlaces`). Chunks go in log-time order, so what waits
+        is the chunk being read. A torn file has no index: all of it waits, and
+        is sorted at the end. (mcap's own ordered reader keeps the messages of
+        the chunks it has open in a heap compared in Python, a third of the time
+        of reading a log; and its stream reader parses every chunk's message
+        indexes, which this reader does not need.)
+        """
+        chunks = self._chunks
+        topics = {} if chunks is None else dict(chunks.topics)
+        waiting: list[Message] = []
         with open(self.path, "rb") as stream:
-            if not self.recovered:
-                try:
-                    for _, channel, message in make_reader(stream).iter_messages():
-                        yield _record(channel, message)
-                except _TORN:
-                    # A chunk the index names is not whole: the file was damaged after it was
-                    # finished. Chunks go in log-time order, so what came before it is all there is.
-                    self.recovered = True
-                return
-            records = []
             try:
-                for _, channel, message in NonSeekingReader(stream).iter_messages(log_time_order=False):
-                    records.append(_record(channel, message))
+                if chunks is None:
+                    for record in StreamReader(stream, emit_chunks=True).records:
+                        if isinstance(record, DataEnd):
+                            break
+                        waiting += _messages_in(record, topics)
+                else:
+                    for offset, release_before in zip(chunks.offsets, chunks.release, strict=True):
+                        stream.seek(offset + 1 + 8)  # past the chunk record's opcode and length
+                        waiting += _messages_in(Chunk.read(ReadDataStream(stream)), topics)
+                        waiting.sort(key=_LOG_TIME)  # stable: a tie keeps the order of the file
+                        upto = bisect_right(waiting, release_before, key=_LOG_TIME)
+                        yield from (_record(topics, message) for message in waiting[:upto])
+                        del waiting[:upto]
             except _TORN:
-                pass  # the torn tail of a killed writer: keep what came before it
-            records.sort(key=lambda r: r.log_time)
-            yield from records
+                # A torn tail (a killed writer), or a chunk the index names that is not whole: the
+                # file was damaged after it was finished. What came before it is all there is.
+                self.recovered = True
+        waiting.sort(key=_LOG_TIME)
+        yield from (_record(topics, message) for message in waiting)
+
+
+@dataclass(frozen=True)
+class _ChunkPlaces:
+    """What reading a finished file needs of its summary, kept instead of the summary itself.
+
+    mcap's chunk indexes hold an entry per channel of each chunk: the summary of
+    a 32-vehicle run's segment of 500,000 messages takes 37 MB, this 0.1 MB. It
+    is read once, when the segment is opened.
+
+    Attributes
+    ----------
+    offsets : list of int
+        Where each chunk's record begins, in file order.
+    release : list of float
+        Per chunk, the first log time of the chunks after it (inf after the last):
+        once a chunk is read, every message before that time can go.
+    topics : dict of int to str
+        The topic of each channel id.
+    """
+
+    offsets: list[int]
+    release: list[float]
+    topics: dict[int, str]
+
+    @classmethod
+    def of(cls, summary: Summary) -> _ChunkPlaces:
+        chunks = sorted(summary.chunk_indexes, key=attrgetter("chunk_start_offset"))
+        release, first = [], math.inf
+        for chunk in reversed(chunks):
+            release.append(first)
+            first = min(first, chunk.message_start_time)
+        topics = {channel: info.topic for channel, info in summary.channels.items()}
+        return cls([chunk.chunk_start_offset for chunk in chunks], release[::-1], topics)
+
+
+def _messages_in(record: object, topics: dict[int, str]) -> list[Message]:
+    """The messages in a record of a file's data: a chunk's, or a message outside any.
+
+    The channels declared on the way, in a chunk or outside, go into ``topics``.
+    """
+    match record:
+        case Message():
+            return [record]
+        case Channel(id=channel, topic=topic):
+            topics[channel] = topic
+        case Chunk():
+            return [message for inner in breakup_chunk(record) for message in _messages_in(inner, topics)]
+    return []
+
+
+def _record(topics: dict[int, str], message: Message) -> Record:
+    return Record(topics[message.channel_id], message.log_time, message.data, message.publish_time)
 
 
 def read_records(path: str | Path) -> tuple[list[Record], bool]:

@@ -17,6 +17,7 @@ import weakref
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -251,6 +252,33 @@ def test_a_finished_mcap_reads_back_unrecovered(tmp_path):
     log.close()
     records, recovered = read_records(tmp_path / "ok.mcap")
     assert not recovered and len(records) == 10
+
+
+@pytest.mark.parametrize("torn", [False, True])
+def test_chunks_that_overlap_in_time_read_back_in_log_time_order(torn, tmp_path):
+    """A message may be written after later ones (times of several threads): chunks then
+    overlap in time, and a chunk may hold an earlier message than the one before it. Read back,
+    finished or torn, the messages come in log-time order, ties in the order they were written."""
+    rng = np.random.default_rng(7)
+    times = np.sort(rng.integers(10**9, 3 * 10**9, 3_000))
+    times[rng.random(3_000) < 0.1] -= 45_000_000  # 10% sent after two more chunks' worth
+    times[::97] = times[1::97][: len(times[::97])]  # ties, of which the one written first goes first
+    written = [
+        Record(f"platoon/r/est/{i % 4 + 1}", int(t), i.to_bytes(2, "big"), int(t))
+        for i, t in enumerate(times)
+    ]
+    path = tmp_path / "traffic.mcap"
+    log = McapLog(path, {})
+    for record in written:
+        log.write(record)
+    log.close()
+    if torn:
+        path.write_bytes(path.read_bytes()[:-2_000])  # its summary and last chunk gone
+    records, recovered = read_records(path)
+    assert recovered == torn
+    expected = sorted(written, key=lambda record: record.log_time)  # stable: ties as written
+    assert records == expected[: len(records)] if torn else records == expected
+    assert len(records) > 2_500
 
 
 def test_a_finished_log_is_handed_over_as_it_is_read_not_held(tmp_path):
