@@ -65,7 +65,7 @@ class EstimateStore(Mapping[int, "VehicleEstimates"]):
 
     def in_platoon(self, vehicles: tuple[int, ...]) -> bool:
         """Whether every one of ``vehicles`` is in the platoon (an estimate of others is no estimate)."""
-        return all(vehicle in self._slots for vehicle in vehicles)
+        return self._slots.keys() >= set(vehicles)
 
     def saw_step(self, k: int) -> None:
         """Note a true state of step ``k``: rows are kept dense up to :data:`BLOCK_STEPS` past it."""
