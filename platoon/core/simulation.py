@@ -14,6 +14,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -62,20 +63,37 @@ class SimulationResult:
         """(steps + 1, n, 4) squared error per vehicle, averaged over runs: p, v, a, all.
 
         A step a vehicle has no estimate for (NaN, in a deployed run) stays NaN.
+        Worked out once (a run's summary and its plot both ask), and read-only.
         """
-        # A vehicle at a time: the squared errors of all of them at once, and nanmean's copies of
-        # them, were three more arrays the size of ``estimates`` (95 MB for 2 minutes of 32).
-        return np.stack(
-            [
-                mse_by_state(((self.truth - self.estimates[:, :, slot]) ** 2).mean(axis=0), self.n)
-                for slot in range(self.n)
-            ],
-            axis=1,
-        )
+        return self._mse
 
     def kalman_mse(self) -> np.ndarray:
-        """(steps + 1, 4) squared error of the centralized filter, averaged over runs."""
-        return mse_by_state(((self.truth - self.kalman) ** 2).mean(axis=0), self.n)
+        """(steps + 1, 4) squared error of the centralized filter, averaged over runs (once, read-only)."""
+        return self._kalman_mse
+
+    @cached_property
+    def _mse(self) -> np.ndarray:
+        # A vehicle at a time: the squared errors of all of them at once, and nanmean's copies of
+        # them, were three more arrays the size of ``estimates`` (95 MB for 2 minutes of 32).
+        return _read_only(
+            np.stack(
+                [
+                    mse_by_state(((self.truth - self.estimates[:, :, slot]) ** 2).mean(axis=0), self.n)
+                    for slot in range(self.n)
+                ],
+                axis=1,
+            )
+        )
+
+    @cached_property
+    def _kalman_mse(self) -> np.ndarray:
+        return _read_only(mse_by_state(((self.truth - self.kalman) ** 2).mean(axis=0), self.n))
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """``array``, which may be handed out again: shared, so nobody may write into it."""
+    array.flags.writeable = False
+    return array
 
 
 def simulate(
