@@ -2,8 +2,10 @@
 
 Entities (timelines ``step`` and ``sim_time``):
 
-- ``vehicle/<i>/position/<m>/estimate`` and ``.../truth``: vehicle i's estimate of
-  vehicle m's position beside the true one, and ``vehicle/<i>/error/<m>`` their difference;
+- ``vehicle/<i>/position/<m>``: vehicle i's estimate of vehicle m's position, and
+  ``vehicle/<i>/error/<m>`` its difference from the true one;
+- ``truth/position/<m>``: vehicle m's true position, once for the whole run (each vehicle's
+  panel shows it beside the estimates: logged with each, it was a third of a recording);
 - ``mse/vehicle/<i>``: log10 of the squared error of vehicle i's whole-platoon
   estimate, mean over its entries (Rerun's plots have no log axis, so the values are);
 - ``mse/switch/<i>``: a marker on that curve at each of vehicle i's topology switches;
@@ -32,7 +34,7 @@ from platoon_logger.estimates import EstimateStore
 from platoon_logger.mcap_log import GAP_CAUSES
 from platoon_logger.traffic import RunTraffic
 
-__all__ = ["series_style", "stream_recording", "vehicle_series", "write_recording"]
+__all__ = ["series_style", "stream_recording", "truth_series", "vehicle_series", "write_recording"]
 
 #: One colour per vehicle, matplotlib's tab10 (as in the PNG figures), as RGB.
 _PALETTE = (
@@ -58,13 +60,12 @@ def series_style(entity: str) -> rr.SeriesLines | None:
     """
     parts = entity.split("/")
     match parts:
-        case ["vehicle", _, "position", other, ("estimate" | "truth") as kind]:
+        case ["vehicle", _, "position", other]:
             colour = _PALETTE[(int(other) - 1) % len(_PALETTE)]
-            if kind == "truth":
-                colour = tuple(c + (255 - c) // 2 for c in colour)
-            return rr.SeriesLines(
-                colors=[colour], widths=[2.0 if kind == "estimate" else 1.0], names=f"{kind} of {other}"
-            )
+            return rr.SeriesLines(colors=[colour], widths=[2.0], names=f"estimate of {other}")
+        case ["truth", "position", other]:
+            lighter = tuple(c + (255 - c) // 2 for c in _PALETTE[(int(other) - 1) % len(_PALETTE)])
+            return rr.SeriesLines(colors=[lighter], widths=[1.0], names=f"truth of {other}")
         case ["vehicle", _, "error", other]:
             return rr.SeriesLines(
                 colors=[_PALETTE[(int(other) - 1) % len(_PALETTE)]], names=f"error on {other}"
@@ -74,6 +75,9 @@ def series_style(entity: str) -> rr.SeriesLines | None:
             return rr.SeriesLines(colors=[colour], names=f"vehicle {vehicle}, log10 MSE")
     return None
 
+
+#: Time series by entity: ``entity -> ((m,) steps, (m,) values)``.
+Series = dict[str, tuple[np.ndarray, np.ndarray]]
 
 #: A perfect estimate would have log10 MSE of minus infinity; plot it at this floor instead.
 _MSE_FLOOR = 1e-12
@@ -85,7 +89,11 @@ def _blueprint(vehicles: tuple[int, ...]) -> rrb.Blueprint:
         rrb.Vertical(
             rrb.Horizontal(
                 *[
-                    rrb.TimeSeriesView(origin=f"vehicle/{v}/position", name=f"vehicle {v}: positions")
+                    rrb.TimeSeriesView(
+                        origin=f"vehicle/{v}/position",
+                        contents=["$origin/**", "/truth/position/**"],
+                        name=f"vehicle {v}: positions",
+                    )
                     for v in vehicles
                 ]
             ),
@@ -127,16 +135,13 @@ def _columns(steps: np.ndarray, T: float) -> list:
     return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=steps * T)]
 
 
-def vehicle_series(
-    vehicle: int, estimates: EstimateStore, truth: Mapping[int, np.ndarray]
-) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def vehicle_series(vehicle: int, estimates: EstimateStore, truth: Mapping[int, np.ndarray]) -> Series:
     """The time series of vehicle ``vehicle``'s estimates, as ``entity -> (steps, values)``.
 
-    For each vehicle ``m`` it estimated: ``vehicle/<i>/position/<m>/estimate``
-    (``xhat^{i,m}_p``), ``.../truth`` (``x^m_p``) and ``vehicle/<i>/error/<m>``
-    (their difference); and ``mse/vehicle/<i>``, ``log10 max(mean((x - xhat)^2),
-    floor)`` over the states it estimated. Steps ascend; only steps with a true
-    state count.
+    For each vehicle ``m`` it estimated: ``vehicle/<i>/position/<m>``
+    (``xhat^{i,m}_p``) and ``vehicle/<i>/error/<m>`` (``xhat^{i,m}_p - x^m_p``);
+    and ``mse/vehicle/<i>``, ``log10 max(mean((x - xhat)^2), floor)`` over the
+    states it estimated. Steps ascend; only steps with a true state count.
 
     Parameters
     ----------
@@ -159,8 +164,7 @@ def vehicle_series(
         xhat, x = rows[chosen][:, states], x_all[chosen][:, states]  # (steps, 3 len(vehicles))
         for slot, other in enumerate(vehicles):
             p_hat, p = xhat[:, 3 * slot], x[:, 3 * slot]
-            parts[f"vehicle/{vehicle}/position/{other}/estimate"].append((k, p_hat))
-            parts[f"vehicle/{vehicle}/position/{other}/truth"].append((k, p))
+            parts[f"vehicle/{vehicle}/position/{other}"].append((k, p_hat))
             parts[f"vehicle/{vehicle}/error/{other}"].append((k, p_hat - p))
         parts[f"mse/vehicle/{vehicle}"].append(
             (k, np.log10(np.maximum(np.mean((x - xhat) ** 2, axis=1), _MSE_FLOOR)))
@@ -171,6 +175,14 @@ def vehicle_series(
         order = np.argsort(k, kind="stable")  # a set of vehicles may come back (a heal)
         series[entity] = (k[order], values[order])
     return series
+
+
+def truth_series(vehicles: tuple[int, ...], truth: Mapping[int, np.ndarray]) -> Series:
+    """``truth/position/<m>``: ``x^m_p`` of each of ``vehicles`` (the configured platoon, in state
+    order) at every step with a true state, as ``entity -> (steps, values)``, steps ascending."""
+    steps = np.array(sorted(truth), dtype=int)
+    x = np.array([truth[k] for k in steps.tolist()]).reshape(len(steps), 3 * len(vehicles))
+    return {f"truth/position/{m}": (steps, x[:, 3 * slot]) for slot, m in enumerate(vehicles)}
 
 
 def write_recording(path: str | Path, run: str, config: Config, traffic: RunTraffic) -> Path:
@@ -221,6 +233,17 @@ def _record(
     return last_step
 
 
+def _log_series(recording: rr.RecordingStream, series: Series, T: float) -> None:
+    """Send each ``entity -> (steps, values)`` of ``series``, styled, then flush (Rerun's file
+    sink would otherwise queue the whole recording)."""
+    for entity, (steps, values) in series.items():
+        style = series_style(entity)
+        if style is not None:
+            recording.log(entity, style, static=True)
+        recording.send_columns(entity, indexes=_columns(steps, T), columns=rr.Scalars.columns(scalars=values))
+    recording.flush()
+
+
 def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic) -> int:
     """Log every entity of ``traffic`` and the default blueprint to ``recording``, then flush it.
 
@@ -229,6 +252,7 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
     T = config.platoon.T
     network = config.network
     _log_network(recording, network, frozenset(), frozenset(), step=0, T=T)
+    _log_series(recording, truth_series(network.vehicles, traffic.truth), T)
     last_step = 0
     for vehicle in traffic.estimates:
         series = vehicle_series(vehicle, traffic.estimates, traffic.truth)
@@ -249,14 +273,7 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
                 ),
                 static=True,
             )
-        for entity, (steps, values) in series.items():
-            style = series_style(entity)
-            if style is not None:
-                recording.log(entity, style, static=True)
-            recording.send_columns(
-                entity, indexes=_columns(steps, T), columns=rr.Scalars.columns(scalars=values)
-            )
-        recording.flush()
+        _log_series(recording, series, T)
     for event in traffic.events:
         last_step = max(last_step, event.k)
         if event.is_switch:

@@ -14,7 +14,7 @@ from platoon.core.plots import (
     vehicle_colour,
 )
 from platoon_logger.estimates import EstimateStore
-from platoon_logger.rerun_view import series_style, vehicle_series
+from platoon_logger.rerun_view import series_style, truth_series, vehicle_series
 
 
 @pytest.mark.parametrize(
@@ -38,10 +38,10 @@ def test_in_rerun_an_estimate_and_its_truth_share_the_colour_of_the_vehicle_they
     def colour(entity):
         return tuple(series_style(entity).colors.as_arrow_array().to_pylist()[0].to_bytes(4, "big")[:3])
 
-    estimate, truth = colour("vehicle/1/position/3/estimate"), colour("vehicle/1/position/3/truth")
-    assert estimate == colour("vehicle/2/position/3/estimate") == colour("vehicle/4/error/3")
+    estimate, truth = colour("vehicle/1/position/3"), colour("truth/position/3")
+    assert estimate == colour("vehicle/2/position/3") == colour("vehicle/4/error/3")
     assert truth != estimate and all(t >= e for t, e in zip(truth, estimate, strict=True))  # lighter
-    assert colour("mse/vehicle/3") == estimate and colour("vehicle/1/position/2/estimate") != estimate
+    assert colour("mse/vehicle/3") == estimate and colour("vehicle/1/position/2") != estimate
     assert series_style("network") is None
 
 
@@ -60,18 +60,31 @@ def test_in_rerun_a_vehicle_s_series_follow_its_estimate_through_a_failure_and_b
     placed[6] = np.nan  # vehicle 3 only placed in formation: not an estimate
     estimates.put(1, 5, full, placed)
     series = vehicle_series(1, estimates, truth)
-    steps, values = series["vehicle/1/position/3/estimate"]
+    steps, values = series["vehicle/1/position/3"]
     np.testing.assert_array_equal(steps, [1, 4, 5])
     np.testing.assert_array_equal(values, [truth[1][6] + 0.5, truth[4][6] + 0.5, np.nan])
     steps, values = series["vehicle/1/error/2"]
     np.testing.assert_array_equal(steps, [1, 2, 3, 4, 5])
     np.testing.assert_array_equal(values, [0.5, -1.0, -1.0, 0.5, 0.5])
-    steps, values = series["vehicle/1/position/2/truth"]
-    np.testing.assert_array_equal(values, [truth[k][3] for k in range(1, 6)])
     steps, values = series["mse/vehicle/1"]
     np.testing.assert_array_equal(steps, [1, 2, 3, 4, 5])
     np.testing.assert_allclose(values[:4], np.log10([0.25, 1.0, 1.0, 0.25]))
     assert np.isnan(values[4])
+
+
+def test_in_rerun_the_truth_is_one_series_a_vehicle_not_one_per_vehicle_that_estimates_it():
+    """Each vehicle's panel shows every true position beside its estimates: logged with each of
+    them, the truth was a third of a recording (1,024 series at 32 vehicles, not 32)."""
+    truth = {k: np.arange(9.0) + 10 * k for k in (1, 2, 4)}  # step 3's true state lost
+    estimates = EstimateStore((1, 2, 3))
+    for k in (1, 2, 4):
+        estimates.put(2, k, (1, 2, 3), truth[k] + 1.0)
+    series = truth_series((1, 2, 3), truth)
+    assert sorted(series) == ["truth/position/1", "truth/position/2", "truth/position/3"]
+    steps, values = series["truth/position/2"]
+    np.testing.assert_array_equal(steps, [1, 2, 4])
+    np.testing.assert_array_equal(values, [truth[k][3] for k in (1, 2, 4)])
+    assert not any("truth" in entity for entity in vehicle_series(2, estimates, truth))
 
 
 def test_an_mse_figure_of_two_panels_with_a_switch_is_written(tmp_path):

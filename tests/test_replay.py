@@ -151,7 +151,8 @@ def test_replay_save_writes_a_recording_that_verifies(recorded, tmp_path):
     entities = rrd_entities(tmp_path / "replayed.rrd")
     for v in (1, 2, 3, 4):  # every vehicle's MSE curve, marked where it switched to link-2-3
         assert {f"/mse/vehicle/{v}", f"/mse/switch/{v}", f"/events/vehicle/{v}"} <= entities, entities
-    assert {"/network", "/vehicle/1/position/3/estimate", "/vehicle/1/error/3"} <= entities
+    assert {"/network", "/vehicle/1/position/3", "/truth/position/3", "/vehicle/1/error/3"} <= entities
+    assert not any(entity.startswith("/vehicle/") and "truth" in entity for entity in entities)
 
 
 @contextmanager
