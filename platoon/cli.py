@@ -64,13 +64,21 @@ from platoon.deploy.netns import (
     in_private_network,
     run_ip,
 )
-from platoon.deploy.process_args import LOG_LEVELS, PACES, int_at_least, parse_loss, run_name_argument
+from platoon.deploy.process_args import (
+    LOG_LEVELS,
+    PACES,
+    exit_before_open,
+    int_at_least,
+    parse_loss,
+    run_name_argument,
+)
 from platoon.deploy.run_files import RECORDING, TRAFFIC_LOG, segments
 from platoon.deploy.scenario import HOST_ACTIONS, load_scenario
 from platoon.deploy.security import client_roles, credentials_path, read_manifest, write_secrets
 from platoon.deploy.transport import (
     LivelinessWatch,
     SessionFiles,
+    StoppedBeforeOpen,
     TransportError,
     check_endpoints,
     open_session,
@@ -943,6 +951,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except PlatoonError as error:
         _say(f"platoon: error: {error}")
         return 2
+    except StoppedBeforeOpen:  # Ctrl-C while a session was opening (platoon fault, replay --zenoh)
+        _say("platoon: interrupted")
+        exit_before_open(130)
     except KeyboardInterrupt:
         _say("platoon: interrupted")
         return 130

@@ -123,11 +123,23 @@ def sigterm_on_a_zenoh_thread(pid: int, timeout: float = 30) -> None:
     The kernel may hand a process's signal to any of its threads that does not
     block it; this makes it one of Zenoh's, the case a main thread's wait misses.
     """
+    thread = next(iter(_opening(pid, timeout)))
+    assert ctypes.CDLL(None, use_errno=True).tgkill(pid, thread, signal.SIGTERM) == 0
+
+
+def ctrl_c_once_opening(pid: int, timeout: float = 30) -> None:
+    """SIGINT to process ``pid`` once it has Zenoh threads: it is opening its session."""
+    _opening(pid, timeout)
+    os.kill(pid, signal.SIGINT)
+
+
+def _opening(pid: int, timeout: float) -> dict[int, str]:
+    """Process ``pid``'s Zenoh threads, once it has any (:func:`zenoh_threads`)."""
     ends = time.monotonic() + timeout
-    while not (threads := list(zenoh_threads(pid))):
+    while not (threads := zenoh_threads(pid)):
         assert time.monotonic() < ends, f"process {pid} opened no Zenoh session within {timeout} s"
         time.sleep(0.05)
-    assert ctypes.CDLL(None, use_errno=True).tgkill(pid, threads[0], signal.SIGTERM) == 0
+    return threads
 
 
 def zenoh_threads(pid: int) -> dict[int, str]:

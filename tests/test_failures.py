@@ -11,6 +11,7 @@ import json
 import math
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -38,6 +39,7 @@ from tests.checks import recorded_traffic
 from tests.conftest import REPO, paper_data, simulated_reference, write_toml
 from tests.launch import (
     client_session,
+    ctrl_c_once_opening,
     loopback_router,
     platoon_up,
     run_platoon,
@@ -474,6 +476,40 @@ def test_a_process_whose_router_is_not_there_ends_at_once_on_a_sigterm(process, 
     assert stopped.returncode == 0, stderr
     assert f"stopped before a session with the router at {nobody} opened" in stderr
     assert not mcap.exists()  # nor did the logger begin a log
+
+
+def _as_at_a_terminal() -> None:
+    """SIGINT as a terminal's foreground process has it: a shell's background job (CI's, say)
+    ignores it, and then Python installs no handler that turns it into ``KeyboardInterrupt``."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def test_ctrl_c_ends_a_session_open_whose_router_is_not_there_at_once():
+    """``platoon fault`` and ``replay --zenoh`` have no stop of their own: Ctrl-C waited out the
+    connect timeout inside ``zenoh.open``. An open that would retry for 30 s ends at once, and
+    the command line says so in one line, with status 130."""
+    nobody = f"tcp/127.0.0.1:{free_loopback_port()}"
+    script = (
+        "import sys\n"
+        "from platoon.deploy.process_args import exit_before_open\n"
+        "from platoon.deploy.transport import StoppedBeforeOpen, open_session, zenoh_config\n"
+        f"config = zenoh_config('client', 500, connect=[{nobody!r}], connect_timeout_ms=30_000)\n"
+        "try:\n"
+        f"    open_session(config, [{nobody!r}])\n"
+        "except StoppedBeforeOpen as stopped:\n"
+        "    print(stopped, file=sys.stderr)\n"
+        "    exit_before_open(3)\n"
+    )
+    with started([sys.executable, "-c", script], preexec_fn=_as_at_a_terminal) as opening:
+        ctrl_c_once_opening(opening.pid)
+        _, stderr = opening.communicate(timeout=10)
+    assert opening.returncode == 3, stderr
+    assert f"interrupted before a session with the router at {nobody} opened" in stderr
+    fault = [sys.executable, "-m", "platoon.cli", "fault", "link-down", "1", "3", "--run", "x"]
+    with started([*fault, "--connect", nobody], preexec_fn=_as_at_a_terminal) as command:
+        ctrl_c_once_opening(command.pid)
+        _, stderr = command.communicate(timeout=10)
+    assert command.returncode == 130 and stderr.strip() == "platoon: interrupted"
 
 
 def test_the_plant_starts_once_every_vehicle_is_ready_not_only_alive(tmp_path):

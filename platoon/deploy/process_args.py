@@ -14,6 +14,7 @@ import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import NoReturn
 
 from platoon.core.config import Config, ConfigError, LinkLoss, load_config
 from platoon.core.errors import PlatoonError
@@ -23,6 +24,7 @@ from platoon.deploy.wire import validate_run_name
 __all__ = [
     "LOG_LEVELS",
     "PACES",
+    "exit_before_open",
     "exit_with",
     "freeze_startup_heap",
     "int_at_least",
@@ -178,13 +180,23 @@ def exit_with(role: str, main: Callable[[], int]) -> None:
         status = 1
     except StoppedBeforeOpen as stopped:
         logging.getLogger("platoon").info("%s", stopped)
-        # Not through the interpreter's shutdown: should zenoh.open, still running on its own
-        # thread, return during it, Python 3.11 ends that thread under Rust's frames, and the
-        # process aborts ("FATAL: exception not rethrown", status 134; 3 exits in 10 did so,
-        # timed to meet the open's end).
-        logging.shutdown()
-        os._exit(0)
+        exit_before_open(0)
     sys.exit(status)
+
+
+def exit_before_open(status: int) -> NoReturn:
+    """End the process with ``status`` now: it stopped while its session was still opening.
+
+    Not through the interpreter's shutdown: should ``zenoh.open``, still running
+    on its own thread, return during it, Python 3.11 ends that thread under
+    Rust's frames and the process aborts ("FATAL: exception not rethrown",
+    status 134; 3 exits in 10 did so, timed to meet the open's end). What the
+    process logged and printed is flushed first.
+    """
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
 
 
 def freeze_startup_heap() -> None:

@@ -253,7 +253,7 @@ class StoppedBeforeOpen(Exception):  # noqa: N818 (a stop asked for, not an erro
     The process opened nothing, so it has nothing to close; but a thread of its
     is still inside ``zenoh.open`` (see :func:`open_session`), so it ends with
     ``os._exit``, not through the interpreter's shutdown
-    (:func:`platoon.deploy.process_args.exit_with`).
+    (:func:`platoon.deploy.process_args.exit_before_open`).
     """
 
 
@@ -264,9 +264,10 @@ def open_session(
 
     ``zenoh.open`` retries a router that is not there for the config's
     ``connect.timeout_ms`` (a process's ``startup_timeout``, 30 s), in Rust: a
-    signal's Python handler runs only once it returns. With ``stop``, it runs on
-    a thread of its own while this one looks at ``stop`` every
-    :data:`SIGNAL_POLL` seconds, so a stop (``podman compose down``, Ctrl-C)
+    signal's Python handler runs only once it returns. So it runs on a thread of
+    its own while this one waits for it, looking at ``stop`` (if given) every
+    :data:`SIGNAL_POLL` seconds: a stop (``podman compose down``) or Ctrl-C
+    (``KeyboardInterrupt``, where no handler of a process's own takes SIGINT)
     ends the wait at once.
 
     Raises
@@ -274,10 +275,8 @@ def open_session(
     TransportError
         No router answered, or the router refused the session (credentials, certificate).
     StoppedBeforeOpen
-        ``stop`` was set before the session opened.
+        ``stop`` was set, or Ctrl-C pressed, before the session opened.
     """
-    if stop is None:
-        return _open_session(config, routers)
     opened: queue.SimpleQueue[zenoh.Session | TransportError] = queue.SimpleQueue()
 
     def opening() -> None:
@@ -287,15 +286,19 @@ def open_session(
             opened.put(error)
 
     threading.Thread(target=opening, name="session-open", daemon=True).start()
-    while not stop.is_set():
-        try:
-            session = opened.get(timeout=SIGNAL_POLL)
-        except queue.Empty:
-            continue
-        if isinstance(session, TransportError):
-            raise session
-        return session
-    raise StoppedBeforeOpen(f"stopped before a session with the router at {', '.join(routers)} opened")
+    before = f"before a session with the router at {', '.join(routers)} opened"
+    try:
+        while stop is None or not stop.is_set():
+            try:
+                session = opened.get(timeout=SIGNAL_POLL)
+            except queue.Empty:
+                continue
+            if isinstance(session, TransportError):
+                raise session
+            return session
+    except KeyboardInterrupt:
+        raise StoppedBeforeOpen(f"interrupted {before}") from None
+    raise StoppedBeforeOpen(f"stopped {before}")
 
 
 def _open_session(config: zenoh.Config, routers: Sequence[str]) -> zenoh.Session:
