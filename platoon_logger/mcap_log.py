@@ -369,8 +369,15 @@ def _messages_in(record: object, topics: dict[int, str]) -> list[Message]:
     """The messages in a record of a file's data: a chunk's, or a message outside any.
 
     The channels declared on the way, in a chunk or outside, go into ``topics``.
+
+    Raises
+    ------
+    McapError
+        A message on a channel not declared before it: the file is damaged there.
     """
     match record:
+        case Message(channel_id=channel) if channel not in topics:
+            raise McapError(f"a message on channel {channel}, which the file has not declared")
         case Message():
             return [record]
         case Channel(id=channel, topic=topic):

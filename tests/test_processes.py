@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from mcap.writer import CompressionType, Writer
 
 from platoon.deploy.launcher import LOWEST_FREE_PORT, free_loopback_port
 from platoon.deploy.run_files import segment_path, segments
@@ -279,6 +280,23 @@ def test_chunks_that_overlap_in_time_read_back_in_log_time_order(torn, tmp_path)
     expected = sorted(written, key=lambda record: record.log_time)  # stable: ties as written
     assert records == expected[: len(records)] if torn else records == expected
     assert len(records) > 2_500
+
+
+def test_a_message_on_a_channel_never_declared_ends_the_read_there(tmp_path):
+    """A finished file damaged within: what came before the damaged chunk is all there is, and
+    the reader says it recovered the file; no crash of the report or replay that reads it."""
+    path = tmp_path / "damaged.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream, compression=CompressionType.ZSTD)
+        writer.start()
+        channel = writer.register_channel("platoon/r/est/1", "msgpack", schema_id=0)
+        for i in range(5):
+            writer.add_message(channel, i, b"x", i)
+        writer.flush()  # the chunk ends here
+        writer.add_message(channel + 1, 10, b"y", 10)
+        writer.finish()
+    records, recovered = read_records(path)
+    assert recovered and [record.log_time for record in records] == [0, 1, 2, 3, 4]
 
 
 def test_a_finished_log_is_handed_over_as_it_is_read_not_held(tmp_path):
