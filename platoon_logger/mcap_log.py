@@ -280,9 +280,15 @@ class _Segment:
         return _CONTINUES in self.metadata
 
     def __len__(self) -> int:
-        if self._count is None:
-            self._count = sum(1 for _ in self._messages())
+        if self._count is None:  # a torn file, which has no summary to say
+            self._count = sum(1 for _ in self._recovered())
         return self._count
+
+    def is_empty(self) -> bool:
+        """Whether it holds no message (a torn file is read up to its first one)."""
+        if self._count is not None:
+            return self._count == 0
+        return next(self._recovered(), None) is None
 
     def __iter__(self) -> Iterator[Record]:
         count = 0
@@ -305,30 +311,38 @@ class _Segment:
         of reading a log; and its stream reader parses every chunk's message
         indexes, which this reader does not need.)
         """
-        chunks = self._chunks
-        topics = {} if chunks is None else dict(chunks.topics)
+        if self._chunks is None:
+            yield from sorted(self._recovered(), key=_LOG_TIME)
+            return
+        topics = dict(self._chunks.topics)
         waiting: list[Message] = []
         with open(self.path, "rb") as stream:
             try:
-                if chunks is None:
-                    for record in StreamReader(stream, emit_chunks=True).records:
-                        if isinstance(record, DataEnd):
-                            break
-                        waiting += _messages_in(record, topics)
-                else:
-                    for offset, release_before in zip(chunks.offsets, chunks.release, strict=True):
-                        stream.seek(offset + 1 + 8)  # past the chunk record's opcode and length
-                        waiting += _messages_in(Chunk.read(ReadDataStream(stream)), topics)
-                        waiting.sort(key=_LOG_TIME)  # stable: a tie keeps the order of the file
-                        upto = bisect_right(waiting, release_before, key=_LOG_TIME)
-                        yield from (_record(topics, message) for message in waiting[:upto])
-                        del waiting[:upto]
+                for offset, release_before in zip(self._chunks.offsets, self._chunks.release, strict=True):
+                    stream.seek(offset + 1 + 8)  # past the chunk record's opcode and length
+                    waiting += _messages_in(Chunk.read(ReadDataStream(stream)), topics)
+                    waiting.sort(key=_LOG_TIME)  # stable: a tie keeps the order of the file
+                    upto = bisect_right(waiting, release_before, key=_LOG_TIME)
+                    yield from (_record(topics, message) for message in waiting[:upto])
+                    del waiting[:upto]
             except _TORN:
-                # A torn tail (a killed writer), or a chunk the index names that is not whole: the
-                # file was damaged after it was finished. What came before it is all there is.
+                # A chunk the index names is not whole: the file was damaged after it was
+                # finished. What came before it is all there is.
                 self.recovered = True
         waiting.sort(key=_LOG_TIME)
         yield from (_record(topics, message) for message in waiting)
+
+    def _recovered(self) -> Iterator[Record]:
+        """A torn file's messages in file order: those of every complete chunk."""
+        topics: dict[int, str] = {}
+        with open(self.path, "rb") as stream:
+            try:
+                for record in StreamReader(stream, emit_chunks=True).records:
+                    if isinstance(record, DataEnd):
+                        break
+                    yield from (_record(topics, message) for message in _messages_in(record, topics))
+            except _TORN:
+                pass  # its torn tail: keep what came before it
 
 
 @dataclass(frozen=True)
@@ -477,6 +491,10 @@ class RunLog:
 
     def __len__(self) -> int:
         return sum(len(segment) for segment in self._segments)
+
+    def is_empty(self) -> bool:
+        """Whether no segment holds a message (without reading a torn one through)."""
+        return all(segment.is_empty() for segment in self._segments)
 
     def __iter__(self) -> Iterator[Record]:
         marks: list[dict[str, int]] = []

@@ -46,7 +46,7 @@ def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -
     if not path.is_file():
         raise ConfigError(f"{path}: no such MCAP file")
     log = RunLog(path)
-    if (first := next(iter(log), None)) is None:
+    if log.is_empty():
         raise ConfigError(f"{path}: holds no messages")
     metadata = log.metadata.get("config", {})  # read with each segment's summary, not again
     if config_path is not None:
@@ -55,10 +55,13 @@ def open_recorded_run(path: str | Path, config_path: str | Path | None = None) -
         config = parse_config(tomllib.loads(metadata["toml"]), f"{path} (metadata)")
     else:
         raise ConfigError(f"{path}: the file has no config (torn within its head?): pass --config")
-    parts = first.topic.split("/")
-    run = metadata.get("run") or (parts[1] if len(parts) > 1 and parts[0] == "platoon" else "")
-    if not run:
-        raise ConfigError(f"{path}: cannot tell the run name from {first.topic!r}")
+    run = metadata.get("run")
+    if not run:  # a file torn within its head: its keys name the run
+        topic = next(iter(log)).topic
+        parts = topic.split("/")
+        run = parts[1] if len(parts) > 1 and parts[0] == "platoon" else ""
+        if not run:
+            raise ConfigError(f"{path}: cannot tell the run name from {topic!r}")
     return RecordedRun(run, config, log)
 
 
