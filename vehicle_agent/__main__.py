@@ -62,6 +62,7 @@ def main(
         if watch.wait_for({"plant"}, config.deployment.startup_timeout, stop):
             log.debug("the plant is alive")
         agent = VehicleAgent(node, config, book, prior, watch, wait, gaps=pace == "lockstep")
+        watch.listen(agent.on_liveliness)
         for key in (keys.meas(vehicle), keys.links_to(vehicle), keys.stop, keys.all_topology, keys.fault):
             node.subscribe(key, agent.on_message)
         freeze_startup_heap()

@@ -50,7 +50,7 @@ import numpy as np
 from platoon.core.config import Config
 from platoon.core.graph import scenario_id, surviving_network
 from platoon.core.observer import LocalObserver, observer_step
-from platoon.deploy.transport import LivelinessWatch, Node
+from platoon.deploy.transport import SIGNAL_POLL, LivelinessWatch, Node
 from platoon.deploy.wire import (
     Estimate,
     Fault,
@@ -67,15 +67,13 @@ from vehicle_agent.gain_selection import GainSelection
 from vehicle_agent.link_health import LinkHealth
 from vehicle_agent.topology import project_estimate
 
-__all__ = ["POLL", "STEP_WINDOW", "VehicleAgent"]
+__all__ = ["STEP_WINDOW", "VehicleAgent"]
 
 log = logging.getLogger("platoon")
 
 #: Messages more than this many steps ahead are refused, so no sender can fill our memory; a
 #: neighbour's message up to this many steps behind counts as late, older ones as stale.
 STEP_WINDOW = 64
-#: Seconds between two looks at the liveliness of the in-neighbours a step waits for.
-POLL = 0.05
 
 
 class VehicleAgent:
@@ -319,12 +317,26 @@ class VehicleAgent:
             if self.stopped or (self._deadline is not None and self._deadline < self._wake_at):
                 self._wakeup.notify()  # the loop would sleep past the deadline, or must end
 
+    def on_liveliness(self) -> None:
+        """Liveliness callback: a process came or went.
+
+        A vanished neighbour is waited for no more, so the step may end now; once
+        the whole fleet is alive the vehicle says it is ready; once the plant has
+        gone after its stop, the loop must end.
+        """
+        with self._wakeup:
+            self._declare_ready()
+            self._advance()
+            self._wakeup.notify()
+
     def run(self, stop: threading.Event) -> None:
         """Until the plant's stop message or a signal, end the steps whose inputs will not come.
 
-        Messages drive the steps (:meth:`on_message`); this loop wakes at the
-        running step's deadline, and every ``POLL`` seconds to notice a vanished
-        neighbour, which nobody must wait for, and to say it is ready.
+        Messages drive the steps (:meth:`on_message`), and so do comings and
+        goings (:meth:`on_liveliness`); this loop wakes at the running step's
+        deadline, and every :data:`SIGNAL_POLL` seconds to see a signal. (It
+        woke every 50 ms to look at the liveliness itself: at 32 vehicles, 5%
+        more CPU for the whole platoon.)
         """
         try:
             with self._wakeup:
@@ -332,7 +344,9 @@ class VehicleAgent:
                     self._declare_ready()
                     self._advance()
                     now = time.monotonic()
-                    self._wake_at = now + POLL if self._deadline is None else min(self._deadline, now + POLL)
+                    self._wake_at = now + SIGNAL_POLL
+                    if self._deadline is not None:
+                        self._wake_at = min(self._deadline, self._wake_at)
                     self._wakeup.wait(self._wake_at - now)
         finally:
             self._delay_line.close()  # what is still on a delayed link goes out before the counters

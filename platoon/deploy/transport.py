@@ -408,9 +408,14 @@ class LivelinessWatch:
         """Follow the tokens of ``tokens`` (by default ``keys.all_alive``); a role is a token's last chunk."""
         self._roles: frozenset[str] = frozenset()  # replaced, never changed: readers need no lock
         self._changed = threading.Condition()
+        self._listeners: list[Callable[[], None]] = []
         self._subscriber = session.liveliness().declare_subscriber(
             tokens or keys.all_alive, self._on_sample, history=True
         )
+
+    def listen(self, listener: Callable[[], None]) -> None:
+        """Call ``listener()`` after each change (on Zenoh's thread, no lock of the watch's held)."""
+        self._listeners.append(listener)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         role = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -420,6 +425,8 @@ class LivelinessWatch:
             else:
                 self._roles = self._roles - {role}
             self._changed.notify_all()
+        for listener in self._listeners:
+            listener()
 
     def roles(self) -> frozenset[str]:
         """The roles alive now; the same object until the next change."""
