@@ -51,6 +51,11 @@ _PALETTE = (
 )
 
 
+def _colour(vehicle: int | str) -> tuple[int, int, int]:
+    """Vehicle ``vehicle``'s colour (an id, or an entity path's part naming one)."""
+    return _PALETTE[(int(vehicle) - 1) % len(_PALETTE)]
+
+
 def series_style(entity: str) -> rr.SeriesLines | None:
     """The line style of a time series: the colour of the vehicle it is about.
 
@@ -61,18 +66,14 @@ def series_style(entity: str) -> rr.SeriesLines | None:
     parts = entity.split("/")
     match parts:
         case ["vehicle", _, "position", other]:
-            colour = _PALETTE[(int(other) - 1) % len(_PALETTE)]
-            return rr.SeriesLines(colors=[colour], widths=[2.0], names=f"estimate of {other}")
+            return rr.SeriesLines(colors=[_colour(other)], widths=[2.0], names=f"estimate of {other}")
         case ["truth", "position", other]:
-            lighter = tuple(c + (255 - c) // 2 for c in _PALETTE[(int(other) - 1) % len(_PALETTE)])
+            lighter = tuple(c + (255 - c) // 2 for c in _colour(other))
             return rr.SeriesLines(colors=[lighter], widths=[1.0], names=f"truth of {other}")
         case ["vehicle", _, "error", other]:
-            return rr.SeriesLines(
-                colors=[_PALETTE[(int(other) - 1) % len(_PALETTE)]], names=f"error on {other}"
-            )
+            return rr.SeriesLines(colors=[_colour(other)], names=f"error on {other}")
         case ["mse", "vehicle", vehicle]:
-            colour = _PALETTE[(int(vehicle) - 1) % len(_PALETTE)]
-            return rr.SeriesLines(colors=[colour], names=f"vehicle {vehicle}, log10 MSE")
+            return rr.SeriesLines(colors=[_colour(vehicle)], names=f"vehicle {vehicle}, log10 MSE")
     return None
 
 
@@ -269,7 +270,7 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
                     names=f"vehicle {vehicle} switches",
                     markers="cross",
                     marker_sizes=6.0,
-                    colors=[_PALETTE[(vehicle - 1) % len(_PALETTE)]],
+                    colors=[_colour(vehicle)],
                 ),
                 static=True,
             )
