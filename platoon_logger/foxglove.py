@@ -15,7 +15,7 @@ from pathlib import Path
 import msgpack
 from mcap.writer import CompressionType, Writer
 
-from platoon.deploy.wire import JSON_SCHEMAS, Keys, WireError, decode, message_kind
+from platoon.deploy.wire import JSON_SCHEMAS, Keys, LogDecoder, WireError, message_kind
 from platoon_logger.mcap_log import LOGGER_MARKS, Record
 
 __all__ = ["export_foxglove"]
@@ -24,6 +24,7 @@ __all__ = ["export_foxglove"]
 def export_foxglove(records: Iterable[Record], keys: Keys, path: str | Path) -> tuple[int, int]:
     """Write ``records`` as JSON messages to a new MCAP at ``path``; returns (written, skipped)."""
     written = skipped = 0
+    decoder = LogDecoder(keys)
     schemas: dict[str, int] = {}
     channels: dict[str, int] = {}
     with open(path, "wb") as stream:
@@ -34,7 +35,7 @@ def export_foxglove(records: Iterable[Record], keys: Keys, path: str | Path) -> 
                 schema, payload = 0, record.data  # the logger's own marks: JSON already, no schema
             else:
                 try:
-                    decode(keys, record.topic, record.data)  # the same checks as every receiver
+                    decoder(record.topic, record.data)  # the same checks as every receiver
                     kind = message_kind(keys, record.topic)
                 except WireError:
                     skipped += 1

@@ -19,6 +19,7 @@ from platoon.deploy.wire import (
     Keys,
     LinkGap,
     LinkMessage,
+    LogDecoder,
     Measurement,
     Message,
     Stats,
@@ -26,7 +27,6 @@ from platoon.deploy.wire import (
     Topology,
     Truth,
     WireError,
-    decode,
     parse_key,
 )
 from platoon_logger.estimates import EstimateStore
@@ -122,10 +122,10 @@ class RunTraffic:
 
         ``gaps`` are the log's gaps (:attr:`RunLog.gaps`: of restarted loggers, and of lost sessions).
         """
-        traffic = cls(vehicles)
+        traffic, decoder = cls(vehicles), LogDecoder(keys)
         total = len(records) if progress is not None else 0
         for index, record in enumerate(records):
-            traffic.add(keys, record)
+            traffic.add(decoder, record)
             if progress is not None:
                 progress(index + 1, total)
         traffic._place_gaps(gaps)
@@ -163,11 +163,12 @@ class RunTraffic:
                 }
             )
 
-    def add(self, keys: Keys, record: Record) -> Message | None:
+    def add(self, decoder: LogDecoder, record: Record) -> Message | None:
         """Decode one record into the arrays; the message, or None for one that fails to decode (counted).
 
-        The logger's own marks are not messages: those of hosts (:data:`HOSTS_TOPIC`) go to
-        ``hosts``; those of lost sessions are gaps (:attr:`~platoon_logger.mcap_log.RunLog.gaps`).
+        One ``decoder`` reads the whole log (it parses a payload sent on several links once). The
+        logger's own marks are not messages: those of hosts (:data:`HOSTS_TOPIC`) go to ``hosts``;
+        those of lost sessions are gaps (:attr:`~platoon_logger.mcap_log.RunLog.gaps`).
         """
         if record.topic == HOSTS_TOPIC:
             self.hosts.append(decode_mark(record))
@@ -176,7 +177,7 @@ class RunTraffic:
             return None
         self.topics[record.topic] += 1
         try:
-            message = decode(keys, record.topic, record.data)
+            message = decoder(record.topic, record.data)
         except WireError:
             self.rejected[record.topic] += 1
             return None
@@ -190,7 +191,7 @@ class RunTraffic:
                 self.truth_routed.setdefault(k, record.sent_time)
                 self._truth_records.append((replace(record, data=b""), k))
             case Measurement(k=k, y=y):
-                self.measurements[int(parse_key(keys, record.topic)[1]["i"])][k] = y
+                self.measurements[int(parse_key(decoder.keys, record.topic)[1]["i"])][k] = y
             case Estimate(k=k, vehicle=vehicle, vehicles=vehicles, xhat=xhat, placed=placed):
                 self.estimates_routed[k] = max(self.estimates_routed.get(k, 0), record.sent_time)
                 if placed:  # states the vehicle only guessed are no estimate: NaN, like those it lacks

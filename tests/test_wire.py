@@ -1,6 +1,6 @@
 """The wire schema: round trips, and every malformed message rejected with its reason."""
 
-import contextlib
+import functools
 import math
 
 import jsonschema
@@ -19,6 +19,7 @@ from platoon.deploy.wire import (
     Keys,
     LinkGap,
     LinkMessage,
+    LogDecoder,
     Measurement,
     Stats,
     Stop,
@@ -107,9 +108,32 @@ def _link(**fields):
         (KEYS.link(2, 1), b"\x00" * (MAX_PAYLOAD + 1), "exceeds"),
     ],
 )
-def test_malformed_messages_are_rejected_with_a_reason(key, payload, reason):
+@pytest.mark.parametrize("read", [functools.partial(decode, KEYS), LogDecoder(KEYS)], ids=["decode", "log"])
+def test_malformed_messages_are_rejected_with_a_reason(key, payload, reason, read):
     with pytest.raises(WireError, match=reason):
-        decode(KEYS, key, payload)
+        read(key, payload)
+
+
+@pytest.mark.parametrize(("key", "message"), EXAMPLES)
+def test_a_log_decoder_gives_what_decode_gives(key, message):
+    decoder, payload = LogDecoder(KEYS), encode(message)
+    for _ in range(2):  # parsed, then taken from what it holds
+        assert encode(decoder(key, payload)) == encode(decode(KEYS, key, payload))
+
+
+@pytest.mark.parametrize(
+    ("key", "reason"),
+    [
+        (KEYS.link(2, 3), "outside the estimate's vehicles"),
+        (KEYS.link(3, 1), "sender 2 does not match the key's 3"),
+        (KEYS.est(2), "'vehicle' must be an integer"),
+    ],
+)
+def test_a_log_decoder_checks_a_payload_on_every_key_it_comes_on(key, reason):
+    decoder, payload = LogDecoder(KEYS), _link()  # vehicle 2's message over vehicles 1 and 2
+    assert decoder(KEYS.link(2, 1), payload).src == 2
+    with pytest.raises(WireError, match=reason):
+        decoder(key, payload)
 
 
 @pytest.mark.parametrize("run", ["", "a/b", "**", "x" * 65, "run name"])
@@ -150,10 +174,20 @@ _ANY_VALUE = st.recursive(
 _FUZZ = settings(max_examples=300, deadline=None, derandomize=True)
 
 
+#: Shared by the fuzzed examples, so that some come to it parsed already.
+_LOG_DECODER = LogDecoder(KEYS, size=16)
+
+
 def _decoded_or_refused(key: str, payload: bytes) -> None:
-    """``decode`` returns a message or raises WireError, and nothing else, whatever it is given."""
-    with contextlib.suppress(WireError):
-        decode(KEYS, key, payload)
+    """``decode`` returns a message or raises WireError, and nothing else, whatever it is given;
+    a log's decoder gives the same message, or refuses it for the same reason."""
+    outcomes = []
+    for read in (functools.partial(decode, KEYS), _LOG_DECODER):
+        try:
+            outcomes.append(encode(read(key, payload)))
+        except WireError as error:
+            outcomes.append(str(error))
+    assert outcomes[0] == outcomes[1]
 
 
 @_FUZZ

@@ -43,6 +43,7 @@ __all__ = [
     "Keys",
     "LinkGap",
     "LinkMessage",
+    "LogDecoder",
     "Measurement",
     "MessageKind",
     "Stats",
@@ -714,10 +715,14 @@ def parse_key(keys: Keys, key: str) -> tuple[str, dict[str, str]]:
     WireError
         A key outside run ``keys``, of no kind, or with a vehicle id that is not one.
     """
+    name, named = _split_key(keys, key)
+    return name, dict(named)
+
+
+def _split_key(keys: Keys, key: str) -> tuple[str, tuple[tuple[str, str], ...]]:
     if not key.startswith(keys.root + "/"):
         raise WireError(f"key {key!r} is not in run {keys.run!r}")
-    name, named = _parse_in_run(key[len(keys.root) + 1 :])
-    return name, dict(named)
+    return _parse_in_run(key[len(keys.root) + 1 :])
 
 
 @functools.lru_cache(maxsize=4096)  # a run has a few keys per vehicle, each parsed once; bounded for floods
@@ -764,9 +769,32 @@ def decode(keys: Keys, key: str, payload: bytes) -> Message:
         missing or mistyped fields, non-finite numbers, array lengths that do
         not match ``vehicles``, or a sender that does not match the key.
     """
-    if not key.startswith(keys.root + "/"):
-        raise WireError(f"key {key!r} is not in run {keys.run!r}")
-    name, named = _parse_in_run(key[len(keys.root) + 1 :])
+    name, named = _split_key(keys, key)
+    return _checked(*_parse_payload(name, payload), named)
+
+
+class LogDecoder:
+    """:func:`decode` for a reader of a run's whole log, which parses a repeated payload once.
+
+    A vehicle sends the same bytes on each of its out-links, so a log holds
+    every link payload once per out-link, the copies side by side: each is
+    parsed once, and checked against each key it came on. The last ``size``
+    payloads parsed are held. Messages of one payload share its arrays: do not
+    write to them.
+    """
+
+    def __init__(self, keys: Keys, size: int = 256) -> None:
+        self.keys = keys
+        self._parse_payload = functools.lru_cache(maxsize=size)(_parse_payload)
+
+    def __call__(self, key: str, payload: bytes) -> Message:
+        """The message ``payload`` holds on ``key``, as :func:`decode` gives it (raises WireError alike)."""
+        name, named = _split_key(self.keys, key)
+        return _checked(*self._parse_payload(name, payload), named)
+
+
+def _parse_payload(name: str, payload: bytes) -> tuple[MessageKind, dict[str, object]]:
+    """The kind of message on a key of kind ``name`` that ``payload`` holds, and its checked fields."""
     if len(payload) > MAX_PAYLOAD:
         raise WireError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
     try:
@@ -783,6 +811,11 @@ def decode(keys: Keys, key: str, payload: bytes) -> Message:
     values: dict[str, object] = {}
     for field, load in kind.loaders:
         values[field] = load(data, field, values)
+    return kind, values
+
+
+def _checked(kind: MessageKind, values: dict[str, object], named: tuple[tuple[str, str], ...]) -> Message:
+    """The message of ``values``, once what must hold between them and the key's parts does."""
     if kind.check is not None:
         kind.check(values, dict(named))
     return kind.type(**values)
