@@ -41,6 +41,7 @@ weather, not an attack. A stop ends the vehicle's run only once the plant has go
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import defaultdict
@@ -133,6 +134,9 @@ class VehicleAgent:
         self._placed: set[int] = set()  # vehicles whose states in xhat are a formation guess (see _step)
         self._running: tuple[int, float] | None = None  # (k, y) of the step waiting for its inputs
         self._deadline: float | None = None  # when that step goes ahead with what arrived
+        # In real time the plant publishes step k at its start + k T, so a step k is not expected
+        # to begin before _step_zero + k T, _step_zero being the least (begun - k T) so far.
+        self._step_zero = math.inf
         self._deadlines: dict[int, float] = {}  # of the recent steps: was a late message within it?
         self._wakeup = threading.Condition()  # guards all of the above against the Zenoh callbacks
         self._wake_at = 0.0  # when run() will look again by itself
@@ -336,7 +340,10 @@ class VehicleAgent:
         goings (:meth:`on_liveliness`); this loop wakes at the running step's
         deadline, and every :data:`SIGNAL_POLL` seconds to see a signal. (It
         woke every 50 ms to look at the liveliness itself: at 32 vehicles, 5%
-        more CPU for the whole platoon.)
+        more CPU for the whole platoon.) Between steps it sleeps until the
+        next step's deadline can come at the earliest (:meth:`_earliest_deadline`),
+        so a step that begins does not wake it to sleep again, and one that
+        began sooner than that does (see :meth:`on_message`).
         """
         try:
             with self._wakeup:
@@ -344,13 +351,23 @@ class VehicleAgent:
                     self._declare_ready()
                     self._advance()
                     now = time.monotonic()
-                    self._wake_at = now + SIGNAL_POLL
-                    if self._deadline is not None:
-                        self._wake_at = min(self._deadline, self._wake_at)
+                    deadline = self._earliest_deadline(now) if self._deadline is None else self._deadline
+                    self._wake_at = min(deadline, now + SIGNAL_POLL)
                     self._wakeup.wait(self._wake_at - now)
         finally:
             self._delay_line.close()  # what is still on a delayed link goes out before the counters
             self.gains.close()
+
+    def _earliest_deadline(self, now: float) -> float:
+        """When the next step's deadline can come at the earliest, no step running: ``max(now,
+        its earliest begin) + wait``, its earliest begin by the plant's clock as heard so far.
+
+        A step that begins sooner still (a source of measurements earlier than any before) is
+        no harm: it wakes the loop (:meth:`on_message`). Against a plant whose clock runs
+        slower than this vehicle's, on another host, this falls ever further behind, and the
+        loop wakes twice a step, as it did before.
+        """
+        return max(now, self._step_zero + (self.k + 1) * self.config.platoon.T) + self.wait
 
     def _declare_ready(self) -> None:
         """Declare the readiness token once every vehicle of the fleet is seen alive.
@@ -374,7 +391,9 @@ class VehicleAgent:
                 self._running = (k, self._measurements.pop(k))
                 self._settle_topology(k)
                 self._send(k, self._running[1])
-                self._deadline = self._deadlines[k] = time.monotonic() + self.wait
+                begun = time.monotonic()
+                self._deadline = self._deadlines[k] = begun + self.wait
+                self._step_zero = min(self._step_zero, begun - k * self.config.platoon.T)
             k, y = self._running
             behind = bool(self._measurements)  # the next step's measurement is in already
             # A rejoining vehicle that nobody has answered yet may be one the others do not know
