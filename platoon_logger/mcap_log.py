@@ -149,7 +149,12 @@ class McapLog:
         if self._chunk_began is None:
             self._chunk_began = record.log_time
         elif record.log_time - self._chunk_began >= _CHUNK_SPAN:
-            self._writer.flush()  # ends the chunk and writes it through to the file
+            self.end_chunk()
+
+    def end_chunk(self) -> None:
+        """End the open chunk and write it through to the file, where a killed writer cannot lose it."""
+        if self._chunk_began is not None:
+            self._writer.flush()
             self._chunk_began = None
 
     def close(self) -> None:
@@ -211,6 +216,10 @@ class RunLogWriter:
                 self.path.name,
             )
         self._log.write(record)
+
+    def end_chunk(self) -> None:
+        """Write what was written so far through to the file (:meth:`McapLog.end_chunk`)."""
+        self._log.end_chunk()
 
     def close(self) -> None:
         """Finish the segment being written."""

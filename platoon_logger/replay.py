@@ -75,6 +75,9 @@ def republish(
 ) -> int:
     """Put every record back on its key (run ``source`` renamed to ``target``) at its recorded pace.
 
+    The pace is the sent times' (when a router first carried each message): the logger takes
+    what arrived in batches, in real time a step's at once (see ``platoon_logger.__main__``).
+
     ``speed`` scales time (2 replays twice as fast; 0 as fast as possible). The
     payloads are the recorded bytes, unchanged. The logger's own marks
     (:data:`~platoon_logger.mcap_log.LOGGER_MARKS`) were never on the bus and
@@ -93,9 +96,9 @@ def republish(
             if record.topic.startswith(LOGGER_MARKS):
                 continue
             if first is None:
-                started, first = time.monotonic(), record.log_time
+                started, first = time.monotonic(), record.sent_time
             if speed > 0:
-                due = started + (record.log_time - first) / 1e9 / speed
+                due = started + (record.sent_time - first) / 1e9 / speed
                 time.sleep(max(0.0, due - time.monotonic()))
             key = (
                 target.root + "/" + record.topic[len(prefix) :]

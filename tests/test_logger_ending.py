@@ -1,9 +1,11 @@
-"""When the logger ends a run: the counters of every live process, or a grace that grows with the run."""
+"""When the logger ends a run: the counters of every live process, or a grace that grows with the run;
+and when it writes what it received."""
 
 from __future__ import annotations
 
 import pytest
 
+from platoon_logger.__main__ import AFTER_DEADLINE, BATCH_PERIOD, batch_wait
 from platoon_logger.ending import GRACE_BASE, GRACE_PER_PROCESS, QUIET, RunEnd
 
 ROLES = {"plant", "vehicle-1", "vehicle-2"}
@@ -83,3 +85,23 @@ def test_a_plant_that_left_without_its_counters_has_finished_too():
     end.saw_stop(10.0)
     assert end.is_over(now=10.0 + 2 * QUIET, alive={"vehicle-1", "vehicle-2"}, last_message=10.0)
     assert end.missing() == ["plant"]
+
+
+@pytest.mark.parametrize(
+    ("pace", "step_routed", "since", "wait"),
+    [
+        ("lockstep", 10**18, 0.0, BATCH_PERIOD),  # steps follow one another at once
+        ("realtime", 0, 0.0, BATCH_PERIOD),  # no step yet
+        ("realtime", 10**18, 0.0, 0.05 + AFTER_DEADLINE),  # the step has just begun
+        ("realtime", 10**18, 0.03, 0.02 + AFTER_DEADLINE),  # its traffic still coming
+        ("realtime", 10**18, 0.07, 0.09),  # written already: the next step's quiet part
+        ("realtime", 10**18, 0.25, 0.01),  # no new step for two: their quiet part all the same
+        ("realtime", 10**18, -0.02, 0.07 + AFTER_DEADLINE),  # stamped on a host whose clock is ahead
+    ],
+)
+def test_in_real_time_the_logger_writes_in_the_quiet_part_of_a_step(
+    fast_config, pace, step_routed, since, wait
+):
+    assert (fast_config.platoon.T, fast_config.deployment.deadline) == (0.1, 0.05)
+    now = step_routed + round(since * 1e9)
+    assert batch_wait(fast_config, pace, step_routed, now) == pytest.approx(wait)

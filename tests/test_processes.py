@@ -176,6 +176,24 @@ def test_a_killed_writer_leaves_a_recoverable_mcap(tmp_path):
     assert [r.log_time for r in logged] == [i * 1_000_000 for i in range(len(logged))]  # a prefix
 
 
+def test_a_writer_killed_after_it_ended_its_chunk_loses_nothing(tmp_path):
+    """The real-time logger ends its chunk after each step's batch: a kill then loses none of it."""
+    first = tmp_path / "traffic.mcap"
+    script = (
+        "import os, signal\n"
+        "from platoon_logger.mcap_log import Record, RunLogWriter\n"
+        f"log = RunLogWriter({str(first)!r}, {{}}, segment_messages=8000)\n"
+        "for i in range(500):\n"
+        "    log.write(Record(f'platoon/r/est/{i % 4 + 1}', i * 10_000, bytes(100 + i % 7)))\n"
+        "log.end_chunk()\n"
+        "log.end_chunk()\n"  # nothing open: nothing to end
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    assert _run("-c", script).returncode == -signal.SIGKILL
+    records, recovered = read_records(first)
+    assert recovered and [r.log_time for r in records] == [i * 10_000 for i in range(500)]
+
+
 @pytest.mark.parametrize("size", [0, 30])
 def test_a_segment_killed_before_its_first_chunk_is_read_as_an_empty_one(size, tmp_path):
     """A logger killed within its first 20 ms can leave its segment's head unwritten (still in
