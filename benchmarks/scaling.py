@@ -2,7 +2,7 @@
 
     python benchmarks/scaling.py [--sizes 4 8 16 32] [--minutes 10] [--kill-steps 600]
                                  [--lockstep-steps 1000] [--book full|quick] [--ccl-limit 16]
-                                 [--ccl-timeout 600] [--out FILE]
+                                 [--ccl-timeout 600] [--cores 1 2] [--out FILE]
 
 Every size ``n`` runs on the network ``platoon network design --vehicles n --kappa 2`` makes
 (2-node and 2-link connected, two in-links a vehicle) with the default design (h2, per-target
@@ -29,6 +29,12 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
   run's **end**: the seconds from its last estimate until ``platoon up`` returns, and the peak
   resident memory of the logger and of ``platoon up``, which reads the whole log back once for
   the summary, the plot and the Rerun recording.
+- **cores**: the real-time run again with the whole platoon confined to the first ``c`` CPUs the
+  benchmark may use, for each ``c`` of ``--cores`` (by default only all of them, the run above):
+  p50, p99, missed deadlines, the CPU of a step over all processes and that CPU spread over the
+  ``c`` cores (``floor``), the least a step can take when all its work falls between its first
+  measurement and its last estimate. p50 over ``floor`` near 1 says the latency is the CPU over the
+  cores; the p99 at one core count over another's is what more cores buy, measured in one run.
 - **a kill** in real time: ``--kill-steps`` at 10 Hz with vehicle 1's process SIGKILLed half way
   (as ``configs/scenarios/kill-7.toml`` does to a 32-vehicle platoon): the worst latency of the
   ten steps after it, how many of them missed the deadline, the switches (one a survivor is
@@ -49,6 +55,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -202,14 +210,40 @@ class ProcessSampler(threading.Thread):
         return next(kb for t, _, kb in reversed(self.samples) if t <= end_ns and role in kb)[role] / 1024
 
 
-def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: int | None = None) -> dict:
+@contextmanager
+def confined_to(cores: int | None) -> Iterator[None]:
+    """Processes started inside run on the first ``cores`` CPUs this one may use (None: all of them).
+
+    Affinity is inherited: this process holds it only while it starts the platoon.
+    """
+    if cores is None:
+        yield
+        return
+    allowed = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, sorted(allowed)[:cores])
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, allowed)
+
+
+def run_platoon(
+    config_path: Path,
+    gains: Path,
+    steps: int,
+    pace: str,
+    kill_at: int | None = None,
+    cores: int | None = None,
+) -> dict:
     """One ``platoon up``: speed, latency, CPU and memory by role, start-up, and what the log lost.
 
     With ``kill_at``, vehicle :data:`KILLED` is killed at that step, and the row has a ``kill``
-    entry: what the survivors went through in the :data:`AFTER_KILL` steps after it.
+    entry: what the survivors went through in the :data:`AFTER_KILL` steps after it. With
+    ``cores``, the whole platoon runs on that many CPUs (:func:`confined_to`).
     """
     config = load_config(config_path)
-    out = BOOKS / f"{config_path.stem}-{pace}{'' if kill_at is None else '-kill'}"
+    confined = "" if cores is None else f"-{cores}-cores"
+    out = BOOKS / f"{config_path.stem}-{pace}{'' if kill_at is None else '-kill'}{confined}"
     command = up_command(config_path, gains, out, steps, pace)
     if kill_at is not None:
         scenario = write_toml(
@@ -220,7 +254,9 @@ def run_platoon(config_path: Path, gains: Path, steps: int, pace: str, kill_at: 
     if (out / "processes.json").exists():
         (out / "processes.json").unlink()  # the last run's
     launched = time.time_ns()
-    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO) as up:
+    with confined_to(cores):
+        up = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO)
+    with up:
         sampler = ProcessSampler(out, up.pid)
         sampler.start()
         try:
@@ -294,6 +330,7 @@ def measure(
     kill_steps: int,
     ccl_limit: int,
     ccl_timeout: float,
+    cores: list[int],
 ) -> dict:
     config_path = make_config(n, book)
     config = load_config(config_path)
@@ -303,11 +340,33 @@ def measure(
     # The raw round trip beside the lockstep run (median of three): what its steps are measured in.
     row["round_trip_us"] = statistics.median(zenoh_ping_pong("client")["p50_us"] for _ in range(3))
     row["lockstep"] = run_platoon(config_path, gains, lockstep_steps, "lockstep")
-    row["realtime"] = run_platoon(
-        config_path, gains, max(int(minutes * 60 / config.platoon.T), 2), "realtime"
-    )
+    realtime_steps = max(int(minutes * 60 / config.platoon.T), 2)
+    row["realtime"] = run_platoon(config_path, gains, realtime_steps, "realtime")
+    available = len(os.sched_getaffinity(0))
+    row["cores"] = [
+        _by_cores(
+            count,
+            row["realtime"]
+            if count == available
+            else run_platoon(config_path, gains, realtime_steps, "realtime", cores=count),
+        )
+        for count in sorted(set(cores) | {available})
+    ]
     row["kill"] = run_platoon(config_path, gains, kill_steps, "realtime", kill_at=kill_steps // 2)["kill"]
     return row
+
+
+def _by_cores(cores: int, realtime: dict) -> dict:
+    """What a real-time run on ``cores`` CPUs shows of the latency against the CPU of a step."""
+    cpu = realtime["cpu_ms_per_step"]["all"]
+    return {
+        "cores": cores,
+        "latency_p50_ms": realtime["latency_p50_ms"],
+        "latency_p99_ms": realtime["latency_p99_ms"],
+        "missed": realtime["missed"],
+        "cpu_ms_per_step": cpu,
+        "floor_ms": cpu / cores,  # the step's work spread over the cores
+    }
 
 
 def _print(rows: list[dict]) -> None:
@@ -343,12 +402,24 @@ def _print(rows: list[dict]) -> None:
             f"{kill['worst_ms_after']:5.0f} {kill['late_steps_after']:4d} "
             f"{kill['switches']:8d} {kill['links_down']:4d}"
         )
+    print(
+        f"\n{'n':>3} {'cores':>5} | {'p50':>6} {'p99':>6} {'missed':>6} | CPU ms/step: all, floor | p50/floor"
+    )
+    for row in rows:
+        for run in row["cores"]:
+            p50, p99 = run["latency_p50_ms"], run["latency_p99_ms"]
+            print(
+                f"{row['n']:3d} {run['cores']:5d} | {p50:6.1f} {p99:6.1f} {run['missed']:6d} | "
+                f"{run['cpu_ms_per_step']:16.1f} {run['floor_ms']:6.1f} | {p50 / run['floor_ms']:9.2f}"
+            )
 
 
-def main(sizes, book, lockstep_steps, minutes, kill_steps, ccl_limit, ccl_timeout, out: Path) -> dict:
+def main(sizes, book, lockstep_steps, minutes, kill_steps, ccl_limit, ccl_timeout, cores, out: Path) -> dict:
     results = {"sizes": sizes, "minutes": minutes, "kill_steps": kill_steps, "rows": []}
     for n in sizes:
-        results["rows"].append(measure(n, book, lockstep_steps, minutes, kill_steps, ccl_limit, ccl_timeout))
+        results["rows"].append(
+            measure(n, book, lockstep_steps, minutes, kill_steps, ccl_limit, ccl_timeout, cores)
+        )
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(results, indent=2) + "\n")  # after every size: a long one may be cut short
         _print(results["rows"][-1:])
@@ -367,8 +438,18 @@ if __name__ == "__main__":
     parser.add_argument("--kill-steps", type=int, default=600, help="of the real-time run with a kill")
     parser.add_argument("--ccl-limit", type=int, default=16, help="largest n CCL is designed at")
     parser.add_argument("--ccl-timeout", type=float, default=600.0, help="seconds a CCL design may take")
+    parser.add_argument(
+        "--cores",
+        type=int,
+        nargs="+",
+        default=[],
+        help="also run real time on only this many CPUs (each of them); all of them always",
+    )
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "scaling.json")
     arguments = parser.parse_args()
+    usable = len(os.sched_getaffinity(0))
+    if any(not 1 <= count <= usable for count in arguments.cores):
+        parser.error(f"--cores: each between 1 and the {usable} CPUs this process may use")
     main(
         arguments.sizes,
         arguments.book,
@@ -377,5 +458,6 @@ if __name__ == "__main__":
         arguments.kill_steps,
         arguments.ccl_limit,
         arguments.ccl_timeout,
+        arguments.cores,
         arguments.out,
     )
