@@ -102,7 +102,14 @@ def _unlogged(traffic, vehicle) -> int:
     logged = sum(
         count
         for topic, count in traffic.topics.items()
-        if topic.startswith((f"platoon/f/link/{v}/", f"platoon/f/est/{v}", f"platoon/f/topology/{v}"))
+        if topic.startswith(
+            (
+                f"platoon/f/link/{v}/",
+                f"platoon/f/est/{v}",
+                f"platoon/f/topology/{v}",
+                f"platoon/f/announce/{v}",
+            )
+        )
     )
     return traffic.stats[f"vehicle-{v}"]["sent"] - logged
 
@@ -559,7 +566,8 @@ def test_a_vehicle_the_others_do_not_know_yet_neither_waits_behind_nor_judges_li
         lone.wait_for_estimates(join - first + 1)
         counts = lone.stop(join)
     assert lone.estimated == list(range(first, join + 1))
-    assert lone.heard[lone.keys.topology(lone.vehicle)] == []  # no link announced down, no switch
+    assert lone.heard[lone.keys.announcement(lone.vehicle)] == []  # no link announced down
+    assert lone.heard[lone.keys.topology(lone.vehicle)] == []  # no switch
     assert counts["rejoined"] == 1 and counts["missed"] == 3 * (join - first)
 
 
@@ -588,7 +596,8 @@ def test_a_burst_of_held_back_steps_waits_only_for_the_neighbours_that_will_send
         lone.wait_for_estimates(heal)
         counts = lone.stop(heal)
     assert lone.estimated == list(range(1, heal + 1))
-    assert lone.heard[lone.keys.topology(lone.vehicle)] == []  # no link announced down, no switch
+    assert lone.heard[lone.keys.announcement(lone.vehicle)] == []  # no link announced down
+    assert lone.heard[lone.keys.topology(lone.vehicle)] == []  # no switch
     assert counts["missed:1"] == counts["missed:4"] == heal - 4 and "missed:2" not in counts
 
 

@@ -44,7 +44,7 @@ def _published_by(role: str, topic: str, keys: Keys) -> bool:
     if role == "plant":
         return topic.startswith(f"{keys.root}/plant/") or topic in (keys.stop, keys.fault)
     vehicle = int(role.removeprefix("vehicle-"))
-    own = (keys.est(vehicle), keys.topology(vehicle))
+    own = (keys.est(vehicle), keys.topology(vehicle), keys.announcement(vehicle))
     return topic.startswith(f"{keys.root}/link/{vehicle}/") or topic in own
 
 

@@ -44,7 +44,17 @@ from platoon.deploy.transport import (
     check_endpoints,
     zenoh_config,
 )
-from platoon.deploy.wire import MAX_PAYLOAD, Fault, Keys, LinkMessage, Measurement, Stop, encode
+from platoon.deploy.wire import (
+    MAX_PAYLOAD,
+    Fault,
+    Keys,
+    LinkMessage,
+    Measurement,
+    Stop,
+    SwitchReason,
+    Topology,
+    encode,
+)
 from platoon_logger.mcap_log import read_records, read_run_records
 from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
@@ -98,6 +108,7 @@ def test_each_role_is_allowed_exactly_its_own_keys(fast_config):
         "platoon/r/link/3/*",
         "platoon/r/est/3",
         "platoon/r/topology/3",
+        "platoon/r/announce/3",
         "platoon/r/stats/vehicle-3",
     )
     assert role_grants["vehicle-3"].token == ("platoon/r/alive/vehicle-3", "platoon/r/ready/vehicle-3")
@@ -247,6 +258,11 @@ def _flood_open(keys: Keys, step: int) -> list[tuple[str, bytes]]:
         (keys.est(3), msgpack.packb({"v": 1, "k": 2, "vehicle": 1, "vehicles": [1], "xhat": [0.0] * 3})),
         (keys.stop, b"\xc1 garbage"),  # once ended the logger's recording, as it went by topic only
         (keys.stop, encode(Stop(FORGED_STOP))),  # well formed, but the plant is still running
+        # A switch is no announcement: were it one, every vehicle would take 2 -> 1 for down.
+        (
+            keys.announcement(1),
+            encode(Topology(step + 2, 1, "link-2-1", (1, 2, 3, 4), (), ((2, 1),), SwitchReason.BOOK)),
+        ),
     ]
 
 
@@ -269,6 +285,11 @@ def _flood_as_vehicle_3(keys: Keys, step: int) -> list[tuple[str, bytes]]:
         (keys.stop, encode(Stop(FORGED_STOP))),
         (keys.fault, encode(Fault("cut", 2, 1, 0.0, 0.0))),
         (keys.topology(1), b"\xc1 garbage"),
+        (
+            keys.announcement(1),
+            encode(Topology(step + 2, 1, "link-2-1", (1, 2, 3, 4), (), ((2, 1),), SwitchReason.ANNOUNCE)),
+        ),
+        (keys.announcement(3), b"\xc1 garbage"),
         *_invalid(keys, 3, 4),
         (keys.est(3), b"\x00" * (2 << 20)),
     ]
@@ -332,7 +353,7 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
     assert real == expected_counts(config, steps, keys)
     flood = Counter(r.topic for r in records if r.data in flood_payloads)
     assert not any(len(r.data) > MAX_PAYLOAD for r in records)  # the router's size filter took them
-    own = (keys.link(3, ""), keys.est(3), keys.topology(3))
+    own = (keys.link(3, ""), keys.est(3), keys.topology(3), keys.announcement(3))
     allowed = (
         sent_small if mode == "open" else Counter({k: n for k, n in sent_small.items() if k.startswith(own)})
     )
@@ -353,8 +374,10 @@ def test_a_flood_changes_nothing_and_loses_nothing(mode, fast_gain_book, tmp_pat
         ]
         assert 0 < len(lines) < 200 and any("not logged one by one" in line for line in lines), lines
     else:
-        # Vehicle 1 heard none of it; vehicle 4 refused what vehicle 3 may send but should not.
-        assert traffic.stats["vehicle-1"].get("rejected", 0) == 0, traffic.stats["vehicle-1"]
+        # Vehicle 1 heard of it only vehicle 3's garbage announcements (every vehicle follows
+        # them), which it refused; vehicle 4 refused what vehicle 3 may send but should not.
+        vehicle_1 = traffic.stats["vehicle-1"]
+        assert vehicle_1.get("rejected", 0) == vehicle_1.get("rejected:malformed", 0) > 0, vehicle_1
         assert traffic.stats["vehicle-4"].get("rejected:malformed", 0) > 0
 
 

@@ -48,6 +48,7 @@ EXAMPLES = [
     (KEYS.fault, Fault("loss", 1, 2, 0.2, 0.3, k=7)),
     (KEYS.link(2, 1), LinkGap(5, 2)),
     (KEYS.topology(2), Topology(9, 2, "node-3", (1, 2, 4), (3,), ((1, 2),), SwitchReason.BOOK)),
+    (KEYS.announcement(2), Topology(9, 2, "link-1-2", (1, 2, 4), (), ((1, 2),), SwitchReason.ANNOUNCE)),
 ]
 
 
@@ -160,6 +161,16 @@ def test_a_topology_with_an_unknown_reason_is_refused():
     data = msgpack.unpackb(encode(EXAMPLES[-1][1]))
     with pytest.raises(WireError, match="'reason' must be one of"):
         decode(KEYS, KEYS.topology(2), msgpack.packb({**data, "reason": "because I say so"}))
+
+
+def test_an_announcement_is_one_and_a_switch_is_none():
+    """Every vehicle follows the announcements (and no other vehicle's switches): a switch on an
+    announcement's key would take links down. Logs of before the announcements had keys of their
+    own hold them on ``topology/<i>``, which still reads them."""
+    switch, announcement = EXAMPLES[-2][1], EXAMPLES[-1][1]
+    with pytest.raises(WireError, match="an announcement's reason is 'gain book', not 'announce'"):
+        decode(KEYS, KEYS.announcement(2), encode(switch))
+    assert decode(KEYS, KEYS.topology(2), encode(announcement)) == announcement
 
 
 #: Anything msgpack can carry: what a hostile sender may put in a message, nested.

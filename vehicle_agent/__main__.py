@@ -62,11 +62,17 @@ def main(
         if watch.wait_for({"plant"}, config.deployment.startup_timeout, stop):
             log.debug("the plant is alive")
         agent = VehicleAgent(node, config, book, prior, watch, wait, gaps=pace == "lockstep")
-        for key in (keys.meas(vehicle), keys.links_to(vehicle), keys.stop, keys.all_topology, keys.fault):
+        for key in (
+            keys.meas(vehicle),
+            keys.links_to(vehicle),
+            keys.stop,
+            keys.all_announcements,
+            keys.fault,
+        ):
             node.subscribe(key, agent.on_message)
         freeze_startup_heap()
         links = (keys.link(vehicle, dst) for dst in config.network.out_neighbors(vehicle))
-        node.announce([*links, keys.est(vehicle), keys.topology(vehicle)])
+        node.announce([*links, keys.est(vehicle), keys.topology(vehicle), keys.announcement(vehicle)])
         # Only once announced: on a change the vehicle may declare itself ready, which must not
         # come before its publishers and its token (the run loop sees what changed before).
         watch.listen(agent.on_liveliness)

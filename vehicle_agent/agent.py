@@ -17,12 +17,12 @@ behind its own clock, the next measurement in already, is not judged: after a
 partition or a freeze the neighbours went on without ``i``), and up again once
 messages of as many consecutive steps have arrived within their step's deadline
 (late ones count, as ``i`` no longer waits for them; a link whose messages all
-come after the deadline stays down); ``i`` announces its in-links' state in a
-topology message, in force ``SWITCH_DELAY`` steps later, and every vehicle takes
-the receiver's word for its own in-links. On any change the vehicle switches,
-from the next sample, to the gain book's scenario for the survivors
-(``node-<id>``, ``link-<src>-<dst>``), carrying its estimate over to the new set
-of vehicles. A failure set the book lacks is designed on demand, the same way on
+come after the deadline stays down); ``i`` announces its in-links' state (on its
+``announce`` key, which every vehicle follows), in force ``SWITCH_DELAY`` steps
+later, and every vehicle takes the receiver's word for its own in-links. On any
+change the vehicle switches, from the next sample, to the gain book's scenario for
+the survivors (``node-<id>``, ``link-<src>-<dst>``), carrying its estimate over to
+the new set of vehicles. A failure set the book lacks is designed on demand, the same way on
 every vehicle; until then the vehicle runs its old gains restricted to the
 survivors. A rejoining vehicle starts from its neighbours' estimates, and so does
 one left behind (its own measurements far ahead, ``silence_steps`` in a row, or
@@ -174,8 +174,6 @@ class VehicleAgent:
                     self._take_link(key, message)
             case Topology(vehicle=receiver, down=down, reason=SwitchReason.ANNOUNCE, k=start):
                 self.links.announced(receiver, start, down)  # a receiver speaks for its own in-links
-            case Topology():
-                pass  # another vehicle's switch: it follows from what this one sees itself
             case Fault():
                 self._faults.append(message)  # applied when its step comes (see _send)
             case _:
@@ -553,4 +551,4 @@ class VehicleAgent:
             tuple(sorted(mine)),
             SwitchReason.ANNOUNCE,
         )
-        self.node.put(self.node.keys.topology(self.vehicle), announcement)
+        self.node.put(self.node.keys.announcement(self.vehicle), announcement)

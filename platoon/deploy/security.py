@@ -110,9 +110,9 @@ def grants(
 ) -> dict[str, Grant]:
     """Role -> :class:`Grant`: exactly the keys each process of run ``keys`` uses.
 
-    Vehicle ``i`` publishes its out-links, estimate, topology and counters and
-    reads its own measurement, its in-links, the others' topology, the stop
-    and the operator's faults; the plant publishes ``plant/**``, the stop and
+    Vehicle ``i`` publishes its out-links, estimate, switches, announcements and
+    counters and reads its own measurement, its in-links, the others'
+    announcements, the stop and the operator's faults; the plant publishes ``plant/**``, the stop and
     the scenario's faults and reads the estimates; the logger reads
     everything and publishes only its counters; the operator sends faults and
     follows the plant's step; the replay puts whatever was recorded, as data
@@ -148,8 +148,14 @@ def grants(
     for v in vehicles:
         role = f"vehicle-{v}"
         roles[role] = Grant(
-            publish=(f"{keys.root}/link/{v}/*", keys.est(v), keys.topology(v), keys.stats(role)),
-            receive=(keys.meas(v), keys.links_to(v), keys.stop, keys.all_topology, keys.fault),
+            publish=(
+                f"{keys.root}/link/{v}/*",
+                keys.est(v),
+                keys.topology(v),
+                keys.announcement(v),
+                keys.stats(role),
+            ),
+            receive=(keys.meas(v), keys.links_to(v), keys.stop, keys.all_announcements, keys.fault),
             token=(keys.alive(role), keys.ready(role)),
             **common,
         )

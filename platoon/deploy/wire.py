@@ -126,11 +126,16 @@ class Keys:
         return f"{self.root}/stats/{role}"
 
     def topology(self, vehicle: int) -> str:
+        """Vehicle ``vehicle``'s switches of gains (for the log: no vehicle needs another's)."""
         return f"{self.root}/topology/{vehicle}"
 
+    def announcement(self, vehicle: int) -> str:
+        """Vehicle ``vehicle``'s announcements of its in-links down or back, which every vehicle follows."""
+        return f"{self.root}/announce/{vehicle}"
+
     @property
-    def all_topology(self) -> str:
-        return f"{self.root}/topology/*"
+    def all_announcements(self) -> str:
+        return f"{self.root}/announce/*"
 
     @property
     def fault(self) -> str:
@@ -527,6 +532,13 @@ def _sender_is_the_keys(part: str, field: str):
 
 
 _link_sender_check = _sender_is_the_keys("src", "src")
+_vehicle_check = _sender_is_the_keys("i", "vehicle")
+
+
+def _announcement_check(values: dict, key: dict[str, str]) -> None:
+    _vehicle_check(values, key)
+    if values["reason"] is not SwitchReason.ANNOUNCE:
+        raise WireError(f"an announcement's reason is {values['reason'].value!r}, not 'announce'")
 
 
 def _link_check(values: dict, key: dict[str, str]) -> None:
@@ -562,6 +574,16 @@ _PLACED = Field(
     "vehicles whose states in xhat are only placed in formation, not estimated (just back after a"
     " partition or a rejoin): receivers leave them out of those vehicles' consensus (absent: none)",
     (),
+)
+#: A vehicle's switches and its announcements carry the same fields, on keys of their own.
+_TOPOLOGY_FIELDS = (
+    Field("k", _STEP, "first step in force"),
+    Field("vehicle", _ID, "the vehicle (must match the key)"),
+    Field("scenario", _Text(), "the gain book scenario, e.g. nominal, node-3, link-1-3"),
+    Field("vehicles", _Vehicles(), "the vehicles its estimate covers from then on"),
+    Field("dead", _Ids(), "vehicles it counts as dead"),
+    Field("down", _Links(), "links it counts as down ([src, dst])"),
+    Field("reason", _Choice(_REASONS, SwitchReason), "why (announce: not a switch)"),
 )
 
 #: Every kind of message, in the order of the formats reference. Forms that share a key (a link
@@ -651,17 +673,17 @@ KINDS: tuple[MessageKind, ...] = (
         "topology",
         "topology/<i>",
         Topology,
-        "vehicle i switched gains from step k on, or announced its in-links down from step k",
-        (
-            Field("k", _STEP, "first step in force"),
-            Field("vehicle", _ID, "the vehicle (must match the key)"),
-            Field("scenario", _Text(), "the gain book scenario, e.g. nominal, node-3, link-1-3"),
-            Field("vehicles", _Vehicles(), "the vehicles its estimate covers from then on"),
-            Field("dead", _Ids(), "vehicles it counts as dead"),
-            Field("down", _Links(), "links it counts as down ([src, dst])"),
-            Field("reason", _Choice(_REASONS, SwitchReason), "why (announce: not a switch)"),
-        ),
-        check=_sender_is_the_keys("i", "vehicle"),
+        "vehicle i switched gains from step k on (in logs of earlier versions, also its announcements)",
+        _TOPOLOGY_FIELDS,
+        check=_vehicle_check,
+    ),
+    MessageKind(
+        "announce",
+        "announce/<i>",
+        Topology,
+        "vehicle i announced its in-links down (or back) from step k: reason announce",
+        _TOPOLOGY_FIELDS,
+        check=_announcement_check,
     ),
     MessageKind(
         "fault",
@@ -681,7 +703,7 @@ KINDS: tuple[MessageKind, ...] = (
     ),
 )
 
-_BY_TYPE = {kind.type: kind for kind in KINDS}
+_BY_TYPE = {kind.type: kind for kind in reversed(KINDS)}  # (the first of a type: they encode alike)
 _BY_NAME: dict[str, list[MessageKind]] = {}
 for _kind in KINDS:
     _BY_NAME.setdefault(_kind.name, []).append(_kind)
