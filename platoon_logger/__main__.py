@@ -80,14 +80,14 @@ def batch_wait(config: Config, pace: str, step_routed: int, now: int) -> float:
     """Seconds until the logger writes its next batch of received messages.
 
     ``step_routed`` is when a router stamped the last true state received, ``now`` the time
-    now (ns since the epoch; ``step_routed`` 0 before the first). A forged one moves no more
-    than the phase of the writes, until the next. In lockstep a step
-    follows the last at once: every :data:`BATCH_PERIOD`. In real time a step's traffic comes
-    within its ``deadline`` (no vehicle waits longer for its in-neighbours), so its batch is
-    written in the quiet rest of the step, :data:`AFTER_DEADLINE` past the deadline, and the
-    writing, most of the logger's CPU, does not compete with the step's own work. At 32
-    vehicles on two cores that took the logger from 7.1 to 5.8 ms of CPU a step, and late
-    neighbour messages from 51 to 16 in 2 minutes (medians of four alternated pairs).
+    now (ns since the epoch; ``step_routed`` 0 before the first). In lockstep a step follows
+    the last at once: every :data:`BATCH_PERIOD`. In real time a step's traffic comes within
+    its ``deadline`` (no vehicle waits longer for its in-neighbours), so its batch is written
+    in the quiet rest of the step, :data:`AFTER_DEADLINE` past the deadline, and the writing,
+    most of the logger's CPU, does not compete with the step's own work. At 32 vehicles on two
+    cores that took the logger from 7.1 to 5.8 ms of CPU a step, and late neighbour messages
+    from 51 to 16 in 2 minutes (medians of four alternated pairs). A forged true state, or a
+    host's clock ahead of this one's, moves only the phase of the writes.
     """
     if pace != "realtime" or not step_routed:
         return BATCH_PERIOD
