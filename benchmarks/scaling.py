@@ -38,7 +38,8 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
 - **a kill** in real time: ``--kill-steps`` at 10 Hz with vehicle 1's process SIGKILLed half way
   (as ``configs/scenarios/kill-7.toml`` does to a 32-vehicle platoon): the worst latency of the
   ten steps after it, how many of them missed the deadline, the switches (one a survivor is
-  right: to the book's ``node-1``) and the in-links the vehicles declared down (none is right).
+  right: to the book's ``node-1``) and the in-links the vehicles declared down (none is right),
+  and the messages the processes that lived say they sent that the log lacks (``lost``).
 
 Prints a table and writes JSON (``benchmarks/results/scaling.json``). Linux only (``/proc``).
 """
@@ -67,7 +68,7 @@ from platoon.core.config import Config, load_config, parse_config  # noqa: E402
 from platoon.core.gainbook import is_current, write_gain_book  # noqa: E402
 from platoon.core.survivable import design_network  # noqa: E402
 from platoon.deploy.wire import Keys  # noqa: E402
-from tests.checks import expected_counts  # noqa: E402
+from tests.checks import expected_counts, unlogged  # noqa: E402
 from tests.conftest import write_toml  # noqa: E402
 
 #: Where books are kept between runs of the benchmark (the 32-vehicle one takes minutes).
@@ -313,6 +314,12 @@ def run_platoon(
         "late_steps_after": sum(ms > 1000 * config.deployment.deadline for ms in after),
         "switches": sum(event["reason"] != "announce" for event in deployment["events"]),
         "links_down": len({tuple(link) for event in deployment["events"] for link in event["down"]}),
+        # What every process that lived to the end says it sent, against the log (the killed
+        # vehicle sent no counters: a count against the config would charge its silence).
+        "logger_lost": sum(
+            max(n, 0)
+            for n in unlogged(Keys(config.name), deployment["stats"], deployment["messages"]).values()
+        ),
     }
     return row
 
@@ -375,7 +382,7 @@ def _print(rows: list[dict]) -> None:
         f"{'lock/s':>6} {'RT us':>5} {'trips':>5} | "
         f"{'missed':>6} {'p50':>6} {'p99':>6} {'own50':>6} {'own99':>6} {'start':>5} {'lost':>4} {'gaps':>4} "
         "| CPU ms/step: vehicle plant router logger all | MB: vehicle logger "
-        "| end: s logger-MB up-MB | kill: worst late switches down"
+        "| end: s logger-MB up-MB | kill: worst late switches down lost"
     )
     for row in rows:
         book, acc, lock, real, kill = (
@@ -400,7 +407,7 @@ def _print(rows: list[dict]) -> None:
             f"{real['vehicle_peak_mb']:5.0f} {real['logger_mb_at_end']:5.0f} | "
             f"{real['end_s']:4.0f} {real['logger_peak_mb']:9.0f} {real['launcher_peak_mb']:5.0f} | "
             f"{kill['worst_ms_after']:5.0f} {kill['late_steps_after']:4d} "
-            f"{kill['switches']:8d} {kill['links_down']:4d}"
+            f"{kill['switches']:8d} {kill['links_down']:4d} {kill['logger_lost']:4d}"
         )
     print(
         f"\n{'n':>3} {'cores':>5} | {'p50':>6} {'p99':>6} {'missed':>6} | CPU ms/step: all, floor | p50/floor"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 from collections import Counter
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -62,3 +63,24 @@ def expected_counts(config, steps: int, keys: Keys) -> Counter:
     for src, dst in config.links:
         counts[keys.link(src, dst)] = steps
     return counts
+
+
+def published_by(role: str, topic: str, keys: Keys) -> bool:
+    """Whether ``topic`` is one of the keys process ``role`` (the plant, a vehicle) publishes."""
+    if role == "plant":
+        return topic.startswith(f"{keys.root}/plant/") or topic in (keys.stop, keys.fault)
+    vehicle = int(role.removeprefix("vehicle-"))
+    own = (keys.est(vehicle), keys.topology(vehicle), keys.announcement(vehicle))
+    return topic.startswith(f"{keys.root}/link/{vehicle}/") or topic in own
+
+
+def unlogged(keys: Keys, stats: Mapping[str, Mapping[str, int]], topics: Mapping[str, int]) -> Counter:
+    """Per process, how many of the messages it says it sent (``stats``: its counters) the log
+    lacks (``topics``: the log's messages per key); the logger's own counters aside."""
+    return Counter(
+        {
+            role: counts["sent"] - sum(n for topic, n in topics.items() if published_by(role, topic, keys))
+            for role, counts in stats.items()
+            if role != "logger"
+        }
+    )

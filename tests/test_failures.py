@@ -35,7 +35,7 @@ from platoon.deploy.transport import LivelinessWatch
 from platoon.deploy.wire import Fault, Keys, LinkMessage, Measurement, Stop, decode, encode
 from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
-from tests.checks import recorded_traffic
+from tests.checks import recorded_traffic, unlogged
 from tests.conftest import REPO, paper_data, simulated_reference, write_toml
 from tests.launch import (
     client_session,
@@ -98,20 +98,7 @@ def _scenario(tmp_path, *events: dict):
 
 def _unlogged(traffic, vehicle) -> int:
     """How many of the messages vehicle ``vehicle`` says it sent the log lacks."""
-    v = vehicle
-    logged = sum(
-        count
-        for topic, count in traffic.topics.items()
-        if topic.startswith(
-            (
-                f"platoon/f/link/{v}/",
-                f"platoon/f/est/{v}",
-                f"platoon/f/topology/{v}",
-                f"platoon/f/announce/{v}",
-            )
-        )
-    )
-    return traffic.stats[f"vehicle-{v}"]["sent"] - logged
+    return unlogged(Keys("f"), traffic.stats, traffic.topics)[f"vehicle-{vehicle}"]
 
 
 def _survivors_logged_everything(traffic, survivors):

@@ -16,7 +16,7 @@ from platoon.core.gainbook import read_design, write_gain_book
 from platoon.core.survivable import design_network
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_records
-from tests.checks import recorded_traffic
+from tests.checks import recorded_traffic, unlogged
 from tests.conftest import PAPER, write_toml
 from tests.launch import run_platoon
 
@@ -38,14 +38,6 @@ def platoon_of_32(tmp_path_factory):
     gains = directory / "gains"
     write_gain_book(load_config(path), gains, workers=2, only=["nominal", f"node-{KILLED}"])
     return path, gains
-
-
-def _published_by(role: str, topic: str, keys: Keys) -> bool:
-    if role == "plant":
-        return topic.startswith(f"{keys.root}/plant/") or topic in (keys.stop, keys.fault)
-    vehicle = int(role.removeprefix("vehicle-"))
-    own = (keys.est(vehicle), keys.topology(vehicle), keys.announcement(vehicle))
-    return topic.startswith(f"{keys.root}/link/{vehicle}/") or topic in own
 
 
 def test_32_vehicles_in_real_time_survive_a_kill_and_the_log_holds_every_message(platoon_of_32, tmp_path):
@@ -83,11 +75,8 @@ def test_32_vehicles_in_real_time_survive_a_kill_and_the_log_holds_every_message
     assert not recovered
     keys = Keys("s32")
     traffic = recorded_traffic(out, keys, records)
-    for role, counts in traffic.stats.items():
-        if role == "logger":
-            continue
-        logged = sum(n for topic, n in traffic.topics.items() if _published_by(role, topic, keys))
-        assert logged == counts["sent"], (role, logged, counts["sent"])
+    missing = unlogged(keys, traffic.stats, traffic.topics)
+    assert len(missing) == VEHICLES and not any(missing.values()), missing  # the plant, 31 survivors
     for v in survivors:
         assert traffic.stats[f"vehicle-{v}"]["estimated"] == STEPS
         assert traffic.topics[keys.est(v)] == STEPS
