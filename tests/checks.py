@@ -7,6 +7,7 @@ from collections import Counter
 from collections.abc import Mapping
 
 import numpy as np
+import zenoh
 
 from platoon.core.config import load_config
 from platoon.core.gainbook import load_vehicle_gains
@@ -70,8 +71,7 @@ def published_by(role: str, topic: str, keys: Keys) -> bool:
     if role == "plant":
         return topic.startswith(f"{keys.root}/plant/") or topic in (keys.stop, keys.fault)
     vehicle = int(role.removeprefix("vehicle-"))
-    own = (keys.est(vehicle), keys.topology(vehicle), keys.announcement(vehicle))
-    return topic.startswith(f"{keys.root}/link/{vehicle}/") or topic in own
+    return zenoh.KeyExpr(keys.links_from(vehicle)).intersects(topic) or topic in keys.reports(vehicle)
 
 
 def unlogged(keys: Keys, stats: Mapping[str, Mapping[str, int]], topics: Mapping[str, int]) -> Counter:

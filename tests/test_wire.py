@@ -7,6 +7,7 @@ import jsonschema
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -30,6 +31,7 @@ from platoon.deploy.wire import (
     decode,
     encode,
     message_kind,
+    parse_key,
     validate_run_name,
 )
 
@@ -155,6 +157,17 @@ def test_every_kind_has_a_key_expression_and_a_schema():
     for kind, expression in KEY_EXPRESSIONS.items():
         concrete = expression.replace("<i>", "2").replace("<src>", "1").replace("<dst>", "2")
         assert message_kind(KEYS, f"{KEYS.root}/{concrete.replace('<role>', 'plant')}") == kind
+
+
+def test_a_vehicles_keys_are_its_own():
+    """A vehicle's grant, its publishers and the log's checks all read ``links_from`` and ``reports``."""
+    assert [parse_key(KEYS, key) for key in KEYS.reports(3)] == [
+        ("est", {"i": "3"}),
+        ("topology", {"i": "3"}),
+        ("announce", {"i": "3"}),
+    ]
+    links = zenoh.KeyExpr(KEYS.links_from(3))
+    assert links.intersects(KEYS.link(3, 12)) and not links.intersects(KEYS.link(13, 3))
 
 
 def test_a_topology_with_an_unknown_reason_is_refused():

@@ -72,7 +72,7 @@ def main(
             node.subscribe(key, agent.on_message)
         freeze_startup_heap()
         links = (keys.link(vehicle, dst) for dst in config.network.out_neighbors(vehicle))
-        node.announce([*links, keys.est(vehicle), keys.topology(vehicle), keys.announcement(vehicle)])
+        node.announce([*links, *keys.reports(vehicle)])
         # Only once announced: on a change the vehicle may declare itself ready, which must not
         # come before its publishers and its token (the run loop sees what changed before).
         watch.listen(agent.on_liveliness)

@@ -148,13 +148,7 @@ def grants(
     for v in vehicles:
         role = f"vehicle-{v}"
         roles[role] = Grant(
-            publish=(
-                f"{keys.root}/link/{v}/*",
-                keys.est(v),
-                keys.topology(v),
-                keys.announcement(v),
-                keys.stats(role),
-            ),
+            publish=(keys.links_from(v), *keys.reports(v), keys.stats(role)),
             receive=(keys.meas(v), keys.links_to(v), keys.stop, keys.all_announcements, keys.fault),
             token=(keys.alive(role), keys.ready(role)),
             **common,

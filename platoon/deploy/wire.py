@@ -111,6 +111,15 @@ class Keys:
         """Every link into ``dst`` (a vehicle's one subscription for its in-neighbours)."""
         return f"{self.root}/link/*/{dst}"
 
+    def links_from(self, src: int) -> str:
+        """Every link out of ``src``."""
+        return f"{self.root}/link/{src}/*"
+
+    def reports(self, vehicle: int) -> tuple[str, str, str]:
+        """What ``vehicle`` publishes besides its links and its counters: its estimate, its
+        switches and its announcements (one list for its publishers, its grant and the log's checks)."""
+        return (self.est(vehicle), self.topology(vehicle), self.announcement(vehicle))
+
     def est(self, vehicle: int) -> str:
         return f"{self.root}/est/{vehicle}"
 
