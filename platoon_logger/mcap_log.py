@@ -17,6 +17,7 @@ was lost (:func:`session_mark`).
 from __future__ import annotations
 
 import heapq
+import io
 import json
 import logging
 import math
@@ -35,9 +36,10 @@ import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, DataEnd, Message, Metadata
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from mcap.summary import Summary
 from mcap.writer import CompressionType, Writer
 
@@ -88,6 +90,9 @@ _CHUNK_SIZE = 1024 * 1024
 #: (``{"previous": its file name}``): no time went unrecorded between the two.
 _CONTINUES = "continues"
 _LOG_TIME = attrgetter("log_time")
+#: The head of every record of an MCAP file (opcode, length), and of a message record's body
+#: (channel, sequence, log time, publish time): little-endian, as the MCAP specification has them.
+_RECORD_HEAD, _MESSAGE_HEAD = struct.Struct("<BQ"), struct.Struct("<HIQQ")
 
 
 @dataclass(frozen=True)
@@ -317,29 +322,30 @@ class _Segment:
         is the chunk being read. A torn file has no index: all of it waits, and
         is sorted at the end. (mcap's own ordered reader keeps the messages of
         the chunks it has open in a heap compared in Python, a third of the time
-        of reading a log; and its stream reader parses every chunk's message
+        of reading a log; its stream reader parses every chunk's message
         indexes, which this reader does not need.)
         """
         if self._chunks is None:
             yield from sorted(self._recovered(), key=_LOG_TIME)
             return
         topics = dict(self._chunks.topics)
-        waiting: list[Message] = []
+        waiting: list[Record] = []
         with open(self.path, "rb") as stream:
             try:
                 for offset, release_before in zip(self._chunks.offsets, self._chunks.release, strict=True):
                     stream.seek(offset + 1 + 8)  # past the chunk record's opcode and length
-                    waiting += _messages_in(Chunk.read(ReadDataStream(stream)), topics)
+                    waiting += _records_in(Chunk.read(ReadDataStream(stream)), topics)
                     waiting.sort(key=_LOG_TIME)  # stable: a tie keeps the order of the file
                     upto = bisect_right(waiting, release_before, key=_LOG_TIME)
-                    yield from (_record(topics, message) for message in waiting[:upto])
+                    ready = waiting[:upto]
                     del waiting[:upto]
+                    yield from _handed_over(ready)
             except _TORN:
                 # A chunk the index names is not whole: the file was damaged after it was
                 # finished. What came before it is all there is.
                 self.recovered = True
         waiting.sort(key=_LOG_TIME)
-        yield from (_record(topics, message) for message in waiting)
+        yield from _handed_over(waiting)
 
     def _recovered(self) -> Iterator[Record]:
         """A torn file's messages in file order: those of every complete chunk."""
@@ -349,7 +355,7 @@ class _Segment:
                 for record in StreamReader(stream, emit_chunks=True).records:
                     if isinstance(record, DataEnd):
                         break
-                    yield from (_record(topics, message) for message in _messages_in(record, topics))
+                    yield from _records_in(record, topics)
             except _TORN:
                 pass  # its torn tail: keep what came before it
 
@@ -388,30 +394,57 @@ class _ChunkPlaces:
         return cls([chunk.chunk_start_offset for chunk in chunks], release[::-1], topics)
 
 
-def _messages_in(record: object, topics: dict[int, str]) -> list[Message]:
-    """The messages in a record of a file's data: a chunk's, or a message outside any.
+def _records_in(record: object, topics: dict[int, str]) -> list[Record]:
+    """The messages in a record of a file's data (a chunk's, or a message outside any) as records.
 
     The channels declared on the way, in a chunk or outside, go into ``topics``.
+    A chunk's records are cut out of it here, by their heads (an opcode and a
+    length; a message's channel, sequence and two times), not by mcap's
+    reader, which builds a stream read and an object per field and per
+    message: reading a 32-vehicle run's log took 2.4 times as long with it.
 
     Raises
     ------
     McapError
-        A message on a channel not declared before it: the file is damaged there.
+        A message on a channel not declared before it, or a record whose length does not fit
+        its chunk: the file is damaged there.
     """
     match record:
-        case Message(channel_id=channel) if channel not in topics:
-            raise McapError(f"a message on channel {channel}, which the file has not declared")
-        case Message():
-            return [record]
+        case Message(channel_id=channel, log_time=log_time, data=data, publish_time=publish_time):
+            return [Record(_topic(topics, channel), log_time, data, publish_time)]
         case Channel(id=channel, topic=topic):
             topics[channel] = topic
         case Chunk():
-            return [message for inner in breakup_chunk(record) for message in _messages_in(inner, topics)]
+            stream, size = get_chunk_data_stream(record)
+            data = stream.read(size)
+            records, at = [], 0
+            while at < size:
+                opcode, length = _RECORD_HEAD.unpack_from(data, at)
+                at += _RECORD_HEAD.size
+                if at + length > size or (opcode == Opcode.MESSAGE and length < _MESSAGE_HEAD.size):
+                    raise McapError(f"a record of {length} bytes at byte {at} of a chunk does not fit it")
+                if opcode == Opcode.MESSAGE:
+                    channel, _, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, at)
+                    payload = data[at + _MESSAGE_HEAD.size : at + length]
+                    records.append(Record(_topic(topics, channel), log_time, payload, publish_time))
+                elif opcode == Opcode.CHANNEL:
+                    _records_in(Channel.read(ReadDataStream(io.BytesIO(data[at : at + length]))), topics)
+                at += length
+            return records
     return []
 
 
-def _record(topics: dict[int, str], message: Message) -> Record:
-    return Record(topics[message.channel_id], message.log_time, message.data, message.publish_time)
+def _handed_over(records: list[Record]) -> Iterator[Record]:
+    """Each of ``records`` in turn, let go of as it is handed over: a reader keeps none it has read."""
+    records.reverse()
+    while records:
+        yield records.pop()
+
+
+def _topic(topics: dict[int, str], channel: int) -> str:
+    if channel not in topics:
+        raise McapError(f"a message on channel {channel}, which the file has not declared")
+    return topics[channel]
 
 
 def read_records(path: str | Path) -> tuple[list[Record], bool]:

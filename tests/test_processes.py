@@ -317,6 +317,27 @@ def test_a_message_on_a_channel_never_declared_ends_the_read_there(tmp_path):
     assert recovered and [record.log_time for record in records] == [0, 1, 2, 3, 4]
 
 
+def test_a_record_that_runs_past_its_chunk_ends_the_read_there(tmp_path):
+    """A chunk's records are cut out by the lengths their heads give: one whose length was
+    damaged must not be read as a shorter message, nor crash the reader."""
+    path = tmp_path / "damaged.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream, compression=CompressionType.NONE)
+        writer.start()
+        channel = writer.register_channel("platoon/r/est/1", "msgpack", schema_id=0)
+        for i in range(10):
+            writer.add_message(channel, i, f"payload-{i}".encode(), i)
+            if i == 4:
+                writer.flush()  # the first chunk ends here
+        writer.finish()
+    data = bytearray(path.read_bytes())
+    length_at = data.index(b"payload-7") - 22 - 8  # the message's length, before its 22-byte head
+    data[length_at : length_at + 8] = (10**6).to_bytes(8, "little")
+    path.write_bytes(data)
+    records, recovered = read_records(path)
+    assert recovered and [record.data for record in records] == [f"payload-{i}".encode() for i in range(5)]
+
+
 def test_a_finished_log_is_handed_over_as_it_is_read_not_held(tmp_path):
     """The logger and the launcher decode a run's whole log at its end: holding its records
     first was some 700 MB after 10 minutes at 32 vehicles. Two segments of 10,000 records
