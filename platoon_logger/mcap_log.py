@@ -41,7 +41,7 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, DataEnd, Message, Metadata
 from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from mcap.summary import Summary
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from platoon.deploy.run_files import next_segment, segments
 
@@ -352,9 +352,7 @@ class _Segment:
         topics: dict[int, str] = {}
         with open(self.path, "rb") as stream:
             try:
-                for record in StreamReader(stream, emit_chunks=True).records:
-                    if isinstance(record, DataEnd):
-                        break
+                for record in _data_records(stream):
                     yield from _records_in(record, topics)
             except _TORN:
                 pass  # its torn tail: keep what came before it
@@ -392,6 +390,40 @@ class _ChunkPlaces:
             first = min(first, chunk.message_start_time)
         topics = {channel: info.topic for channel, info in summary.channels.items()}
         return cls([chunk.chunk_start_offset for chunk in chunks], release[::-1], topics)
+
+
+def _data_records(stream: BinaryIO) -> Iterator[Chunk | Channel | Message]:
+    """The chunks, channels and messages of an MCAP file's data, in file order, up to its end.
+
+    Every other record (the header, message indexes, metadata) is skipped by its length
+    unread: mcap's stream reader parses each, and a chunk's message indexes are an entry per
+    message again.
+
+    Raises
+    ------
+    McapError, EOFError, struct.error
+        Not an MCAP file, or one that ends within a record (a torn tail).
+    """
+    if stream.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+        raise McapError("not an MCAP file")
+    while head := stream.read(_RECORD_HEAD.size):
+        opcode, length = _RECORD_HEAD.unpack(head)
+        if opcode == Opcode.DATA_END:
+            return
+        if opcode not in (Opcode.CHUNK, Opcode.CHANNEL, Opcode.MESSAGE):
+            stream.seek(length, io.SEEK_CUR)
+            continue
+        body = stream.read(length)
+        if len(body) < length:
+            raise EOFError(f"a record of {length} bytes ends {length - len(body)} bytes early")
+        fields = ReadDataStream(io.BytesIO(body))
+        match opcode:
+            case Opcode.CHUNK:
+                yield Chunk.read(fields)
+            case Opcode.CHANNEL:
+                yield Channel.read(fields)
+            case Opcode.MESSAGE:
+                yield Message.read(fields, length)
 
 
 def _records_in(record: object, topics: dict[int, str]) -> list[Record]:

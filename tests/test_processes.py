@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from platoon.deploy.launcher import LOWEST_FREE_PORT, free_loopback_port
@@ -174,6 +175,30 @@ def test_a_killed_writer_leaves_a_recoverable_mcap(tmp_path):
     logged = list(run_log)
     assert run_log.recovered and run_log.gaps == [] and len(run_log) == len(logged)
     assert [r.log_time for r in logged] == [i * 1_000_000 for i in range(len(logged))]  # a prefix
+
+
+def test_a_log_cut_anywhere_reads_back_the_chunks_before_the_cut(tmp_path):
+    """A torn file is walked record by record, by the lengths in their heads: wherever it ends
+    (within a record's head, a chunk, a message index, the summary), what is read back is
+    every message of the chunks whole before the cut, in order, and nothing else."""
+    whole = tmp_path / "whole.mcap"
+    log = McapLog(whole, {"config": {"toml": "x"}})
+    written = [
+        Record(f"platoon/r/est/{i % 3 + 1}", i * 5_000_000, bytes([i]) * (i % 5), publish_time=i)
+        for i in range(30)
+    ]
+    for record in written:
+        log.write(record)  # a chunk ends once its messages span 20 ms
+    log.close()
+    with open(whole, "rb") as stream:
+        chunks = make_reader(stream).get_summary().chunk_indexes
+    assert len(chunks) > 5
+    data, cut = whole.read_bytes(), tmp_path / "cut.mcap"
+    for size in [*range(0, len(data), 7), len(data)]:
+        cut.write_bytes(data[:size])
+        records, _ = read_records(cut)
+        ends = [c.message_end_time for c in chunks if c.chunk_start_offset + c.chunk_length <= size]
+        assert records == [r for r in written if r.log_time <= max(ends, default=-1)], size
 
 
 def test_a_writer_killed_after_it_ended_its_chunk_loses_nothing(tmp_path):
