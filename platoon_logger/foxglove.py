@@ -1,9 +1,9 @@
 """Export a run's MCAP for Foxglove: the same messages as JSON, one JSON schema per channel.
 
 Foxglove decodes JSON (with a ``jsonschema`` schema), protobuf, flatbuffers and ROS formats,
-not msgpack, so the export transcodes every message that decodes; the ones that do not (a
-hostile sender's bytes) are counted and left out. The logger's own marks, JSON already, go
-as they are.
+not msgpack, so the export transcodes every message that decodes (a state's bytes to a list of
+numbers); the ones that do not (a hostile sender's bytes) are counted and left out. The
+logger's own marks, JSON already, go as they are.
 """
 
 from __future__ import annotations
@@ -12,10 +12,9 @@ import json
 from collections.abc import Iterable
 from pathlib import Path
 
-import msgpack
 from mcap.writer import CompressionType, Writer
 
-from platoon.deploy.wire import JSON_SCHEMAS, Keys, LogDecoder, WireError, message_kind
+from platoon.deploy.wire import JSON_SCHEMAS, Keys, LogDecoder, WireError, json_form, message_kind
 from platoon_logger.mcap_log import LOGGER_MARKS, Record
 
 __all__ = ["export_foxglove"]
@@ -46,7 +45,7 @@ def export_foxglove(records: Iterable[Record], keys: Keys, path: str | Path) -> 
                         encoding="jsonschema",
                         data=json.dumps(JSON_SCHEMAS[kind]).encode(),
                     )
-                schema, payload = schemas[kind], json.dumps(msgpack.unpackb(record.data)).encode()
+                schema, payload = schemas[kind], json.dumps(json_form(record.data)).encode()
             if record.topic not in channels:
                 channels[record.topic] = writer.register_channel(record.topic, "json", schema)
             writer.add_message(

@@ -231,31 +231,35 @@ def test_a_process_of_a_closed_run_without_credentials_says_so(fast_config_path,
 
 
 def _invalid(keys: Keys, src: int, dst: int) -> list[tuple[str, bytes]]:
-    """Messages on link ``src -> dst`` that no receiver may use, whoever may send them."""
-    good = {"v": 1, "k": 2, "src": src, "y": 0.0, "xhat": [0.0] * 12, "vehicles": [1, 2, 3, 4]}
+    """Messages on link ``src -> dst`` that no receiver may use, whoever may send them (in both
+    formats a receiver reads: a state as bytes, and as a list of floats)."""
+    good = {"v": 2, "k": 2, "src": src, "y": 0.0, "xhat": bytes(8 * 12), "vehicles": [1, 2, 3, 4]}
     link = keys.link(src, dst)
     return [
         (link, b"\xc1 garbage"),
         (link, msgpack.packb({**good, "v": 9})),
         (link, msgpack.packb({**good, "src": 4 if src != 4 else 2})),
-        (link, msgpack.packb({**good, "xhat": [float("nan")] * 12})),
-        (link, msgpack.packb({**good, "xhat": [0.0] * 11})),
+        (link, msgpack.packb({**good, "xhat": np.full(12, np.nan).tobytes()})),
+        (link, msgpack.packb({**good, "xhat": bytes(8 * 11)})),
+        (link, msgpack.packb({**good, "v": 1, "xhat": [float("nan")] * 12})),
+        (link, msgpack.packb({**good, "v": 1, "xhat": [0.0] * 11})),
+        (link, msgpack.packb({**good, "v": 1})),  # format 1 with a state's bytes
         (link, msgpack.packb({**good, "k": 10**9})),
         (link, msgpack.packb({**good, "k": 1})),  # stale once step 1 is done
-        (link, msgpack.packb({**good, "vehicles": [1, 2, 3, 4, 5], "xhat": [0.0] * 15})),
+        (link, msgpack.packb({**good, "vehicles": [1, 2, 3, 4, 5], "xhat": bytes(8 * 15)})),
         (link, b"\x00" * (2 << 20)),
     ]
 
 
 def _flood_open(keys: Keys, step: int) -> list[tuple[str, bytes]]:
     """What anyone on an open bus can send that a careful receiver still refuses."""
-    good = {"v": 1, "k": 2, "src": 3, "y": 0.0, "xhat": [0.0] * 12, "vehicles": [1, 2, 3, 4]}
+    good = {"v": 2, "k": 2, "src": 3, "y": 0.0, "xhat": bytes(8 * 12), "vehicles": [1, 2, 3, 4]}
     return [
         *_invalid(keys, 2, 1),
         (keys.link(3, 1), msgpack.packb(good)),  # 3 is not an in-neighbour of 1
-        (keys.meas(1), msgpack.packb({"v": 1, "k": -4, "t": 0.0, "y": 1.0})),
+        (keys.meas(1), msgpack.packb({"v": 2, "k": -4, "t": 0.0, "y": 1.0})),
         (keys.meas(2), b"\x00" * (2 << 20)),
-        (keys.est(3), msgpack.packb({"v": 1, "k": 2, "vehicle": 1, "vehicles": [1], "xhat": [0.0] * 3})),
+        (keys.est(3), msgpack.packb({"v": 2, "k": 2, "vehicle": 1, "vehicles": [1], "xhat": bytes(24)})),
         (keys.stop, b"\xc1 garbage"),  # once ended the logger's recording, as it went by topic only
         (keys.stop, encode(Stop(FORGED_STOP))),  # well formed, but the plant is still running
         # A switch is no announcement: were it one, every vehicle would take 2 -> 1 for down.
@@ -279,7 +283,7 @@ def _flood_as_vehicle_3(keys: Keys, step: int) -> list[tuple[str, bytes]]:
         (
             keys.est(1),
             msgpack.packb(
-                {"v": 1, "k": step + 1, "vehicle": 1, "vehicles": [1, 2, 3, 4], "xhat": [0.0] * 12}
+                {"v": 2, "k": step + 1, "vehicle": 1, "vehicles": [1, 2, 3, 4], "xhat": bytes(8 * 12)}
             ),
         ),
         (keys.stop, encode(Stop(FORGED_STOP))),

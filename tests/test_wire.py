@@ -30,6 +30,7 @@ from platoon.deploy.wire import (
     WireError,
     decode,
     encode,
+    json_form,
     message_kind,
     parse_key,
     validate_run_name,
@@ -69,9 +70,18 @@ def test_floats_travel_as_float64():
 
 
 def _link(**fields):
-    data = {"v": 1, "k": 5, "src": 2, "y": 1.0, "xhat": XHAT.tolist(), "vehicles": [1, 2]}
+    """A link message's map (format 2: its state a bin), ``fields`` put in."""
+    data = {"v": 2, "k": 5, "src": 2, "y": 1.0, "xhat": XHAT.tobytes(), "vehicles": [1, 2]}
     data.update(fields)
     return msgpack.packb(data)
+
+
+def _link_1(**fields):
+    """The same in format 1 (older logs): its state a list of floats."""
+    return _link(**{"v": 1, "xhat": XHAT.tolist(), **fields})
+
+
+INF = float("inf")
 
 
 @pytest.mark.parametrize(
@@ -79,17 +89,24 @@ def _link(**fields):
     [
         (KEYS.link(2, 1), b"\xc1\xc1 not msgpack", "not msgpack"),
         (KEYS.link(2, 1), msgpack.packb([1, 2, 3]), "not a msgpack map"),
-        (KEYS.link(2, 1), _link(v=2), "format version 2 is not 1"),
+        (KEYS.link(2, 1), _link(v=3), r"format version 3 is not 2 \(nor 1, of older logs\)"),
         (KEYS.link(2, 1), _link(src=3), "sender 3 does not match the key's 2"),
         (KEYS.link(2, 1), _link(k=-1), "'k' must be an integer >= 1"),
         (KEYS.link(2, 1), _link(k=True), "'k' must be an integer"),
         (KEYS.link(2, 1), _link(y=float("nan")), "'y' must be a finite number"),
-        (KEYS.link(2, 1), _link(xhat=[*XHAT.tolist()[:5], float("inf")]), "6 finite numbers"),
-        (KEYS.link(2, 1), _link(xhat=XHAT.tolist()[:5]), "list of 6 numbers"),
-        (KEYS.link(2, 1), _link(xhat=["a"] * 6), "numbers only"),
-        (KEYS.link(2, 1), _link(xhat=["1.5"] * 6), "float64 numbers only"),
-        (KEYS.link(2, 1), _link(xhat=[1, 2, 3, 4, 5, 6]), "float64 numbers only"),
-        (KEYS.link(2, 1), _link(xhat=[True] * 6), "float64 numbers only"),
+        (KEYS.link(2, 1), _link(xhat=np.array([*XHAT[:5], INF]).tobytes()), "6 finite numbers"),
+        (KEYS.link(2, 1), _link(xhat=np.array([*XHAT[:5], np.nan]).tobytes()), "6 finite numbers"),
+        (KEYS.link(2, 1), _link(xhat=XHAT[:5].tobytes()), "the bytes of 6 float64 numbers"),
+        (KEYS.link(2, 1), _link(xhat=XHAT.tobytes() + b"\x00"), "the bytes of 6 float64 numbers"),
+        (KEYS.link(2, 1), _link(xhat=XHAT.tolist()), "the bytes of 6 float64 numbers"),
+        (KEYS.link(2, 1), _link(xhat="a" * 48), "the bytes of 6 float64 numbers"),
+        (KEYS.link(2, 1), _link(v=1), "list of 6 numbers"),
+        (KEYS.link(2, 1), _link_1(xhat=[*XHAT.tolist()[:5], INF]), "6 finite numbers"),
+        (KEYS.link(2, 1), _link_1(xhat=XHAT.tolist()[:5]), "list of 6 numbers"),
+        (KEYS.link(2, 1), _link_1(xhat=["a"] * 6), "numbers only"),
+        (KEYS.link(2, 1), _link_1(xhat=["1.5"] * 6), "float64 numbers only"),
+        (KEYS.link(2, 1), _link_1(xhat=[1, 2, 3, 4, 5, 6]), "float64 numbers only"),
+        (KEYS.link(2, 1), _link_1(xhat=[True] * 6), "float64 numbers only"),
         (KEYS.link(2, 1), _link(vehicles=[1, True]), "distinct ids"),
         (KEYS.link(2, 1), _link(vehicles=[0, 1]), "distinct ids"),
         (KEYS.link(2, 1), _link(vehicles=[1, 1]), "distinct ids"),
@@ -149,7 +166,27 @@ def test_run_names_cannot_break_key_expressions(run):
 def test_every_encoded_message_is_what_its_declared_schema_says(key, message):
     # The schema is the declaration the formats reference and the Foxglove export are made from.
     kind = message_kind(KEYS, key)
-    jsonschema.validate(msgpack.unpackb(encode(message)), JSON_SCHEMAS[kind])
+    jsonschema.validate(json_form(encode(message)), JSON_SCHEMAS[kind])
+
+
+@pytest.mark.parametrize(("key", "message"), EXAMPLES)
+def test_a_message_of_format_1_decodes_as_it_did(key, message):
+    """Older logs (and older peers) carry states as lists of floats: they read as before."""
+    data = {**json_form(encode(message)), "v": 1}
+    decoded = decode(KEYS, key, msgpack.packb(data))
+    for name, value in vars(message).items():
+        np.testing.assert_array_equal(getattr(decoded, name), value)
+
+
+def test_a_state_travels_as_its_bytes_and_is_not_to_be_written():
+    """Format 2: the float64s' bytes, little-endian, 8 a number (a list took 9); the decoded
+    array reads them in place, so a receiver cannot write into what a log decoder shares."""
+    payload = encode(Estimate(4, 1, (1, 2), XHAT))
+    assert msgpack.unpackb(payload)["xhat"] == XHAT.astype("<f8").tobytes()
+    as_list = msgpack.packb({**json_form(payload), "v": 1})
+    assert len(as_list) - len(payload) == len(XHAT) - 1  # a byte a number, but a bin's longer head
+    with pytest.raises(ValueError, match="read-only"):
+        decode(KEYS, KEYS.est(1), payload).xhat[0] = 1.0
 
 
 def test_every_kind_has_a_key_expression_and_a_schema():

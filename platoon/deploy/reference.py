@@ -45,6 +45,8 @@ def _type(schema: dict) -> str:
         return f"`{json.dumps(schema['const'])}`"
     if "enum" in schema:
         return " or ".join(f"`{json.dumps(value)}`" for value in schema["enum"])
+    if schema.get("x-msgpack") == "bin":  # in the JSON export a list, on the wire its bytes
+        return "bin: float64 numbers, little-endian"
     if schema.get("type") == "array":
         return f"list of {_type(schema['items'])}"
     return {"integer": "int", "number": "float", "string": "str", "object": "map"}.get(schema["type"], "?")
