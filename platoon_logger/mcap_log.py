@@ -433,7 +433,7 @@ def _records_in(record: object, topics: dict[int, str]) -> list[Record]:
     A chunk's records are cut out of it here, by their heads (an opcode and a
     length; a message's channel, sequence and two times), not by mcap's
     reader, which builds a stream read and an object per field and per
-    message: reading a 32-vehicle run's log took 2.4 times as long with it.
+    message: reading a segment of a 32-vehicle run's log took 2.4 times as long.
 
     Raises
     ------
@@ -460,7 +460,8 @@ def _records_in(record: object, topics: dict[int, str]) -> list[Record]:
                     payload = data[at + _MESSAGE_HEAD.size : at + length]
                     records.append(Record(_topic(topics, channel), log_time, payload, publish_time))
                 elif opcode == Opcode.CHANNEL:
-                    _records_in(Channel.read(ReadDataStream(io.BytesIO(data[at : at + length]))), topics)
+                    channel = Channel.read(ReadDataStream(io.BytesIO(data[at : at + length])))
+                    topics[channel.id] = channel.topic
                 at += length
             return records
     return []
