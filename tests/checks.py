@@ -7,13 +7,12 @@ from collections import Counter
 from collections.abc import Mapping
 
 import numpy as np
-import zenoh
 
 from platoon.core.config import load_config
 from platoon.core.gainbook import load_vehicle_gains
 from platoon.core.observer import observer_step
 from platoon.core.plant import planned_formation
-from platoon.deploy.wire import Keys
+from platoon.deploy.wire import Keys, WireError, parse_key
 from platoon_logger.traffic import RunTraffic
 
 
@@ -66,21 +65,25 @@ def expected_counts(config, steps: int, keys: Keys) -> Counter:
     return counts
 
 
-def published_by(role: str, topic: str, keys: Keys) -> bool:
-    """Whether ``topic`` is one of the keys process ``role`` (the plant, a vehicle) publishes."""
-    if role == "plant":
-        return topic.startswith(f"{keys.root}/plant/") or topic in (keys.stop, keys.fault)
-    vehicle = int(role.removeprefix("vehicle-"))
-    return zenoh.KeyExpr(keys.links_from(vehicle)).intersects(topic) or topic in keys.reports(vehicle)
+def publisher(topic: str, keys: Keys) -> str | None:
+    """The process that publishes on ``topic``: the plant, or the vehicle its key names (the
+    sender of a link); None for counters, which no process counts as sent, or a key of no kind."""
+    try:
+        kind, parts = parse_key(keys, topic)
+    except WireError:
+        return None
+    if kind in ("meas", "truth", "stop", "fault"):
+        return "plant"
+    if kind == "link":
+        return f"vehicle-{parts['src']}"
+    return f"vehicle-{parts['i']}" if kind in ("est", "topology", "announce") else None
 
 
 def unlogged(keys: Keys, stats: Mapping[str, Mapping[str, int]], topics: Mapping[str, int]) -> Counter:
     """Per process, how many of the messages it says it sent (``stats``: its counters) the log
     lacks (``topics``: the log's messages per key); the logger's own counters aside."""
-    return Counter(
-        {
-            role: counts["sent"] - sum(n for topic, n in topics.items() if published_by(role, topic, keys))
-            for role, counts in stats.items()
-            if role != "logger"
-        }
-    )
+    logged: Counter = Counter()
+    for topic, n in topics.items():
+        logged[publisher(topic, keys)] += n
+    sent = {role: counts["sent"] for role, counts in stats.items() if role != "logger"}
+    return Counter({role: n - logged[role] for role, n in sent.items()})

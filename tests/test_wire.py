@@ -197,7 +197,7 @@ def test_every_kind_has_a_key_expression_and_a_schema():
 
 
 def test_a_vehicles_keys_are_its_own():
-    """A vehicle's grant, its publishers and the log's checks all read ``links_from`` and ``reports``."""
+    """A vehicle's grant and its publishers read ``links_from`` and ``reports``."""
     assert [parse_key(KEYS, key) for key in KEYS.reports(3)] == [
         ("est", {"i": "3"}),
         ("topology", {"i": "3"}),

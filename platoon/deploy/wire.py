@@ -124,7 +124,7 @@ class Keys:
 
     def reports(self, vehicle: int) -> tuple[str, str, str]:
         """What ``vehicle`` publishes besides its links and its counters: its estimate, its
-        switches and its announcements (one list for its publishers, its grant and the log's checks)."""
+        switches and its announcements (one list for its publishers and its grant)."""
         return (self.est(vehicle), self.topology(vehicle), self.announcement(vehicle))
 
     def est(self, vehicle: int) -> str:
