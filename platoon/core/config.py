@@ -218,7 +218,10 @@ class ZenohSettings:
     each, in a mesh; ``router_peers`` connects a one-host run's router to
     routers run by hand elsewhere. With
     ``mode = "peer"`` every process also listens on a loopback port and talks to
-    the others directly (one hop instead of two; about 10% more lockstep steps/s here).
+    the others directly (one hop instead of two; about 10% more lockstep steps/s
+    at 4 vehicles here). Each then keeps a session with every other, so its cost
+    grows with the platoon: at 16 vehicles a vehicle takes 2.6 times the CPU of
+    a client, and 32 fall behind real time (docs/scaling.md).
     """
 
     router: str
@@ -522,7 +525,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
             lambda v: v in ("client", "peer"),
             "must be 'client' or 'peer'",
             doc=(
-                "`client`: every message through the router; `peer`: the router only introduces the processes"
+                "`client`: every message through the router; `peer`: the router only introduces the"
+                " processes (for small platoons: each keeps a session with every other)"
             ),
         ),
         "lease_ms": Key(
