@@ -67,7 +67,11 @@ def expected_counts(config, steps: int, keys: Keys) -> Counter:
 
 def publisher(topic: str, keys: Keys) -> str | None:
     """The process that publishes on ``topic``: the plant, or the vehicle its key names (the
-    sender of a link); None for counters, which no process counts as sent, or a key of no kind."""
+    sender of a link); None for counters, which no process counts as sent, or a key of no kind.
+
+    On one host, that is: over several, a host's ``sensors-<host>`` process publishes the
+    measurements of its vehicles (the tests of those runs count every key instead).
+    """
     try:
         kind, parts = parse_key(keys, topic)
     except WireError:
