@@ -21,7 +21,8 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
 - **real time** at 10 Hz for ``--minutes``: missed deadlines (neighbour messages a step went
   ahead without), p50/p99 from a step's first measurement to its last estimate (as the router stamped them)
   and, ``own``, from a vehicle's measurement to its own estimate (over every vehicle and step),
-  CPU per step by role (from ``/proc``, between the first and the last step), peak resident
+  CPU per step by role (from ``/proc``, between the first and the last step) and, ``work``, the
+  part of a vehicle's that is its own work, its messages handed to it (:func:`vehicle_work`), peak resident
   memory per vehicle process, the logger's resident memory at the last step (it keeps none of
   the messages it writes), start-up (from ``platoon up`` to the first measurement in the log),
   messages the logger lost (every key's count against what the run sent) and the gaps
@@ -63,13 +64,19 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+import zenoh  # noqa: E402
+
 from benchmarks.deployment import step_times, up_command, zenoh_ping_pong  # noqa: E402
 from platoon.core.config import Config, load_config, parse_config  # noqa: E402
 from platoon.core.gainbook import is_current, write_gain_book  # noqa: E402
+from platoon.core.gainfile import load_vehicle_gains  # noqa: E402
+from platoon.core.plant import planned_formation  # noqa: E402
 from platoon.core.survivable import design_network  # noqa: E402
-from platoon.deploy.wire import Keys  # noqa: E402
+from platoon.deploy.transport import LivelinessWatch, Node, zenoh_config  # noqa: E402
+from platoon.deploy.wire import Keys, LinkMessage, Measurement, encode  # noqa: E402
 from tests.checks import expected_counts, unlogged  # noqa: E402
 from tests.conftest import write_toml  # noqa: E402
+from vehicle_agent.agent import VehicleAgent  # noqa: E402
 
 #: Where books are kept between runs of the benchmark (the 32-vehicle one takes minutes).
 BOOKS = REPO / "build" / "benchmarks" / "scaling"
@@ -154,6 +161,49 @@ def accuracy(config: Config, gains: Path, ccl_limit: int, ccl_timeout: float) ->
             process.kill()
             process.join()
     return row
+
+
+def vehicle_work(config: Config, gains: Path, steps: int = 2000, repeats: int = 3) -> float:
+    """Microseconds of CPU a step of a vehicle's own work, its messages handed to it (median of ``repeats``).
+
+    The leader's loop as a run has it (:class:`~vehicle_agent.agent.VehicleAgent` on
+    a :class:`~platoon.deploy.transport.Node`, every process of the platoon alive) is handed each
+    step's measurement and in-neighbour messages in this thread: it decodes them, runs the step,
+    and encodes and publishes its own, on a Zenoh session that reaches nobody. Beside a vehicle's
+    CPU a step in the run, the rest is what receiving its messages costs, and waking the threads
+    that take them.
+    """
+    fleet, keys = config.network.vehicles, Keys("work")
+    vehicle = fleet[0]
+    book = load_vehicle_gains(gains, vehicle, config.model)
+    prior = planned_formation(config)
+    senders = [j for j in config.network.in_neighbors(vehicle) if j != vehicle]
+    inputs = [
+        [(keys.meas(vehicle), encode(Measurement(k, k * config.platoon.T, 0.0)))]
+        + [(keys.link(j, vehicle), encode(LinkMessage(k, j, 0.0, prior, fleet))) for j in senders]
+        for k in range(1, steps + 1)
+    ]
+    roles = {"plant", "logger", *(f"vehicle-{v}" for v in fleet)}
+    per_step = []
+    with zenoh.open(zenoh_config("peer", config.zenoh.lease_ms)) as session:
+        tokens = [session.liveliness().declare_token(keys.alive(role)) for role in roles]
+        watch = LivelinessWatch(session, keys)
+        if not watch.wait_for(roles, 5.0):
+            raise RuntimeError("the session did not see its own liveliness tokens")
+        for _ in range(repeats):
+            node = Node(session, keys, f"vehicle-{vehicle}")
+            agent = VehicleAgent(node, config, book, prior, watch, config.deployment.deadline, gaps=False)
+            start = time.thread_time()
+            for messages in inputs:
+                for key, payload in messages:
+                    agent.on_message(key, payload)
+            per_step.append(1e6 * (time.thread_time() - start) / steps)
+            if node.counts["estimated"] != steps or node.counts["missed"]:
+                raise RuntimeError(f"vehicle {vehicle} did not run its {steps} steps on every input")
+        watch.undeclare()
+        for token in tokens:
+            token.undeclare()
+    return statistics.median(per_step)
 
 
 class ProcessSampler(threading.Thread):
@@ -349,6 +399,7 @@ def measure(
     row["lockstep"] = run_platoon(config_path, gains, lockstep_steps, "lockstep")
     realtime_steps = max(int(minutes * 60 / config.platoon.T), 2)
     row["realtime"] = run_platoon(config_path, gains, realtime_steps, "realtime")
+    row["vehicle_work_us"] = vehicle_work(config, gains)
     available = len(os.sched_getaffinity(0))
     row["cores"] = [
         _by_cores(
@@ -381,7 +432,7 @@ def _print(rows: list[dict]) -> None:
         f"{'n':>3} {'book':>8} {'MB':>5} | {'h2':>6} {'ICF':>6} {'CCL':>6} {'limit':>6} | "
         f"{'lock/s':>6} {'RT us':>5} {'trips':>5} | "
         f"{'missed':>6} {'p50':>6} {'p99':>6} {'own50':>6} {'own99':>6} {'start':>5} {'lost':>4} {'gaps':>4} "
-        "| CPU ms/step: vehicle plant router logger all | MB: vehicle logger "
+        "| CPU ms/step: vehicle (work) plant router logger all | MB: vehicle logger "
         "| end: s logger-MB up-MB | kill: worst late switches down lost"
     )
     for row in rows:
@@ -402,7 +453,7 @@ def _print(rows: list[dict]) -> None:
             f"{real['latency_p50_ms']:6.1f} {real['latency_p99_ms']:6.1f} "
             f"{real['own_latency_p50_ms']:6.1f} {real['own_latency_p99_ms']:6.1f} {real['startup_s']:5.1f} "
             f"{real['logger_lost']:4d} {len(real['logger_gaps']):4d} | "
-            f"{cpu['vehicle']:7.2f} {cpu.get('plant', 0):5.2f} "
+            f"{cpu['vehicle']:7.2f} ({row['vehicle_work_us'] / 1000:4.2f}) {cpu.get('plant', 0):5.2f} "
             f"{cpu.get('router', 0):6.2f} {cpu.get('logger', 0):6.2f} {cpu['all']:5.1f} | "
             f"{real['vehicle_peak_mb']:5.0f} {real['logger_mb_at_end']:5.0f} | "
             f"{real['end_s']:4.0f} {real['logger_peak_mb']:9.0f} {real['launcher_peak_mb']:5.0f} | "
