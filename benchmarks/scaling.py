@@ -19,11 +19,14 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
   Zenoh ping-pong through a router, median of three, measured just before): what carries over
   between machines.
 - **real time** at 10 Hz for ``--minutes``: missed deadlines (neighbour messages a step went
-  ahead without), p50/p99 from a step's first measurement to its last estimate (as the router stamped them)
-  and, ``own``, from a vehicle's measurement to its own estimate (over every vehicle and step),
-  CPU per step by role (from ``/proc``, between the first and the last step) and, ``work``, the
-  part of a vehicle's that is its own work, its messages handed to it (:func:`vehicle_work`), peak resident
-  memory per vehicle process, the logger's resident memory at the last step (it keeps none of
+  ahead without) and, ``past``, the steps whose last estimate came more than the deadline after
+  their first measurement (the only ones a message can miss it in; in the JSON with their times,
+  to tell a slow platoon from a machine that stopped), p50/p99 from a step's first measurement
+  to its last estimate (as the router stamped them) and, ``own``, from a vehicle's measurement
+  to its own estimate (over every vehicle and step), CPU per step by role (from ``/proc``,
+  between the first and the last step) and, ``work``, the part of a vehicle's that is its own
+  work, its messages handed to it (:func:`vehicle_work`), peak resident memory per vehicle
+  process, the logger's resident memory at the last step (it keeps none of
   the messages it writes), start-up (from ``platoon up`` to the first measurement in the log),
   messages the logger lost (every key's count against what the run sent) and the gaps
   it marked itself (``gaps``: its router closed its session, or it was restarted); and the
@@ -198,6 +201,7 @@ def vehicle_work(config: Config, gains: Path, steps: int = 2000, repeats: int = 
                 for key, payload in messages:
                     agent.on_message(key, payload)
             per_step.append(1e6 * (time.thread_time() - start) / steps)
+            agent.close()
             if node.counts["estimated"] != steps or node.counts["missed"]:
                 raise RuntimeError(f"vehicle {vehicle} did not run its {steps} steps on every input")
         watch.undeclare()
@@ -352,6 +356,15 @@ def run_platoon(
         "logger_peak_mb": sampler.peak_kb["logger"] / 1024,
         "launcher_peak_mb": sampler.peak_kb["launcher"] / 1024,
     }
+    if pace == "realtime":
+        # The only steps in which a message can miss its deadline: a vehicle waits at most the
+        # deadline after its own measurement, which comes after the step's first.
+        took = {k: last_estimate[k] - first_measurement[k] for k in done}
+        row["past_deadline"] = [
+            {"k": k, "ms": took[k] / 1e6, "at_s": first_measurement[k] / 1e9}
+            for k in done
+            if took[k] > 1e9 * config.deployment.deadline
+        ]
     if kill_at is None:
         return row
     after = [
@@ -431,7 +444,8 @@ def _print(rows: list[dict]) -> None:
     print(
         f"{'n':>3} {'book':>8} {'MB':>5} | {'h2':>6} {'ICF':>6} {'CCL':>6} {'limit':>6} | "
         f"{'lock/s':>6} {'RT us':>5} {'trips':>5} | "
-        f"{'missed':>6} {'p50':>6} {'p99':>6} {'own50':>6} {'own99':>6} {'start':>5} {'lost':>4} {'gaps':>4} "
+        f"{'missed':>6} {'past':>4} {'p50':>6} {'p99':>6} {'own50':>6} {'own99':>6} "
+        f"{'start':>5} {'lost':>4} {'gaps':>4} "
         "| CPU ms/step: vehicle (work) plant router logger all | MB: vehicle logger "
         "| end: s logger-MB up-MB | kill: worst late switches down lost"
     )
@@ -450,7 +464,7 @@ def _print(rows: list[dict]) -> None:
             f"{row['n']:3d} {book['seconds']:7.0f}s {book['peak_mb']:5.0f} | "
             f"{acc['h2']:6.2f} {acc['icf']:6.2f} {ccl} {acc['limit']:6.2f} | "
             f"{lock['steps_per_s']:6.0f} {row['round_trip_us']:5.0f} {trips:5.1f} | {real['missed']:6d} "
-            f"{real['latency_p50_ms']:6.1f} {real['latency_p99_ms']:6.1f} "
+            f"{len(real['past_deadline']):4d} {real['latency_p50_ms']:6.1f} {real['latency_p99_ms']:6.1f} "
             f"{real['own_latency_p50_ms']:6.1f} {real['own_latency_p99_ms']:6.1f} {real['startup_s']:5.1f} "
             f"{real['logger_lost']:4d} {len(real['logger_gaps']):4d} | "
             f"{cpu['vehicle']:7.2f} ({row['vehicle_work_us'] / 1000:4.2f}) {cpu.get('plant', 0):5.2f} "

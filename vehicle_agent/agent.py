@@ -353,8 +353,12 @@ class VehicleAgent:
                     self._wake_at = min(deadline, now + SIGNAL_POLL)
                     self._wakeup.wait(self._wake_at - now)
         finally:
-            self._delay_line.close()  # what is still on a delayed link goes out before the counters
-            self.gains.close()
+            self.close()
+
+    def close(self) -> None:
+        """Send what is still on a delayed link (before the counters go) and shut the designer down."""
+        self._delay_line.close()
+        self.gains.close()
 
     def _earliest_deadline(self, now: float) -> float:
         """When the next step's deadline can come at the earliest, no step running: ``max(now,
