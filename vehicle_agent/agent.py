@@ -111,6 +111,9 @@ class VehicleAgent:
     ) -> None:
         self.node, self.config, self.watch, self.wait, self.gaps = node, config, watch, wait, gaps
         self.local = book["nominal"]
+        # The first step's products, now: made in the platoon's first step, by every vehicle at
+        # once, they (and numpy's first products in the process) made that step twice as long.
+        _ = self.local.full_step_matrices
         self.vehicle = self.local.vehicle
         self.scenario = "nominal"
         self.xhat = np.asarray(prior, dtype=float)
