@@ -221,7 +221,8 @@ class ZenohSettings:
     the others directly (one hop instead of two; about 10% more lockstep steps/s
     at 4 vehicles here). Each then keeps a session with every other, so its cost
     grows with the platoon: at 16 vehicles a vehicle takes 2.6 times the CPU of
-    a client, and 32 fall behind real time (docs/scaling.md).
+    a client, and at 32 two cores cannot carry it (an eighth of the neighbour
+    messages late; docs/scaling.md).
     """
 
     router: str
