@@ -324,7 +324,8 @@ def run_platoon(
         raise subprocess.CalledProcessError(up.returncode, command, stdout, stderr)
     first_measurement, last_estimate, own = step_times(out / "traffic.mcap")
     done = sorted(k for k in last_estimate if k in first_measurement)
-    latency = sorted((last_estimate[k] - first_measurement[k]) / 1e6 for k in done)
+    took = {k: last_estimate[k] - first_measurement[k] for k in done}  # ns, by the router's stamps
+    latency = sorted(ns / 1e6 for ns in took.values())
     own.sort()
     start_ns, end_ns = first_measurement[done[0]], last_estimate[done[-1]]
     cpu = sampler.cpu_between(start_ns, end_ns)
@@ -359,7 +360,6 @@ def run_platoon(
     if pace == "realtime":
         # The only steps in which a message can miss its deadline: a vehicle waits at most the
         # deadline after its own measurement, which comes after the step's first.
-        took = {k: last_estimate[k] - first_measurement[k] for k in done}
         row["past_deadline"] = [
             {"k": k, "ms": took[k] / 1e6, "at_s": first_measurement[k] / 1e9}
             for k in done
@@ -367,9 +367,7 @@ def run_platoon(
         ]
     if kill_at is None:
         return row
-    after = [
-        (last_estimate[k] - first_measurement[k]) / 1e6 for k in done if kill_at < k <= kill_at + AFTER_KILL
-    ]
+    after = [took[k] / 1e6 for k in done if kill_at < k <= kill_at + AFTER_KILL]
     row["kill"] = {
         "vehicle": KILLED,
         "step": kill_at,
