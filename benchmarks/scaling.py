@@ -210,9 +210,16 @@ def vehicle_work(config: Config, gains: Path, steps: int = 2000, repeats: int = 
     return statistics.median(per_step)
 
 
+class RunTooShortError(Exception):
+    """A run whose steps fall between two samples of :class:`ProcessSampler`: its CPU is unknown."""
+
+
 class ProcessSampler(threading.Thread):
-    """Samples the CPU time and memory of a run's processes (``processes.json``) every 0.2 s,
-    and the peak memory of the launcher (``platoon up``, process ``launcher``)."""
+    """Samples the CPU time and memory of a run's processes (``processes.json``) every
+    :data:`INTERVAL` seconds, and the peak memory of the launcher (``platoon up``, process
+    ``launcher``)."""
+
+    INTERVAL = 0.2
 
     def __init__(self, out: Path, launcher: int) -> None:
         super().__init__(daemon=True)
@@ -223,7 +230,7 @@ class ProcessSampler(threading.Thread):
 
     def run(self) -> None:
         listing = self.out / "processes.json"
-        while not self.done.wait(0.2):
+        while not self.done.wait(self.INTERVAL):
             self._note_peak("launcher", self.launcher)
             try:
                 pids = json.loads(listing.read_text())
@@ -255,8 +262,20 @@ class ProcessSampler(threading.Thread):
         return resident
 
     def cpu_between(self, start_ns: int, end_ns: int) -> dict[str, float]:
-        """CPU seconds each role used between two instants (the nearest samples inside them)."""
+        """CPU seconds each role used between two instants (the nearest samples inside them).
+
+        Raises
+        ------
+        RunTooShortError
+            If fewer than two samples fall inside: samples outside would count start-up or the
+            end, not the steps.
+        """
         inside = [cpu for t, cpu, _ in self.samples if start_ns <= t <= end_ns]
+        if len(inside) < 2:
+            raise RunTooShortError(
+                f"the steps took {(end_ns - start_ns) / 1e9:.2f} s, too short for the CPU sampled "
+                f"every {self.INTERVAL} s: give the run more steps (at least {2 * self.INTERVAL} s of them)"
+            )
         first, last = inside[0], inside[-1]
         return {role: last[role] - first[role] for role in last if role in first}
 
@@ -520,14 +539,17 @@ if __name__ == "__main__":
     usable = len(os.sched_getaffinity(0))
     if any(not 1 <= count <= usable for count in arguments.cores):
         parser.error(f"--cores: each between 1 and the {usable} CPUs this process may use")
-    main(
-        arguments.sizes,
-        arguments.book,
-        arguments.lockstep_steps,
-        arguments.minutes,
-        arguments.kill_steps,
-        arguments.ccl_limit,
-        arguments.ccl_timeout,
-        arguments.cores,
-        arguments.out,
-    )
+    try:
+        main(
+            arguments.sizes,
+            arguments.book,
+            arguments.lockstep_steps,
+            arguments.minutes,
+            arguments.kill_steps,
+            arguments.ccl_limit,
+            arguments.ccl_timeout,
+            arguments.cores,
+            arguments.out,
+        )
+    except RunTooShortError as error:
+        parser.exit(2, f"{parser.prog}: error: {error}\n")
