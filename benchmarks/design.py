@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import resource
 import sys
 from pathlib import Path
@@ -32,6 +31,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from benchmarks.spawned import call_in_process  # noqa: E402
 from platoon.core.survivable import circulant, ring_with_chords  # noqa: E402
 
 METHODS = ("ccl", "h2-average", "h2-shared", "h2-per-target", "icf")
@@ -56,7 +56,7 @@ def _config(method: str, n: int, network: str):
     return parse_config(data, f"{method}-{n}")
 
 
-def _icf(n: int, network: str, steps: int, results) -> None:
+def _icf(n: int, network: str, steps: int) -> dict:
     import time
 
     from platoon.core.estimation import CentralizedKalman, information_limit_mse
@@ -68,23 +68,21 @@ def _icf(n: int, network: str, steps: int, results) -> None:
     q, r = config.inputs.variance, config.noise_variance
     limit = information_limit_mse(config.model, config.network, q, r)[:, 0].mean()
     limit_ratio = limit / CentralizedKalman.design(config.model, n, q, r).steady_state_mse()[0]
-    results.put(
-        {
-            "method": "icf",
-            "n": n,
-            "network": network,
-            "links": len(config.links),
-            "seconds": time.perf_counter() - start,
-            "peak_mb": _peak_mb(),
-            "epsilon": epsilon,
-            "simulated_ratio_p": ratio,
-            "simulated_steps": steps,
-            "limit_ratio": {"p": ratio / limit_ratio},
-        }
-    )
+    return {
+        "method": "icf",
+        "n": n,
+        "network": network,
+        "links": len(config.links),
+        "seconds": time.perf_counter() - start,
+        "peak_mb": _peak_mb(),
+        "epsilon": epsilon,
+        "simulated_ratio_p": ratio,
+        "simulated_steps": steps,
+        "limit_ratio": {"p": ratio / limit_ratio},
+    }
 
 
-def _design(method: str, n: int, network: str, steps: int, results) -> None:
+def _design(method: str, n: int, network: str, steps: int) -> dict:
     import numpy as np
 
     from platoon.core.gainbook import design_scenario
@@ -96,26 +94,23 @@ def _design(method: str, n: int, network: str, steps: int, results) -> None:
     try:
         designed = design_scenario(config, Scenario("nominal", config.network))
     except ValueError as error:  # no stabilising start, fixed modes
-        results.put({**row, "error": str(error), "peak_mb": _peak_mb()})
-        return
+        return {**row, "error": str(error), "peak_mb": _peak_mb()}
     record = designed.record
     observers = {v: designed.local_observer(config.model, v) for v in config.network.vehicles}
     run = simulate(config, observers, steps, seed=config.seed)
     steady = min(500, steps // 2)
     simulated = np.nanmean(run.mse()[steady:, :, 0]) / run.kalman_mse()[steady:, 0].mean()
-    results.put(
-        {
-            **row,
-            "seconds": record["seconds"],
-            "iterations": record["iterations"],
-            "peak_mb": _peak_mb(),
-            "rho": record["rho"],
-            "ratio": record["mse_ratio"],
-            "limit_ratio": record["limit_ratio"],
-            "simulated_ratio_p": float(simulated),
-            "simulated_steps": steps,
-        }
-    )
+    return {
+        **row,
+        "seconds": record["seconds"],
+        "iterations": record["iterations"],
+        "peak_mb": _peak_mb(),
+        "rho": record["rho"],
+        "ratio": record["mse_ratio"],
+        "limit_ratio": record["limit_ratio"],
+        "simulated_ratio_p": float(simulated),
+        "simulated_steps": steps,
+    }
 
 
 def _peak_mb() -> float:
@@ -140,21 +135,16 @@ def _line(row: dict) -> str:
 
 
 def main(sizes: list[int], network: str, limits: dict[str, int], steps: int, out: Path) -> list[dict]:
-    context = multiprocessing.get_context("spawn")
     rows = []
     print(f"network: {network}; MSE ratios from the Lyapunov solution, 'simulated' over {steps} steps")
     for n in sizes:
         for method in METHODS:
             if n > limits[method]:
                 continue
-            results = context.Queue()
             if method == "icf":
-                process = context.Process(target=_icf, args=(n, network, steps, results))
+                row = call_in_process(_icf, n, network, steps)
             else:
-                process = context.Process(target=_design, args=(method, n, network, steps, results))
-            process.start()
-            row = results.get()
-            process.join()
+                row = call_in_process(_design, method, n, network, steps)
             rows.append(row)
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps(rows, indent=2) + "\n")  # after every row: a long size may be cut short

@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import os
 import resource
 import statistics
@@ -70,6 +69,7 @@ sys.path.insert(0, str(REPO))
 import zenoh  # noqa: E402
 
 from benchmarks.deployment import step_times, up_command, zenoh_ping_pong  # noqa: E402
+from benchmarks.spawned import call_in_process  # noqa: E402
 from platoon.core.config import Config, load_config, parse_config  # noqa: E402
 from platoon.core.gainbook import is_current, write_gain_book  # noqa: E402
 from platoon.core.gainfile import load_vehicle_gains  # noqa: E402
@@ -101,12 +101,12 @@ def make_config(n: int, book: str) -> Path:
     return write_toml(BOOKS / f"scale{n}-{book}.toml", data)
 
 
-def _design_book(config: Config, gains: Path, book: str, results) -> None:
+def _design_book(config: Config, gains: Path, book: str) -> dict:
     start = time.perf_counter()
     write_gain_book(config, gains, workers=2, only=None if book == "full" else ["nominal", "node-1"])
     seconds = time.perf_counter() - start
     peak = max(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
-    results.put({"seconds": seconds, "peak_mb": peak / 1024})
+    return {"seconds": seconds, "peak_mb": peak / 1024}
 
 
 def gain_book(config_path: Path, book: str) -> tuple[Path, dict]:
@@ -116,12 +116,7 @@ def gain_book(config_path: Path, book: str) -> tuple[Path, dict]:
     cost_file = gains / "cost.json"
     if is_current(config, gains) and cost_file.exists():
         return gains, {**json.loads(cost_file.read_text()), "reused": True}
-    context = multiprocessing.get_context("spawn")
-    results = context.Queue()
-    process = context.Process(target=_design_book, args=(config, gains, book, results))
-    process.start()
-    cost = results.get()
-    process.join()
+    cost = call_in_process(_design_book, config, gains, book)
     design = json.loads((gains / "design.json").read_text())
     cost["scenarios"] = len(design["scenarios"])
     cost["worst_limit_ratio_p"] = max(s["limit_ratio"]["p"] for s in design["scenarios"])
@@ -129,14 +124,14 @@ def gain_book(config_path: Path, book: str) -> tuple[Path, dict]:
     return gains, {**cost, "reused": False}
 
 
-def _ccl(config: Config, results) -> None:
+def _ccl(config: Config) -> dict:
     from platoon.core.gainbook import design_scenario
     from platoon.core.graph import Scenario
 
     data = config.to_dict()
     data["design"].update(method="ccl", consensus="average", alpha=1.0, max_iterations=5)
     designed = design_scenario(parse_config(data, "ccl"), Scenario("nominal", config.network))
-    results.put({"seconds": designed.record["seconds"], "ratio_p": designed.record["mse_ratio"]["p"]})
+    return {"seconds": designed.record["seconds"], "ratio_p": designed.record["mse_ratio"]["p"]}
 
 
 def accuracy(config: Config, gains: Path, ccl_limit: int, ccl_timeout: float) -> dict:
@@ -151,18 +146,11 @@ def accuracy(config: Config, gains: Path, ccl_limit: int, ccl_timeout: float) ->
     epsilon, row["icf"] = tune_consensus_rate(config, config.network, ICF_STEPS, config.seed, ICF_STEADY)
     row["icf_epsilon"] = epsilon
     if config.network.n <= ccl_limit:
-        context = multiprocessing.get_context("spawn")
-        results = context.Queue()
-        process = context.Process(target=_ccl, args=(config, results), daemon=True)
-        process.start()
         try:
-            ccl = results.get(timeout=ccl_timeout)
+            ccl = call_in_process(_ccl, config, timeout=ccl_timeout)
             row["ccl"], row["ccl_seconds"] = ccl["ratio_p"], ccl["seconds"]
-        except Exception:  # queue.Empty: not done in time
+        except TimeoutError:
             row["ccl_unfinished_after_s"] = ccl_timeout
-        finally:
-            process.kill()
-            process.join()
     return row
 
 
