@@ -24,8 +24,11 @@ weights), every vehicle its own process, over an authenticated bus on loopback. 
   to tell a slow platoon from a machine that stopped), p50/p99 from a step's first measurement
   to its last estimate (as the router stamped them) and, ``own``, from a vehicle's measurement
   to its own estimate (over every vehicle and step), CPU per step by role (from ``/proc``,
-  between the first and the last step) and, ``work``, the part of a vehicle's that is its own
-  work, its messages handed to it (:func:`vehicle_work`), peak resident memory per vehicle
+  between the first and the last step) and a vehicle's by its threads (``zenoh``: Zenoh's
+  runtime; ``python``: zenoh-python's callback threads, where a vehicle decodes, steps and
+  publishes; ``main``: its loop; :func:`thread_kind`, over the first four vehicles), ``work``, its
+  own work, its messages handed to it, with the CPU's caches warm and, ``cold``, emptied before
+  every step (:func:`vehicle_work`), peak resident memory per vehicle
   process, the logger's resident memory at the last step (it keeps none of
   the messages it writes), start-up (from ``platoon up`` to the first measurement in the log),
   messages the logger lost (every key's count against what the run sent) and the gaps
@@ -53,6 +56,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import resource
 import statistics
 import subprocess
@@ -66,6 +70,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
 from benchmarks.deployment import step_times, up_command, zenoh_ping_pong  # noqa: E402
@@ -154,15 +159,18 @@ def accuracy(config: Config, gains: Path, ccl_limit: int, ccl_timeout: float) ->
     return row
 
 
-def vehicle_work(config: Config, gains: Path, steps: int = 2000, repeats: int = 3) -> float:
-    """Microseconds of CPU a step of a vehicle's own work, its messages handed to it (median of ``repeats``).
+def vehicle_work(config: Config, gains: Path, steps: int = 2000, repeats: int = 3) -> dict[str, float]:
+    """Microseconds of CPU a step of a vehicle's own work, its messages handed to it: ``hot``, step
+    after step, and ``cold``, the CPU's caches emptied before each step (medians of ``repeats``).
 
     The leader's loop as a run has it (:class:`~vehicle_agent.agent.VehicleAgent` on
     a :class:`~platoon.deploy.transport.Node`, every process of the platoon alive) is handed each
     step's measurement and in-neighbour messages in this thread: it decodes them, runs the step,
     and encodes and publishes its own, on a Zenoh session that reaches nobody. Beside a vehicle's
     CPU a step in the run, the rest is what receiving its messages costs, and waking the threads
-    that take them.
+    that take them. In a run a vehicle's step finds little of its own in the caches (35 processes
+    take turns on two cores between two of its steps): ``cold`` writes over twice the last-level
+    cache before each step, the most a step can lose to that.
     """
     fleet, keys = config.network.vehicles, Keys("work")
     vehicle = fleet[0]
@@ -175,27 +183,41 @@ def vehicle_work(config: Config, gains: Path, steps: int = 2000, repeats: int = 
         for k in range(1, steps + 1)
     ]
     roles = {"plant", "logger", *(f"vehicle-{v}" for v in fleet)}
-    per_step = []
+    sweep = np.zeros(2 * _last_level_cache_bytes() // 8)
+    per_step: dict[str, list[float]] = {"hot": [], "cold": []}
     with zenoh.open(zenoh_config("peer", config.zenoh.lease_ms)) as session:
         tokens = [session.liveliness().declare_token(keys.alive(role)) for role in roles]
         watch = LivelinessWatch(session, keys)
         if not watch.wait_for(roles, 5.0):
             raise RuntimeError("the session did not see its own liveliness tokens")
-        for _ in range(repeats):
+        for cache in [*per_step] * repeats:  # alternated, so the machine's slow spells fall on both
             node = Node(session, keys, f"vehicle-{vehicle}")
             agent = VehicleAgent(node, config, book, prior, watch, config.deployment.deadline, gaps=False)
-            start = time.thread_time()
+            spent = 0.0
             for messages in inputs:
+                if cache == "cold":
+                    sweep += 1.0
+                start = time.thread_time()
                 for key, payload in messages:
                     agent.on_message(key, payload)
-            per_step.append(1e6 * (time.thread_time() - start) / steps)
+                spent += time.thread_time() - start
+            per_step[cache].append(1e6 * spent / steps)
             agent.close()
             if node.counts["estimated"] != steps or node.counts["missed"]:
                 raise RuntimeError(f"vehicle {vehicle} did not run its {steps} steps on every input")
         watch.undeclare()
         for token in tokens:
             token.undeclare()
-    return statistics.median(per_step)
+    return {cache: statistics.median(us) for cache, us in per_step.items()}
+
+
+def _last_level_cache_bytes() -> int:
+    """The largest CPU cache of CPU 0 (Linux's sysfs), 32 MiB if it says nothing."""
+    sizes = [
+        int(size.read_text().strip().removesuffix("K")) * 1024
+        for size in Path("/sys/devices/system/cpu/cpu0/cache").glob("index*/size")
+    ]
+    return max(sizes, default=32 << 20)
 
 
 class RunTooShortError(Exception):
@@ -205,15 +227,20 @@ class RunTooShortError(Exception):
 class ProcessSampler(threading.Thread):
     """Samples the CPU time and memory of a run's processes (``processes.json``) every
     :data:`INTERVAL` seconds, and the peak memory of the launcher (``platoon up``, process
-    ``launcher``)."""
+    ``launcher``); every :data:`THREADS_EVERY` samples, the CPU time of the threads of the first
+    :data:`THREAD_VEHICLES` vehicles, by :func:`thread_kind` (a thread's ``/proc`` file costs
+    about 70 us to read here, all 32 vehicles' 25 ms, too much to read every time)."""
 
     INTERVAL = 0.2
+    THREAD_VEHICLES, THREADS_EVERY = 4, 5
 
     def __init__(self, out: Path, launcher: int) -> None:
         super().__init__(daemon=True)
         self.out, self.launcher, self.done = out, launcher, threading.Event()
         # (ns since the epoch, role -> CPU s, role -> resident kB)
         self.samples: list[tuple[int, dict[str, float], dict[str, int]]] = []
+        # (ns since the epoch, "<role>/<thread kind>" -> CPU s)
+        self.thread_samples: list[tuple[int, dict[str, float]]] = []
         self.peak_kb: dict[str, int] = {}
 
     def run(self) -> None:
@@ -234,6 +261,13 @@ class ProcessSampler(threading.Thread):
                 if (rss := self._note_peak(role, pid)) is not None:
                     resident[role] = rss
             self.samples.append((time.time_ns(), cpu, resident))
+            if len(self.samples) % self.THREADS_EVERY == 0:
+                vehicles = sorted((role for role in pids if role.startswith("vehicle-")), key=_role_number)
+                threads = {}
+                for role in vehicles[: self.THREAD_VEHICLES]:
+                    for kind, seconds in _thread_cpu(pids[role]).items():
+                        threads[f"{role}/{kind}"] = seconds
+                self.thread_samples.append((time.time_ns(), threads))
 
     def _note_peak(self, role: str, pid: int) -> int | None:
         """Note ``role``'s peak resident memory so far; its resident memory now [kB], if any."""
@@ -258,18 +292,67 @@ class ProcessSampler(threading.Thread):
             If fewer than two samples fall inside: samples outside would count start-up or the
             end, not the steps.
         """
-        inside = [cpu for t, cpu, _ in self.samples if start_ns <= t <= end_ns]
-        if len(inside) < 2:
-            raise RunTooShortError(
-                f"the steps took {(end_ns - start_ns) / 1e9:.2f} s, too short for the CPU sampled "
-                f"every {self.INTERVAL} s: give the run more steps (at least {2 * self.INTERVAL} s of them)"
-            )
-        first, last = inside[0], inside[-1]
-        return {role: last[role] - first[role] for role in last if role in first}
+        return _spent([(t, cpu) for t, cpu, _ in self.samples], start_ns, end_ns, self.INTERVAL)
+
+    def threads_between(self, start_ns: int, end_ns: int) -> dict[str, float]:
+        """CPU seconds of each sampled vehicle's threads of each kind (``"<role>/<kind>"``) between
+        two instants; raises :class:`RunTooShortError` as :meth:`cpu_between` does."""
+        return _spent(self.thread_samples, start_ns, end_ns, self.INTERVAL * self.THREADS_EVERY)
 
     def resident_mb_at(self, role: str, end_ns: int) -> float:
         """``role``'s resident memory [MB] at the last sample up to ``end_ns``."""
         return next(kb for t, _, kb in reversed(self.samples) if t <= end_ns and role in kb)[role] / 1024
+
+
+def _spent(
+    samples: list[tuple[int, dict[str, float]]], start_ns: int, end_ns: int, interval: float
+) -> dict[str, float]:
+    """What each counter of ``samples`` (taken every ``interval`` s) grew by between the nearest
+    samples inside two instants; :class:`RunTooShortError` if fewer than two are inside."""
+    inside = [counters for t, counters in samples if start_ns <= t <= end_ns]
+    if len(inside) < 2:
+        raise RunTooShortError(
+            f"the steps took {(end_ns - start_ns) / 1e9:.2f} s, too short for what is sampled "
+            f"every {interval} s: give the run more steps (at least {2 * interval} s of them)"
+        )
+    first, last = inside[0], inside[-1]
+    return {name: last[name] - first[name] for name in last if name in first}
+
+
+def _role_number(role: str) -> int:
+    return int(role.rsplit("-", 1)[1])
+
+
+#: Zenoh's own threads are named after their runtime (``rx-0``, ``tx-0``, ...).
+_ZENOH_THREAD = re.compile(r"^(rx|tx|app|acc|net)-\d+$")
+
+
+def thread_kind(pid: int, tid: int, name: str) -> str:
+    """``main``, the process's first thread (a vehicle's loop); ``zenoh``, Zenoh's runtime (taking
+    messages off the socket and putting them on); ``python``, every other thread: zenoh-python's
+    callback threads, one a subscription (decoding, the step, publishing), and ours."""
+    if tid == pid:
+        return "main"
+    return "zenoh" if _ZENOH_THREAD.match(name) else "python"
+
+
+def _thread_cpu(pid: int) -> dict[str, float]:
+    """CPU seconds of a process's threads, summed by :func:`thread_kind` (nothing if it has ended)."""
+    spent: dict[str, float] = {}
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return spent
+    for task in tasks:
+        try:
+            stat = (task / "stat").read_text()
+        except OSError:  # it has ended
+            continue
+        head, tail = stat.rsplit(")", 1)
+        fields = tail.split()
+        kind = thread_kind(pid, int(task.name), head.split("(", 1)[1])
+        spent[kind] = spent.get(kind, 0.0) + (int(fields[11]) + int(fields[12])) / _TICK
+    return spent
 
 
 @contextmanager
@@ -365,6 +448,15 @@ def run_platoon(
         "launcher_peak_mb": sampler.peak_kb["launcher"] / 1024,
     }
     if pace == "realtime":
+        # (lockstep runs can be shorter than two of the threads' samples)
+        threads = sampler.threads_between(start_ns, end_ns)
+        sampled = {name.split("/")[0] for name in threads}
+        row["vehicle_threads_ms_per_step"] = {
+            kind: statistics.mean(
+                1000 * threads.get(f"{role}/{kind}", 0.0) / (len(done) - 1) for role in sampled
+            )
+            for kind in ("zenoh", "python", "main")
+        }
         # The only steps in which a message can miss its deadline: a vehicle waits at most the
         # deadline after its own measurement, which comes after the step's first.
         row["past_deadline"] = [
@@ -451,7 +543,7 @@ def _print(rows: list[dict]) -> None:
         f"{'lock/s':>6} {'RT us':>5} {'trips':>5} | "
         f"{'missed':>6} {'past':>4} {'p50':>6} {'p99':>6} {'own50':>6} {'own99':>6} "
         f"{'start':>5} {'lost':>4} {'gaps':>4} "
-        "| CPU ms/step: vehicle (work) plant router logger all | MB: vehicle logger "
+        "| CPU ms/step: vehicle (zenoh python main; work, cold) plant router logger all | MB: vehicle logger "
         "| end: s logger-MB up-MB | kill: worst late switches down lost"
     )
     for row in rows:
@@ -464,7 +556,11 @@ def _print(rows: list[dict]) -> None:
         )
         ccl = f"{acc['ccl']:6.2f}" if "ccl" in acc else "     -"
         trips = 1e6 / lock["steps_per_s"] / row["round_trip_us"]
-        cpu = real["cpu_ms_per_step"]
+        cpu, threads, work = (
+            real["cpu_ms_per_step"],
+            real["vehicle_threads_ms_per_step"],
+            row["vehicle_work_us"],
+        )
         print(
             f"{row['n']:3d} {book['seconds']:7.0f}s {book['peak_mb']:5.0f} | "
             f"{acc['h2']:6.2f} {acc['icf']:6.2f} {ccl} {acc['limit']:6.2f} | "
@@ -472,7 +568,9 @@ def _print(rows: list[dict]) -> None:
             f"{len(real['past_deadline']):4d} {real['latency_p50_ms']:6.1f} {real['latency_p99_ms']:6.1f} "
             f"{real['own_latency_p50_ms']:6.1f} {real['own_latency_p99_ms']:6.1f} {real['startup_s']:5.1f} "
             f"{real['logger_lost']:4d} {len(real['logger_gaps']):4d} | "
-            f"{cpu['vehicle']:7.2f} ({row['vehicle_work_us'] / 1000:4.2f}) {cpu.get('plant', 0):5.2f} "
+            f"{cpu['vehicle']:7.2f} ({threads['zenoh']:4.2f} {threads['python']:4.2f} "
+            f"{threads['main']:4.2f}; "
+            f"{work['hot'] / 1000:4.2f} {work['cold'] / 1000:4.2f}) {cpu.get('plant', 0):5.2f} "
             f"{cpu.get('router', 0):6.2f} {cpu.get('logger', 0):6.2f} {cpu['all']:5.1f} | "
             f"{real['vehicle_peak_mb']:5.0f} {real['logger_mb_at_end']:5.0f} | "
             f"{real['end_s']:4.0f} {real['logger_peak_mb']:9.0f} {real['launcher_peak_mb']:5.0f} | "
