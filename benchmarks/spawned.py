@@ -27,8 +27,9 @@ def _put_result(function: Callable[..., Any], args: tuple, results: multiprocess
 def call_in_process(function: Callable[..., Any], *args: Any, timeout: float | None = None) -> Any:
     """``function(*args)`` in a spawned process; what it returned.
 
-    ``function`` and ``args`` must pickle (a module's top-level function does). The process is
-    killed once it has returned, or once ``timeout`` seconds are past.
+    ``function`` and ``args`` must pickle (a module's top-level function does); it may start
+    processes of its own. The process is killed once it has returned, or once ``timeout``
+    seconds are past.
 
     Raises
     ------
@@ -39,7 +40,8 @@ def call_in_process(function: Callable[..., Any], *args: Any, timeout: float | N
     """
     context = multiprocessing.get_context("spawn")
     results = context.Queue()
-    process = context.Process(target=_put_result, args=(function, args, results), daemon=True)
+    # Not a daemon: a daemon may not start processes, and a gain book's design starts its workers.
+    process = context.Process(target=_put_result, args=(function, args, results))
     process.start()
     give_up = math.inf if timeout is None else time.monotonic() + timeout
     try:

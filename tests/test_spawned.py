@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 import pytest
 
@@ -26,9 +28,18 @@ def _sleep(seconds: float) -> None:
     time.sleep(seconds)
 
 
+def _from_workers(values: list[int]) -> list[int]:
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return list(pool.map(abs, values))  # as a gain book's design runs its scenarios
+
+
 def test_the_result_comes_back_from_another_process():
     pid, value = call_in_process(_own_pid_and, 7)
     assert (value, pid != os.getpid()) == (7, True)
+
+
+def test_the_function_may_start_processes_of_its_own():
+    assert call_in_process(_from_workers, [-1, 2, -3]) == [1, 2, 3]
 
 
 @pytest.mark.parametrize(
