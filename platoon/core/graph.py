@@ -74,19 +74,29 @@ class Network:
         """Vehicles that ``vehicle`` sends to, in state order (itself excluded)."""
         return self._out_neighbors.get(vehicle, ())
 
-    # Computed once per network: a vehicle asks at every step.
+    # Computed once per network, in one pass over the links: a vehicle asks at every step, and
+    # after a kill every survivor makes the new network's at once (a pass over every link for
+    # every vehicle was 0.36 ms at 32 vehicles, and more with the caches cold).
     @cached_property
     def _in_neighbors(self) -> dict[int, tuple[int, ...]]:
-        return {
-            v: self._in_state_order({src for src, dst in self.links if dst == v} | {v}) for v in self.vehicles
-        }
+        senders: dict[int, list[int]] = {v: [v] for v in self.vehicles}
+        for src, dst in self.links:
+            senders[dst].append(src)
+        return {v: self._in_state_order(members) for v, members in senders.items()}
 
     @cached_property
     def _out_neighbors(self) -> dict[int, tuple[int, ...]]:
-        return {v: self._in_state_order({dst for src, dst in self.links if src == v}) for v in self.vehicles}
+        receivers: dict[int, list[int]] = {v: [] for v in self.vehicles}
+        for src, dst in self.links:
+            receivers[src].append(dst)
+        return {v: self._in_state_order(members) for v, members in receivers.items()}
 
-    def _in_state_order(self, members: set[int]) -> tuple[int, ...]:
-        return tuple(v for v in self.vehicles if v in members)
+    @cached_property
+    def _slots(self) -> dict[int, int]:
+        return {vehicle: slot for slot, vehicle in enumerate(self.vehicles)}
+
+    def _in_state_order(self, members: list[int]) -> tuple[int, ...]:
+        return tuple(sorted(members, key=self._slots.__getitem__))
 
     @cached_property
     def W(self) -> np.ndarray:
