@@ -294,11 +294,15 @@ class VehicleAgent:
         log.warning("vehicle %d step %d: switching to %s (%s)", self.vehicle, k, wanted, reason)
         self.node.counts["switches"] += 1
         self.local, self.scenario, self.dead = local, wanted, dead
-        network = surviving_network(self.nominal, dead, down)
-        if not network.is_strongly_connected():
-            log.error(
-                "vehicle %d step %d: the survivors are split: %s", self.vehicle, k, network.unreachable()
-            )
+        # The book's networks and those designed on demand are strongly connected (GainSelection
+        # designs no other): only gains that do not exist can mean a split, and only then is it
+        # looked for, not by all the survivors of a kill in the step after it.
+        if reason is SwitchReason.STOPGAP_NO_GAIN:
+            network = surviving_network(self.nominal, dead, down)
+            if not network.is_strongly_connected():
+                log.error(
+                    "vehicle %d step %d: the survivors are split: %s", self.vehicle, k, network.unreachable()
+                )
         self.node.put(
             self.node.keys.topology(self.vehicle),
             Topology(
