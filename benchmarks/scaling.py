@@ -63,6 +63,7 @@ import subprocess
 import sys
 import threading
 import time
+from bisect import bisect_left
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -283,40 +284,46 @@ class ProcessSampler(threading.Thread):
                 resident = int(line.split()[1])
         return resident
 
-    def cpu_between(self, start_ns: int, end_ns: int) -> dict[str, float]:
-        """CPU seconds each role used between two instants (the nearest samples inside them).
+    def cpu_per_step(self, step_starts: list[int]) -> dict[str, float]:
+        """Milliseconds of CPU a step of each role (:func:`_per_step`); ``step_starts``: the steps'
+        first measurements, ascending, ns since the epoch.
 
         Raises
         ------
         RunTooShortError
-            If fewer than two samples fall inside: samples outside would count start-up or the
-            end, not the steps.
+            If fewer than two samples fall within the steps: samples outside would count
+            start-up or the end, not the steps.
         """
-        return _spent([(t, cpu) for t, cpu, _ in self.samples], start_ns, end_ns, self.INTERVAL)
+        return _per_step([(t, cpu) for t, cpu, _ in self.samples], step_starts, self.INTERVAL)
 
-    def threads_between(self, start_ns: int, end_ns: int) -> dict[str, float]:
-        """CPU seconds of each sampled vehicle's threads of each kind (``"<role>/<kind>"``) between
-        two instants; raises :class:`RunTooShortError` as :meth:`cpu_between` does."""
-        return _spent(self.thread_samples, start_ns, end_ns, self.INTERVAL * self.THREADS_EVERY)
+    def threads_per_step(self, step_starts: list[int]) -> dict[str, float]:
+        """Milliseconds of CPU a step of each sampled vehicle's threads of each kind
+        (``"<role>/<kind>"``); raises :class:`RunTooShortError` as :meth:`cpu_per_step` does."""
+        return _per_step(self.thread_samples, step_starts, self.INTERVAL * self.THREADS_EVERY)
 
     def resident_mb_at(self, role: str, end_ns: int) -> float:
         """``role``'s resident memory [MB] at the last sample up to ``end_ns``."""
         return next(kb for t, _, kb in reversed(self.samples) if t <= end_ns and role in kb)[role] / 1024
 
 
-def _spent(
-    samples: list[tuple[int, dict[str, float]]], start_ns: int, end_ns: int, interval: float
+def _per_step(
+    samples: list[tuple[int, dict[str, float]]], step_starts: list[int], interval: float
 ) -> dict[str, float]:
-    """What each counter of ``samples`` (taken every ``interval`` s) grew by between the nearest
-    samples inside two instants; :class:`RunTooShortError` if fewer than two are inside."""
-    inside = [counters for t, counters in samples if start_ns <= t <= end_ns]
-    if len(inside) < 2:
-        raise RunTooShortError(
-            f"the steps took {(end_ns - start_ns) / 1e9:.2f} s, too short for what is sampled "
-            f"every {interval} s: give the run more steps (at least {2 * interval} s of them)"
-        )
-    first, last = inside[0], inside[-1]
-    return {name: last[name] - first[name] for name in last if name in first}
+    """Milliseconds a step each counter of ``samples`` (CPU seconds, taken every ``interval`` s)
+    grew by, between the first and the last sample within the steps that began at
+    ``step_starts``, over the steps that began between those two samples (not over all of them:
+    a 30 s run sampled every second spans 28 to 30 s of samples, and its threads' CPU came out
+    up to 7% low); :class:`RunTooShortError` if fewer than two samples are within."""
+    inside = [(t, counters) for t, counters in samples if step_starts[0] <= t <= step_starts[-1]]
+    if len(inside) >= 2:
+        (begun, first), (ended, last) = inside[0], inside[-1]
+        steps = bisect_left(step_starts, ended) - bisect_left(step_starts, begun)
+        if steps:
+            return {name: 1000 * (last[name] - first[name]) / steps for name in last if name in first}
+    raise RunTooShortError(
+        f"the steps took {(step_starts[-1] - step_starts[0]) / 1e9:.2f} s, too short for what is "
+        f"sampled every {interval} s: give the run more steps (at least {2 * interval} s of them)"
+    )
 
 
 def _role_number(role: str) -> int:
@@ -418,13 +425,12 @@ def run_platoon(
     latency = sorted(ns / 1e6 for ns in took.values())
     own.sort()
     start_ns, end_ns = first_measurement[done[0]], last_estimate[done[-1]]
-    cpu = sampler.cpu_between(start_ns, end_ns)
+    step_starts = [first_measurement[k] for k in done]
+    cpu = sampler.cpu_per_step(step_starts)
     vehicles = [role for role in cpu if role.startswith("vehicle-")]
-    per_step = {
-        role: 1000 * cpu[role] / (len(done) - 1) for role in ("router", "logger", "plant") if role in cpu
-    }
-    per_step["vehicle"] = statistics.mean(1000 * cpu[role] / (len(done) - 1) for role in vehicles)
-    per_step["all"] = 1000 * sum(cpu.values()) / (len(done) - 1)
+    per_step = {role: cpu[role] for role in ("router", "logger", "plant") if role in cpu}
+    per_step["vehicle"] = statistics.mean(cpu[role] for role in vehicles)
+    per_step["all"] = sum(cpu.values())
     summary = json.loads((out / "summary.json").read_text())
     deployment = summary["scenarios"][0]["deployment"]
     expected = expected_counts(config, steps, Keys(config.name))
@@ -449,12 +455,10 @@ def run_platoon(
     }
     if pace == "realtime":
         # (lockstep runs can be shorter than two of the threads' samples)
-        threads = sampler.threads_between(start_ns, end_ns)
+        threads = sampler.threads_per_step(step_starts)
         sampled = {name.split("/")[0] for name in threads}
         row["vehicle_threads_ms_per_step"] = {
-            kind: statistics.mean(
-                1000 * threads.get(f"{role}/{kind}", 0.0) / (len(done) - 1) for role in sampled
-            )
+            kind: statistics.mean(threads.get(f"{role}/{kind}", 0.0) for role in sampled)
             for kind in ("zenoh", "python", "main")
         }
         # The only steps in which a message can miss its deadline: a vehicle waits at most the
