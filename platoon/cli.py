@@ -196,6 +196,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
             f"{r['id']:<12} {vehicles:<10} {r['rho']:7.4f} {ratio['p']:9.2f} {ratio['v']:6.2f} "
             f"{r['iterations']:5d} {r['seconds']:8.1f}  "
             f"node {r['node_connectivity']}, link {r['link_connectivity']}"
+            + (f"; {r['renamed_from']}'s, renamed" if "renamed_from" in r else "")
         )
     print(f"gain book written to {out}")
     return 0

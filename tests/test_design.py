@@ -20,16 +20,19 @@ from platoon.core.gainbook import (
     GAINS_FORMAT,
     GainBookError,
     design_rhos,
+    design_scenario,
     gain_file,
     is_current,
     load_vehicle_gains,
     read_design,
+    renamed_design,
 )
 from platoon.core.graph import Network, failure_scenarios
 from platoon.core.h2 import design_h2
 from platoon.core.model import VehicleModel
 from platoon.core.survivable import design_network
 from tests.conftest import PAPER, paper_data, write_toml
+from tests.test_graph import PAPER_RENAMED
 
 MODEL = VehicleModel(T=0.1, tau=0.5)
 NETWORK = load_config(PAPER).network
@@ -83,6 +86,53 @@ def test_rho_recomputed_from_the_vehicle_files_alone(book, request):
             D_blocks.append(D)
         A_hat = (np.eye(n * N) - scipy.linalg.block_diag(*blocks) @ scipy.linalg.block_diag(*D_blocks)) @ M
         assert max(abs(np.linalg.eigvals(A_hat))) == pytest.approx(record["rho"], abs=1e-9)
+
+
+@pytest.mark.parametrize("book", ["fast_gain_book", "ccl_gain_book"])
+def test_a_book_designs_the_scenarios_that_are_others_renamed_once(book, request):
+    records = {record["id"]: record for record in read_design(request.getfixturevalue(book))["scenarios"]}
+    renamed = {
+        id: (record["renamed_from"], {old: new for old, new in record["renaming"]})
+        for id, record in records.items()
+        if "renamed_from" in record
+    }
+    assert renamed == PAPER_RENAMED
+    for id, (source, _) in renamed.items():
+        assert records[id]["iterations"] == 0 and records[source]["iterations"] > 0
+        for key in ("rho", "trace_P", "mse_ratio", "limit_ratio"):
+            assert records[id][key] == records[source][key]
+
+
+@pytest.mark.parametrize(("renamed", "source"), [("link-1-4", "link-1-2"), ("node-3", "node-1")])
+def test_a_renamed_design_is_the_design_of_the_renamed_network(fast_config, renamed, source):
+    q, r = fast_config.inputs.variance, fast_config.noise_variance
+    scenarios = {s.id: s for s in failure_scenarios(fast_config.network)}
+    nominal = design_scenario(fast_config, scenarios["nominal"])
+    designed = design_scenario(fast_config, scenarios[source], nominal)
+    done = renamed_design(designed, scenarios[renamed], PAPER_RENAMED[renamed][1])
+    # Its error variances, computed afresh on the renamed network, are the source's permuted.
+    network = scenarios[renamed].network
+    variances = ErrorModel(MODEL, network, done.weights).steady_state_variances(done.gains, q, r)
+    source_variances = ErrorModel(MODEL, designed.scenario.network, designed.weights).steady_state_variances(
+        designed.gains, q, r
+    )
+    named_from = {new: old for old, new in PAPER_RENAMED[renamed][1].items()}
+    slots = [designed.scenario.network.slot(named_from[vehicle]) for vehicle in network.vehicles]
+    n = network.n
+    expected = source_variances.reshape(n, n, 3)[np.ix_(slots, slots)].reshape(n, 3 * n)
+    np.testing.assert_allclose(variances, expected, rtol=1e-9)
+    # And designing the renamed network directly reaches the same optimum.
+    direct = design_scenario(fast_config, scenarios[renamed], nominal).record
+    assert done.record["objective"] == pytest.approx(direct["objective"], rel=1e-6)
+    assert done.record["trace_P"] == pytest.approx(direct["trace_P"], rel=1e-6)
+    assert done.record["rho"] == pytest.approx(direct["rho"], abs=1e-3)
+
+
+def test_a_renaming_that_does_not_map_the_networks_is_refused(fast_config):
+    scenarios = {s.id: s for s in failure_scenarios(fast_config.network)}
+    designed = design_scenario(fast_config, scenarios["link-1-2"])
+    with pytest.raises(ValueError, match="does not map link-1-2 onto link-2-1"):
+        renamed_design(designed, scenarios["link-2-1"], {1: 1, 2: 4, 3: 3, 4: 2})
 
 
 def test_a_vehicle_file_holds_only_its_own_blocks(fast_gain_book):

@@ -1,8 +1,11 @@
+import random
+
 import networkx as nx
 import numpy as np
 import pytest
 
-from platoon.core.graph import Network, NetworkError, failure_scenarios
+from platoon.core.graph import Network, NetworkError, automorphisms, failure_scenarios, first_isomorphic
+from platoon.core.survivable import circulant
 
 PAPER_LINKS = ((1, 2), (2, 1), (2, 3), (3, 2), (3, 4), (4, 3), (4, 1), (1, 4), (1, 3))
 PAPER = Network((1, 2, 3, 4), PAPER_LINKS)
@@ -89,3 +92,52 @@ def test_strong_connectivity_and_reach_agree_with_networkx():
 def test_bad_networks_are_refused(vehicles, links, message):
     with pytest.raises(NetworkError, match=message):
         Network(vehicles, links)
+
+
+def test_the_paper_network_is_symmetric_under_swapping_vehicles_2_and_4_only():
+    assert automorphisms(PAPER) == [{1: 1, 2: 2, 3: 3, 4: 4}, {1: 1, 2: 4, 3: 3, 4: 2}]
+
+
+#: Each failure of the paper's network that is an earlier one with its vehicles renamed.
+PAPER_RENAMED = {
+    "link-3-4": ("link-3-2", {1: 1, 2: 4, 3: 3, 4: 2}),
+    "link-4-3": ("link-2-3", {1: 1, 2: 4, 3: 3, 4: 2}),
+    "link-4-1": ("link-2-1", {1: 1, 2: 4, 3: 3, 4: 2}),
+    "link-1-4": ("link-1-2", {1: 1, 2: 4, 3: 3, 4: 2}),
+    # Not a symmetry of the whole network: without vehicle 1 or 3 the others form the same star.
+    "node-3": ("node-1", {2: 2, 3: 1, 4: 4}),
+    "node-4": ("node-2", {1: 1, 3: 3, 4: 2}),
+}
+
+
+@pytest.mark.parametrize("symmetries", [automorphisms(PAPER), []], ids=["symmetries", "search-only"])
+def test_the_paper_failures_that_are_earlier_ones_renamed(symmetries):
+    scenarios = failure_scenarios(PAPER)
+    firsts = first_isomorphic([s.network for s in scenarios], symmetries)
+    renamed = {
+        scenario.id: (scenarios[first].id, renaming)
+        for index, (scenario, (first, renaming)) in enumerate(zip(scenarios, firsts, strict=True))
+        if first != index
+    }
+    assert renamed == PAPER_RENAMED
+    for scenario, (first, renaming) in zip(scenarios, firsts, strict=True):
+        source = scenarios[first].network
+        assert {(renaming[s], renaming[d]) for s, d in source.links} == set(scenario.network.links)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_a_network_with_its_vehicles_shuffled_is_found_with_the_shuffle(seed):
+    rng = random.Random(seed)
+    # Links to the vehicles 1, 2 and 4 ahead and behind; one cut, and its vehicles shuffled.
+    circle = Network(tuple(range(1, 9)), tuple(tuple(link) for link in circulant(8)))
+    cut_from = rng.randint(1, 8)
+    original = circle.without_link(cut_from, cut_from % 8 + 1)
+    names = list(original.vehicles)
+    rng.shuffle(names)
+    shuffle = dict(zip(original.vehicles, names, strict=True))
+    shuffled = Network(original.vehicles, tuple(sorted((shuffle[s], shuffle[d]) for s, d in original.links)))
+    other_cut = circle.without_link(cut_from, (cut_from + 1) % 8 + 1)  # 2 ahead: not a renaming of it
+    (_, _), (first, renaming), (last, _) = first_isomorphic([original, shuffled, other_cut])
+    assert first == 0
+    assert {(renaming[s], renaming[d]) for s, d in original.links} == set(shuffled.links)
+    assert last == 2

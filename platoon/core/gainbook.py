@@ -26,12 +26,20 @@
   entry for the scenario in which it has failed.
 
 Scenario ids are ``nominal``, ``link-<src>-<dst>`` and ``node-<id>``.
+
+A scenario whose network is an earlier one's with the vehicles renamed (the
+paper's network is symmetric under swapping vehicles 2 and 4, so losing link
+1 -> 4 is losing link 1 -> 2) is not designed again: the earlier design is
+renamed (:func:`renamed_design`), and its record says ``renamed_from`` (that
+scenario's id) and ``renaming`` (``[[its vehicle, this one's], ...]``), with
+0 iterations and the seconds the renaming took.
 """
 
 from __future__ import annotations
 
 import json
 import multiprocessing
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -63,7 +71,7 @@ from platoon.core.gainfile import (
     read_design,
     scenario_network,
 )
-from platoon.core.graph import Network, Scenario, failure_scenarios
+from platoon.core.graph import Network, Scenario, automorphisms, failure_scenarios, first_isomorphic
 from platoon.core.h2 import design_h2, warm_start
 from platoon.core.model import VehicleModel
 from platoon.core.observer import LocalObserver
@@ -81,6 +89,7 @@ __all__ = [
     "is_current",
     "load_vehicle_gains",
     "read_design",
+    "renamed_design",
     "scenario_network",
     "write_gain_book",
 ]
@@ -207,6 +216,57 @@ def _design_scenario(
     return DesignedScenario(scenario, gains, weights, record)
 
 
+def renamed_design(done: DesignedScenario, scenario: Scenario, renaming: dict[int, int]) -> DesignedScenario:
+    r"""``done``'s design carried over to ``scenario``, whose network is ``done``'s renamed.
+
+    With the permutation ``pi`` of the state slots that ``renaming`` makes
+    (``done``'s vehicle ``v`` is ``scenario``'s ``renaming[v]``), the gain block
+    and weights of ``scenario``'s vehicle ``pi(i)`` are vehicle ``i``'s, renamed:
+
+    .. math::  K'_{\pi(i)} = P K_i P^T, \qquad w'[\pi(m), \pi(i), \pi(j)] = w[m, i, j],
+
+    ``P`` permuting the ``3 n`` states by ``pi``. The error dynamics are those of
+    ``done`` with the vehicles' errors permuted, so ``rho``, ``tr(P)`` and the
+    MSE ratios (means over all vehicles) are ``done``'s, and the record copies them.
+
+    Parameters
+    ----------
+    done : DesignedScenario
+    scenario : Scenario
+        A network isomorphic to ``done``'s under ``renaming``
+        (:func:`platoon.core.graph.first_isomorphic` finds such pairs).
+    renaming : dict
+        ``done``'s vehicle -> ``scenario``'s.
+
+    Raises
+    ------
+    ValueError
+        If ``renaming`` does not map ``done``'s network onto ``scenario``'s.
+    """
+    start = time.perf_counter()
+    source, network = done.scenario.network, scenario.network
+    renamed_links = {(renaming.get(src), renaming.get(dst)) for src, dst in source.links}
+    if sorted(renaming.values()) != sorted(network.vehicles) or renamed_links != set(network.links):
+        raise ValueError(f"the renaming {renaming} does not map {done.scenario.id} onto {scenario.id}")
+    named_from = {new: old for old, new in renaming.items()}
+    slots = np.array([source.slot(named_from[vehicle]) for vehicle in network.vehicles])  # pi^-1
+    states = (3 * slots[:, None] + np.arange(3)).ravel()
+    gains = [done.gains[slot][np.ix_(states, states)] for slot in slots]
+    weights = done.weights[np.ix_(slots, slots, slots)]
+    record = {
+        **done.record,
+        "id": scenario.id,
+        "vehicles": list(network.vehicles),
+        "links": [list(link) for link in network.links],
+        "W": [_local_weights(network, weights, vehicle).tolist() for vehicle in network.vehicles],
+        "renamed_from": done.scenario.id,
+        "renaming": [[old, renaming[old]] for old in source.vehicles],
+        "iterations": 0,
+        "seconds": time.perf_counter() - start,
+    }
+    return DesignedScenario(scenario, gains, weights, record)
+
+
 def write_gain_book(
     config: Config,
     directory: str | Path,
@@ -217,12 +277,17 @@ def write_gain_book(
     """Design every failure scenario of ``config`` and write the book to ``directory``.
 
     Scenarios are independent, so ``workers > 1`` designs them in that many
-    spawned processes (one SDP solver each). ``only`` restricts the book to the
-    named scenario ids (a benchmark that needs the nominal gains, say).
+    spawned processes (one SDP solver each); one that is an earlier one with
+    the vehicles renamed takes its design, renamed (:func:`renamed_design`).
+    ``only`` restricts the book to the named scenario ids (a benchmark that
+    needs the nominal gains, say).
     ``progress(done, total, line)`` is told as each scenario is designed.
     """
     directory = Path(directory)
     scenarios = [s for s in failure_scenarios(config.network) if only is None or s.id in only]
+    # A scenario that is an earlier one renamed takes that one's design, renamed, and is not designed.
+    firsts = first_isomorphic([s.network for s in scenarios], automorphisms(config.network))
+    to_design = [scenario for index, scenario in enumerate(scenarios) if firsts[index][0] == index]
     designed: dict[str, DesignedScenario] = {}
     # An h2 failure scenario starts from the nominal design on its survivors: design that first.
     warm = config.design.method == "h2" and bool(scenarios) and scenarios[0].id == "nominal"
@@ -231,17 +296,17 @@ def write_gain_book(
         designed[done.scenario.id] = done
         if progress is not None:
             record = done.record
-            progress(
-                len(designed),
-                len(scenarios),
-                f"{record['id']}: rho = {record['rho']:.4f} "
-                f"({record['iterations']} iterations, {record['seconds']:.1f} s)",
+            how = (
+                f"renamed {record['renamed_from']}"
+                if "renamed_from" in record
+                else f"{record['iterations']} iterations, {record['seconds']:.1f} s"
             )
+            progress(len(designed), len(scenarios), f"{record['id']}: rho = {record['rho']:.4f} ({how})")
 
-    rest = scenarios
+    rest = to_design
     if warm:
         report(design_scenario(config, scenarios[0]))
-        rest = scenarios[1:]
+        rest = to_design[1:]
     nominal = designed.get("nominal") if warm else None
     if workers > 1 and len(rest) > 1:
         context = multiprocessing.get_context("spawn")
@@ -255,6 +320,9 @@ def write_gain_book(
     else:
         for scenario in rest:
             report(design_scenario(config, scenario, nominal))
+    for scenario, (first, renaming) in zip(scenarios, firsts, strict=True):
+        if scenario.id not in designed:
+            report(renamed_design(designed[scenarios[first].id], scenario, renaming))
     ordered = [designed[scenario.id] for scenario in scenarios]
     directory.mkdir(parents=True, exist_ok=True)
     fingerprint = config.design_fingerprint()

@@ -11,7 +11,7 @@ The consensus matrix is the simple average over in-neighbours,
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import TYPE_CHECKING
@@ -23,7 +23,16 @@ from platoon.core.errors import PlatoonError
 if TYPE_CHECKING:
     import networkx as nx
 
-__all__ = ["Network", "NetworkError", "Scenario", "failure_scenarios", "scenario_id", "surviving_network"]
+__all__ = [
+    "Network",
+    "NetworkError",
+    "Scenario",
+    "automorphisms",
+    "failure_scenarios",
+    "first_isomorphic",
+    "scenario_id",
+    "surviving_network",
+]
 
 
 class NetworkError(PlatoonError, ValueError):
@@ -244,3 +253,95 @@ def failure_scenarios(network: Network) -> list[Scenario]:
             if candidate.is_strongly_connected():
                 scenarios.append(Scenario(scenario_id([vehicle], ()), candidate))
     return scenarios
+
+
+def automorphisms(network: Network, limit: int = 1024) -> list[dict[int, int]]:
+    """Renamings of the vehicles that map ``network`` onto itself, the identity first.
+
+    ``(s, d)`` is a link exactly when ``(sigma[s], sigma[d])`` is. At most
+    ``limit`` of them, in the order networkx's VF2 finds them: a complete
+    network has ``n!``.
+    """
+    from networkx.algorithms.isomorphism import DiGraphMatcher
+
+    found = DiGraphMatcher(network.digraph, network.digraph).isomorphisms_iter()
+    return [dict(sigma) for sigma, _ in zip(found, range(limit), strict=False)]
+
+
+def first_isomorphic(
+    networks: Sequence[Network], symmetries: Iterable[dict[int, int]] = ()
+) -> list[tuple[int, dict[int, int]]]:
+    """For each network, the first of ``networks`` that is the same up to renaming its vehicles.
+
+    The observer's error dynamics depend on the links only (every vehicle has
+    the same model and sensor), so two networks that a renaming of the vehicles
+    maps onto each other have the same designs, renamed. On the paper's network,
+    symmetric under swapping vehicles 2 and 4, losing link 1 -> 2 is losing
+    link 1 -> 4; on a ring, every vehicle's loss is the first's.
+
+    Parameters
+    ----------
+    networks : sequence of Network
+    symmetries : iterable of dict
+        Renamings to try first (the :func:`automorphisms` of the network the
+        ``networks`` are failures of): a failure that one of them maps onto an
+        earlier one is found without a graph search. The rest are matched by
+        networkx's VF2 among the networks with the same Weisfeiler-Lehman hash.
+
+    Returns
+    -------
+    list of (int, dict)
+        Per network, in order, the index ``first`` of the earliest network
+        isomorphic to it (its own index if none before it is) and the renaming:
+        ``networks[first]``'s vehicle ``v`` is this network's ``renaming[v]``,
+        and ``(s, d)`` is a link of the one exactly when ``(renaming[s],
+        renaming[d])`` is a link of the other.
+    """
+    symmetries = list(symmetries)
+    found: list[tuple[int, dict[int, int]]] = []
+    images: dict[tuple[frozenset, frozenset], tuple[int, dict[int, int]]] = {}
+    hashed: dict[str, list[int]] = {}  # Weisfeiler-Lehman hash -> indices of the firsts
+    for index, network in enumerate(networks):
+        match = images.get(_renamed(network, None)) or _searched(network, networks, hashed)
+        if match is None:
+            match = (index, {vehicle: vehicle for vehicle in network.vehicles})
+            for sigma in symmetries:
+                if all(vehicle in sigma for vehicle in network.vehicles):
+                    renaming = {vehicle: sigma[vehicle] for vehicle in network.vehicles}
+                    images.setdefault(_renamed(network, renaming), (index, renaming))
+            hashed.setdefault(_hash(network), []).append(index)
+        found.append(match)
+    return found
+
+
+def _renamed(network: Network, renaming: dict[int, int] | None) -> tuple[frozenset, frozenset]:
+    """The vehicles and links of ``network`` with its vehicles renamed (None: as they are)."""
+    name = (lambda vehicle: vehicle) if renaming is None else renaming.__getitem__
+    return (
+        frozenset(map(name, network.vehicles)),
+        frozenset((name(src), name(dst)) for src, dst in network.links),
+    )
+
+
+def _hash(network: Network) -> str:
+    """Weisfeiler-Lehman hash of ``network``: equal for isomorphic networks."""
+    import warnings
+
+    import networkx as nx
+
+    with warnings.catch_warnings():  # networkx 3.5 says its hashes changed: we compare ours only
+        warnings.simplefilter("ignore", UserWarning)
+        return nx.weisfeiler_lehman_graph_hash(network.digraph)
+
+
+def _searched(
+    network: Network, networks: Sequence[Network], hashed: dict[str, list[int]]
+) -> tuple[int, dict[int, int]] | None:
+    """The first earlier network VF2 finds isomorphic to ``network``, and the renaming onto it."""
+    from networkx.algorithms.isomorphism import DiGraphMatcher
+
+    for first in hashed.get(_hash(network), ()):
+        matcher = DiGraphMatcher(networks[first].digraph, network.digraph)
+        if matcher.is_isomorphic():
+            return first, dict(matcher.mapping)
+    return None
