@@ -9,7 +9,9 @@ Every size ``n`` runs on the network ``platoon network design --vehicles n --kap
 weights), every vehicle its own process, over an authenticated bus on loopback. A row reports:
 
 - **book**: wall time and peak resident memory (the largest process) of designing the gain book
-  on 2 workers: ``full``, every single failure; ``quick``, the nominal network and vehicle 1 lost.
+  on 2 workers: ``full``, every single failure; ``quick``, the nominal network and vehicle 1 lost;
+  ``solved``, how many of its scenarios were designed (the rest are others with the vehicles
+  renamed: on this ring-like network, all but one of each kind of failure).
   A book designed before for the same config is reused, with the time it took then.
 - **accuracy**: position MSE over the centralized Kalman filter's, of h2 (the book's nominal
   design, from its Lyapunov solution), of the ICF (``platoon.core.icf``, one consensus round, its
@@ -125,6 +127,7 @@ def gain_book(config_path: Path, book: str) -> tuple[Path, dict]:
     cost = call_in_process(_design_book, config, gains, book)
     design = json.loads((gains / "design.json").read_text())
     cost["scenarios"] = len(design["scenarios"])
+    cost["solved"] = sum("renamed_from" not in s for s in design["scenarios"])
     cost["worst_limit_ratio_p"] = max(s["limit_ratio"]["p"] for s in design["scenarios"])
     cost_file.write_text(json.dumps(cost) + "\n")
     return gains, {**cost, "reused": False}
@@ -543,7 +546,7 @@ def _by_cores(cores: int, realtime: dict) -> dict:
 
 def _print(rows: list[dict]) -> None:
     print(
-        f"{'n':>3} {'book':>8} {'MB':>5} | {'h2':>6} {'ICF':>6} {'CCL':>6} {'limit':>6} | "
+        f"{'n':>3} {'book':>8} {'solved':>6} {'MB':>5} | {'h2':>6} {'ICF':>6} {'CCL':>6} {'limit':>6} | "
         f"{'lock/s':>6} {'RT us':>5} {'trips':>5} | "
         f"{'missed':>6} {'past':>4} {'p50':>6} {'p99':>6} {'own50':>6} {'own99':>6} "
         f"{'start':>5} {'lost':>4} {'gaps':>4} "
@@ -566,7 +569,7 @@ def _print(rows: list[dict]) -> None:
             row["vehicle_work_us"],
         )
         print(
-            f"{row['n']:3d} {book['seconds']:7.0f}s {book['peak_mb']:5.0f} | "
+            f"{row['n']:3d} {book['seconds']:7.0f}s {book.get('solved', '-'):>6} {book['peak_mb']:5.0f} | "
             f"{acc['h2']:6.2f} {acc['icf']:6.2f} {ccl} {acc['limit']:6.2f} | "
             f"{lock['steps_per_s']:6.0f} {row['round_trip_us']:5.0f} {trips:5.1f} | {real['missed']:6d} "
             f"{len(real['past_deadline']):4d} {real['latency_p50_ms']:6.1f} {real['latency_p99_ms']:6.1f} "
