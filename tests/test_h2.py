@@ -10,7 +10,7 @@ import pytest
 import scipy.linalg
 
 from platoon.core.estimation import CentralizedKalman, ErrorModel, information_limit_mse
-from platoon.core.graph import Network, failure_scenarios
+from platoon.core.graph import Network, automorphisms, failure_scenarios
 from platoon.core.h2 import design_h2, h2_cost, local_kalman_gains, routing_weights, warm_start
 from platoon.core.model import VehicleModel
 from platoon.core.survivable import ring_with_chords
@@ -169,6 +169,30 @@ def test_a_failure_started_from_the_nominal_design_reaches_the_same_optimum(n, c
         assert warm.iterations < cold.iterations, (warm.iterations, cold.iterations)
     if max_rho is not None:
         assert warm.rho <= max_rho
+
+
+@pytest.mark.parametrize(("network", "designed"), [(NETWORK, 3), (_ring(8), 1)], ids=["paper", "ring-8"])
+@pytest.mark.parametrize("max_rho", [None, 0.8])
+def test_targets_that_a_symmetry_maps_onto_others_take_their_design_renamed(network, designed, max_rho):
+    error_model = ErrorModel(MODEL, network)
+    symmetries = automorphisms(network)  # the paper's: swapping vehicles 2 and 4; the ring's: rotations
+    renamed = design_h2(error_model, Q, R, max_rho=max_rho, symmetries=symmetries)
+    direct = design_h2(error_model, Q, R, max_rho=max_rho)
+    designed_model = ErrorModel(MODEL, network, renamed.weights)
+    g = designed_model.target_gains(designed_model.full_gains(renamed.reduced_gains))
+    # Symmetric as the network is (a target a symmetry keeps in place only to the optimiser's precision).
+    for sigma in symmetries:
+        pi = np.array([network.slot(sigma[v]) for v in network.vehicles])
+        np.testing.assert_allclose(g[np.ix_(pi, pi)], g, atol=1e-9)
+        np.testing.assert_allclose(renamed.weights[np.ix_(pi, pi, pi)], renamed.weights, atol=1e-9)
+    # Only the first target of each set was designed, and the design is as good as the direct one
+    # (better, where L-BFGS-B stopped a renamed target's direct run a little early).
+    assert renamed.iterations < direct.iterations * (designed + 0.5) / network.n
+    assert renamed.objective <= direct.objective * (1 + 1e-9)
+    assert renamed.objective == pytest.approx(direct.objective, rel=1e-4)
+    assert renamed.rho == pytest.approx(direct.rho, abs=1e-3)
+    if max_rho is not None:
+        assert renamed.rho < max_rho
 
 
 def test_unknown_consensus_is_refused():

@@ -128,12 +128,19 @@ def _local_weights(network: Network, weights: np.ndarray, vehicle: int) -> np.nd
 
 
 def design_scenario(
-    config: Config, scenario: Scenario, nominal: DesignedScenario | None = None
+    config: Config,
+    scenario: Scenario,
+    nominal: DesignedScenario | None = None,
+    symmetries: Sequence[dict[int, int]] = (),
 ) -> DesignedScenario:
     """Design the gains of one scenario with the config's method and record the outcome.
 
     With ``nominal`` (the nominal network's design) an h2 design starts from
     its gains and weights on the survivors (:func:`platoon.core.h2.warm_start`).
+    ``symmetries``, renamings of the vehicles that map the scenario's network
+    onto itself (:func:`platoon.core.graph.automorphisms`), spare h2 with
+    per-target weights the targets they map onto others (see
+    :func:`platoon.core.h2.design_h2`).
 
     Raises
     ------
@@ -141,13 +148,16 @@ def design_scenario(
         As the design method does, the message prefixed with the scenario's id.
     """
     try:
-        return _design_scenario(config, scenario, nominal)
+        return _design_scenario(config, scenario, nominal, symmetries)
     except (DesignError, FixedModeError) as error:
         raise type(error)(f"scenario {scenario.id}: {error}") from None
 
 
 def _design_scenario(
-    config: Config, scenario: Scenario, nominal: DesignedScenario | None
+    config: Config,
+    scenario: Scenario,
+    nominal: DesignedScenario | None,
+    symmetries: Sequence[dict[int, int]],
 ) -> DesignedScenario:
     network = scenario.network
     error_model = ErrorModel(config.model, network)
@@ -161,7 +171,15 @@ def _design_scenario(
             g = designed.target_gains(nominal.gains)
             start = warm_start(g, nominal.weights, nominal.scenario.network, network)
         max_rho = settings.max_rho or None
-        result = design_h2(error_model, q, r, consensus=settings.consensus, max_rho=max_rho, start=start)
+        result = design_h2(
+            error_model,
+            q,
+            r,
+            consensus=settings.consensus,
+            max_rho=max_rho,
+            start=start,
+            symmetries=symmetries,
+        )
         details = {
             "max_rho": max_rho,
             "objective": result.objective,
@@ -286,7 +304,8 @@ def write_gain_book(
     directory = Path(directory)
     scenarios = [s for s in failure_scenarios(config.network) if only is None or s.id in only]
     # A scenario that is an earlier one renamed takes that one's design, renamed, and is not designed.
-    firsts = first_isomorphic([s.network for s in scenarios], automorphisms(config.network))
+    symmetries = automorphisms(config.network)
+    firsts = first_isomorphic([s.network for s in scenarios], symmetries)
     to_design = [scenario for index, scenario in enumerate(scenarios) if firsts[index][0] == index]
     designed: dict[str, DesignedScenario] = {}
     # An h2 failure scenario starts from the nominal design on its survivors: design that first.
@@ -305,7 +324,7 @@ def write_gain_book(
 
     rest = to_design
     if warm:
-        report(design_scenario(config, scenarios[0]))
+        report(design_scenario(config, scenarios[0], symmetries=symmetries))
         rest = to_design[1:]
     nominal = designed.get("nominal") if warm else None
     if workers > 1 and len(rest) > 1:

@@ -43,6 +43,7 @@ pair of size ``3 n^2`` for a general block-diagonal gain.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import networkx as nx
@@ -314,6 +315,7 @@ def design_h2(
     max_rho: float | None = None,
     max_iterations: int = 1000,
     start: tuple[np.ndarray, np.ndarray] | None = None,
+    symmetries: Sequence[dict[int, int]] = (),
 ) -> H2Result:
     """Minimise ``J = tr(Omega P)`` over separable gains (and consensus weights), L-BFGS-B.
 
@@ -321,7 +323,11 @@ def design_h2(
     are sums over them and rho is the largest of theirs, so each target's gains
     ``g[m, :]`` and weights ``W_m`` are designed on their own, each problem with
     ``3 |hearers| + |links|`` variables and one pair of ``3 n`` Lyapunov
-    equations an evaluation, and each stops when it has converged.
+    equations an evaluation, and each stops when it has converged. A target
+    that one of the ``symmetries`` maps an earlier target onto has that
+    target's problem renamed, so it takes that design, renamed: with the
+    renaming ``pi`` of the state slots, ``g[pi(m), pi(i)] = g[m, i]`` and
+    ``w[pi(m), pi(i), pi(j)] = w[m, i, j]`` (on a ring, every target is the first).
 
     Parameters
     ----------
@@ -341,6 +347,9 @@ def design_h2(
         network to start from instead (:func:`warm_start`: a failure scenario
         from the nominal design); where they cannot meet ``max_rho`` the usual
         starts are tried.
+    symmetries : sequence of dict
+        Renamings of the vehicles that map the network onto itself
+        (:func:`platoon.core.graph.automorphisms`); used with per-target weights.
 
     Raises
     ------
@@ -357,7 +366,11 @@ def design_h2(
         (gains, w)
         for w in _starts(error_model, consensus, max_rho is not None, input_variance, noise_variance)
     ]
-    problem = _Problem(error_model, consensus, input_variance, noise_variance, max_rho, max_iterations)
+    network = error_model.network
+    renamings = tuple(np.array([network.slot(sigma[v]) for v in network.vehicles]) for sigma in symmetries)
+    problem = _Problem(
+        error_model, consensus, input_variance, noise_variance, max_rho, max_iterations, renamings
+    )
     if consensus == "per-target":
         result = problem.per_target([start] if start is not None else cold, cold if start is not None else [])
     else:
@@ -392,6 +405,7 @@ class _Problem:
     noise_variance: float
     max_rho: float | None
     max_iterations: int
+    renamings: tuple[np.ndarray, ...]  # of the state slots, ``pi[slot]``, that map the network onto itself
 
     def joint(self, starts, fallbacks) -> H2Result:
         """All targets at once (their weights shared, or the average): the best run of ``starts``."""
@@ -419,10 +433,18 @@ class _Problem:
         """
         n = self.error_model.network.n
         g, weights, iterations = np.zeros((n, n, 3)), np.zeros((n, n, n)), 0
+        designed: list[int] = []
         for m in range(n):
+            renamed = [(first, pi) for first in designed for pi in self.renamings if pi[first] == m]
+            if renamed:
+                first, pi = renamed[0]
+                g[m][pi] = g[first]
+                weights[m][np.ix_(pi, pi)] = weights[first]
+                continue
             candidates = [(start_g[m], start_w[m]) for start_g, start_w in [*starts, *fallbacks]]
             g[m], weights[m], used = self._target(m, candidates, choose=bool(fallbacks))
             iterations += used
+            designed.append(m)
         return self._result(g, weights, iterations)
 
     def _target(self, m: int, starts, choose: bool) -> tuple[np.ndarray, np.ndarray, int]:
