@@ -27,7 +27,7 @@ from platoon.core.gainbook import (
     read_design,
     renamed_design,
 )
-from platoon.core.graph import Network, failure_scenarios
+from platoon.core.graph import Network, automorphisms, failure_scenarios, first_targets
 from platoon.core.h2 import design_h2
 from platoon.core.model import VehicleModel
 from platoon.core.survivable import design_network
@@ -98,7 +98,7 @@ def test_a_book_designs_the_scenarios_that_are_others_renamed_once(book, request
     }
     assert renamed == PAPER_RENAMED
     for id, (source, _) in renamed.items():
-        assert records[id]["iterations"] == 0 and records[source]["iterations"] > 0
+        assert records[id]["iterations"] == 0 and "renamed_from" not in records[source]
         for key in ("rho", "trace_P", "mse_ratio", "limit_ratio"):
             assert records[id][key] == records[source][key]
 
@@ -260,6 +260,25 @@ def test_per_target_ccl_meets_the_decay_rate_and_beats_the_full_blocks(scenario)
     assert error_model.target_gains(error_model.full_gains(per_target.reduced_gains)) is not None  # separable
     assert per_target.rho <= full.rho + 1e-4, (per_target.rho, full.rho)
     assert per_target.seconds < full.seconds
+
+
+@pytest.mark.parametrize(("scenario", "designed"), [("nominal", 3), ("link-1-3", 1)])
+def test_per_target_ccl_designs_a_target_a_symmetry_maps_onto_an_earlier_one_once(scenario, designed):
+    # The paper's network is symmetric under swapping vehicles 2 and 4; without link 1 -> 3 it is a
+    # ring of four, every target the first renamed.
+    network = next(s for s in failure_scenarios(NETWORK) if s.id == scenario).network
+    error_model = ErrorModel(MODEL, network)
+    symmetries = automorphisms(network)
+    renamed = design_ccl_per_target(error_model, alpha=1.0, max_iterations=10, symmetries=symmetries)
+    direct = design_ccl_per_target(error_model, alpha=1.0, max_iterations=10)
+    g = error_model.target_gains(error_model.full_gains(renamed.reduced_gains))
+    firsts = first_targets(network, symmetries)
+    assert sum(first == m for m, (first, _) in enumerate(firsts)) == designed
+    for m, (first, pi) in enumerate(firsts):
+        np.testing.assert_array_equal(g[m][pi], g[first])
+    assert error_model.rho(error_model.full_gains(renamed.reduced_gains)) == pytest.approx(renamed.rho)
+    assert renamed.rho == pytest.approx(direct.rho, abs=1e-6)
+    assert renamed.iterations < direct.iterations
 
 
 def test_a_design_that_finds_no_gain_is_one_line_not_a_traceback(tmp_path):

@@ -33,14 +33,16 @@ lower one (tests/test_design.py), in a fraction of the time.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import cvxpy as cp
 import numpy as np
 
 from platoon.core.errors import DesignError
 from platoon.core.estimation import RHO_TOLERANCE, ErrorModel, spectral_radius
+from platoon.core.graph import first_targets
 
 __all__ = ["CCLResult", "design_ccl", "design_ccl_min_rho", "design_ccl_per_target"]
 
@@ -207,6 +209,7 @@ def design_ccl_per_target(
     max_iterations: int = 30,
     eps: float = 1e-3,
     refinements: int = 1,
+    symmetries: Sequence[dict[int, int]] = (),
 ) -> CCLResult:
     """Separable gains with ``rho(Ahat) < alpha``: CCL on each target's LMIs (see the module's docstring).
 
@@ -214,10 +217,13 @@ def design_ccl_per_target(
     cheap, so after every target meets ``alpha`` the worst ones (within 0.01
     of the largest radius) are designed again for a decay rate 0.01 below it,
     ``refinements`` times or until one fails: the rho a full-block design
-    reaches or better, in a fraction of its time. Parameters and errors otherwise as
+    reaches or better, in a fraction of its time. A target that one of the
+    ``symmetries`` (:func:`platoon.core.graph.automorphisms` of the network)
+    maps an earlier target onto takes that target's gains, renamed
+    (:func:`platoon.core.graph.first_targets`). Parameters and errors otherwise as
     :func:`design_ccl`; ``eps`` bounds each target's ``tr(X_m Y_m) - 3 n``,
-    ``iterations`` counts the linearised problems of all targets,
-    ``trace_gap`` sums their gaps.
+    ``iterations`` counts the linearised problems of the targets designed,
+    ``trace_gap`` sums the gaps of all.
 
     Raises
     ------
@@ -226,16 +232,24 @@ def design_ccl_per_target(
     """
     start = time.perf_counter()
     n = error_model.network.n
-    targets = [_design_target(error_model, m, alpha, solver, max_iterations, eps) for m in range(n)]
+    firsts = first_targets(error_model.network, symmetries)
+    designed = [m for m, (first, _) in enumerate(firsts) if first == m]
+    targets = {m: _design_target(error_model, m, alpha, solver, max_iterations, eps) for m in designed}
     for _ in range(refinements):
-        lower = max(target[0] for target in targets) - 0.01
-        worst = [m for m in range(n) if targets[m][0] >= lower]
+        lower = max(target[0] for target in targets.values()) - 0.01
+        worst = [m for m in designed if targets[m][0] >= lower]
         try:
             again = {m: _design_target(error_model, m, lower, solver, max_iterations, eps) for m in worst}
         except DesignError:
             break  # this decay rate is out of reach for one of them: keep the last
         for m, target in again.items():
             targets[m] = (*target[:3], targets[m][3] + target[3])
+    for m, (first, pi) in enumerate(firsts):
+        if first != m:  # the same radius and gap; g[pi(first), pi(i)] = g[first, i]
+            renamed = np.empty_like(targets[first][1])
+            renamed[pi] = targets[first][1]
+            targets[m] = (targets[first][0], renamed, targets[first][2], 0)
+    targets = [targets[m] for m in range(n)]
     g = np.array([target[1] for target in targets])
     gains = error_model.separable_gains(g)
     reduced = [K @ H.T for K, H in zip(gains, error_model.selections(), strict=True)]
@@ -295,16 +309,17 @@ def design_ccl_min_rho(
     bisect_steps: int = 6,
     alpha: float = 1.0,
     per_target: bool = True,
+    symmetries: Sequence[dict[int, int]] = (),
 ) -> CCLResult:
     """CCL at decay rate ``alpha``, then bisect the decay rate to push ``rho`` down.
 
     The bisection keeps the smallest ``alpha`` whose design succeeds; each step
-    is a full design (:func:`design_ccl_per_target`, or with ``per_target``
-    False the paper's full blocks, :func:`design_ccl`). With ``bisect_steps = 0``
-    this is one design.
+    is a full design (:func:`design_ccl_per_target`, which takes the
+    ``symmetries``, or with ``per_target`` False the paper's full blocks,
+    :func:`design_ccl`). With ``bisect_steps = 0`` this is one design.
     """
     start = time.perf_counter()
-    design_ccl_at = design_ccl_per_target if per_target else design_ccl
+    design_ccl_at = partial(design_ccl_per_target, symmetries=symmetries) if per_target else design_ccl
     best = design_ccl_at(error_model, alpha, solver, max_iterations, eps)
     low, high = 0.0, min(alpha, best.rho)
     for _ in range(bisect_steps):

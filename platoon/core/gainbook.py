@@ -128,19 +128,15 @@ def _local_weights(network: Network, weights: np.ndarray, vehicle: int) -> np.nd
 
 
 def design_scenario(
-    config: Config,
-    scenario: Scenario,
-    nominal: DesignedScenario | None = None,
-    symmetries: Sequence[dict[int, int]] = (),
+    config: Config, scenario: Scenario, nominal: DesignedScenario | None = None
 ) -> DesignedScenario:
     """Design the gains of one scenario with the config's method and record the outcome.
 
     With ``nominal`` (the nominal network's design) an h2 design starts from
     its gains and weights on the survivors (:func:`platoon.core.h2.warm_start`).
-    ``symmetries``, renamings of the vehicles that map the scenario's network
-    onto itself (:func:`platoon.core.graph.automorphisms`), spare h2 with
-    per-target weights the targets they map onto others (see
-    :func:`platoon.core.h2.design_h2`).
+    Both methods design target by target, and a target that a symmetry of the
+    scenario's network (:func:`platoon.core.graph.automorphisms`) maps an
+    earlier target onto takes that design, renamed: on a ring, one target of n.
 
     Raises
     ------
@@ -148,18 +144,16 @@ def design_scenario(
         As the design method does, the message prefixed with the scenario's id.
     """
     try:
-        return _design_scenario(config, scenario, nominal, symmetries)
+        return _design_scenario(config, scenario, nominal)
     except (DesignError, FixedModeError) as error:
         raise type(error)(f"scenario {scenario.id}: {error}") from None
 
 
 def _design_scenario(
-    config: Config,
-    scenario: Scenario,
-    nominal: DesignedScenario | None,
-    symmetries: Sequence[dict[int, int]],
+    config: Config, scenario: Scenario, nominal: DesignedScenario | None
 ) -> DesignedScenario:
     network = scenario.network
+    symmetries = automorphisms(network)
     error_model = ErrorModel(config.model, network)
     settings = config.design
     q, r = config.inputs.variance, config.noise_variance
@@ -199,6 +193,7 @@ def _design_scenario(
             eps=settings.eps,
             bisect_steps=settings.bisect_steps,
             alpha=settings.alpha,
+            symmetries=symmetries,
         )
         details = {"solver": settings.solver, "alpha": result.alpha, "trace_gap": result.trace_gap}
         weights = np.array(error_model.consensus)
@@ -304,8 +299,7 @@ def write_gain_book(
     directory = Path(directory)
     scenarios = [s for s in failure_scenarios(config.network) if only is None or s.id in only]
     # A scenario that is an earlier one renamed takes that one's design, renamed, and is not designed.
-    symmetries = automorphisms(config.network)
-    firsts = first_isomorphic([s.network for s in scenarios], symmetries)
+    firsts = first_isomorphic([s.network for s in scenarios], automorphisms(config.network))
     to_design = [scenario for index, scenario in enumerate(scenarios) if firsts[index][0] == index]
     designed: dict[str, DesignedScenario] = {}
     # An h2 failure scenario starts from the nominal design on its survivors: design that first.
@@ -324,7 +318,7 @@ def write_gain_book(
 
     rest = to_design
     if warm:
-        report(design_scenario(config, scenarios[0], symmetries=symmetries))
+        report(design_scenario(config, scenarios[0]))
         rest = to_design[1:]
     nominal = designed.get("nominal") if warm else None
     if workers > 1 and len(rest) > 1:

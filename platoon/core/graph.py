@@ -30,6 +30,7 @@ __all__ = [
     "automorphisms",
     "failure_scenarios",
     "first_isomorphic",
+    "first_targets",
     "scenario_id",
     "surviving_network",
 ]
@@ -266,6 +267,33 @@ def automorphisms(network: Network, limit: int = 1024) -> list[dict[int, int]]:
 
     found = DiGraphMatcher(network.digraph, network.digraph).isomorphisms_iter()
     return [dict(sigma) for sigma, _ in zip(found, range(limit), strict=False)]
+
+
+def first_targets(network: Network, symmetries: Iterable[dict[int, int]]) -> list[tuple[int, np.ndarray]]:
+    """Per target slot ``m``, the first slot that one of the ``symmetries`` maps onto it, and how.
+
+    A design done target by target (every vehicle's estimate of vehicle ``m`` on
+    its own) needs to design only the first target of each set the symmetries
+    (:func:`automorphisms` of ``network``) map onto each other: target
+    ``pi(first)``'s problem is ``first``'s with the vehicles renamed by ``pi``.
+
+    Returns
+    -------
+    list of (int, (n,) int array)
+        Per slot ``m``, in state order, ``(first, pi)`` with ``first <= m`` and
+        ``pi[first] == m``: ``pi[slot]`` is the slot that ``slot`` is renamed
+        to. ``first == m`` (and ``pi`` the identity) when no earlier target maps onto ``m``.
+    """
+    renamings = [np.array([network.slot(sigma[v]) for v in network.vehicles]) for sigma in symmetries]
+    identity = np.arange(network.n)
+    firsts: list[tuple[int, np.ndarray]] = []
+    designed: list[int] = []
+    for m in range(network.n):
+        earlier = [(first, pi) for first in designed for pi in renamings if pi[first] == m]
+        if not earlier:
+            designed.append(m)
+        firsts.append(earlier[0] if earlier else (m, identity))
+    return firsts
 
 
 def first_isomorphic(

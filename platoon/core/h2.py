@@ -59,7 +59,7 @@ from platoon.core.estimation import (
     per_vehicle_filter,
     spectral_radius,
 )
-from platoon.core.graph import Network
+from platoon.core.graph import Network, first_targets
 
 __all__ = ["H2Result", "design_h2", "h2_cost", "local_kalman_gains", "routing_weights", "warm_start"]
 
@@ -366,10 +366,9 @@ def design_h2(
         (gains, w)
         for w in _starts(error_model, consensus, max_rho is not None, input_variance, noise_variance)
     ]
-    network = error_model.network
-    renamings = tuple(np.array([network.slot(sigma[v]) for v in network.vehicles]) for sigma in symmetries)
+    firsts = tuple(first_targets(error_model.network, symmetries))
     problem = _Problem(
-        error_model, consensus, input_variance, noise_variance, max_rho, max_iterations, renamings
+        error_model, consensus, input_variance, noise_variance, max_rho, max_iterations, firsts
     )
     if consensus == "per-target":
         result = problem.per_target([start] if start is not None else cold, cold if start is not None else [])
@@ -405,7 +404,7 @@ class _Problem:
     noise_variance: float
     max_rho: float | None
     max_iterations: int
-    renamings: tuple[np.ndarray, ...]  # of the state slots, ``pi[slot]``, that map the network onto itself
+    firsts: tuple[tuple[int, np.ndarray], ...]  # per target, the one it is renamed from (first_targets)
 
     def joint(self, starts, fallbacks) -> H2Result:
         """All targets at once (their weights shared, or the average): the best run of ``starts``."""
@@ -433,18 +432,14 @@ class _Problem:
         """
         n = self.error_model.network.n
         g, weights, iterations = np.zeros((n, n, 3)), np.zeros((n, n, n)), 0
-        designed: list[int] = []
-        for m in range(n):
-            renamed = [(first, pi) for first in designed for pi in self.renamings if pi[first] == m]
-            if renamed:
-                first, pi = renamed[0]
+        for m, (first, pi) in enumerate(self.firsts):
+            if first != m:  # g[pi(first), pi(i)] = g[first, i], w[pi(first), pi(i), pi(j)] = w[first, i, j]
                 g[m][pi] = g[first]
                 weights[m][np.ix_(pi, pi)] = weights[first]
                 continue
             candidates = [(start_g[m], start_w[m]) for start_g, start_w in [*starts, *fallbacks]]
             g[m], weights[m], used = self._target(m, candidates, choose=bool(fallbacks))
             iterations += used
-            designed.append(m)
         return self._result(g, weights, iterations)
 
     def _target(self, m: int, starts, choose: bool) -> tuple[np.ndarray, np.ndarray, int]:
