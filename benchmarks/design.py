@@ -6,7 +6,10 @@
 Methods: ``ccl`` (the paper's LMI, stability only), and ``h2`` with the network's averaged
 consensus weights, one optimised ``W`` shared by all targets, or per-target weights (the
 default). Each design is the production one (``platoon.core.gainbook.design_scenario`` on the
-nominal network) and runs in its own process, so its peak resident memory can be read. Beside
+nominal network) and runs in its own process, so its peak resident memory can be read. It
+designs every target: both networks are symmetric under rotation, where the book designs one
+target of n and renames it (``symmetric``), and what is measured here is the cost on a network
+without symmetries. Beside
 them, ``icf``: the information consensus filter (Kamal et al., one consensus round per sample,
 ``platoon.core.icf``), its consensus rate tuned on the simulated samples; its time is the tuning's.
 
@@ -92,7 +95,7 @@ def _design(method: str, n: int, network: str, steps: int) -> dict:
     config = _config(method, n, network)
     row = {"method": method, "n": n, "network": network, "links": len(config.links)}
     try:
-        designed = design_scenario(config, Scenario("nominal", config.network))
+        designed = design_scenario(config, Scenario("nominal", config.network), symmetric=False)
     except ValueError as error:  # no stabilising start, fixed modes
         return {**row, "error": str(error), "peak_mb": _peak_mb()}
     record = designed.record

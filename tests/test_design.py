@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from platoon.cli import ensure_gain_book
 from platoon.core.ccl import design_ccl, design_ccl_per_target
-from platoon.core.config import load_config
+from platoon.core.config import load_config, parse_config
 from platoon.core.estimation import RHO_TOLERANCE, ErrorModel, FixedModeError
 from platoon.core.gainbook import (
     GAINS_FORMAT,
@@ -31,7 +31,7 @@ from platoon.core.graph import Network, automorphisms, failure_scenarios, first_
 from platoon.core.h2 import design_h2
 from platoon.core.model import VehicleModel
 from platoon.core.survivable import design_network
-from tests.conftest import PAPER, paper_data, write_toml
+from tests.conftest import CCL_DESIGN, FAST_DESIGN, PAPER, paper_data, write_toml
 from tests.test_graph import PAPER_RENAMED
 
 MODEL = VehicleModel(T=0.1, tau=0.5)
@@ -126,6 +126,16 @@ def test_a_renamed_design_is_the_design_of_the_renamed_network(fast_config, rena
     assert done.record["objective"] == pytest.approx(direct["objective"], rel=1e-6)
     assert done.record["trace_P"] == pytest.approx(direct["trace_P"], rel=1e-6)
     assert done.record["rho"] == pytest.approx(direct["rho"], abs=1e-3)
+
+
+@pytest.mark.parametrize("method", ["h2", "ccl"])
+def test_a_design_told_not_to_use_symmetries_designs_every_target(method):
+    config = parse_config(paper_data(design=FAST_DESIGN if method == "h2" else CCL_DESIGN), "paper.toml")
+    scenario = next(s for s in failure_scenarios(config.network) if s.id == "link-1-3")  # a ring of four
+    every = design_scenario(config, scenario, symmetric=False).record
+    one = design_scenario(config, scenario).record
+    assert one["iterations"] < every["iterations"]
+    assert one["rho"] == pytest.approx(every["rho"], abs=1e-3)
 
 
 def test_a_renaming_that_does_not_map_the_networks_is_refused(fast_config):

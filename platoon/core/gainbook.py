@@ -128,7 +128,11 @@ def _local_weights(network: Network, weights: np.ndarray, vehicle: int) -> np.nd
 
 
 def design_scenario(
-    config: Config, scenario: Scenario, nominal: DesignedScenario | None = None
+    config: Config,
+    scenario: Scenario,
+    nominal: DesignedScenario | None = None,
+    *,
+    symmetric: bool = True,
 ) -> DesignedScenario:
     """Design the gains of one scenario with the config's method and record the outcome.
 
@@ -137,6 +141,8 @@ def design_scenario(
     Both methods design target by target, and a target that a symmetry of the
     scenario's network (:func:`platoon.core.graph.automorphisms`) maps an
     earlier target onto takes that design, renamed: on a ring, one target of n.
+    ``symmetric=False`` designs every target, as a network without symmetries
+    needs (what the design benchmark measures).
 
     Raises
     ------
@@ -144,16 +150,16 @@ def design_scenario(
         As the design method does, the message prefixed with the scenario's id.
     """
     try:
-        return _design_scenario(config, scenario, nominal)
+        return _design_scenario(config, scenario, nominal, symmetric)
     except (DesignError, FixedModeError) as error:
         raise type(error)(f"scenario {scenario.id}: {error}") from None
 
 
 def _design_scenario(
-    config: Config, scenario: Scenario, nominal: DesignedScenario | None
+    config: Config, scenario: Scenario, nominal: DesignedScenario | None, symmetric: bool
 ) -> DesignedScenario:
     network = scenario.network
-    symmetries = automorphisms(network)
+    symmetries = automorphisms(network) if symmetric else []
     error_model = ErrorModel(config.model, network)
     settings = config.design
     q, r = config.inputs.variance, config.noise_variance
