@@ -71,7 +71,14 @@ from platoon.core.gainfile import (
     read_design,
     scenario_network,
 )
-from platoon.core.graph import Network, Scenario, automorphisms, failure_scenarios, first_isomorphic
+from platoon.core.graph import (
+    Network,
+    Scenario,
+    automorphisms,
+    failure_scenarios,
+    first_isomorphic,
+    maps_onto,
+)
 from platoon.core.h2 import design_h2, warm_start
 from platoon.core.model import VehicleModel
 from platoon.core.observer import LocalObserver
@@ -264,8 +271,7 @@ def renamed_design(done: DesignedScenario, scenario: Scenario, renaming: dict[in
     """
     start = time.perf_counter()
     source, network = done.scenario.network, scenario.network
-    renamed_links = {(renaming.get(src), renaming.get(dst)) for src, dst in source.links}
-    if sorted(renaming.values()) != sorted(network.vehicles) or renamed_links != set(network.links):
+    if not maps_onto(source, network, renaming):
         raise ValueError(f"the renaming {renaming} does not map {done.scenario.id} onto {scenario.id}")
     named_from = {new: old for old, new in renaming.items()}
     slots = np.array([source.slot(named_from[vehicle]) for vehicle in network.vehicles])  # pi^-1

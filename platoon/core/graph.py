@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -31,6 +31,7 @@ __all__ = [
     "failure_scenarios",
     "first_isomorphic",
     "first_targets",
+    "maps_onto",
     "scenario_id",
     "surviving_network",
 ]
@@ -256,12 +257,13 @@ def failure_scenarios(network: Network) -> list[Scenario]:
     return scenarios
 
 
+@lru_cache(maxsize=8)  # the book asks for the nominal's, and so does its nominal design
 def automorphisms(network: Network, limit: int = 1024) -> list[dict[int, int]]:
     """Renamings of the vehicles that map ``network`` onto itself, the identity first.
 
     ``(s, d)`` is a link exactly when ``(sigma[s], sigma[d])`` is. At most
     ``limit`` of them, in the order networkx's VF2 finds them: a complete
-    network has ``n!``.
+    network has ``n!``. The list is shared between callers: do not modify it.
     """
     from networkx.algorithms.isomorphism import DiGraphMatcher
 
@@ -330,16 +332,31 @@ def first_isomorphic(
     images: dict[tuple[frozenset, frozenset], tuple[int, dict[int, int]]] = {}
     hashed: dict[str, list[int]] = {}  # Weisfeiler-Lehman hash -> indices of the firsts
     for index, network in enumerate(networks):
-        match = images.get(_renamed(network, None)) or _searched(network, networks, hashed)
+        match = images.get(_renamed(network, None))
+        if match is not None:
+            found.append(match)
+            continue
+        key = _hash(network)
+        match = _searched(network, [(first, networks[first]) for first in hashed.get(key, ())])
         if match is None:
             match = (index, {vehicle: vehicle for vehicle in network.vehicles})
             for sigma in symmetries:
                 if all(vehicle in sigma for vehicle in network.vehicles):
                     renaming = {vehicle: sigma[vehicle] for vehicle in network.vehicles}
                     images.setdefault(_renamed(network, renaming), (index, renaming))
-            hashed.setdefault(_hash(network), []).append(index)
+            hashed.setdefault(key, []).append(index)
         found.append(match)
     return found
+
+
+def maps_onto(source: Network, target: Network, renaming: dict[int, int]) -> bool:
+    """True when ``renaming`` (``source``'s vehicle -> ``target``'s) maps ``source`` onto ``target``.
+
+    That is, it names every vehicle of ``source``, its names are ``target``'s
+    vehicles, and ``(s, d)`` is a link of ``source`` exactly when
+    ``(renaming[s], renaming[d])`` is a link of ``target``.
+    """
+    return set(renaming) == set(source.vehicles) and _renamed(source, renaming) == _renamed(target, None)
 
 
 def _renamed(network: Network, renaming: dict[int, int] | None) -> tuple[frozenset, frozenset]:
@@ -363,13 +380,13 @@ def _hash(network: Network) -> str:
 
 
 def _searched(
-    network: Network, networks: Sequence[Network], hashed: dict[str, list[int]]
+    network: Network, candidates: Iterable[tuple[int, Network]]
 ) -> tuple[int, dict[int, int]] | None:
-    """The first earlier network VF2 finds isomorphic to ``network``, and the renaming onto it."""
+    """The first ``(index, candidate)`` VF2 finds isomorphic to ``network``, and the renaming onto it."""
     from networkx.algorithms.isomorphism import DiGraphMatcher
 
-    for first in hashed.get(_hash(network), ()):
-        matcher = DiGraphMatcher(networks[first].digraph, network.digraph)
+    for first, candidate in candidates:
+        matcher = DiGraphMatcher(candidate.digraph, network.digraph)
         if matcher.is_isomorphic():
             return first, dict(matcher.mapping)
     return None
