@@ -1,7 +1,7 @@
 """Scaling with the platoon's size: the gain book, accuracy beside the peer, the deployed platoon.
 
     python benchmarks/scaling.py [--sizes 4 8 16 32] [--minutes 10] [--kill-steps 600]
-                                 [--lockstep-steps 1000] [--book full|quick] [--ccl-limit 16]
+                                 [--lockstep-steps 1000] [--book full|quick] [--ccl-limit 32]
                                  [--ccl-timeout 600] [--cores 1 2] [--out FILE]
 
 Every size ``n`` runs on the network ``platoon network design --vehicles n --kappa 2`` makes
@@ -618,7 +618,7 @@ if __name__ == "__main__":
     parser.add_argument("--lockstep-steps", type=int, default=1000)
     parser.add_argument("--minutes", type=float, default=10.0, help="of the real-time run of every size")
     parser.add_argument("--kill-steps", type=int, default=600, help="of the real-time run with a kill")
-    parser.add_argument("--ccl-limit", type=int, default=16, help="largest n CCL is designed at")
+    parser.add_argument("--ccl-limit", type=int, default=32, help="largest n CCL is designed at")
     parser.add_argument("--ccl-timeout", type=float, default=600.0, help="seconds a CCL design may take")
     parser.add_argument(
         "--cores",
