@@ -46,6 +46,7 @@ import zenoh
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from benchmarks.machine import describe  # noqa: E402
 from platoon.core.config import load_config, parse_config  # noqa: E402
 from platoon.core.gainbook import is_current, write_gain_book  # noqa: E402
 from platoon.core.survivable import ring_with_chords  # noqa: E402
@@ -249,6 +250,7 @@ def run_once(config: Path, gains: Path, out: Path, steps: int, pace: str) -> dic
 def main(steps: int, repeats: int, out: Path) -> dict:
     modes = ("client", "peer")
     results: dict = {
+        "machine": describe(REPO),
         "wake_round_trip_us": {"one_core": [], "two_cores": []},
         "zenoh_round_trip": {mode: [] for mode in modes},
         "runs": {},

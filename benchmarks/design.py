@@ -34,6 +34,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from benchmarks.machine import describe  # noqa: E402
 from benchmarks.spawned import call_in_process  # noqa: E402
 from platoon.core.survivable import circulant, ring_with_chords  # noqa: E402
 
@@ -138,7 +139,8 @@ def _line(row: dict) -> str:
 
 
 def main(sizes: list[int], network: str, limits: dict[str, int], steps: int, out: Path) -> list[dict]:
-    rows = []
+    rows: list[dict] = []
+    results = {"machine": describe(REPO), "network": network, "steps": steps, "rows": rows}
     print(f"network: {network}; MSE ratios from the Lyapunov solution, 'simulated' over {steps} steps")
     for n in sizes:
         for method in METHODS:
@@ -150,7 +152,8 @@ def main(sizes: list[int], network: str, limits: dict[str, int], steps: int, out
                 row = call_in_process(_design, method, n, network, steps)
             rows.append(row)
             out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(rows, indent=2) + "\n")  # after every row: a long size may be cut short
+            # After every row: a long size may be cut short.
+            out.write_text(json.dumps(results, indent=2) + "\n")
             print(_line(row), flush=True)
     print(markdown(rows))
     print(f"wrote {out}")

@@ -77,6 +77,7 @@ import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
 from benchmarks.deployment import step_times, up_command, zenoh_ping_pong  # noqa: E402
+from benchmarks.machine import describe  # noqa: E402
 from benchmarks.spawned import call_in_process  # noqa: E402
 from platoon.core.config import Config, load_config, parse_config  # noqa: E402
 from platoon.core.gainbook import is_current, write_gain_book  # noqa: E402
@@ -597,7 +598,13 @@ def _print(rows: list[dict]) -> None:
 
 
 def main(sizes, book, lockstep_steps, minutes, kill_steps, ccl_limit, ccl_timeout, cores, out: Path) -> dict:
-    results = {"sizes": sizes, "minutes": minutes, "kill_steps": kill_steps, "rows": []}
+    results = {
+        "machine": describe(REPO),
+        "sizes": sizes,
+        "minutes": minutes,
+        "kill_steps": kill_steps,
+        "rows": [],
+    }
     for n in sizes:
         results["rows"].append(
             measure(n, book, lockstep_steps, minutes, kill_steps, ccl_limit, ccl_timeout, cores)
