@@ -10,13 +10,11 @@ from __future__ import annotations
 import os
 import platform
 import subprocess
-from importlib import metadata
 from pathlib import Path
 
-__all__ = ["describe"]
+from platoon import versions
 
-#: The packages whose version changes what the benchmarks measure.
-PACKAGES = ("numpy", "scipy", "cvxpy", "eclipse-zenoh", "mcap", "msgpack")
+__all__ = ["describe"]
 
 
 def _cpu_model() -> str | None:
@@ -44,26 +42,19 @@ def _commit(repo: Path) -> str | None:
     return head + ("-dirty" if changed else "")
 
 
-def _version(package: str) -> str | None:
-    try:
-        return metadata.version(package)
-    except metadata.PackageNotFoundError:
-        return None
-
-
 def describe(repo: Path) -> dict:
     """The interpreter, the packages, the CPUs this process may use and the commit of ``repo``.
 
     Returns
     -------
     dict
-        ``python`` (its version and implementation), ``packages`` (name to version, None where
-        not installed), ``cpus`` (how many this process may run on), ``cpu_model``, ``kernel``
+        ``python`` (its version and implementation), ``packages`` (what :func:`platoon.versions`
+        gives a run's log), ``cpus`` (how many this process may run on), ``cpu_model``, ``kernel``
         and ``commit`` (None outside a git checkout).
     """
     return {
         "python": f"{platform.python_implementation()} {platform.python_version()}",
-        "packages": {package: _version(package) for package in PACKAGES},
+        "packages": versions(),
         "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "cpu_model": _cpu_model(),
         "kernel": platform.release(),

@@ -15,7 +15,16 @@ The code is in four layers, each importing only the layers before it
 __all__ = ["__version__", "versions"]
 
 #: The distributions whose versions decide what a run does and records, ours first.
-_DISTRIBUTIONS = ("platoon-observer", "eclipse-zenoh", "rerun-sdk", "mcap", "numpy", "scipy", "cvxpy")
+_DISTRIBUTIONS = (
+    "platoon-observer",
+    "eclipse-zenoh",
+    "msgpack",
+    "rerun-sdk",
+    "mcap",
+    "numpy",
+    "scipy",
+    "cvxpy",
+)
 
 
 def __getattr__(name: str) -> str:
