@@ -1,15 +1,15 @@
 """Gain design: time, peak memory and accuracy per method and platoon size.
 
-    python benchmarks/design.py [--sizes 4 6 8 12 16 24 32] [--network ring-with-chords|circulant]
+    python benchmarks/design.py [--sizes 4 6 8 12 16 24 32] [--network ring-with-chords|circulant|designed]
                                 [--limit ccl=6 h2-shared=16 ...] [--steps 3000] [--out FILE] [--plot PNG]
 
 Methods: ``ccl`` (the paper's LMI, stability only), and ``h2`` with the network's averaged
 consensus weights, one optimised ``W`` shared by all targets, or per-target weights (the
 default). Each design is the production one (``platoon.core.gainbook.design_scenario`` on the
 nominal network) and runs in its own process, so its peak resident memory can be read. It
-designs every target: both networks are symmetric under rotation, where the book designs one
-target of n and renames it (``symmetric``), and what is measured here is the cost on a network
-without symmetries. Beside
+designs every target: the networks are symmetric under rotations, where the book designs one
+target of each orbit and renames the others (``symmetric``), and what is measured here is the
+cost on a network without symmetries. Beside
 them, ``icf``: the information consensus filter (Kamal et al., one consensus round per sample,
 ``platoon.core.icf``), its consensus rate tuned on the simulated samples; its time is the tuning's.
 
@@ -19,8 +19,9 @@ the Lyapunov solution; the position ratio is confirmed by simulating ``--steps``
 designed observers (the in-process reference simulation, the same observer step the agents run).
 
 Networks: ``ring-with-chords`` (bidirectional ring plus a chord to the vehicle two ahead; 3 links
-per vehicle, diameter about n/4) or ``circulant`` (links to the vehicles 1, 2, 4, ... ahead and
-behind; diameter about log2 n).
+per vehicle, diameter about n/4), ``circulant`` (links to the vehicles 1, 2, 4, ... ahead and
+behind; diameter about log2 n) or ``designed`` (``platoon network design --vehicles n --kappa 2``:
+two in-links a vehicle, chosen for the least worst information limit).
 """
 
 from __future__ import annotations
@@ -43,7 +44,14 @@ METHODS = ("ccl", "h2-average", "h2-shared", "h2-per-target", "icf")
 LIMITS = {"ccl": 6, "h2-average": 16, "h2-shared": 16, "h2-per-target": 32, "icf": 32}
 
 
-NETWORKS = {"ring-with-chords": ring_with_chords, "circulant": circulant}
+def designed(n: int) -> list[list[int]]:
+    """The links ``platoon network design --vehicles n --kappa 2`` chooses."""
+    from platoon.core.netdesign import design_network
+
+    return [list(link) for link in design_network(n, 2).network.links]
+
+
+NETWORKS = {"ring-with-chords": ring_with_chords, "circulant": circulant, "designed": designed}
 
 
 def _config(method: str, n: int, network: str):

@@ -5,13 +5,14 @@
                                  [--ccl-timeout 600] [--cores 1 2] [--out FILE]
 
 Every size ``n`` runs on the network ``platoon network design --vehicles n --kappa 2`` makes
-(2-node and 2-link connected, two in-links a vehicle) with the default design (h2, per-target
-weights), every vehicle its own process, over an authenticated bus on loopback. A row reports:
+(2-node and 2-link connected, two in-links a vehicle, chosen for the least worst information
+limit) with the default design (h2, per-target weights), every vehicle its own process, over an
+authenticated bus on loopback. A row reports:
 
 - **book**: wall time and peak resident memory (the largest process) of designing the gain book
   on 2 workers: ``full``, every single failure; ``quick``, the nominal network and vehicle 1 lost;
   ``solved``, how many of its scenarios were designed (the rest are others with the vehicles
-  renamed: on this ring-like network, all but one of each kind of failure).
+  renamed by the symmetries the designed network keeps).
   A book designed before for the same config is reused, with the time it took then.
 - **accuracy**: position MSE over the centralized Kalman filter's, of h2 (the book's nominal
   design, from its Lyapunov solution), of the ICF (``platoon.core.icf``, one consensus round, its
@@ -82,8 +83,8 @@ from benchmarks.spawned import call_in_process  # noqa: E402
 from platoon.core.config import Config, load_config, parse_config  # noqa: E402
 from platoon.core.gainbook import is_current, write_gain_book  # noqa: E402
 from platoon.core.gainfile import load_vehicle_gains  # noqa: E402
+from platoon.core.netdesign import design_network  # noqa: E402
 from platoon.core.plant import planned_formation  # noqa: E402
-from platoon.core.survivable import design_network  # noqa: E402
 from platoon.deploy.transport import LivelinessWatch, Node, zenoh_config  # noqa: E402
 from platoon.deploy.wire import Keys, LinkMessage, Measurement, encode  # noqa: E402
 from tests.checks import expected_counts, unlogged  # noqa: E402
@@ -100,11 +101,11 @@ _TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
 def make_config(n: int, book: str) -> Path:
-    """The paper's platoon with ``n`` vehicles on the kappa = 2 network, h2 with per-target weights."""
+    """The paper's platoon of ``n`` vehicles on the designed kappa = 2 network, h2 per target."""
     data = load_config(REPO / "configs" / "paper.toml").to_dict()
     data["name"] = f"scale{n}"
     data["platoon"]["vehicles"] = n
-    data["network"]["links"] = [list(link) for link in design_network(n, 2).links]
+    data["network"]["links"] = [list(link) for link in design_network(n, 2).network.links]
     data["design"].update(method="h2", consensus="per-target")
     BOOKS.mkdir(parents=True, exist_ok=True)
     return write_toml(BOOKS / f"scale{n}-{book}.toml", data)

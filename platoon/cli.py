@@ -17,6 +17,7 @@ import json
 import os
 import shutil
 import sys
+import textwrap
 import time
 import tomllib
 from collections.abc import Callable, Sequence
@@ -47,7 +48,6 @@ from platoon.core.gainfile import (
     read_design,
     scenario_network,
 )
-from platoon.core.graph import NetworkError
 from platoon.deploy.compose import render_compose
 from platoon.deploy.launcher import (
     RunPlan,
@@ -661,46 +661,77 @@ def _cmd_compose(args: argparse.Namespace) -> int:
 
 
 def _cmd_network_check(args: argparse.Namespace) -> int:
+    from platoon.core.netdesign import information_limits, ring
     from platoon.core.survivable import check_network
 
     config = load_config(args.config)
-    report = check_network(config.network, config.model)
+    network = config.network
+    report = check_network(network, config.model)
+    noise = (config.model, config.inputs.variance, config.noise_variance)
+    limits = information_limits(network, *noise)
+    ring_limit = float(information_limits(ring(network.n), *noise).max()) if network.n > 1 else 1.0
     if args.json:
-        print(json.dumps(report.to_dict(), indent=2))
+        print(
+            json.dumps(
+                {**report.to_dict(), "information_limit": limits.tolist(), "ring": ring_limit}, indent=2
+            )
+        )
         return 0
 
     def names(failures) -> str:
         return "; ".join(", ".join(map(str, f)) for f in failures) or "none"
 
-    print(f"vehicles {config.network.n}, links {len(config.links)}")
+    worst = int(limits.argmax())
+    print(f"vehicles {network.n}, links {len(config.links)}")
     print(f"node connectivity {report.node_connectivity}, link connectivity {report.link_connectivity}")
     print(f"link failures (1 or 2) that break strong connectivity: {names(report.breaking_links)}")
     print(f"vehicle failures (1 or 2) that break strong connectivity: {names(report.breaking_vehicles)}")
     print(f"scenarios with fixed modes: {', '.join(report.fixed_mode_failures) or 'none'}")
+    print(
+        f"information limit (position MSE over the centralized filter's, one exchange a sample): "
+        f"worst {limits[worst]:.3f} (vehicle {network.vehicles[worst]}), mean {limits.mean():.3f}; "
+        f"the ring of {network.n}: {ring_limit:.3f}"
+    )
     return 0
 
 
 def _cmd_network_design(args: argparse.Namespace) -> int:
-    from platoon.core.survivable import design_network
+    from platoon.core.netdesign import design_network, information_limits, ring
 
-    try:
-        network = design_network(args.vehicles, args.kappa)
-    except ValueError as error:
-        raise NetworkError(str(error)) from None
-    data = load_config(args.base).to_dict()
+    base = load_config(args.base)
+    noise = (base.model, base.inputs.variance, base.noise_variance)
+    started = time.perf_counter()
+    designed = design_network(args.vehicles, args.kappa, args.in_degree, args.reach, *noise, seed=args.seed)
+    seconds = time.perf_counter() - started
+    network = designed.network
+    ring_limit = float(information_limits(ring(args.vehicles), *noise).max())
+    data = base.to_dict()
     data["name"] = args.out.stem
     data["platoon"]["vehicles"] = args.vehicles
     data["network"]["links"] = [list(link) for link in network.links]
-    text = (
-        f"# {args.kappa}-node and {args.kappa}-link connected network for {args.vehicles} vehicles "
-        f"({len(network.links)} links), from `platoon network design`; other settings from {args.base}.\n"
-    ) + dump_toml(data)
+    # The design that reaches the limit the network was chosen for (CCL's stability alone does not).
+    data["design"].update(method="h2", consensus="per-target")
+    constraints = f"{len(network.links) // args.vehicles} in-links a vehicle" + (
+        "" if args.reach is None else f", links spanning at most {args.reach} places"
+    )
+    header = (
+        f"{args.kappa}-node and {args.kappa}-link connected network for {args.vehicles} vehicles "
+        f"({constraints}) from `platoon network design`, chosen for the least worst information limit: "
+        f"{designed.worst:.3f}x the centralized filter's position MSE (the ring of {args.vehicles}: "
+        f"{ring_limit:.3f}x). Design h2 with per-target weights; other settings from {args.base}."
+    )
+    text = textwrap.fill(header, 100, initial_indent="# ", subsequent_indent="# ") + "\n" + dump_toml(data)
     written = parse_config(tomllib.loads(text), str(args.out))  # what we write must load
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text)
     print(
-        f"wrote {args.out}: {len(network.links)} links, node connectivity "
+        f"wrote {args.out}: {len(network.links)} links ({constraints}), node connectivity "
         f"{written.network.node_connectivity()}, link connectivity {written.network.link_connectivity()}"
+    )
+    print(
+        f"information limit (position MSE over the centralized filter's, worst vehicle): "
+        f"{designed.worst:.3f}, the ring of {args.vehicles}: {ring_limit:.3f} "
+        f"(searched with symmetry {designed.symmetry}, {designed.evaluations} networks in {seconds:.1f} s)"
     )
     return 0
 
@@ -919,13 +950,24 @@ def _parser() -> argparse.ArgumentParser:
 
     network = sub.add_parser("network", help="survivable networks: check one, or design one")
     network_sub = network.add_subparsers(dest="network_command", required=True, metavar="ACTION")
-    check = network_sub.add_parser("check", help="connectivity, failures that break it, fixed modes")
+    check = network_sub.add_parser(
+        "check", help="connectivity, failures that break it, fixed modes, the information limit"
+    )
     check.add_argument("config", help="TOML config file")
     check.add_argument("--json", action="store_true", help="print the report as JSON")
     check.set_defaults(run_command=_cmd_network_check)
-    make = network_sub.add_parser("design", help="a K-node and K-link connected network with few links")
+    make = network_sub.add_parser(
+        "design", help="the K-node and K-link connected network of least worst information limit"
+    )
     make.add_argument("--vehicles", type=_positive_int, required=True)
-    make.add_argument("--kappa", type=_positive_int, required=True)
+    make.add_argument("--kappa", type=_positive_int, required=True, help="node and link connectivity")
+    make.add_argument(
+        "--in-degree", type=_positive_int, help="in-links a vehicle, the radio budget (default: K)"
+    )
+    make.add_argument(
+        "--reach", type=_positive_int, help="a vehicle hears only vehicles at most this many places away"
+    )
+    make.add_argument("--seed", type=int, default=0, help="of the search (default 0)")
     make.add_argument("--out", type=Path, required=True, help="config file to write")
     make.add_argument(
         "--base", type=Path, default=Path("configs/paper.toml"), help="config for the other settings"

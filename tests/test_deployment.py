@@ -12,7 +12,7 @@ import pytest
 
 from platoon.core.config import parse_config
 from platoon.core.gainbook import write_gain_book
-from platoon.core.survivable import design_network
+from platoon.core.netdesign import directed_circulant
 from platoon.deploy.run_files import segments
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_metadata, read_run_records
@@ -55,7 +55,7 @@ def test_lockstep_run_equals_the_in_process_simulation(lockstep_run, fast_config
 @pytest.mark.slow
 def test_sixteen_vehicles_in_lockstep_leave_every_processs_counters_in_the_log(tmp_path):
     # Seventeen processes closing at once on two cores: the logger must wait for all their counters.
-    links = [list(link) for link in design_network(16, 2).links]
+    links = [list(link) for link in directed_circulant(16, (1, 2)).links]
     data = paper_data(name="k16", design=FAST_DESIGN, platoon={"vehicles": 16}, network={"links": links})
     config_path = write_toml(tmp_path / "k16.toml", data)
     gains = tmp_path / "gains"

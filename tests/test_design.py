@@ -30,7 +30,7 @@ from platoon.core.gainbook import (
 from platoon.core.graph import Network, automorphisms, failure_scenarios, first_targets
 from platoon.core.h2 import design_h2
 from platoon.core.model import VehicleModel
-from platoon.core.survivable import design_network
+from platoon.core.netdesign import directed_circulant
 from tests.conftest import CCL_DESIGN, FAST_DESIGN, PAPER, paper_data, write_toml
 from tests.test_graph import PAPER_RENAMED
 
@@ -292,8 +292,9 @@ def test_per_target_ccl_designs_a_target_a_symmetry_maps_onto_an_earlier_one_onc
 
 
 def test_a_design_that_finds_no_gain_is_one_line_not_a_traceback(tmp_path):
-    # Averaged consensus over this 16-vehicle ring of chords gives no stabilising start for h2.
-    links = [list(link) for link in design_network(16, 2).links]
+    # Averaged consensus over this 16-vehicle ring with chords (i -> i + 1, i + 2) gives no
+    # stabilising start for h2.
+    links = [list(link) for link in directed_circulant(16, (1, 2)).links]
     data = paper_data(
         name="k16",
         design={"method": "h2", "consensus": "average"},

@@ -1,8 +1,8 @@
 """32 vehicles, each its own process, in real time: a kill, the survivors' switch, every message logged.
 
-The network is the one ``platoon network design --vehicles 32 --kappa 2`` makes (two in-links a
-vehicle), the gains the default h2 design; the book holds the nominal network and vehicle 7
-lost, so the survivors switch from the book.
+The network is ``configs/platoon-32.toml``'s, which ``platoon network design --vehicles 32 --kappa 2``
+made (two in-links a vehicle), the gains the default h2 design; the book holds the nominal network
+and vehicle 7 lost, so the survivors switch from the book.
 """
 
 from __future__ import annotations
@@ -13,11 +13,10 @@ import pytest
 
 from platoon.core.config import load_config
 from platoon.core.gainbook import read_design, write_gain_book
-from platoon.core.survivable import design_network
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_records
 from tests.checks import recorded_traffic, unlogged
-from tests.conftest import PAPER, write_toml
+from tests.conftest import PAPER, REPO, write_toml
 from tests.launch import run_platoon
 
 pytestmark = [pytest.mark.processes, pytest.mark.slow]
@@ -32,7 +31,9 @@ def platoon_of_32(tmp_path_factory):
     data = load_config(PAPER).to_dict()
     data["name"] = "s32"
     data["platoon"]["vehicles"] = VEHICLES
-    data["network"]["links"] = [list(link) for link in design_network(VEHICLES, 2).links]
+    data["network"]["links"] = [
+        list(link) for link in load_config(REPO / "configs" / "platoon-32.toml").links
+    ]
     data["design"].update(method="h2", consensus="per-target")
     path = write_toml(directory / "s32.toml", data)
     gains = directory / "gains"
@@ -65,8 +66,8 @@ def test_32_vehicles_in_real_time_survive_a_kill_and_the_log_holds_every_message
     assert min(steps) >= KILL_AT and max(steps) <= KILL_AT + 10
     last = summary["scenarios"][0]["phases"][-1]
     assert (last["scenario"], last["last_step"]) == (f"node-{KILLED}", STEPS)
-    # Still tracking as designed: near the error the design predicts (about 29x the centralized
-    # filter's here: two in-links a vehicle put most vehicles many samples behind the others).
+    # Still tracking as designed: near the error the design predicts (about 3.5x the centralized
+    # filter's here: two in-links a vehicle put the others up to 5 samples behind).
     predicted = {r["id"]: r["mse_ratio"]["p"] for r in read_design(gains)["scenarios"]}[f"node-{KILLED}"]
     assert all(ratio["p"] < 1.5 * predicted for ratio in last["ratio"].values())
 

@@ -6,7 +6,7 @@ import pytest
 from platoon.core.config import load_config
 from platoon.core.graph import Network
 from platoon.core.model import VehicleModel
-from platoon.core.survivable import check_network, circulant, design_network, ring_with_chords
+from platoon.core.survivable import check_network, circulant, ring_with_chords
 from tests.conftest import PAPER
 
 MODEL = VehicleModel(T=0.1, tau=0.5)
@@ -25,23 +25,6 @@ def test_a_ring_breaks_at_every_link():
     ring = Network((1, 2, 3), ((1, 2), (2, 3), (3, 1)))
     report = check_network(ring, MODEL, depth=1)
     assert report.breaking_links == [((1, 2),), ((2, 3),), ((3, 1),)]
-
-
-@pytest.mark.parametrize(("vehicles", "kappa"), [(4, 1), (5, 2), (8, 3), (10, 2)])
-def test_designed_networks_have_the_connectivity_with_the_fewest_links(vehicles, kappa):
-    network = design_network(vehicles, kappa)
-    assert network.node_connectivity() >= kappa and network.link_connectivity() >= kappa
-    # Every vehicle must hear and be heard by at least kappa others, so n * kappa links is the floor.
-    assert len(network.links) == vehicles * kappa
-    assert design_network(vehicles, kappa) == network  # deterministic
-    # Any kappa - 1 vehicle failures keep it strongly connected.
-    assert not check_network(network, MODEL, depth=kappa - 1).breaking_vehicles
-
-
-@pytest.mark.parametrize(("vehicles", "kappa"), [(4, 4), (4, 0)])
-def test_impossible_connectivity_is_refused(vehicles, kappa):
-    with pytest.raises(ValueError, match="kappa must be in"):
-        design_network(vehicles, kappa)
 
 
 def _platoon(*arguments: str) -> subprocess.CompletedProcess:

@@ -1,8 +1,9 @@
-"""Survivable networks: which failures a network tolerates, and networks built to tolerate k - 1.
+"""Survivable networks: which failures a network tolerates; the benchmarks' network families.
 
 A directed network that is k-node and k-link connected stays strongly connected
 after any k - 1 vehicles or any k - 1 links fail, which is what the distributed
 observer needs to keep every survivor tracking every survivor.
+:mod:`platoon.core.netdesign` designs such networks for accuracy.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from platoon.core.estimation import ErrorModel
 from platoon.core.graph import Network
 from platoon.core.model import VehicleModel
 
-__all__ = ["NetworkReport", "check_network", "circulant", "design_network", "ring_with_chords"]
+__all__ = ["NetworkReport", "check_network", "circulant", "ring_with_chords"]
 
 
 @dataclass(frozen=True)
@@ -75,34 +76,11 @@ def check_network(network: Network, model: VehicleModel, depth: int = 2) -> Netw
     fixed = [
         name
         for name, candidate in candidates.items()
-        if candidate.is_strongly_connected() and ErrorModel(model, candidate).fixed_modes().size
+        if candidate.is_strongly_connected() and ErrorModel(model, candidate).fixed_modes(separable=True).size
     ]
     return NetworkReport(
         network.node_connectivity(), network.link_connectivity(), breaking_links, breaking_vehicles, fixed
     )
-
-
-def design_network(vehicles: int, kappa: int) -> Network:
-    """A directed network that is ``kappa``-node and ``kappa``-link connected, with few links.
-
-    Starts from the circulant in which every vehicle sends to the next ``kappa``
-    (mod n), and to the previous ``kappa``, then removes links one at a time, in
-    a fixed order, while both connectivities stay at least ``kappa``.
-    Deterministic: the same arguments always give the same network.
-    """
-    if not 1 <= kappa < vehicles:
-        raise ValueError(f"kappa must be in 1..{vehicles - 1} for {vehicles} vehicles, got {kappa}")
-    ids = tuple(range(1, vehicles + 1))
-    links = sorted(
-        {(i, (i - 1 + s) % vehicles + 1) for i in ids for s in range(1, kappa + 1)}
-        | {(i, (i - 1 - s) % vehicles + 1) for i in ids for s in range(1, kappa + 1)}
-    )
-    network = Network(ids, tuple(links))
-    for link in sorted(links, key=lambda l: (-((l[1] - l[0]) % vehicles), l)):
-        candidate = network.without_link(*link)
-        if candidate.node_connectivity() >= kappa and candidate.link_connectivity() >= kappa:
-            network = candidate
-    return network
 
 
 def ring_with_chords(n: int) -> list[list[int]]:
