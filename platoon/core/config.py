@@ -35,6 +35,7 @@ SECURITY_MODES = ("open", "auth", "tls")
 __all__ = [
     "CONSENSUS",
     "HOST_KEYS",
+    "MAX_ROUNDS",
     "SCHEMA",
     "SECURITY_MODES",
     "TOP_LEVEL",
@@ -68,6 +69,10 @@ _REQUIRED = object()
 #: is configured with it (platoon.deploy.transport.check_endpoints), so every protocol it
 #: supports (``tcp/[::1]:7447``, ``unixsock-stream//tmp/r.sock``...) works.
 _ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/\S+")
+
+
+#: Most exchanges a sample a config may ask for (beyond a 64-vehicle platoon's diameter).
+MAX_ROUNDS = 64
 
 
 @dataclass(frozen=True)
@@ -245,6 +250,7 @@ class DeploymentSettings:
 
     step_timeout: float
     deadline: float
+    round_deadline: float
     startup_timeout: float
     log_segment_messages: int
 
@@ -319,6 +325,7 @@ class Config:
     deployment: DeploymentSettings
     faults: FaultSettings
     hosts: tuple[HostSettings, ...] = ()  # empty: every process on one machine, one router
+    rounds: int | str = 1  # [network] rounds: exchanges a sample, or "all"
 
     @property
     def model(self) -> VehicleModel:
@@ -330,6 +337,11 @@ class Config:
         """The nominal communication network."""
         return Network(tuple(range(1, self.platoon.vehicles + 1)), self.links)
 
+    @property
+    def exchanges(self) -> int:
+        """Exchanges a sample: ``[network] rounds``, ``all`` being the nominal network's diameter."""
+        return self.network.diameter() if self.rounds == "all" else int(self.rounds)
+
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (JSON-serialisable), the inverse of :func:`parse_config`."""
         return {
@@ -339,7 +351,7 @@ class Config:
             "sensing": {"noise_variance": self.noise_variance},
             "inputs": asdict(self.inputs),
             "initial": {**asdict(self.initial), "std": list(self.initial.std)},
-            "network": {"links": [list(link) for link in self.links]},
+            "network": {"links": [list(link) for link in self.links], "rounds": self.rounds},
             "design": asdict(self.design),
             "simulation": asdict(self.simulation),
             "zenoh": {**asdict(self.zenoh), "router_peers": list(self.zenoh.router_peers)},
@@ -451,6 +463,17 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "network": {
         "links": Key(
             list, doc="directed links `[src, dst]`, 1-based: src sends to dst; must be strongly connected"
+        ),
+        "rounds": Key(
+            (int, str),
+            1,
+            lambda v: v == "all" or (isinstance(v, int) and 1 <= v <= MAX_ROUNDS),
+            f"must be an integer in 1..{MAX_ROUNDS} or 'all'",
+            doc=(
+                "exchanges a sample: 1, the paper's (estimates, by consensus); more, every vehicle relays"
+                " the measurements it hears that many times a sample and filters every vehicle itself;"
+                " `all`: as many as the network's diameter, so every sample's news reaches everyone"
+            ),
         ),
     },
     "design": {
@@ -579,6 +602,16 @@ SCHEMA: dict[str, dict[str, Key]] = {
             _positive,
             "must be > 0",
             doc="real time: how long a vehicle waits for its in-neighbours after its measurement [s]",
+        ),
+        "round_deadline": Key(
+            float,
+            0.008,
+            _positive,
+            "must be > 0",
+            doc=(
+                "real time, rounds > 1: how long each round after the first waits for its messages [s];"
+                " `deadline` plus one of these a further round must stay under the sample `T`"
+            ),
         ),
         "startup_timeout": Key(
             float,
@@ -825,6 +858,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
             ),
         ),
         hosts=_read_hosts(source, data.get("hosts", {}), platoon.vehicles),
+        rounds=sections["network"]["rounds"],
     )
     if config.security.mode != "open" and config.zenoh.mode == "peer":
         raise ConfigError(
@@ -839,6 +873,12 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
         config.network.require_strongly_connected()
     except NetworkError as error:
         raise ConfigError(f"{source}: [network] {error}") from None
+    budget = config.deployment.deadline + (config.exchanges - 1) * config.deployment.round_deadline
+    if budget >= platoon.T:
+        raise ConfigError(
+            f"{source}: [deployment] {config.exchanges} rounds do not fit a sample: 'deadline' plus"
+            f" {config.exchanges - 1} x 'round_deadline' is {budget:g} s, not under T = {platoon.T:g} s"
+        )
     return config
 
 

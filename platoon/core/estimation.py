@@ -414,17 +414,22 @@ def per_vehicle_filter(
 
 
 def information_limit_mse(
-    model: VehicleModel, network: Network, input_variance: float, noise_variance: float
+    model: VehicleModel,
+    network: Network,
+    input_variance: float,
+    noise_variance: float,
+    rounds: int = 1,
 ) -> np.ndarray:
-    """(n, 4) best MSE any estimator can reach with one exchange per sample: p, v, a, all.
+    """(n, 4) best MSE any estimator can reach with ``rounds`` exchanges per sample: p, v, a, all.
 
     With one exchange per sample, vehicle ``i`` can know vehicle ``m``'s
-    measurement of step ``k - d`` only, ``d = max(hops(m -> i) - 1, 0)``. As
-    vehicles are independent, its best estimate of ``x^m_k`` is the per-vehicle
-    Kalman filter's of step ``k - d`` predicted ``d`` steps ahead, with error
-    covariance ``P_d = A P_{d-1} A^T + q B B^T`` from the filter's ``P_0``: a lower
-    bound for every distributed observer on this network (the centralized filter
-    is ``d = 0``).
+    measurement of step ``k - d`` only, ``d = max(hops(m -> i) - 1, 0)``; with
+    ``r`` exchanges, each passing on what the one before brought,
+    ``d = max(ceil(hops(m -> i) / r) - 1, 0)``. As vehicles are independent,
+    its best estimate of ``x^m_k`` is the per-vehicle Kalman filter's of step
+    ``k - d`` predicted ``d`` steps ahead, with error covariance
+    ``P_d = A P_{d-1} A^T + q B B^T`` from the filter's ``P_0``: a lower bound for
+    every distributed observer on this network (the centralized filter is ``d = 0``).
     """
     n = network.n
     A, Q = model.A, model.process_covariance(1, input_variance)
@@ -434,7 +439,7 @@ def information_limit_mse(
     for row, vehicle in enumerate(network.vehicles):
         distance = nx.single_source_shortest_path_length(reversed_graph, vehicle)
         for m, target in enumerate(network.vehicles):
-            delay = max(distance[target] - 1, 0)
+            delay = max(-(-distance[target] // rounds) - 1, 0)
             while len(predicted) <= delay:
                 predicted.append(A @ predicted[-1] @ A.T + Q)
             variances[row, m] = np.diag(predicted[delay])

@@ -156,6 +156,25 @@ class Network:
                 return source, missed
         return None
 
+    def hops_to(self, receiver: int) -> dict[int, int]:
+        """Fewest hops from each vehicle that reaches ``receiver`` to it (0 for itself).
+
+        With one exchange a sample, news from ``h`` hops away is ``h - 1`` samples old
+        there; with ``r`` exchanges, ``ceil(h / r) - 1``.
+        """
+        hops, frontier, h = {receiver: 0}, [receiver], 0
+        while frontier:
+            h += 1
+            frontier = [j for v in frontier for j in self._senders[v] if j not in hops]
+            for j in frontier:
+                hops.setdefault(j, h)
+        return hops
+
+    def diameter(self) -> int:
+        """Most hops from one vehicle to another (the network must be strongly connected)."""
+        self.require_strongly_connected()
+        return max(max(self.hops_to(v).values()) for v in self.vehicles)
+
     def require_strongly_connected(self) -> None:
         """Raise :class:`NetworkError` naming the vehicles that cannot be reached."""
         gap = self.unreachable()

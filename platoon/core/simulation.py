@@ -25,8 +25,17 @@ from platoon.core.graph import Network
 from platoon.core.model import state_indices
 from platoon.core.observer import LocalObserver, observer_step
 from platoon.core.plant import Plant, planned_formation
+from platoon.core.relay import News, RelayFilter
 
-__all__ = ["PAPER_RHO", "SimulationResult", "by_state_kind", "predicted_mse", "simulate", "summarize"]
+__all__ = [
+    "PAPER_RHO",
+    "SimulationResult",
+    "by_state_kind",
+    "predicted_mse",
+    "simulate",
+    "simulate_rounds",
+    "summarize",
+]
 
 #: Spectral radii the paper reports for its three experiments.
 PAPER_RHO = {"nominal": 0.76, "link-1-3": 0.81, "node-3": 0.79}
@@ -142,6 +151,55 @@ def simulate(
             for slot, local in enumerate(order):
                 rows = [slots[j] for j in local.in_neighbors]
                 estimates[run, k, slot] = observer_step(local, previous[rows], y[rows])
+            central[run, k] = kalman.step(central[run, k - 1], y)
+        if progress is not None:
+            progress(run + 1, runs)
+    return SimulationResult(vehicles, truth, estimates, central)
+
+
+def simulate_rounds(
+    config: Config,
+    network: Network,
+    steps: int,
+    seed: int,
+    rounds: int,
+    runs: int = 1,
+    progress: Callable[[int, int], None] | None = None,
+) -> SimulationResult:
+    """Run ``rounds`` exchanges a sample of relayed measurements on ``network``, against the plant.
+
+    Every vehicle of ``network`` runs a :class:`~platoon.core.relay.RelayFilter` of
+    the network's vehicles from the planned formation. Per sample it hears its own
+    measurement, then in each round hears what its in-neighbours learned in the
+    round before (the last round's, in the next sample's first), and estimates.
+    Parameters as :func:`simulate`'s.
+    """
+    vehicles = network.vehicles
+    n, N = len(vehicles), 3 * len(vehicles)
+    states = state_indices(vehicles)
+    measured = np.array(vehicles) - 1
+    kalman = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
+    prior = planned_formation(config)[states]
+    truth = np.empty((runs, steps + 1, N))
+    estimates = np.empty((runs, steps + 1, n, N))
+    central = np.empty((runs, steps + 1, N))
+    senders = {v: [j for j in network.in_neighbors(v) if j != v] for v in vehicles}
+    noise = (config.model, config.inputs.variance, config.noise_variance)
+    for run in range(runs):
+        plant = Plant(config, seed + run)
+        truth[run, 0], estimates[run, 0], central[run, 0] = plant.x[states], prior, prior
+        filters = {v: RelayFilter(*noise, vehicles, prior, config.initial.std) for v in vehicles}
+        learned: dict[int, list[News]] = {v: [] for v in vehicles}  # in the last round, to pass on
+        for k in range(1, steps + 1):
+            y = plant.step()[measured]
+            truth[run, k] = plant.x[states]
+            for slot, v in enumerate(vehicles):
+                learned[v] = learned[v] + filters[v].hear([(v, k, float(y[slot]))])
+            for _ in range(rounds):
+                sent = learned
+                learned = {v: filters[v].hear(item for j in senders[v] for item in sent[j]) for v in vehicles}
+            for slot, v in enumerate(vehicles):
+                estimates[run, k, slot] = filters[v].estimate(k)
             central[run, k] = kalman.step(central[run, k - 1], y)
         if progress is not None:
             progress(run + 1, runs)
