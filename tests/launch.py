@@ -10,7 +10,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -196,6 +196,15 @@ def wait_for_line(path: Path, text: str, launcher: subprocess.Popen, timeout: fl
         assert launcher.poll() is None, f"launcher exited early: {launcher.communicate()}"
         time.sleep(0.05)
     raise AssertionError(f"no line of {path} says {text!r} within {timeout} s")
+
+
+def wait_until(done: Callable[[], bool], launcher: subprocess.Popen, timeout: float, what: str) -> None:
+    """Return once ``done()`` holds; fail naming ``what`` after ``timeout`` s or if the launcher exits."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        assert launcher.poll() is None, f"launcher exited before {what}: {launcher.communicate()}"
+        assert time.monotonic() < deadline, f"no {what} within {timeout} s"
+        time.sleep(0.01)
 
 
 def _rerun_rrd(*arguments: str) -> subprocess.CompletedProcess:

@@ -31,6 +31,7 @@ from platoon.core.plant import planned_formation
 from platoon.core.simulation import simulate
 from platoon.deploy.launcher import free_loopback_port
 from platoon.deploy.scenario import load_scenario
+from platoon.deploy.security import credentials_path
 from platoon.deploy.transport import LivelinessWatch
 from platoon.deploy.wire import Fault, Keys, LinkMessage, Measurement, Stop, decode, encode
 from platoon_logger.mcap_log import read_records
@@ -38,6 +39,7 @@ from platoon_logger.report import traffic_result
 from tests.checks import recorded_traffic, unlogged
 from tests.conftest import REPO, paper_data, simulated_reference, write_toml
 from tests.launch import (
+    PlantStep,
     client_session,
     ctrl_c_once_opening,
     loopback_router,
@@ -46,6 +48,8 @@ from tests.launch import (
     sigterm_on_a_zenoh_thread,
     started,
     wait_for_file,
+    wait_for_line,
+    wait_until,
 )
 from vehicle_agent.agent import STEP_WINDOW
 from vehicle_agent.gain_selection import design_local_observer
@@ -615,18 +619,52 @@ def test_a_vehicle_left_far_behind_rejoins_where_its_measurements_are(fast_gain_
 
 
 def test_a_double_failure_is_designed_on_demand(fast_config_path, fast_gain_book, tmp_path):
-    steps = 1500
+    """Vehicles 1 and 2 killed: the survivors design the gains the book lacks, and run them.
+
+    The run goes on until the design is in force and 200 steps past it (the deployment must
+    converge to an offline run of the designed gains), however long the design takes on a busy
+    machine; then it is stopped as a user would, with Ctrl-C.
+    """
     scenario = _scenario(
         tmp_path, {"step": 40, "action": "kill", "vehicle": 1}, {"step": 80, "action": "kill", "vehicle": 2}
     )
-    traffic, summary = _run(
-        fast_config_path, fast_gain_book, tmp_path / "run", steps, "--scenario", str(scenario)
-    )
+    out, keys = tmp_path / "run", Keys("f")
+    arguments = [
+        "--steps",
+        "1000000",
+        "--gains",
+        str(fast_gain_book),
+        "--run",
+        "f",
+        "--scenario",
+        str(scenario),
+    ]
+    with platoon_up(fast_config_path, out, *arguments) as up:
+        started = wait_for_file(out / "run.json", up, timeout=60)
+        for v in (3, 4):
+            wait_for_line(out / "logs" / f"vehicle-{v}.log", "(designed on demand)", up, timeout=600)
+        with client_session(started["endpoint"], credentials_path(started["secrets"], "operator")) as session:
+            plant = PlantStep(session, keys)
+            wait_until(lambda: plant.k > 0, up, timeout=60, what="the plant's next step")
+            designed_by = plant.k
+            wait_until(lambda: plant.k >= designed_by + 200, up, timeout=300, what="200 steps more")
+            plant.undeclare()
+        up.send_signal(signal.SIGINT)
+        _, stderr = up.communicate(timeout=120)
+    records, recovered = read_records(out / "traffic.mcap")
+    assert not recovered, stderr
+    traffic, summary = recorded_traffic(out, keys, records), json.loads((out / "summary.json").read_text())
+    assert {
+        role: o["returncode"]
+        for role, o in summary["processes"].items()
+        if role not in ("vehicle-1", "vehicle-2")
+    } == {role: 0 for role in ("router", "logger", "plant", "vehicle-3", "vehicle-4")}
     switches = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["vehicle"] == 3]
     assert [e["scenario"] for e in switches][:1] == ["node-1"]
     final = switches[-1]
     assert final["scenario"] == "node-1+node-2" and final["reason"] == "designed on demand"
     # Every survivor designed the same gains: the deployment converges to an offline run of them.
+    steps = traffic.last_step
     config = load_config(fast_config_path)
     observers = {v: design_local_observer(config, v, frozenset({1, 2}), frozenset()) for v in (3, 4)}
     offline = simulate(config, observers, steps, config.seed)
