@@ -205,17 +205,24 @@ def _cmd_design(args: argparse.Namespace) -> int:
 def _scenario_summary(
     config: Config, gains: Path, scenario_id: str, steps: int, seed: int, runs: int, progress=None
 ):
-    from platoon.core.simulation import predicted_mse, simulate, summarize
+    from platoon.core.estimation import information_limit_mse, per_vehicle_filter
+    from platoon.core.simulation import predicted_mse, simulate, simulate_rounds, summarize
 
     records = {record["id"]: record for record in read_design(gains)["scenarios"]}
     if scenario_id not in records:
         raise GainBookError(f"scenario {scenario_id!r} is not in the gain book; it has {', '.join(records)}")
     record = records[scenario_id]
     network = scenario_network(record)
+    steady_from = min(config.simulation.steady_from, steps // 2)
+    if config.exchanges > 1:  # relayed news: every vehicle's filter of every vehicle, no gains
+        q, r = config.inputs.variance, config.noise_variance
+        result = simulate_rounds(config, network, steps, seed, config.exchanges, runs, progress)
+        predicted = information_limit_mse(config.model, network, q, r, config.exchanges)
+        rho = per_vehicle_filter(config.model, q, r).rho
+        return result, summarize(result, scenario_id, rho, steady_from, predicted)
     observers = {v: load_vehicle_gains(gains, v, config.model)[scenario_id] for v in network.vehicles}
     result = simulate(config, observers, steps, seed, runs, progress)
     predicted = predicted_mse(config, observers)
-    steady_from = min(config.simulation.steady_from, steps // 2)
     return result, summarize(result, scenario_id, record["rho"], steady_from, predicted)
 
 
@@ -669,20 +676,20 @@ def _cmd_network_check(args: argparse.Namespace) -> int:
     report = check_network(network, config.model)
     noise = (config.model, config.inputs.variance, config.noise_variance)
     limits = information_limits(network, *noise)
-    ring_limit = float(information_limits(ring(network.n), *noise).max()) if network.n > 1 else 1.0
+    ring_limit = float(information_limits(ring(network.n), *noise).max())
+    diameter = network.diameter()
+    rounds = [r for r in (2, 3) if r < diameter] + [diameter]
+    by_rounds = {r: float(information_limits(network, *noise, rounds=r).max()) for r in rounds}
     if args.json:
-        print(
-            json.dumps(
-                {**report.to_dict(), "information_limit": limits.tolist(), "ring": ring_limit}, indent=2
-            )
-        )
+        limit = {"information_limit": limits.tolist(), "by_rounds": by_rounds, "ring": ring_limit}
+        print(json.dumps({**report.to_dict(), **limit}, indent=2))
         return 0
 
     def names(failures) -> str:
         return "; ".join(", ".join(map(str, f)) for f in failures) or "none"
 
     worst = int(limits.argmax())
-    print(f"vehicles {network.n}, links {len(config.links)}")
+    print(f"vehicles {network.n}, links {len(config.links)}, diameter {diameter}")
     print(f"node connectivity {report.node_connectivity}, link connectivity {report.link_connectivity}")
     print(f"link failures (1 or 2) that break strong connectivity: {names(report.breaking_links)}")
     print(f"vehicle failures (1 or 2) that break strong connectivity: {names(report.breaking_vehicles)}")
@@ -692,6 +699,8 @@ def _cmd_network_check(args: argparse.Namespace) -> int:
         f"worst {limits[worst]:.3f} (vehicle {network.vehicles[worst]}), mean {limits.mean():.3f}; "
         f"the ring of {network.n}: {ring_limit:.3f}"
     )
+    every = ", ".join(f"{by_rounds[r]:.3f} (rounds = {r}{', all' if r == diameter else ''})" for r in rounds)
+    print(f"with rounds within the sample, worst: {every}")
     return 0
 
 

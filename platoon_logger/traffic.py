@@ -22,6 +22,7 @@ from platoon.deploy.wire import (
     LogDecoder,
     Measurement,
     Message,
+    RoundMessage,
     Stats,
     Stop,
     Topology,
@@ -199,7 +200,7 @@ class RunTraffic:
                     for v in placed:
                         xhat[3 * vehicles.index(v) : 3 * vehicles.index(v) + 3] = np.nan
                 self.estimates.put(vehicle, k, vehicles, xhat)
-            case LinkMessage():
+            case LinkMessage() | RoundMessage():
                 self.links[record.topic] += 1
             case LinkGap():
                 self.gaps[record.topic] += 1

@@ -22,6 +22,8 @@ from platoon.deploy.wire import (
     LinkMessage,
     LogDecoder,
     Measurement,
+    NewsItem,
+    RoundMessage,
     Stats,
     Stop,
     SwitchReason,
@@ -50,6 +52,8 @@ EXAMPLES = [
     (KEYS.stats("vehicle-1"), Stats("vehicle-1", {"sent": 3, "rejected:stale": 1})),
     (KEYS.fault, Fault("loss", 1, 2, 0.2, 0.3, k=7)),
     (KEYS.link(2, 1), LinkGap(5, 2)),
+    (KEYS.link(2, 1), LinkGap(5, 2, round=3)),
+    (KEYS.link(2, 1), RoundMessage(5, 2, 2, (NewsItem(2, 5, 1.5, bytes(range(64))), NewsItem(4, 3, -7.0)))),
     (KEYS.topology(2), Topology(9, 2, "node-3", (1, 2, 4), (3,), ((1, 2),), SwitchReason.BOOK)),
     (KEYS.announcement(2), Topology(9, 2, "link-1-2", (1, 2, 4), (), ((1, 2),), SwitchReason.ANNOUNCE)),
 ]
@@ -169,7 +173,9 @@ def test_every_encoded_message_is_what_its_declared_schema_says(key, message):
     jsonschema.validate(json_form(encode(message)), JSON_SCHEMAS[kind])
 
 
-@pytest.mark.parametrize(("key", "message"), EXAMPLES)
+@pytest.mark.parametrize(
+    ("key", "message"), [example for example in EXAMPLES if not isinstance(example[1], RoundMessage)]
+)
 def test_a_message_of_format_1_decodes_as_it_did(key, message):
     """Older logs (and older peers) carry states as lists of floats: they read as before."""
     data = {**json_form(encode(message)), "v": 1}

@@ -17,6 +17,7 @@ from pathlib import Path
 from platoon.core.config import Config
 from platoon.core.gainfile import load_vehicle_gains
 from platoon.core.plant import planned_formation
+from platoon.deploy.news import news_keys
 from platoon.deploy.process_args import (
     exit_with,
     freeze_startup_heap,
@@ -46,7 +47,11 @@ def main(
     """Run vehicle ``vehicle`` until the plant stops; returns the exit status."""
     book = load_vehicle_gains(gains, vehicle, config.model)
     prior = planned_formation(config)
-    wait = config.deployment.step_timeout if pace == "lockstep" else config.deployment.deadline
+    lockstep = pace == "lockstep"
+    wait = config.deployment.step_timeout if lockstep else config.deployment.deadline
+    round_wait = config.deployment.step_timeout if lockstep else config.deployment.round_deadline
+    signed = config.exchanges > 1 and files.credentials is not None
+    news = news_keys(files.credentials, run) if signed else None
     keys = Keys(run)
     with (
         stop_on_signals() as stop,
@@ -61,7 +66,7 @@ def main(
         # The tokens already declared arrive as the watch's history: wait for them before the first step.
         if watch.wait_for({"plant"}, config.deployment.startup_timeout, stop):
             log.debug("the plant is alive")
-        agent = VehicleAgent(node, config, book, prior, watch, wait, gaps=pace == "lockstep")
+        agent = VehicleAgent(node, config, book, prior, watch, wait, lockstep, round_wait, news)
         for key in (
             keys.meas(vehicle),
             keys.links_to(vehicle),

@@ -51,6 +51,7 @@ import numpy as np
 from platoon.core.config import Config
 from platoon.core.graph import scenario_id, surviving_network
 from platoon.core.observer import LocalObserver, observer_step
+from platoon.deploy.news import NewsKeys
 from platoon.deploy.transport import SIGNAL_POLL, LivelinessWatch, Node
 from platoon.deploy.wire import (
     Estimate,
@@ -58,6 +59,7 @@ from platoon.deploy.wire import (
     LinkGap,
     LinkMessage,
     Measurement,
+    RoundMessage,
     Stop,
     SwitchReason,
     Topology,
@@ -66,7 +68,8 @@ from platoon.deploy.wire import (
 from vehicle_agent.faults import DelayLine, LinkDropper
 from vehicle_agent.gain_selection import GainSelection
 from vehicle_agent.link_health import LinkHealth
-from vehicle_agent.topology import project_estimate
+from vehicle_agent.relaying import Relaying
+from vehicle_agent.topology import project_estimate, restrict_observer
 
 __all__ = ["STEP_WINDOW", "VehicleAgent"]
 
@@ -97,6 +100,12 @@ class VehicleAgent:
     gaps : bool
         Send a gap marker for a message the emulated network drops (lockstep),
         so the receiver need not wait out its timeout.
+    round_wait : float, optional
+        With rounds within the sample: seconds each round after the first waits
+        for its messages (default: ``wait``).
+    news : NewsKeys, optional
+        With rounds: the keys its news is signed and the others' checked with
+        (None: an open bus, nothing signed).
     """
 
     def __init__(
@@ -108,13 +117,18 @@ class VehicleAgent:
         watch: LivelinessWatch,
         wait: float,
         gaps: bool,
+        round_wait: float | None = None,
+        news: NewsKeys | None = None,
     ) -> None:
         self.node, self.config, self.watch, self.wait, self.gaps = node, config, watch, wait, gaps
+        self.round_wait = wait if round_wait is None else round_wait
+        self.rounds = config.exchanges
+        self.vehicle = book["nominal"].vehicle
+        self.relaying = Relaying(config, self.vehicle, news, prior) if self.rounds > 1 else None
         self.local = book["nominal"]
         # The first step's products, now: made in the platoon's first step, by every vehicle at
         # once, they (and numpy's first products in the process) made that step twice as long.
         _ = self.local.full_step_matrices
-        self.vehicle = self.local.vehicle
         self.scenario = "nominal"
         self.xhat = np.asarray(prior, dtype=float)
         self.k = 0  # last completed step
@@ -127,7 +141,8 @@ class VehicleAgent:
         )
         self.gains = GainSelection(config, self.vehicle, book)
         self._measurements: dict[int, float] = {}
-        self._links: dict[int, dict[int, LinkMessage | LinkGap]] = defaultdict(dict)
+        # (step, round) -> sender -> its message (round 1 only, without rounds within the sample)
+        self._links: dict[tuple[int, int], dict[int, Inbound]] = defaultdict(dict)
         self._dropper = LinkDropper(self.vehicle, config.faults.loss, config.seed, config.faults.delay)
         self._delay_line = DelayLine()
         self._faults: list[Fault] = []  # received, not yet in force
@@ -135,8 +150,9 @@ class VehicleAgent:
         self._far_ahead = (0, 0, 0.0)  # (last step, length, last y) of own measurements far ahead
         self._neighbour_far_ahead = 0  # the step of the last in-neighbour's message that far ahead
         self._placed: set[int] = set()  # vehicles whose states in xhat are a formation guess (see _step)
-        self._running: tuple[int, float] | None = None  # (k, y) of the step waiting for its inputs
-        self._deadline: float | None = None  # when that step goes ahead with what arrived
+        self._running: tuple[int, float, int] | None = None  # (k, y, round) waiting for its inputs
+        self._deadline: float | None = None  # when that round goes ahead with what arrived
+        self._late_news: list[RoundMessage] = []  # round messages of the step that came after their round
         # In real time the plant publishes step k at its start + k T, so a step k is not expected
         # to begin before _step_zero + k T, _step_zero being the least (begun - k T) so far.
         self._step_zero = math.inf
@@ -166,11 +182,17 @@ class VehicleAgent:
                     self.node.reject(key, "duplicate", f"second measurement for step {k}")
                 elif self._in_window(key, k):
                     self._measurements[k] = y
-            case LinkMessage(k=k, src=src) | LinkGap(k=k, src=src):
+            case LinkMessage(k=k, src=src) | LinkGap(k=k, src=src) | RoundMessage(k=k, src=src):
                 if src not in self.nominal.in_neighbors(self.vehicle) or src == self.vehicle:
                     self.node.reject(key, "foreign", f"vehicle {src} is not an in-neighbour")
                 elif isinstance(message, LinkMessage) and not self._fleet.issuperset(message.vehicles):
                     self.node.reject(key, "foreign", f"estimate over {message.vehicles}")
+                elif isinstance(message, LinkMessage if self.relaying else RoundMessage) or (
+                    _round(message) > self.rounds
+                ):
+                    self.node.reject(key, "unexpected", f"{type(message).__name__} in {self.rounds} round(s)")
+                elif isinstance(message, RoundMessage) and (why := self.relaying.check(message)):
+                    self.node.reject(key, "forged", why)
                 else:
                     if k > self.k + STEP_WINDOW:
                         self._witness_far_ahead(k)  # it may rejoin there, and take the message
@@ -182,24 +204,27 @@ class VehicleAgent:
             case _:
                 self.node.reject(key, "unexpected", type(message).__name__)
 
-    def _take_link(self, key: str, message: LinkMessage | LinkGap) -> None:
-        """Buffer an in-neighbour's message for its step, or count it late or refused."""
-        k, src = message.k, message.src
-        if self.k - STEP_WINDOW < k <= self.k and isinstance(message, LinkMessage):
-            # Too late for its step, which went ahead without it: a deadline miss of the
+    def _take_link(self, key: str, message: Inbound) -> None:
+        """Buffer an in-neighbour's message for its step and round, or count it late or refused."""
+        k, src, slot = message.k, message.src, (message.k, _round(message))
+        running = (self.k + 1, 1) if self._running is None else (self._running[0], self._running[2])
+        if self.k - STEP_WINDOW < k and slot < running and not isinstance(message, LinkGap):
+            # Too late for its round, which went ahead without it: a deadline miss of the
             # link, counted per sender (the run's summary shows them per link).
             self.node.counts["late"] += 1
             self.node.counts[f"late:{src}"] += 1
+            if isinstance(message, RoundMessage) and k == running[0]:
+                self._late_news.append(message)  # news for the step that runs: its next round takes it
             # A down link is not waited for, so its messages come after their step even
             # when the link works again: one within the step's deadline counts for its
             # recovery; a link whose messages all miss it (a slow one) stays down.
-            if self.links.is_down(src) and time.monotonic() <= self._deadlines.get(k, 0.0):
+            if slot[1] == 1 and self.links.is_down(src) and time.monotonic() <= self._deadlines.get(k, 0.0):
                 self.links.heard_late(src, k)
         elif self._in_window(key, k):
-            if src in self._links[k]:
-                self.node.reject(key, "duplicate", f"second message from {src} for step {k}")
+            if src in self._links[slot]:
+                self.node.reject(key, "duplicate", f"second message from {src} for step {k} round {slot[1]}")
             else:
-                self._links[k][src] = message
+                self._links[slot][src] = message
 
     @property
     def stopped(self) -> bool:
@@ -252,6 +277,8 @@ class VehicleAgent:
         self.k, self._fresh, self._far_ahead, self._neighbour_far_ahead = k - 1, True, (0, 0, 0.0), 0
         self._links.clear()
         self._deadlines.clear()
+        if self.relaying is not None:
+            self.relaying.rejoin(k)
 
     def _in_window(self, key: str, k: int) -> bool:
         if k <= self.k:
@@ -277,13 +304,20 @@ class VehicleAgent:
         dead = self._fleet - self._alive()
         down = frozenset(link for link in self.links.down_at(k) if not set(link) & dead)
         wanted = scenario_id(dead, down)
-        if wanted == self.scenario and wanted in self.gains.book:
+        if wanted == self.scenario and (wanted in self.gains.book or self.relaying is not None):
             return
         heard = self._alive() - {src for src, dst in down if dst == self.vehicle}
-        local, reason = self.gains.select(wanted, dead, down, self.local, heard)
+        if self.relaying is not None:  # nothing to design: the survivors, and its in-links still up
+            survivors = tuple(v for v in self.nominal.vehicles if v not in dead)
+            local, reason = (
+                restrict_observer(self.gains.book["nominal"], survivors, heard),
+                SwitchReason.RELAY,
+            )
+        else:
+            local, reason = self.gains.select(wanted, dead, down, self.local, heard)
         if local is None or (wanted == self.scenario and reason is not SwitchReason.DESIGNED):
             return
-        if local.vehicles != self.local.vehicles:
+        if local.vehicles != self.local.vehicles and self.relaying is None:
             h, D = self.config.platoon.h, self.config.platoon.D
             self.xhat = project_estimate(self.xhat, self.local.vehicles, local.vehicles, h, D)
             # A vehicle back in the estimate (a heal, a rejoin) is only placed in formation: until
@@ -397,21 +431,24 @@ class VehicleAgent:
                 if self.stopped or not self._measurements:
                     return
                 k = min(self._measurements)
-                self._running = (k, self._measurements.pop(k))
+                self._running = (k, self._measurements.pop(k), 1)
                 self._settle_topology(k)
                 self._send(k, self._running[1])
                 begun = time.monotonic()
                 self._deadline = self._deadlines[k] = begun + self.wait
                 self._step_zero = min(self._step_zero, begun - k * self.config.platoon.T)
-            k, y = self._running
+            k, y, round_ = self._running
             behind = bool(self._measurements)  # the next step's measurement is in already
             # A rejoining vehicle that nobody has answered yet may be one the others do not know
             # yet (its first measurements came before its token): once it is behind, the platoon
             # went on without it. Any other vehicle waits: after a partition heals a burst of
             # steps comes at once, and its neighbours' messages for each come too.
             late = (self._fresh and behind) or time.monotonic() >= self._deadline
-            if not (self.stopped or self._inputs_in(k) or late):
+            if not (self.stopped or self._inputs_in(k, round_) or late):
                 return
+            if round_ < self.rounds:  # the next round within the sample
+                self._next_round(k, round_)
+                continue
             self._running = self._deadline = None
             self._step(k, y, judge_links=not behind)
 
@@ -420,9 +457,42 @@ class VehicleAgent:
         self._faults = [fault for fault in self._faults if fault.k > k]
         for fault in due:
             self._dropper.apply(fault)
+        if self.relaying is None:
+            message = LinkMessage(
+                k, self.vehicle, y, self.xhat, self.local.vehicles, tuple(sorted(self._placed))
+            )
+        else:
+            if self._fresh and k > 1 and not self.relaying.rejoined:
+                self.relaying.rejoin(k)  # a platoon that runs already: it knows nothing of anyone yet
+            self.relaying.own(k, y)
+            message = self.relaying.message(k, 1)
+        self._put_on_links(k, 1, message)
+
+    def _next_round(self, k: int, round_: int) -> None:
+        """End round ``round_`` of step ``k`` with what came, and send the next."""
+        self._take_round(k, round_)
+        self._running = (k, self._running[1], round_ + 1)
+        self._deadline = time.monotonic() + self.round_wait
+        self._put_on_links(k, round_ + 1, self.relaying.message(k, round_ + 1))
+
+    def _take_round(self, k: int, round_: int) -> None:
+        """The news of round ``round_``'s messages, and of those that came after their round."""
+        received = self._links.get((k, round_), {})
+        messages = [m for m in received.values() if isinstance(m, RoundMessage)]
+        heard = {message.src for message in messages} | {self.vehicle}
+        for j in self._alive().intersection(self.local.in_neighbors) - heard:
+            self.node.counts["missed"] += 1  # not heard (a gap: the emulated network dropped it)
+            self.node.counts[f"missed:{j}"] += 1
+        messages += self._late_news
+        self._late_news = []
+        self.relaying.take(messages)
+        if round_ > 1:  # the first round's stay: the step's links are judged by them
+            self._links.pop((k, round_), None)
+
+    def _put_on_links(self, k: int, round_: int, message: LinkMessage | RoundMessage) -> None:
+        """Send ``message`` on every out-link to a live vehicle, as the emulated network lets it."""
         alive = self._alive()
         # Every out-link carries the same message: it is encoded once.
-        message = LinkMessage(k, self.vehicle, y, self.xhat, self.local.vehicles, tuple(sorted(self._placed)))
         payload = encode(message)
         dropped = []
         for dst in self.nominal.out_neighbors(self.vehicle):
@@ -438,22 +508,23 @@ class VehicleAgent:
         if dropped:
             self.node.counts["dropped"] += len(dropped)
             if self.gaps:
-                self.node.put_on_each(dropped, LinkGap(k, self.vehicle))
+                self.node.put_on_each(dropped, LinkGap(k, self.vehicle, round_))
 
-    def _inputs_in(self, k: int) -> bool:
-        """Whether every live in-neighbour's message for step ``k`` has arrived, or never will.
+    def _inputs_in(self, k: int, round_: int = 1) -> bool:
+        """Whether every live in-neighbour's message for round ``round_`` of step ``k`` has
+        arrived, or never will.
 
-        A neighbour whose message for a later step is in has gone past ``k`` without
-        sending it (a link delivers in order): it counted this vehicle dead then, as
-        across a partition whose held-back steps come in a burst at the heal.
+        A neighbour whose message for a later step (or round) is in has gone past
+        without sending it (a link delivers in order): it counted this vehicle dead
+        then, as across a partition whose held-back steps come in a burst at the heal.
         """
         expected = self._alive().intersection(self.local.in_neighbors) - {self.vehicle}
-        awaited = expected - self._links[k].keys()
-        return not awaited or awaited <= self._gone_past(k)  # (the usual case needs no search)
+        awaited = expected - self._links[(k, round_)].keys()
+        return not awaited or awaited <= self._gone_past(k, round_)  # (the usual case needs no search)
 
-    def _gone_past(self, k: int) -> set[int]:
-        """The in-neighbours whose message for a step after ``k`` is in (see :meth:`_inputs_in`)."""
-        return {j for later, messages in self._links.items() if later > k for j in messages}
+    def _gone_past(self, k: int, round_: int = 1) -> set[int]:
+        """The in-neighbours whose message of a round after ``(k, round_)`` is in (:meth:`_inputs_in`)."""
+        return {j for later, messages in self._links.items() if later > (k, round_) for j in messages}
 
     def _step(self, k: int, y: float, judge_links: bool) -> None:
         """Run step ``k`` on what arrived; ``judge_links``: count its silent in-links.
@@ -462,7 +533,40 @@ class VehicleAgent:
         thaw) says little of its links: the neighbours went on without this
         vehicle, and the silence is theirs about steps long gone.
         """
-        received = self._links.pop(k, {})
+        received = self._links.pop((k, 1), {})  # the step's first round: what the links are judged by
+        if self.relaying is not None:
+            self._take_round(k, self.rounds)
+            self._estimate_from_news(k, received)
+        else:
+            self._estimate(k, y, received)
+        # The bookkeeping waits until the estimate is out: the plant waits for it.
+        if judge_links and not self._fresh:  # nobody may know a vehicle nobody has answered yet
+            self._watch_links(k, received)
+        for old in [s for s in self._links if s[0] <= k]:
+            del self._links[old]
+        for old in [s for s in self._measurements if s <= k]:
+            del self._measurements[old]
+        for old in [s for s in self._deadlines if s <= k - STEP_WINDOW]:
+            del self._deadlines[old]
+        self.links.forget_superseded(k + 1)  # the next step is the first to ask which links are down
+
+    def _estimate_from_news(self, k: int, received: dict[int, Inbound]) -> None:
+        """The relay filters' estimate after the step's last round (rounds within the sample)."""
+        if self._fresh:  # (re)joining a running platoon: known to the others once one has answered
+            self._fresh = k > 1 and not any(isinstance(m, RoundMessage) for m in received.values())
+        self.xhat, placed = self.relaying.estimate(k, self.local.vehicles)
+        self._publish(k, placed)
+
+    def _publish(self, k: int, placed: tuple[int, ...]) -> None:
+        self.k = k
+        self.node.counts["estimated"] += 1  # also the steps no logger hears (a host cut off)
+        self.node.put(
+            self.node.keys.est(self.vehicle),
+            Estimate(k, self.vehicle, self.local.vehicles, self.xhat, placed),
+        )
+
+    def _estimate(self, k: int, y: float, received: dict[int, Inbound]) -> None:
+        """The paper's step: consensus on the in-neighbours' estimates, innovation by their measurements."""
         if self._fresh:  # joining a running platoon: wait for a neighbour's estimate to start from
             self._fresh = k > 1 and not self._initialise_from(received, y)
         # One row per in-neighbour, in summation order; a neighbour not heard (or whose estimate
@@ -502,20 +606,7 @@ class VehicleAgent:
                 for v in self._placed - guessed
             }
         self.xhat = observer_step(self.local, np.array(rows), np.array(ys), arrived, trusted)
-        self.k = k
-        self.node.counts["estimated"] += 1  # also the steps no logger hears (a host cut off)
-        estimate = Estimate(k, self.vehicle, self.local.vehicles, self.xhat, tuple(sorted(self._placed)))
-        self.node.put(self.node.keys.est(self.vehicle), estimate)
-        # The bookkeeping waits until the estimate is out: the plant waits for it.
-        if judge_links and not self._fresh:  # nobody may know a vehicle nobody has answered yet
-            self._watch_links(k, received)
-        for old in [s for s in self._links if s <= k]:
-            del self._links[old]
-        for old in [s for s in self._measurements if s <= k]:
-            del self._measurements[old]
-        for old in [s for s in self._deadlines if s <= k - STEP_WINDOW]:
-            del self._deadlines[old]
-        self.links.forget_superseded(k + 1)  # the next step is the first to ask which links are down
+        self._publish(k, tuple(sorted(self._placed)))
 
     def _project(self, message: LinkMessage) -> np.ndarray:
         """A neighbour's estimate carried over to this vehicle's current set of vehicles."""
@@ -523,7 +614,7 @@ class VehicleAgent:
             message.xhat, message.vehicles, self.local.vehicles, self.config.platoon.h, self.config.platoon.D
         )
 
-    def _initialise_from(self, received: dict[int, LinkMessage | LinkGap], y: float) -> bool:
+    def _initialise_from(self, received: dict[int, Inbound], y: float) -> bool:
         """A vehicle that (re)joins a running platoon starts from its neighbours' mean estimate.
 
         Returns False while no neighbour's estimate has arrived yet.
@@ -539,14 +630,14 @@ class VehicleAgent:
         self.node.counts["rejoined"] += 1
         return True
 
-    def _watch_links(self, k: int, received: dict[int, LinkMessage | LinkGap]) -> None:
+    def _watch_links(self, k: int, received: dict[int, Inbound]) -> None:
         """Judge the in-links by step ``k``'s messages; announce a change (in force two steps on).
 
         A neighbour that sent nothing for ``k`` but a later step's message went
         past ``k`` counting this vehicle dead (a partition, a freeze), which says
         nothing of the link, so it is not judged by ``k``.
         """
-        heard = {j for j, message in received.items() if isinstance(message, LinkMessage)}
+        heard = {j for j, message in received.items() if not isinstance(message, LinkGap)}
         gone_past = self._gone_past(k) - received.keys()  # the later steps are still buffered
         change = self.links.after_step(k, self._alive() - gone_past, heard)
         if change is None:
@@ -563,3 +654,12 @@ class VehicleAgent:
             SwitchReason.ANNOUNCE,
         )
         self.node.put(self.node.keys.announcement(self.vehicle), announcement)
+
+
+#: What comes on an in-link.
+Inbound = LinkMessage | LinkGap | RoundMessage
+
+
+def _round(message: Inbound) -> int:
+    """The round of the step a link message is of (1 for the paper's one exchange a sample)."""
+    return 1 if isinstance(message, LinkMessage) else message.round

@@ -400,6 +400,11 @@ class CentralizedKalman:
         """(4,) MSE of ``p``, ``v``, ``a`` and all entries."""
         return mse_by_state(np.diag(self.P), self.C.shape[0])
 
+    @property
+    def rho(self) -> float:
+        """Spectral radius of its error dynamics ``(I - K C) A``: how fast it forgets an error."""
+        return spectral_radius((np.eye(len(self.A)) - self.K @ self.C) @ self.A)
+
 
 @functools.lru_cache(maxsize=16)  # every cost evaluation of a design weighs by its P
 def per_vehicle_filter(

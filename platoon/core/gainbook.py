@@ -239,6 +239,12 @@ def _design_scenario(
         "link_connectivity": network.link_connectivity(),
         "fixed_modes": fixed_modes,
     }
+    if config.exchanges > 1:  # what the vehicles run instead: relayed news, on the r-round limit
+        relayed = information_limit_mse(config.model, network, q, r, config.exchanges)
+        record["rounds"] = config.exchanges
+        record["round_limit_ratio"] = {
+            kind: float(relayed[:, i].mean() / centralized[i]) for i, kind in enumerate("pva")
+        }
     return DesignedScenario(scenario, gains, weights, record)
 
 

@@ -47,6 +47,10 @@ def _type(schema: dict) -> str:
         return " or ".join(f"`{json.dumps(value)}`" for value in schema["enum"])
     if schema.get("x-msgpack") == "bin":  # in the JSON export a list, on the wire its bytes
         return "bin: float64 numbers, little-endian"
+    if schema.get("x-msgpack") == "bytes":  # in the JSON export hex digits
+        return "bin"
+    if "prefixItems" in schema:
+        return "[" + ", ".join(_type(item) for item in schema["prefixItems"]) + "]"
     if schema.get("type") == "array":
         return f"list of {_type(schema['items'])}"
     return {"integer": "int", "number": "float", "string": "str", "object": "map"}.get(schema["type"], "?")

@@ -8,7 +8,10 @@ into the run directory) calls :func:`write_secrets`. It writes
   ``platoon replay --zenoh``): a fragment of a Zenoh config with the role's
   user name and password and, with TLS, its certificate and key and the run's
   CA. It is what a process lays over its Zenoh config (``--credentials``), and
-  Zenoh's own tools take it as their config file (``-c``);
+  Zenoh's own tools take it as their config file (``-c``). A vehicle's also has
+  a ``platoon`` section, which its process takes out before Zenoh sees the rest:
+  the key it signs its news with, and every vehicle's key to check relayed news
+  by (:mod:`platoon.deploy.news`);
 * ``router.json5``: the router's user dictionary (``users.txt`` beside it) and
   access-control rules and, with TLS, its certificate (mutual TLS: every client
   must show one from the run's CA);
@@ -45,6 +48,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from platoon.core.config import SECURITY_MODES, Config
 from platoon.core.errors import PlatoonError
 from platoon.deploy.layout import sensor_roles
+from platoon.deploy.news import new_news_keys
 from platoon.deploy.wire import Keys
 
 __all__ = [
@@ -278,6 +282,8 @@ def write_secrets(directory: Path, config: Config, run: str, tls: bool) -> Path:
     else:
         (directory / "ca.pem").unlink(missing_ok=True)
     _write_private(credentials_path(directory, "router"), json.dumps(router, indent=2) + "\n")
+    news = new_news_keys(list(config.network.vehicles))
+    public = {str(vehicle): pair[1] for vehicle, pair in news.items()}
     for role in roles:
         transport: dict = {"auth": {"usrpwd": {"user": role, "password": passwords[role]}}}
         if tls:
@@ -290,8 +296,11 @@ def write_secrets(directory: Path, config: Config, run: str, tls: bool) -> Path:
                     "enable_mtls": True,
                 }
             }
-        credentials = json.dumps({"transport": transport}, indent=2) + "\n"
-        _write_private(credentials_path(directory, role), credentials)
+        credentials: dict = {"transport": transport}
+        if role.startswith("vehicle-"):  # its own news key, and everyone's to check relayed news by
+            own = news[int(role.removeprefix("vehicle-"))][0]
+            credentials["platoon"] = {"news_key": own, "news_keys": public}
+        _write_private(credentials_path(directory, role), json.dumps(credentials, indent=2) + "\n")
     manifest = {
         "run": run,
         "vehicles": list(config.network.vehicles),

@@ -139,7 +139,9 @@ def zenoh_config(
     """
     config = _read_zenoh_file(files.zenoh_config) if files.zenoh_config else zenoh.Config()
     if files.credentials is not None:
-        _lay_over(config, _read_credentials(files.credentials), files.credentials)
+        credentials = _read_credentials(files.credentials)
+        credentials.pop("platoon", None)  # the platoon's own secrets (news keys), not Zenoh's
+        _lay_over(config, credentials, files.credentials)
     _insert(config, "mode", mode)
     _insert(config, "listen/endpoints", list(listen))
     _insert(config, "connect/endpoints", list(connect))

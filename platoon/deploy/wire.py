@@ -38,6 +38,7 @@ __all__ = [
     "JSON_SCHEMAS",
     "KEY_EXPRESSIONS",
     "KINDS",
+    "SIGNATURE_BYTES",
     "Estimate",
     "Fault",
     "Field",
@@ -47,6 +48,8 @@ __all__ = [
     "LogDecoder",
     "Measurement",
     "MessageKind",
+    "NewsItem",
+    "RoundMessage",
     "Stats",
     "Stop",
     "SwitchReason",
@@ -73,6 +76,8 @@ _RUN_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 MAX_PAYLOAD = 1 << 20
 #: Longest one-way delay a fault may set [ms]: a message held longer is a lost one.
 MAX_DELAY_MS = 60_000.0
+#: Bytes of a relayed measurement's signature (Ed25519).
+SIGNATURE_BYTES = 64
 
 
 class WireError(PlatoonError, ValueError):
@@ -209,6 +214,27 @@ class LinkGap:
 
     k: int
     src: int
+    round: int = 1  # the round of the step whose message it stands for (rounds > 1)
+
+
+@dataclass(frozen=True)
+class NewsItem:
+    """One vehicle's measurement as it is relayed, signed by that vehicle (empty: the bus is open)."""
+
+    vehicle: int
+    k: int
+    y: float
+    signature: bytes = b""
+
+
+@dataclass(frozen=True)
+class RoundMessage:
+    """Round ``round`` of step ``k`` on a link: the news its sender learned in the round before."""
+
+    k: int
+    round: int
+    src: int
+    news: tuple[NewsItem, ...]
 
 
 @dataclass(frozen=True)
@@ -244,6 +270,8 @@ class SwitchReason(StrEnum):
     STOPGAP_WAITING = "old gains over the survivors, until the design is ready"
     #: Its old gains restricted to the survivors, for good: no gain exists (the survivors are split).
     STOPGAP_NO_GAIN = "old gains over the survivors, no gain exists"
+    #: Rounds within the sample: the survivors' network, with no gains to switch (relayed news).
+    RELAY = "relayed news over the survivors"
     #: Not a switch: a receiver announces which of its in-links are down from step ``k``.
     ANNOUNCE = "announce"
 
@@ -297,7 +325,9 @@ class Fault:
     jitter_ms: float = 0.0
 
 
-Message = Measurement | Truth | LinkMessage | LinkGap | Estimate | Stop | Stats | Topology | Fault
+Message = (
+    Measurement | Truth | LinkMessage | LinkGap | RoundMessage | Estimate | Stop | Stats | Topology | Fault
+)
 
 
 _INT_ONLY, _FLOAT_ONLY = frozenset({int}), frozenset({float})
@@ -469,6 +499,53 @@ def _state_of_floats(value: object, name: str, size: int) -> np.ndarray:
     return np.array(value)
 
 
+class _News(_FieldKind):
+    """Relayed measurements: ``[vehicle, step, position, signature]`` each, none of a step after
+    the message's own (``k``, read before it)."""
+
+    schema: ClassVar[dict] = {
+        "type": "array",
+        "items": {
+            "type": "array",
+            "prefixItems": [
+                {"type": "integer", "minimum": 1},
+                {"type": "integer", "minimum": 1},
+                {"type": "number"},
+                {
+                    "type": "string",
+                    "x-msgpack": "bytes",
+                    "description": f"{SIGNATURE_BYTES} bytes, or none (JSON: hex digits)",
+                },
+            ],
+            "minItems": 4,
+            "maxItems": 4,
+        },
+    }
+
+    def load(self, data, name, loaded):
+        value = data.get(name)
+        if type(value) is not list:
+            raise WireError(f"'{name}' must be a list of [vehicle, step, position, signature]")
+        news = []
+        for item in value:
+            if not (type(item) is list and len(item) == 4):
+                raise WireError(f"'{name}' must be a list of [vehicle, step, position, signature]")
+            vehicle, step, y, signature = item
+            if not (type(vehicle) is int and vehicle >= 1 and type(step) is int and 1 <= step <= loaded["k"]):
+                raise WireError(
+                    f"'{name}': news of vehicle {vehicle!r} at step {step!r} (message of {loaded['k']})"
+                )
+            if type(y) is not float or not math.isfinite(y):
+                raise WireError(f"'{name}': a position must be a finite float, got {y!r}")
+            if type(signature) is not bytes or len(signature) not in (0, SIGNATURE_BYTES):
+                raise WireError(f"'{name}': a signature must be {SIGNATURE_BYTES} bytes or none")
+            news.append(NewsItem(vehicle, step, y, signature))
+        return tuple(news)
+
+    def dump(self, value):
+        return [[item.vehicle, item.k, float(item.y), item.signature] for item in value]
+
+
 class _Counts(_FieldKind):
     schema: ClassVar[dict] = {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}}
 
@@ -484,7 +561,7 @@ class _Counts(_FieldKind):
         return dict(value)
 
 
-_STEP, _STEP_1, _ID = _Integer(0), _Integer(1), _Integer(1)
+_STEP, _STEP_1, _ID, _ROUND = _Integer(0), _Integer(1), _Integer(1), _Integer(1)
 
 
 @dataclass(frozen=True)
@@ -643,8 +720,31 @@ KINDS: tuple[MessageKind, ...] = (
         "link/<src>/<dst>",
         LinkGap,
         "the emulated network dropped this step's message (lockstep runs only)",
-        (Field("k", _STEP_1, "step"), _SRC),
+        (
+            Field("k", _STEP_1, "step"),
+            _SRC,
+            Field("round", _ROUND, "the round of the step it stands for (absent: 1)", 1),
+        ),
         marker=("gap", True),
+        check=_link_sender_check,
+    ),
+    MessageKind(
+        "link",
+        "link/<src>/<dst>",
+        RoundMessage,
+        "round `round` of step k ([network] rounds > 1): the news the sender learned in the round before",
+        (
+            Field("k", _STEP_1, "step"),
+            Field("round", _ROUND, "the round, 1 .. rounds"),
+            _SRC,
+            Field(
+                "news",
+                _News(),
+                "measurements [vehicle, step, position, signature], each signed by its vehicle (Ed25519,"
+                " none on an open bus)",
+            ),
+        ),
+        marker=("relay", True),
         check=_link_sender_check,
     ),
     MessageKind(
@@ -802,9 +902,18 @@ def message_kind(keys: Keys, key: str) -> str:
 
 def json_form(payload: bytes) -> dict[str, object]:
     """What the JSON export writes of ``payload``, a message that decodes: its map, a state as a
-    list of floats (a state is the one bin a message holds)."""
+    list of floats (a state is the one bin of a map's own), a signature as hex digits."""
     data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    return {name: np.frombuffer(v, _FLOAT64).tolist() if type(v) is bytes else v for name, v in data.items()}
+    return {
+        name: np.frombuffer(v, _FLOAT64).tolist() if type(v) is bytes else _hex(v) for name, v in data.items()
+    }
+
+
+def _hex(value: object) -> object:
+    """``value`` with every bin inside its lists as hex digits."""
+    if type(value) is bytes:
+        return value.hex()
+    return [_hex(item) for item in value] if type(value) is list else value
 
 
 def encode(message: Message) -> bytes:

@@ -1,0 +1,157 @@
+"""Rounds within the sample over processes: lockstep equals the simulation, failures, a forged relay."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from platoon.core.config import load_config
+from platoon.core.estimation import information_limit_mse, per_vehicle_filter
+from platoon.core.graph import surviving_network
+from platoon.core.netdesign import design_network
+from platoon.core.simulation import simulate_rounds
+from platoon.deploy.security import credentials_path
+from platoon.deploy.wire import Keys, NewsItem, RoundMessage, decode, encode
+from platoon_logger.mcap_log import read_records
+from platoon_logger.report import traffic_result
+from tests.checks import recorded_traffic, unlogged
+from tests.conftest import FAST_DESIGN, paper_data, write_toml
+from tests.launch import client_session, platoon_up, run_platoon, wait_for_file
+
+pytestmark = pytest.mark.processes
+
+
+def _config(tmp_path, name: str, rounds, **sections):
+    data = paper_data(design=FAST_DESIGN, name=name, **sections)
+    data.setdefault("network", {})["rounds"] = rounds
+    return write_toml(tmp_path / f"{name}.toml", data)
+
+
+def _recorded(out, run: str):
+    records, recovered = read_records(out / "traffic.mcap")
+    assert not recovered
+    return recorded_traffic(out, Keys(run), records)
+
+
+def _assert_equals_the_simulation(config_path, traffic, steps: int) -> None:
+    config = load_config(config_path)
+    deployed = traffic_result(config, traffic)
+    reference = simulate_rounds(config, config.network, steps, config.seed, config.exchanges)
+    assert not np.isnan(deployed.estimates).any()
+    np.testing.assert_allclose(deployed.estimates, reference.estimates, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize(("vehicles", "rounds"), [(4, 2), pytest.param(8, "all", marks=pytest.mark.slow)])
+def test_a_lockstep_run_with_rounds_equals_the_simulation(vehicles, rounds, tmp_path):
+    sections = {}
+    if vehicles != 4:
+        links = design_network(vehicles, 2, evaluations=2000).network.links
+        sections = {"platoon": {"vehicles": vehicles}, "network": {"links": [list(link) for link in links]}}
+    config_path = _config(tmp_path, "rounds", rounds, **sections)
+    out, steps = tmp_path / "up", 120
+    run_platoon(config_path, out, "--steps", str(steps), "--gains", str(tmp_path / "gains"))
+    traffic = _recorded(out, "rounds")
+    _assert_equals_the_simulation(config_path, traffic, steps)
+    exchanges = load_config(config_path).exchanges
+    # Every link carried one message a round, every one of them in the log.
+    assert set(traffic.links.values()) == {steps * exchanges}
+    assert not any(unlogged(Keys("rounds"), traffic.stats, traffic.topics).values())
+
+
+@pytest.mark.slow
+def test_three_rounds_survive_a_killed_vehicle_and_a_cut_link(tmp_path):
+    vehicles, killed, steps = 8, 5, 400
+    network = design_network(vehicles, 2, evaluations=2000).network
+    cut = next(link for link in network.links if killed not in link)
+    links = [list(link) for link in network.links]
+    config_path = _config(tmp_path, "fail3", 3, platoon={"vehicles": vehicles}, network={"links": links})
+    scenario = tmp_path / "events.toml"
+    scenario.write_text(
+        f'[[event]]\nstep = 60\naction = "kill"\nvehicle = {killed}\n'
+        f'[[event]]\nstep = 120\naction = "link-down"\nlink = {list(cut)}\n'
+    )
+    out = tmp_path / "up"
+    run_platoon(
+        config_path,
+        out,
+        "--steps",
+        str(steps),
+        "--gains",
+        str(tmp_path / "gains"),
+        "--scenario",
+        str(scenario),
+    )
+    summary = json.loads((out / "summary.json").read_text())
+    outcomes = {role: o["returncode"] for role, o in summary["processes"].items()}
+    assert outcomes.pop(f"vehicle-{killed}") == -9 and set(outcomes.values()) == {0}
+    # Every survivor went over to the survivors, then to the survivors without the cut link.
+    wanted = f"node-{killed}+link-{cut[0]}-{cut[1]}"
+    events = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
+    survivors = [v for v in range(1, vehicles + 1) if v != killed]
+    for v in survivors:
+        mine = [e["scenario"] for e in events if e["vehicle"] == v]
+        assert mine == [f"node-{killed}", wanted], (v, mine)
+    assert {e["reason"] for e in events} == {"relayed news over the survivors"}
+    # Still tracking: each survivor near the three-round limit of what is left of the network.
+    config = load_config(config_path)
+    traffic = _recorded(out, "fail3")
+    result = traffic_result(config, traffic)
+    q, r = config.inputs.variance, config.noise_variance
+    left = surviving_network(network, {killed}, {cut})
+    limit = (
+        information_limit_mse(config.model, left, q, r, 3)[:, 0]
+        / per_vehicle_filter(config.model, q, r).P[0, 0]
+    )
+    slots = [v - 1 for v in survivors]
+    squared = (result.truth[0, 200:, None, :] - result.estimates[0, 200:]) ** 2  # (steps, vehicle, state)
+    positions = squared[:, slots][:, :, [3 * s for s in slots]].mean(axis=(0, 2))
+    centralized = ((result.truth[0, 200:] - result.kalman[0, 200:]) ** 2)[:, [3 * s for s in slots]].mean()
+    assert np.all(positions / centralized < 1.5 * limit.max()), (positions / centralized, limit)
+    assert not any(unlogged(Keys("fail3"), traffic.stats, traffic.topics).values())
+
+
+def test_a_relay_of_another_vehicles_news_that_is_bent_is_refused(tmp_path):
+    """With vehicle 3's credentials, a second process relays vehicle 1's news with its position
+    moved (its signature kept) and news of vehicle 1 made up: the receivers refuse both, and
+    the lockstep run's estimates stay those of the simulation."""
+    config_path = _config(tmp_path, "forge", 2)
+    out, steps, keys = tmp_path / "up", 150, Keys("forge")
+    forged = []
+    lock = threading.Lock()
+
+    def bend(sample) -> None:
+        message = decode(keys, str(sample.key_expr), sample.payload.to_bytes())
+        theirs = [item for item in getattr(message, "news", ()) if item.vehicle == 1]
+        if theirs:
+            moved = NewsItem(1, theirs[0].k, theirs[0].y + 3.0, theirs[0].signature)
+            made_up = NewsItem(1, message.k, 0.0, bytes(64))
+            with lock:
+                forged.append(RoundMessage(message.k, message.round, 3, (moved, made_up)))
+
+    arguments = ["--steps", str(steps), "--gains", str(tmp_path / "gains"), "--run", "forge"]
+    with platoon_up(config_path, out, *arguments) as up:
+        started = wait_for_file(out / "run.json", up, timeout=120)
+        rogue = credentials_path(started["secrets"], "vehicle-3")
+        with client_session(started["endpoint"], rogue) as session:
+            subscriber = session.declare_subscriber(keys.links_to(3), bend)
+            sent = 0
+            while up.poll() is None:
+                with lock:
+                    batch, forged[:] = list(forged), []
+                for message in batch:
+                    for dst in (2, 4):  # vehicle 3's out-neighbours
+                        session.put(keys.link(3, dst), encode(message))
+                sent += len(batch)
+                time.sleep(0.005)  # the next batch of what the subscriber bent
+            subscriber.undeclare()
+        _, stderr = up.communicate(timeout=60)
+    assert up.returncode == 0, stderr
+    assert sent > 50
+    traffic = _recorded(out, "forge")
+    for receiver in (2, 4):
+        assert traffic.stats[f"vehicle-{receiver}"].get("rejected:forged", 0) > 0
+    _assert_equals_the_simulation(config_path, traffic, steps)
