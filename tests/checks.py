@@ -61,7 +61,7 @@ def expected_counts(config, steps: int, keys: Keys) -> Counter:
     for v in config.network.vehicles:
         counts[keys.meas(v)] = counts[keys.est(v)] = steps
     for src, dst in config.links:
-        counts[keys.link(src, dst)] = steps
+        counts[keys.link(src, dst)] = steps * config.exchanges  # a message a round
     return counts
 
 
