@@ -20,7 +20,7 @@ from collections.abc import Callable
 from platoon.core.config import HOST_KEYS, SCHEMA, TOP_LEVEL
 from platoon.deploy.wire import JSON_SCHEMAS, KEY_EXPRESSIONS
 
-__all__ = ["TABLES", "config_table", "render", "wire_table"]
+__all__ = ["TABLES", "config_table", "fill_tables", "render", "wire_table"]
 
 
 def _cell(text: str) -> str:
@@ -87,12 +87,28 @@ TABLES: dict[str, Callable[[], str]] = {"config": config_table, "wire": wire_tab
 
 def render(text: str) -> str:
     """``text`` with every generated table rewritten from the current declarations."""
-    for name, table in TABLES.items():
-        pattern = re.compile(rf"(<!-- generated: {name} -->\n)(?:.*?\n)?(<!-- end: {name} -->)", re.S)
-        if not pattern.search(text):
-            raise ValueError(f"no <!-- generated: {name} --> ... <!-- end: {name} --> markers")
-        text = pattern.sub(lambda match, table=table: f"{match.group(1)}{table()}\n{match.group(2)}", text)
-    return text
+    return fill_tables(text, TABLES, every=True)
+
+
+_MARKED = re.compile(r"(<!-- generated: ([\w-]+) -->\n)(?:.*?\n)?(<!-- end: \2 -->)", re.S)
+
+
+def fill_tables(text: str, tables: dict[str, Callable[[], str]], every: bool) -> str:
+    """``text`` with the part between ``<!-- generated: NAME -->`` and ``<!-- end: NAME -->``
+    written anew by ``tables[NAME]()``, for every such pair it holds.
+
+    Raises
+    ------
+    ValueError
+        A pair names no table, or (``every``) a table has no pair in ``text``.
+    """
+    found = {match.group(2) for match in _MARKED.finditer(text)}
+    if unknown := found - tables.keys():
+        raise ValueError(f"no table is called {', '.join(sorted(unknown))}")
+    missing = sorted(tables.keys() - found) if every else []
+    if missing:
+        raise ValueError(f"no <!-- generated: {missing[0]} --> ... <!-- end: {missing[0]} --> markers")
+    return _MARKED.sub(lambda match: f"{match.group(1)}{tables[match.group(2)]()}\n{match.group(3)}", text)
 
 
 if __name__ == "__main__":
