@@ -16,13 +16,12 @@ import logging
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Set
 
+from platoon.core.graph import SWITCH_DELAY
+
 __all__ = ["SWITCH_DELAY", "LinkHealth", "consecutive_steps_up_to"]
 
 log = logging.getLogger("platoon")
 
-#: A link's change takes effect this many steps after its receiver announced it, so every
-#: vehicle has heard the announcement and all switch at the same sample.
-SWITCH_DELAY = 2
 
 Link = tuple[int, int]
 

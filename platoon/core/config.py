@@ -23,6 +23,7 @@ from typing import Any
 
 from platoon.core.errors import PlatoonError
 from platoon.core.graph import Network, NetworkError
+from platoon.core.misbehaviour import Lie, MisbehaviourError, SensorFault
 from platoon.core.model import VehicleModel
 
 #: Consensus weights a design may use: the network's average, one optimised W for all
@@ -50,6 +51,7 @@ __all__ = [
     "Key",
     "LinkDelay",
     "LinkLoss",
+    "MonitorSettings",
     "PlatoonSettings",
     "SecuritySettings",
     "SimulationSettings",
@@ -285,11 +287,26 @@ class LinkDelay:
 
 @dataclass(frozen=True)
 class FaultSettings:
-    """Emulated network faults and how they are detected."""
+    """Emulated network faults and how they are detected; sensor faults and lies.
+
+    ``sensor`` and ``lies`` are :mod:`platoon.core.misbehaviour`'s.
+    """
 
     silence_steps: int
     loss: tuple[LinkLoss, ...]
     delay: tuple[LinkDelay, ...] = ()
+    sensor: tuple[SensorFault, ...] = ()
+    lies: tuple[Lie, ...] = ()
+
+
+@dataclass(frozen=True)
+class MonitorSettings:
+    """How the vehicles test what they hear (:mod:`platoon.core.monitor`)."""
+
+    enabled: bool = True
+    false_alarm_rate: float = 1e-4
+    window: int = 10
+    confirm: int = 2
 
 
 @dataclass(frozen=True)
@@ -324,6 +341,7 @@ class Config:
     security: SecuritySettings
     deployment: DeploymentSettings
     faults: FaultSettings
+    monitor: MonitorSettings = MonitorSettings()
     hosts: tuple[HostSettings, ...] = ()  # empty: every process on one machine, one router
     rounds: int | str = 1  # [network] rounds: exchanges a sample, or "all"
 
@@ -357,9 +375,12 @@ class Config:
             "zenoh": {**asdict(self.zenoh), "router_peers": list(self.zenoh.router_peers)},
             "security": asdict(self.security),
             "deployment": asdict(self.deployment),
+            "monitor": asdict(self.monitor),
             "faults": {
                 "silence_steps": self.faults.silence_steps,
                 "loss": [{"link": [l.src, l.dst], "p": l.p, "p_bad": l.p_bad} for l in self.faults.loss],
+                "sensor": [fault.to_dict() for fault in self.faults.sensor],
+                "lie": [lie.to_dict() for lie in self.faults.lies],
                 "delay": [
                     {"link": [d.src, d.dst], "ms": d.ms, "jitter_ms": d.jitter_ms} for d in self.faults.delay
                 ],
@@ -370,7 +391,9 @@ class Config:
     def design_fingerprint(self) -> str:
         """Hash of everything a gain book depends on; a stale book is redesigned."""
         data = self.to_dict()
-        relevant = {key: data[key] for key in ("platoon", "sensing", "inputs", "network", "design")}
+        relevant = {
+            key: data[key] for key in ("platoon", "sensing", "inputs", "network", "design", "monitor")
+        }
         return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -655,6 +678,45 @@ SCHEMA: dict[str, dict[str, Key]] = {
             "must be a list of {link = [src, dst], ms = D} (and optionally jitter_ms), delays >= 0",
             doc="emulated one-way delay per link [ms], with Gaussian jitter (standard deviation `jitter_ms`)",
         ),
+        "sensor": Key(
+            list,
+            [],
+            doc=(
+                "sensor faults: {vehicle = V, kind = bias | drift | stuck | spikes | noise, from = STEP,"
+                " size = S} (and steps, probability): bias S m, drift S m/s, spikes of S m with"
+                " probability, noise variance times S"
+            ),
+        ),
+        "lie": Key(
+            list,
+            [],
+            doc=(
+                "lying vehicles: {vehicle = V, what = measurement | estimate, from = STEP, offset = M} (and"
+                " growth [m/s], of = VEHICLE, 0 for all): what it sends, its position moved"
+            ),
+        ),
+    },
+    "monitor": {
+        "enabled": Key(
+            bool, True, doc="every vehicle tests what its in-neighbours send it (alarms, isolation)"
+        ),
+        "false_alarm_rate": Key(
+            float,
+            1e-4,
+            lambda v: 0 < v < 1,
+            "must be in (0, 1)",
+            doc="share of honest vehicle-steps allowed an alarm: the tests' thresholds follow from it",
+        ),
+        "window": Key(
+            int, 10, lambda v: v >= 2, "must be >= 2", doc="samples of the onset and spread tests"
+        ),
+        "confirm": Key(
+            int,
+            2,
+            _positive,
+            "must be >= 1",
+            doc="distinct vehicles whose alarms about a suspect isolate it (within `window` samples)",
+        ),
     },
 }
 
@@ -856,7 +918,12 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
                 )
                 for entry in sections["faults"]["delay"]
             ),
+            sensor=_misbehaviour(
+                source, "sensor", SensorFault, sections["faults"]["sensor"], platoon.vehicles
+            ),
+            lies=_misbehaviour(source, "lie", Lie, sections["faults"]["lie"], platoon.vehicles),
         ),
+        monitor=MonitorSettings(**sections["monitor"]),
         hosts=_read_hosts(source, data.get("hosts", {}), platoon.vehicles),
         rounds=sections["network"]["rounds"],
     )
@@ -880,6 +947,20 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
             f" {config.exchanges - 1} x 'round_deadline' is {budget:g} s, not under T = {platoon.T:g} s"
         )
     return config
+
+
+def _misbehaviour(source: str, key: str, kind, entries: list, vehicles: int) -> tuple:
+    """The ``[faults] sensor`` or ``lie`` entries, each checked."""
+    found = []
+    for entry in entries:
+        try:
+            item = kind.from_dict(entry, f"[faults] {key}")
+        except (MisbehaviourError, TypeError, ValueError) as error:
+            raise ConfigError(f"{source}: {error}") from None
+        if not 1 <= item.vehicle <= vehicles or (isinstance(item, Lie) and not 0 <= item.of <= vehicles):
+            raise ConfigError(f"{source}: [faults] {key} names a vehicle out of range 1..{vehicles}")
+        found.append(item)
+    return tuple(found)
 
 
 def _design_settings(source: str, values: dict[str, Any]) -> DesignSettings:

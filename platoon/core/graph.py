@@ -24,6 +24,7 @@ if TYPE_CHECKING:
     import networkx as nx
 
 __all__ = [
+    "SWITCH_DELAY",
     "Network",
     "NetworkError",
     "Scenario",
@@ -35,6 +36,11 @@ __all__ = [
     "scenario_id",
     "surviving_network",
 ]
+
+
+#: A change of the network (a link announced down or back, a suspect isolated) takes effect this
+#: many steps after it was announced, so every vehicle has heard it and all switch at the same sample.
+SWITCH_DELAY = 2
 
 
 class NetworkError(PlatoonError, ValueError):

@@ -31,7 +31,14 @@ import numpy as np
 
 from platoon.core.model import VehicleModel, selection_rows
 
-__all__ = ["LocalObserver", "normalise_weights", "observer_step", "predict_then_correct", "step_matrices"]
+__all__ = [
+    "LocalObserver",
+    "normalise_weights",
+    "observer_step",
+    "predict_then_correct",
+    "prediction_matrix",
+    "step_matrices",
+]
 
 
 @dataclass(frozen=True)
@@ -100,6 +107,12 @@ class LocalObserver:
         return selection_rows([self.vehicles.index(j) for j in self.in_neighbors], len(self.vehicles))
 
     @cached_property
+    def position_predictor(self) -> np.ndarray:
+        """(m, m N) ``H P``: the in-neighbours' positions this vehicle predicts from the stacked
+        estimates, before the innovation (what the monitor tests their measurements against)."""
+        return self.H @ prediction_matrix(self, self.weights)
+
+    @cached_property
     def full_step_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """``(F, G)`` of a step in which every in-neighbour was heard (:func:`step_matrices`)."""
         return step_matrices(self, self.weights, self.H)
@@ -134,11 +147,15 @@ def step_matrices(local: LocalObserver, weights: np.ndarray, H: np.ndarray) -> t
     F : (N, m N) array
     G : (N, m) array
     """
-    m = H.shape[0]
-    # Row (l, s) of P's block j is w^l_ij times row (l, s) of A_g: A_g is block diagonal.
-    P = np.hstack([np.repeat(weights[j], 3)[:, None] * local.A_g for j in range(m)])
+    P = prediction_matrix(local, weights)
     G = local.K @ H.T
     return P - G @ (H @ P), G
+
+
+def prediction_matrix(local: LocalObserver, weights: np.ndarray) -> np.ndarray:
+    """(N, m N) consensus prediction ``xhat^i_{k|k-1} = P vec(xhat_in)`` for ``(m, n)`` ``weights``."""
+    # Row (l, s) of P's block j is w^l_ij times row (l, s) of A_g: A_g is block diagonal.
+    return np.hstack([np.repeat(weights[j], 3)[:, None] * local.A_g for j in range(len(weights))])
 
 
 def observer_step(

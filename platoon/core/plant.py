@@ -3,7 +3,8 @@
 The plant starts in the planned formation (spacing ``d = h v + D`` behind each
 predecessor, all at the same speed) perturbed by the configured spread, then
 evolves every vehicle by ``x_{k+1} = A x_k + B u_k`` with the configured inputs
-and measures ``y^i_k = p^i_k + r^i_k``, ``r ~ N(0, noise_variance)``.
+and measures ``y^i_k = p^i_k + r^i_k``, ``r ~ N(0, noise_variance)``, as the sensors report it
+(``[faults] sensor``: a failing sensor, :class:`platoon.core.misbehaviour.SensorFaults`).
 
 Inputs (``[inputs] model``): ``nca`` is the paper's white random input;
 ``cacc`` is a leader tracking a speed profile and followers holding the spacing
@@ -22,6 +23,7 @@ import math
 import numpy as np
 
 from platoon.core.config import Config, InputSettings
+from platoon.core.misbehaviour import SensorFaults
 
 __all__ = ["Plant", "cacc_inputs", "leader_speed", "planned_formation"]
 
@@ -94,6 +96,10 @@ class Plant:
         spread = np.tile(config.initial.std, n)
         self.k = 0
         self.x = planned_formation(config) + spread * self._rng.standard_normal(3 * n)
+        vehicles = tuple(range(1, n + 1))
+        self._sensors = SensorFaults(
+            config.faults.sensor, vehicles, config.platoon.T, config.noise_variance, seed
+        )
 
     def step(self) -> np.ndarray:
         """Advance to sample ``k + 1`` and return the (n,) measurements ``y_k``."""
@@ -104,4 +110,4 @@ class Plant:
         r = self._noise_std * self._rng.standard_normal(n)
         self.x = self._A_g @ self.x + self._B_g @ u  # x_k = A_g x_{k-1} + B_g u_{k-1}
         self.k += 1
-        return self._C_g @ self.x + r  # y_k = C_g x_k + r_k
+        return self._sensors.apply(self.k, self._C_g @ self.x + r)  # y_k = C_g x_k + r_k, as the sensors say

@@ -15,24 +15,30 @@ import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from platoon.core.config import Config
 from platoon.core.estimation import CentralizedKalman, ErrorModel, mse_by_state
-from platoon.core.graph import Network
+from platoon.core.graph import SWITCH_DELAY, Network, scenario_id
 from platoon.core.model import state_indices
+from platoon.core.monitor import Alarm, Isolation, VehicleMonitor, monitor_models
 from platoon.core.observer import LocalObserver, observer_step
 from platoon.core.plant import Plant, planned_formation
 from platoon.core.relay import News, RelayFilter
 
+if TYPE_CHECKING:
+    from platoon.core.gainbook import DesignedScenario
+
 __all__ = [
     "PAPER_RHO",
+    "MonitoredRun",
     "SimulationResult",
     "by_state_kind",
     "predicted_mse",
     "simulate",
+    "simulate_monitored",
     "simulate_rounds",
     "summarize",
 ]
@@ -265,3 +271,88 @@ def summarize(
             str(v): by_state_kind(predicted[slot]) for slot, v in enumerate(result.vehicles)
         }
     return entry
+
+
+@dataclass(frozen=True)
+class MonitoredRun:
+    """A run of :func:`simulate_monitored`: the trajectories, every alarm, who was isolated when."""
+
+    result: SimulationResult
+    alarms: list[Alarm]
+    isolated: dict[int, int]
+    scenario_at: list[str]  # the scenario each step ran on (index: step)
+
+
+def simulate_monitored(
+    config: Config, designs: Mapping[str, DesignedScenario], steps: int, seed: int
+) -> MonitoredRun:
+    """The platoon with its sensor faults and liars (``[faults]``), every vehicle testing its
+    in-neighbours and the confirmed suspects isolated (:mod:`platoon.core.monitor`).
+
+    ``designs`` holds the gain book's ``nominal`` design and its ``node-<j>`` ones: an isolated
+    vehicle is treated as failed, and the survivors switch to ``node-<j>`` (a second isolation,
+    which the book lacks, leaves them where they are). A liar runs the observer on what it hears
+    and tells its out-neighbours what ``[faults] lie`` says. The vehicles test on the nominal
+    network only, and not in its first steps (the design's transient,
+    :attr:`~platoon.core.monitor.MonitorModel.settle`), as the agents do. Every vehicle's
+    estimate covers the whole platoon, NaN where a vehicle is out of it.
+    """
+    fleet = config.network.vehicles
+    n, q, r = len(fleet), config.inputs.variance, config.noise_variance
+    settings, T = config.monitor, config.platoon.T
+    lies = {lie.vehicle: lie for lie in config.faults.lies}
+    design = designs["nominal"]
+    models = monitor_models(
+        ErrorModel(config.model, design.scenario.network, design.weights), design.gains, q, r, settings.window
+    )
+    monitors = {v: VehicleMonitor(model, settings.false_alarm_rate) for v, model in models.items()}
+    settle = max(model.settle for model in models.values())
+    plant = Plant(config, seed)
+    prior = planned_formation(config)
+    truth = np.empty((1, steps + 1, 3 * n))
+    estimates = np.full((1, steps + 1, n, 3 * n), np.nan)
+    central = np.empty((1, steps + 1, 3 * n))
+    kalman = CentralizedKalman.design(config.model, n, q, r)
+    truth[0, 0], estimates[0, 0], central[0, 0] = plant.x, prior, prior
+    isolation = Isolation(settings.confirm, settings.window, SWITCH_DELAY)
+    scenario = "nominal"
+    observers = {v: design.local_observer(config.model, v) for v in fleet}
+    xhat = {v: prior.copy() for v in fleet}
+    alarms: list[Alarm] = []
+    scenario_at = [scenario]
+    for k in range(1, steps + 1):
+        y = plant.step()
+        truth[0, k] = plant.x
+        central[0, k] = kalman.step(central[0, k - 1], y)
+        wanted = scenario_id(isolation.out_at(k), ())
+        if wanted != scenario and wanted in designs:  # from the nominal network: one switch
+            scenario, design = wanted, designs[wanted]
+            survivors = design.scenario.network.vehicles
+            observers = {v: design.local_observer(config.model, v) for v in survivors}
+            xhat = {v: xhat[v][state_indices(survivors)] for v in survivors}
+        vehicles = design.scenario.network.vehicles
+        slots = {v: fleet.index(v) for v in vehicles}
+        told = {}  # what each vehicle sends: a liar's lie, the others' truth
+        for v in vehicles:
+            lie = lies.get(v)
+            honest = (y[slots[v]], xhat[v])
+            told[v] = honest if lie is None else lie.told(k, T, *honest, vehicles)
+        step_alarms = []
+        for v in vehicles:
+            local = observers[v]
+            rows = np.array([xhat[v] if j == v else told[j][1] for j in local.in_neighbors])
+            ys = np.array([y[slots[v]] if j == v else told[j][0] for j in local.in_neighbors])
+            if settings.enabled and scenario == "nominal" and k > settle:
+                senders = [local.in_neighbors.index(j) for j in monitors[v].model.senders]
+                predicted = local.position_predictor @ rows.ravel()
+                step_alarms += monitors[v].test(k, predicted[senders], ys[senders], rows[senders], xhat[v])
+            xhat[v] = observer_step(local, rows, ys)
+        alarms += step_alarms
+        if settings.enabled:
+            isolation.hear(step_alarms)
+        states = state_indices(vehicles)
+        for v in vehicles:
+            estimates[0, k, fleet.index(v), states] = xhat[v]
+        scenario_at.append(scenario)
+    result = SimulationResult(fleet, truth, estimates, central)
+    return MonitoredRun(result, alarms, dict(isolation.isolated), scenario_at)
