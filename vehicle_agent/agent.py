@@ -469,10 +469,15 @@ class VehicleAgent:
         self._put_on_links(k, 1, message)
 
     def _next_round(self, k: int, round_: int) -> None:
-        """End round ``round_`` of step ``k`` with what came, and send the next."""
+        """End round ``round_`` of step ``k`` with what came, and send the next.
+
+        Round ``t``'s deadline is ``round_wait`` past round ``t - 1``'s, by the step's schedule,
+        not by when the round before ended: a round that ended early leaves the next the time
+        it saved, which its in-neighbours, whose rounds end each at its own time, may need.
+        """
         self._take_round(k, round_)
         self._running = (k, self._running[1], round_ + 1)
-        self._deadline = time.monotonic() + self.round_wait
+        self._deadline = self._deadlines[k] + round_ * self.round_wait
         self._put_on_links(k, round_ + 1, self.relaying.message(k, round_ + 1))
 
     def _take_round(self, k: int, round_: int) -> None:

@@ -632,8 +632,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
             _positive,
             "must be > 0",
             doc=(
-                "real time, rounds > 1: how long each round after the first waits for its messages [s];"
-                " `deadline` plus one of these a further round must stay under the sample `T`"
+                "real time, rounds > 1: what each round after the first adds to the step's deadline [s]:"
+                " round t waits until `deadline` + (t - 1) of these after the measurement, under `T`"
             ),
         ),
         "startup_timeout": Key(
