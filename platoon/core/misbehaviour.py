@@ -12,9 +12,11 @@ step ``start`` for ``steps`` steps (0: to the end), while the truth goes on as i
 =========  ==========================================================================
 
 A **lie** is what a vehicle says that is not what it knows, from step ``start`` on: its
-measurement (``what = "measurement"``), or its estimate of vehicle ``of`` (0: of all of them,
-``what = "estimate"``), moved by ``offset + growth (k - start) T`` metres in position. The liar
-runs the observer honestly on what it hears and sends the false content on its links.
+measurement (``what = "measurement"``) or its estimate of vehicle ``of`` (0: of all of them,
+``what = "estimate"``), moved by ``offset + growth (k - start) T`` metres in position: the liar
+runs the observer honestly on what it hears and sends the false content on its links. Or where it
+is (``what = "position"``): it takes its own measurement as moved, in its observer too, and
+tells what follows, a consistent lie.
 
 Both draw from generators of their own, seeded from the run's seed and the vehicle, so the truth
 and every honest measurement are those of the run without them. Pure functions of the step.
@@ -35,7 +37,7 @@ __all__ = ["LIES", "SENSOR_FAULTS", "Lie", "MisbehaviourError", "SensorFault", "
 #: Kinds of sensor fault.
 SENSOR_FAULTS = ("bias", "drift", "stuck", "spikes", "noise")
 #: What a liar can lie about.
-LIES = ("measurement", "estimate")
+LIES = ("measurement", "estimate", "position")
 
 
 class MisbehaviourError(PlatoonError, ValueError):
@@ -182,11 +184,16 @@ class Lie:
             return y, xhat
         if self.what == "measurement":
             return y + amount, xhat
+        if self.what == "position":  # its observer ran on it: what it tells follows from it
+            return y, xhat
         xhat = np.array(xhat, dtype=float)
-        for slot, vehicle in enumerate(vehicles):
-            if self.of in (0, vehicle):
-                xhat[3 * slot] += amount
+        for vehicle in vehicles if self.of == 0 else (self.of,):
+            xhat[3 * vehicles.index(vehicle)] += amount
         return y, xhat
+
+    def measured(self, k: int, T: float, y: float) -> float:
+        """What the liar's own observer takes for its measurement at step ``k`` (moved: a position lie)."""
+        return y + self.amount(k, T) if self.what == "position" else y
 
     @classmethod
     def from_dict(cls, entry: Mapping, where: str) -> Lie:
@@ -199,7 +206,7 @@ class Lie:
             or "what" not in entry
         ):
             raise MisbehaviourError(
-                f"{where}: a lie is {{vehicle = V, what = 'measurement' | 'estimate', from = STEP,"
+                f"{where}: a lie is {{vehicle = V, what = measurement | estimate | position, from = STEP,"
                 " offset = M} (and optionally growth [m/s], of = VEHICLE)"
             )
         return cls(

@@ -301,6 +301,10 @@ class VehicleMonitor:
 class Isolation:
     """The vehicles out of the platoon by the alarms every vehicle hears (see the module).
 
+    Alarms of step ``s`` are weighed once step ``s + delay`` has come (by then every vehicle
+    has heard them, in whatever order they came), in step order; a suspect confirmed at ``s``
+    is out from ``s + delay``. Alarms that come later than that are dropped.
+
     Parameters
     ----------
     confirm : int
@@ -308,48 +312,49 @@ class Isolation:
     window : int
         Steps within which they must agree.
     delay : int
-        Steps from the confirming alarm to the isolation in force (every vehicle hears it first).
+        Steps from the confirming alarm to the isolation in force.
     """
 
     def __init__(self, confirm: int, window: int, delay: int) -> None:
         self.confirm, self.window, self.delay = confirm, window, delay
-        self._alarms: list[Alarm] = []
         self.isolated: dict[int, int] = {}  # suspect -> the step its isolation is in force from
-        self._culprits: dict[int, tuple[int, int]] = {}  # target -> (its culprit, confirmed at)
+        self._pending: dict[int, list[Alarm]] = {}  # step -> its alarms, not yet weighed
+        self._accusers: dict[int, dict[int, int]] = {}  # suspect -> accuser -> its last alarm's step
+        self._targets: dict[int, set[int]] = {}  # suspect -> what its alarms were about
+        self._culprits: dict[int, int] = {}  # target -> the step its culprit was confirmed at
+        self._weighed = 0  # the last step whose alarms were weighed
 
     def hear(self, alarms: Iterable[Alarm]) -> None:
-        """Take alarms (anyone's, its own too, in any order); isolate the suspects they confirm.
-
-        The alarms of the window are replayed in step order, so the same alarms give the same
-        decision whatever order they came in.
-        """
-        self._alarms += [alarm for alarm in alarms if alarm.test in ISOLATING]
-        if not self._alarms:
-            return
-        newest = max(alarm.k for alarm in self._alarms)
-        self._alarms = [alarm for alarm in self._alarms if alarm.k > newest - self.window]
-        accusers: dict[int, dict[int, int]] = {}  # suspect -> accuser -> its first alarm's step
-        for alarm in sorted(self._alarms, key=lambda a: (a.k, a.vehicle, a.suspect, a.test)):
-            culprit = self._culprits.get(alarm.target)
-            if culprit is not None and culprit[1] < alarm.k:
-                continue  # what the culprit was confirmed of, passed on by a neighbour
-            if alarm.suspect in self.isolated or alarm.vehicle == alarm.suspect:
-                continue
-            firsts = accusers.setdefault(alarm.suspect, {})
-            firsts.setdefault(alarm.vehicle, alarm.k)
-            if len(firsts) >= self.confirm:
-                confirmed = sorted(firsts.values())[self.confirm - 1]
-                self.isolated[alarm.suspect] = confirmed + self.delay
-                targets = {a.target for a in self._alarms if a.suspect == alarm.suspect} | {alarm.suspect}
-                for target in targets:
-                    self._culprits.setdefault(target, (alarm.suspect, confirmed))
+        """Take alarms (anyone's, its own too, in any order)."""
+        for alarm in alarms:
+            if alarm.test in ISOLATING and alarm.k > self._weighed:
+                self._pending.setdefault(alarm.k, []).append(alarm)
 
     def out_at(self, k: int) -> frozenset[int]:
-        """The vehicles isolated at step ``k``."""
+        """The vehicles isolated at step ``k`` (weighing the alarms of the steps up to ``k - delay``)."""
+        for step in sorted(s for s in self._pending if s <= k - self.delay):
+            self._weigh(step, self._pending.pop(step))
+        self._weighed = max(self._weighed, k - self.delay)
         return frozenset(v for v, start in self.isolated.items() if start <= k)
+
+    def _weigh(self, step: int, alarms: list[Alarm]) -> None:
+        for alarm in sorted(alarms, key=lambda a: (a.vehicle, a.suspect, a.test, a.target)):
+            explained = self._culprits.get(alarm.target)
+            if explained is not None and explained < step:
+                continue  # what a culprit was confirmed of, passed on by a neighbour
+            if alarm.suspect in self.isolated or alarm.vehicle == alarm.suspect:
+                continue
+            accusers = self._accusers.setdefault(alarm.suspect, {})
+            accusers[alarm.vehicle] = step
+            self._targets.setdefault(alarm.suspect, set()).add(alarm.target)
+            if sum(last > step - self.window for last in accusers.values()) >= self.confirm:
+                self.isolated[alarm.suspect] = step + self.delay
+                for target in self._targets[alarm.suspect] | {alarm.suspect}:
+                    self._culprits.setdefault(target, step)
 
     def clear(self, vehicle: int) -> None:
         """Let ``vehicle`` back in (the operator's word), forgetting the alarms about it."""
         self.isolated.pop(vehicle, None)
-        self._alarms = [a for a in self._alarms if vehicle not in (a.suspect, a.target)]
-        self._culprits = {t: c for t, c in self._culprits.items() if c[0] != vehicle}
+        self._accusers.pop(vehicle, None)
+        self._targets.pop(vehicle, None)
+        self._culprits = {t: s for t, s in self._culprits.items() if t != vehicle}

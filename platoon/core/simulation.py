@@ -332,16 +332,16 @@ def simulate_monitored(
             xhat = {v: xhat[v][state_indices(survivors)] for v in survivors}
         vehicles = design.scenario.network.vehicles
         slots = {v: fleet.index(v) for v in vehicles}
+        own = {v: y[slots[v]] if v not in lies else lies[v].measured(k, T, y[slots[v]]) for v in vehicles}
         told = {}  # what each vehicle sends: a liar's lie, the others' truth
         for v in vehicles:
             lie = lies.get(v)
-            honest = (y[slots[v]], xhat[v])
-            told[v] = honest if lie is None else lie.told(k, T, *honest, vehicles)
+            told[v] = (own[v], xhat[v]) if lie is None else lie.told(k, T, own[v], xhat[v], vehicles)
         step_alarms = []
         for v in vehicles:
             local = observers[v]
             rows = np.array([xhat[v] if j == v else told[j][1] for j in local.in_neighbors])
-            ys = np.array([y[slots[v]] if j == v else told[j][0] for j in local.in_neighbors])
+            ys = np.array([own[v] if j == v else told[j][0] for j in local.in_neighbors])
             if settings.enabled and scenario == "nominal" and k > settle:
                 senders = [local.in_neighbors.index(j) for j in monitors[v].model.senders]
                 predicted = local.position_predictor @ rows.ravel()
