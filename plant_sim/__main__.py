@@ -19,9 +19,11 @@ import threading
 import time
 from collections import defaultdict
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 from platoon.core.config import Config, ConfigError
+from platoon.core.misbehaviour import MisbehaviourError, SensorFault
 from platoon.core.plant import Plant
 from platoon.deploy.layout import measured_vehicles, sensor_roles
 from platoon.deploy.process_args import (
@@ -98,6 +100,33 @@ class EstimateWatch:
                 self._heard_all.wait(min(remaining, 0.05))  # wake up to notice a vanished vehicle
 
 
+class SensorFaultInbox:
+    """The operator's sensor faults (``platoon fault sensor``), taken on Zenoh's thread."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._faults: list[Fault] = []
+
+    def take(self, message: object) -> None:
+        if isinstance(message, Fault) and message.action == "sensor":
+            with self._lock:
+                self._faults.append(message)
+
+    def due(self, k: int, vehicles: Sequence[int]) -> list[SensorFault]:
+        """The faults come so far, as sensor faults from step ``k`` (those that cannot be played dropped)."""
+        with self._lock:
+            faults, self._faults = self._faults, []
+        due = []
+        for fault in faults:
+            try:
+                if fault.src not in vehicles:
+                    raise MisbehaviourError(f"no vehicle {fault.src}")
+                due.append(SensorFault(fault.src, fault.kind, k, fault.size, fault.steps, fault.p))
+            except MisbehaviourError as error:  # a message that decoded but cannot be played
+                log.warning("a sensor fault refused: %s", error)
+        return due
+
+
 def _logger_back(watch: LivelinessWatch, k: int, timeout: float, stop: threading.Event) -> bool:
     """Whether the logger is there for step ``k``, after waiting up to ``timeout`` s for one that left.
 
@@ -138,6 +167,10 @@ def main(
                 event.action, *event.link, event.p, event.p_bad, event.step, event.ms, event.jitter_ms
             )
             faults[max(event.step - FAULT_LEAD_STEPS, 0)].append(fault)
+    # A scenario's sensor faults are the plant's own from their step on; an operator's come live.
+    scenario_sensors = tuple(event.sensor for event in events if event.sensor is not None)
+    config = replace(config, faults=replace(config.faults, sensor=config.faults.sensor + scenario_sensors))
+    live_sensors = SensorFaultInbox()
     keys = Keys(run)
     vehicles = config.network.vehicles
     measured = set(measured_vehicles(config))
@@ -155,6 +188,7 @@ def main(
         estimates = EstimateWatch(node, watch)
         if pace == "lockstep":  # in real time the clock paces the steps: 32 estimates a step unread
             node.subscribe(keys.all_estimates, estimates)
+        node.subscribe(keys.fault, lambda key, payload: live_sensors.take(node.decode(key, payload)))
         freeze_startup_heap()
         node.announce([*(keys.meas(v) for v in vehicles if v in measured), keys.truth, keys.stop, keys.fault])
         # Every process alive, and every vehicle has seen every other (its readiness token): else a
@@ -195,6 +229,15 @@ def main(
             node.put(keys.truth, Truth(k, t, vehicles, plant.x))  # last: no vehicle waits for it
             published = k
             if k < steps:
+                for fault in live_sensors.due(plant.k + 1, vehicles):
+                    log.warning(
+                        "step %d: vehicle %d's sensor: %s %g",
+                        fault.start,
+                        fault.vehicle,
+                        fault.kind,
+                        fault.size,
+                    )
+                    plant.fail_sensor(fault)
                 # The next sample is ready before the last estimate of this one arrives (the
                 # truth does not depend on the estimates), so nothing delays the next step.
                 y = plant.step()

@@ -457,9 +457,7 @@ def _cmd_fault(args: argparse.Namespace) -> int:
         run_name, endpoint = args.run, args.connect
     else:
         raise ConfigError("say which run: --run-dir DIR, or --run NAME --connect ENDPOINT")
-    if len(args.target) != 2 or not all(part.isdigit() and int(part) > 0 for part in args.target):
-        raise ConfigError(f"{args.action} takes a link: SRC DST, two vehicle ids")
-    src, dst = (int(part) for part in args.target)
+    fault, needed = _fault_of(args)
     if not (0 <= args.p <= 1 and 0 <= args.p_bad <= 1):
         raise ConfigError("--p and --p-bad must lie in [0, 1]")
     if not (0 <= args.ms <= MAX_DELAY_MS and 0 <= args.jitter_ms <= MAX_DELAY_MS):
@@ -469,12 +467,11 @@ def _cmd_fault(args: argparse.Namespace) -> int:
     keys = Keys(run_name)
     files = SessionFiles(credentials=args.credentials)
     config = zenoh_config("client", 500, connect=[endpoint], connect_timeout_ms=3000, files=files)
-    fault = Fault(args.action, src, dst, args.p, args.p_bad, ms=args.ms, jitter_ms=args.jitter_ms)
     with open_session(config, [endpoint]) as session:
-        # Nobody keeps a fault for later: put before its sender has subscribed (a run that has
+        # Nobody keeps a fault for later: put before its receiver has subscribed (a run that has
         # just started, a vehicle restarting) it reaches nobody. A role's token follows its
-        # subscriptions, so the fault waits for its sender's, and for the logger's to record it.
-        needed, watch = {f"vehicle-{src}", "logger"}, LivelinessWatch(session, keys)
+        # subscriptions, so the fault waits for its receiver's, and for the logger's to record it.
+        watch = LivelinessWatch(session, keys)
         running = watch.wait_for(needed, args.timeout)
         missing = sorted(needed - watch.roles())
         watch.undeclare()
@@ -486,8 +483,34 @@ def _cmd_fault(args: argparse.Namespace) -> int:
         publisher = session.declare_publisher(keys.fault)
         publisher.put(encode(fault))
         publisher.undeclare()
-    print(f"{args.action} {src} -> {dst} sent to run {run_name!r}")
+    what = {"sensor": f"vehicle {fault.src}'s sensor: {fault.kind}", "clear": f"vehicle {fault.src}"}
+    print(f"{args.action} {what.get(args.action, f'{fault.src} -> {fault.dst}')} sent to run {run_name!r}")
     return 0
+
+
+def _fault_of(args: argparse.Namespace) -> tuple[Fault, set[str]]:
+    """The fault ``platoon fault`` is told to send, and the roles that must run to hear it."""
+    from platoon.core.misbehaviour import MisbehaviourError, SensorFault
+
+    ids = [int(part) for part in args.target if part.isdigit() and int(part) > 0]
+    if args.action == "clear":
+        if len(args.target) != 1 or len(ids) != 1:
+            raise ConfigError("clear takes a vehicle: ID")
+        return Fault("clear", ids[0], ids[0]), {"logger"}
+    if args.action == "sensor":
+        if len(args.target) != 2 or len(ids) != 1 or not args.target[0].isdigit():
+            raise ConfigError("sensor takes a vehicle and a kind of fault: ID bias|drift|stuck|spikes|noise")
+        try:  # checked as a config's [faults] sensor entry is
+            sensor = SensorFault(ids[0], args.target[1], 1, args.size, args.steps, args.p)
+        except MisbehaviourError as error:
+            raise ConfigError(str(error)) from None
+        fault = Fault("sensor", ids[0], ids[0], p=sensor.probability, kind=sensor.kind, size=sensor.size)
+        return replace(fault, steps=sensor.steps), {"plant", "logger"}
+    if len(args.target) != 2 or len(ids) != 2:
+        raise ConfigError(f"{args.action} takes a link: SRC DST, two vehicle ids")
+    src, dst = ids
+    fault = Fault(args.action, src, dst, args.p, args.p_bad, ms=args.ms, jitter_ms=args.jitter_ms)
+    return fault, {f"vehicle-{src}", "logger"}
 
 
 def _launcher_network(pid: int) -> str:
@@ -870,9 +893,21 @@ def _parser() -> argparse.ArgumentParser:
         help="cut or restore a link of a running platoon, set its loss or delay, or cut a host off",
     )
     fault.add_argument("action", choices=FAULT_ACTIONS + HOST_ACTIONS)
-    fault.add_argument("target", nargs="+", help="a link (SRC DST), or a host's name (host-down, host-up)")
     fault.add_argument(
-        "--p", type=float, default=0.0, help="loss: Bernoulli drop (or good -> bad) probability"
+        "target",
+        nargs="+",
+        help="a link (SRC DST); a host's name (host-down, host-up); a vehicle and a kind of fault (sensor "
+        "ID bias|drift|stuck|spikes|noise); a vehicle (clear ID, an isolated one back in)",
+    )
+    fault.add_argument(
+        "--size", type=float, default=0.0, help="sensor: bias [m], drift [m/s], spikes [m], noise (a factor)"
+    )
+    fault.add_argument("--steps", type=int, default=0, help="sensor: how many steps (0: to the end)")
+    fault.add_argument(
+        "--p",
+        type=float,
+        default=0.0,
+        help="loss: Bernoulli drop (or good -> bad); sensor: spikes' probability",
     )
     fault.add_argument(
         "--p-bad", type=float, default=0.0, help="loss: Gilbert-Elliott bad -> good probability"

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +24,9 @@ import numpy as np
 from platoon import versions
 from platoon.core.config import Config, dump_toml
 from platoon.core.estimation import CentralizedKalman, mse_by_state
+from platoon.core.graph import SWITCH_DELAY
 from platoon.core.model import state_indices
+from platoon.core.monitor import Isolation
 from platoon.core.plant import planned_formation
 from platoon.core.plots import MsePanel, legend_below, plot_mse, scenario_label, vehicle_colour
 from platoon.core.simulation import PAPER_RHO, SimulationResult, by_state_kind, summarize
@@ -171,7 +173,8 @@ def run_summary(
     the messages that came after their step went ahead without them (late) and
     the messages on it the receiver rejected (malformed, stale, duplicate...);
     ``deployment.events`` every topology switch; ``deployment.partitions`` each
-    time the logger's side lost a host (:func:`host_outages`);
+    time the logger's side lost a host (:func:`host_outages`); ``deployment.alarms`` every
+    alarm a vehicle raised and ``deployment.isolated`` the vehicles they isolated, from which step;
     ``deployment.counters_missing``
     the processes of the config (plant, vehicles) whose counters the log lacks: a
     killed process's, or those the logger stopped waiting for.
@@ -219,8 +222,19 @@ def run_summary(
             for e in traffic.events
         ],
         "partitions": host_outages(traffic),
+        "alarms": [asdict(alarm) for alarm in traffic.alarms],
+        "isolated": isolations(config, traffic),
     }
     return entry
+
+
+def isolations(config: Config, traffic: RunTraffic) -> dict[str, int]:
+    """Vehicle -> the step it was isolated from, as every vehicle weighed the run's alarms."""
+    settings = config.monitor
+    isolation = Isolation(settings.confirm, settings.window, SWITCH_DELAY)
+    isolation.hear(traffic.alarms)
+    isolation.out_at(max((alarm.k for alarm in traffic.alarms), default=0) + SWITCH_DELAY)
+    return {str(vehicle): step for vehicle, step in sorted(isolation.isolated.items())}
 
 
 def host_outages(traffic: RunTraffic) -> list[dict[str, Any]]:
@@ -493,6 +507,20 @@ def write_report(
             f"| {link} | {counts['delivered']} | {counts['dropped']} | {counts['missed_by_receiver']} "
             f"| {counts['late_at_receiver']} | {counts['rejected_by_receiver']} |"
         )
+    alarms, isolated = entry["deployment"]["alarms"], entry["deployment"]["isolated"]
+    lines += ["", "## Alarms", ""]
+    if not alarms:
+        lines.append("No vehicle raised an alarm about what its neighbours sent.")
+    else:
+        out = ", ".join(f"vehicle {v} from step {k}" for v, k in isolated.items()) or "nobody"
+        lines += [f"Isolated: {out}.", "", "| step | by | about | test | of | statistic | threshold |"]
+        lines.append("|--:|--:|--:|---|--:|--:|--:|")
+        for alarm in alarms[:50]:
+            cells = [alarm[name] for name in ("k", "vehicle", "suspect", "test", "target")]
+            cells += [f"{alarm['statistic']:.3g}", f"{alarm['threshold']:.3g}"]
+            lines.append("| " + " | ".join(map(str, cells)) + " |")
+        if len(alarms) > 50:
+            lines.append(f"\n({len(alarms) - 50} more in summary.json)")
     lines += ["", "| process | sent | received | rejected |", "|---|---:|---:|---:|"]
     for role, counts in sorted(entry["deployment"]["stats"].items()):
         sent, received, rejected = (counts.get(name, 0) for name in ("sent", "received", "rejected"))

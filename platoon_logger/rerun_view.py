@@ -11,6 +11,7 @@ Entities (timelines ``step`` and ``sim_time``):
 - ``mse/switch/<i>``: a marker on that curve at each of vehicle i's topology switches;
 - ``network``: the communication graph over time: dead vehicles red, working links only;
 - ``events/vehicle/<i>``: vehicle i's topology switches, as text at their step;
+- ``events/alarms/<i>``: vehicle i's alarms about what its neighbours sent;
 - ``events/logger``: each gap in the log (a logger died, another took over), at its last step.
 
 A default blueprint lays out one panel per vehicle, then MSE, network and events.
@@ -285,6 +286,17 @@ def _log_run(recording: rr.RecordingStream, config: Config, traffic: RunTraffic)
             f"events/vehicle/{event.vehicle}",
             rr.TextLog(
                 f"vehicle {event.vehicle} -> {event.scenario} ({event.reason})", level=rr.TextLogLevel.WARN
+            ),
+        )
+    for alarm in traffic.alarms:
+        recording.set_time("step", sequence=alarm.k)
+        recording.set_time("sim_time", duration=alarm.k * T)
+        recording.log(
+            f"events/alarms/{alarm.vehicle}",
+            rr.TextLog(
+                f"vehicle {alarm.vehicle}: vehicle {alarm.suspect}'s {alarm.test} is off about"
+                f" {alarm.target} ({alarm.statistic:.3g} > {alarm.threshold:.3g})",
+                level=rr.TextLogLevel.ERROR,
             ),
         )
     for gap in traffic.logger_gaps:

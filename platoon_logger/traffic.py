@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from platoon.deploy.wire import (
+    Alarm,
     Estimate,
     Keys,
     LinkGap,
@@ -67,6 +68,8 @@ class RunTraffic:
         Gap markers (messages the emulated network dropped) per link key.
     events : list of Topology
         Every topology switch, in the order logged.
+    alarms : list of Alarm
+        Every alarm a vehicle raised about a neighbour's message (:mod:`platoon.core.monitor`).
     logger_gaps : list of dict
         Each time no logger recorded: ``cause`` (``restart``: one died, another
         took over, between two segments of the log; ``session``: the router
@@ -98,6 +101,7 @@ class RunTraffic:
     links: Counter = field(default_factory=Counter)
     gaps: Counter = field(default_factory=Counter)
     events: list[Topology] = field(default_factory=list)
+    alarms: list[Alarm] = field(default_factory=list)
     truth_routed: dict[int, int] = field(default_factory=dict)
     estimates_routed: dict[int, int] = field(default_factory=dict)
     last_step: int | None = None
@@ -211,6 +215,8 @@ class RunTraffic:
                 self.last_step = k  # the plant stops at the last step it published
             case Topology():
                 self.events.append(message)
+            case Alarm():
+                self.alarms.append(message)
         return message
 
     def _in_platoon(self, message: Message) -> bool:

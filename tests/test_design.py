@@ -195,7 +195,7 @@ def test_corrupt_gain_files_are_refused(tmp_path):
     with pytest.raises(GainBookError, match="no gain file for vehicle 3"):
         load_vehicle_gains(tmp_path, 3, MODEL)
     gain_file(tmp_path, 4).write_bytes(msgpack.packb({"format": "platoon-gains/2", "vehicle": 4}))
-    with pytest.raises(GainBookError, match="not a platoon-gains/3 file"):
+    with pytest.raises(GainBookError, match="not a platoon-gains/4 file"):
         load_vehicle_gains(tmp_path, 4, MODEL)
 
 

@@ -15,6 +15,7 @@ from platoon.deploy.wire import (
     JSON_SCHEMAS,
     KEY_EXPRESSIONS,
     MAX_PAYLOAD,
+    Alarm,
     Estimate,
     Fault,
     Keys,
@@ -52,6 +53,8 @@ EXAMPLES = [
     (KEYS.stats("vehicle-1"), Stats("vehicle-1", {"sent": 3, "rejected:stale": 1})),
     (KEYS.fault, Fault("loss", 1, 2, 0.2, 0.3, k=7)),
     (KEYS.link(2, 1), LinkGap(5, 2)),
+    (KEYS.alarm(2), Alarm(12, 2, 3, "onset", 3, 5.2, 4.4)),
+    (KEYS.fault, Fault("sensor", 3, 3, p=0.05, k=40, kind="spikes", size=5.0, steps=20)),
     (KEYS.link(2, 1), LinkGap(5, 2, round=3)),
     (KEYS.link(2, 1), RoundMessage(5, 2, 2, (NewsItem(2, 5, 1.5, bytes(range(64))), NewsItem(4, 3, -7.0)))),
     (KEYS.topology(2), Topology(9, 2, "node-3", (1, 2, 4), (3,), ((1, 2),), SwitchReason.BOOK)),
@@ -208,6 +211,7 @@ def test_a_vehicles_keys_are_its_own():
         ("est", {"i": "3"}),
         ("topology", {"i": "3"}),
         ("announce", {"i": "3"}),
+        ("alarm", {"i": "3"}),
     ]
     links = zenoh.KeyExpr(KEYS.links_from(3))
     assert links.intersects(KEYS.link(3, 12)) and not links.intersects(KEYS.link(13, 3))

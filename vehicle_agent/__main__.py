@@ -15,7 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from platoon.core.config import Config
-from platoon.core.gainfile import load_vehicle_gains
+from platoon.core.gainfile import load_monitor_model, load_vehicle_gains
 from platoon.core.plant import planned_formation
 from platoon.deploy.news import news_keys
 from platoon.deploy.process_args import (
@@ -46,6 +46,7 @@ def main(
 ) -> int:
     """Run vehicle ``vehicle`` until the plant stops; returns the exit status."""
     book = load_vehicle_gains(gains, vehicle, config.model)
+    monitor = load_monitor_model(gains, vehicle) if config.monitor.enabled and config.exchanges == 1 else None
     prior = planned_formation(config)
     lockstep = pace == "lockstep"
     wait = config.deployment.step_timeout if lockstep else config.deployment.deadline
@@ -66,12 +67,13 @@ def main(
         # The tokens already declared arrive as the watch's history: wait for them before the first step.
         if watch.wait_for({"plant"}, config.deployment.startup_timeout, stop):
             log.debug("the plant is alive")
-        agent = VehicleAgent(node, config, book, prior, watch, wait, lockstep, round_wait, news)
+        agent = VehicleAgent(node, config, book, prior, watch, wait, lockstep, round_wait, news, monitor)
         for key in (
             keys.meas(vehicle),
             keys.links_to(vehicle),
             keys.stop,
             keys.all_announcements,
+            keys.all_alarms,
             keys.fault,
         ):
             node.subscribe(key, agent.on_message)

@@ -49,11 +49,13 @@ from collections import defaultdict
 import numpy as np
 
 from platoon.core.config import Config
-from platoon.core.graph import scenario_id, surviving_network
+from platoon.core.graph import SWITCH_DELAY, scenario_id, surviving_network
+from platoon.core.monitor import Isolation, MonitorModel, VehicleMonitor
 from platoon.core.observer import LocalObserver, observer_step
 from platoon.deploy.news import NewsKeys
 from platoon.deploy.transport import SIGNAL_POLL, LivelinessWatch, Node
 from platoon.deploy.wire import (
+    Alarm,
     Estimate,
     Fault,
     LinkGap,
@@ -106,6 +108,8 @@ class VehicleAgent:
     news : NewsKeys, optional
         With rounds: the keys its news is signed and the others' checked with
         (None: an open bus, nothing signed).
+    monitor : MonitorModel, optional
+        What its tests of its in-neighbours expect on the nominal network (None: no tests).
     """
 
     def __init__(
@@ -119,12 +123,19 @@ class VehicleAgent:
         gaps: bool,
         round_wait: float | None = None,
         news: NewsKeys | None = None,
+        monitor: MonitorModel | None = None,
     ) -> None:
         self.node, self.config, self.watch, self.wait, self.gaps = node, config, watch, wait, gaps
         self.round_wait = wait if round_wait is None else round_wait
         self.rounds = config.exchanges
         self.vehicle = book["nominal"].vehicle
         self.relaying = Relaying(config, self.vehicle, news, prior) if self.rounds > 1 else None
+        settings = config.monitor
+        self.monitor = None if monitor is None or not settings.enabled else VehicleMonitor(monitor)
+        # Every vehicle hears every alarm and decides alike who is out (its own word about itself aside).
+        self.isolation = Isolation(settings.confirm, settings.window, SWITCH_DELAY, settings.readmit_after)
+        self._tested_from = 0 if monitor is None else monitor.settle  # no test before: off the design
+        self._lie = next((lie for lie in config.faults.lies if lie.vehicle == self.vehicle), None)
         self.local = book["nominal"]
         # The first step's products, now: made in the platoon's first step, by every vehicle at
         # once, they (and numpy's first products in the process) made that step twice as long.
@@ -199,6 +210,14 @@ class VehicleAgent:
                     self._take_link(key, message)
             case Topology(vehicle=receiver, down=down, reason=SwitchReason.ANNOUNCE, k=start):
                 self.links.announced(receiver, start, down)  # a receiver speaks for its own in-links
+            case Alarm(vehicle=accuser, k=k) if accuser != self.vehicle:
+                if self._in_window(key, k, done=self.k - STEP_WINDOW):
+                    self.isolation.hear([message])
+            case Fault(action="clear", src=vehicle):
+                log.warning("vehicle %d: vehicle %d cleared by the operator", self.vehicle, vehicle)
+                self.isolation.clear(vehicle)
+            case Fault(action="sensor"):
+                pass  # the plant's to play
             case Fault():
                 self._faults.append(message)  # applied when its step comes (see _send)
             case _:
@@ -280,8 +299,10 @@ class VehicleAgent:
         if self.relaying is not None:
             self.relaying.rejoin(k)
 
-    def _in_window(self, key: str, k: int) -> bool:
-        if k <= self.k:
+    def _in_window(self, key: str, k: int, done: int | None = None) -> bool:
+        """Whether step ``k`` is after ``done`` (default: the last step run) and not too far ahead."""
+        done = self.k if done is None else done
+        if k <= done:
             self.node.reject(key, "stale", f"step {k} is done (now at {self.k})")
             return False
         if k > self.k + STEP_WINDOW:
@@ -301,7 +322,7 @@ class VehicleAgent:
 
     def _settle_topology(self, k: int) -> None:
         """Switch to the network of the live vehicles and working links, if it changed."""
-        dead = self._fleet - self._alive()
+        dead = (self._fleet - self._alive()) | (self.isolation.out_at(k) - {self.vehicle})
         down = frozenset(link for link in self.links.down_at(k) if not set(link) & dead)
         wanted = scenario_id(dead, down)
         if wanted == self.scenario and (wanted in self.gains.book or self.relaying is not None):
@@ -431,7 +452,12 @@ class VehicleAgent:
                 if self.stopped or not self._measurements:
                     return
                 k = min(self._measurements)
-                self._running = (k, self._measurements.pop(k), 1)
+                y = self._measurements.pop(k)
+                self._running = (
+                    k,
+                    y if self._lie is None else self._lie.measured(k, self.config.platoon.T, y),
+                    1,
+                )
                 self._settle_topology(k)
                 self._send(k, self._running[1])
                 begun = time.monotonic()
@@ -458,8 +484,11 @@ class VehicleAgent:
         for fault in due:
             self._dropper.apply(fault)
         if self.relaying is None:
+            told, xhat = y, self.xhat
+            if self._lie is not None:  # what a lying vehicle says (the tests' and the benchmark's liar)
+                told, xhat = self._lie.told(k, self.config.platoon.T, y, self.xhat, self.local.vehicles)
             message = LinkMessage(
-                k, self.vehicle, y, self.xhat, self.local.vehicles, tuple(sorted(self._placed))
+                k, self.vehicle, told, xhat, self.local.vehicles, tuple(sorted(self._placed))
             )
         else:
             if self._fresh and k > 1 and not self.relaying.rejoined:
@@ -593,6 +622,7 @@ class VehicleAgent:
                 ys.append(0.0)
                 missed.append(j)
                 guesses.append(frozenset())
+        self._test(k, rows, ys, off_design=bool(missed) or any(guesses) or self._fresh)
         arrived = None
         if missed:
             self.node.counts["missed"] += len(missed)
@@ -612,6 +642,34 @@ class VehicleAgent:
             }
         self.xhat = observer_step(self.local, np.array(rows), np.array(ys), arrived, trusted)
         self._publish(k, tuple(sorted(self._placed)))
+
+    def _test(self, k: int, rows: list[np.ndarray], ys: list[float], off_design: bool) -> None:
+        """Test step ``k``'s in-neighbours' messages, and publish the alarms (every vehicle weighs them).
+
+        Only on the nominal network and on steps as designed: a step with a neighbour missing, a
+        guess in the estimate or a switch starts the design's transient again, in which no test runs.
+        """
+        if self.monitor is None:
+            return
+        if off_design or self.scenario != "nominal":
+            self._tested_from = k + self.monitor.model.settle
+            self.monitor.forget()
+            return
+        if k < self._tested_from:
+            return
+        senders = [self.local.in_neighbors.index(j) for j in self.monitor.model.senders]
+        stacked = np.array(rows)
+        predicted = self.local.position_predictor @ stacked.ravel()
+        alarms = self.monitor.test(k, predicted[senders], np.array(ys)[senders], stacked[senders], self.xhat)
+        for alarm in alarms:
+            self.node.counts[f"alarms:{alarm.suspect}"] += 1
+            self.node.put(self.node.keys.alarm(self.vehicle), alarm)
+            log.warning(
+                "vehicle %d step %d: vehicle %d's %s is off (%s %.3g > %.3g, about %d)",
+                self.vehicle, k, alarm.suspect, alarm.test, alarm.test, alarm.statistic, alarm.threshold,
+                alarm.target,
+            )  # fmt: skip
+        self.isolation.hear(alarms)
 
     def _project(self, message: LinkMessage) -> np.ndarray:
         """A neighbour's estimate carried over to this vehicle's current set of vehicles."""

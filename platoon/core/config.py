@@ -307,6 +307,7 @@ class MonitorSettings:
     false_alarm_rate: float = 1e-4
     window: int = 10
     confirm: int = 2
+    readmit_after: int = 100
 
 
 @dataclass(frozen=True)
@@ -707,15 +708,23 @@ SCHEMA: dict[str, dict[str, Key]] = {
             "must be in (0, 1)",
             doc="share of honest vehicle-steps allowed an alarm: the tests' thresholds follow from it",
         ),
-        "window": Key(
-            int, 10, lambda v: v >= 2, "must be >= 2", doc="samples of the onset and spread tests"
-        ),
+        "window": Key(int, 10, lambda v: v >= 2, "must be >= 2", doc="samples of the onset and spread tests"),
         "confirm": Key(
             int,
             2,
             _positive,
             "must be >= 1",
             doc="distinct vehicles whose alarms about a suspect isolate it (within `window` samples)",
+        ),
+        "readmit_after": Key(
+            int,
+            100,
+            _non_negative,
+            "must be >= 0",
+            doc=(
+                "samples an isolated vehicle stays out, then it is let back in and tested again (0: until"
+                " `platoon fault clear`)"
+            ),
         ),
     },
 }

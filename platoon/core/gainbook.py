@@ -13,10 +13,11 @@
   seconds, connectivity, the config fingerprint and the vehicle files' format;
 - ``vehicle-<i>.msgpack``: ONLY vehicle ``i``'s part, what its agent loads::
 
-      {"format": "platoon-gains/3", "vehicle": i, "fingerprint": "...",
+      {"format": "platoon-gains/4", "vehicle": i, "fingerprint": "...",
        "scenarios": {ID: {"vehicles": [...state order...],
                           "in_neighbors": [...self included, summation order...],
-                          "weights": [[...]], "K": b"..."}}}
+                          "weights": [[...]], "K": b"...",
+                          "monitor": {...}}}}    # nominal only: what its tests expect
 
   ``weights`` has a row per in-neighbour and a column per vehicle of the
   estimate; ``K`` is the ``3n' x 3n'`` block ``K_i`` of the scenario's ``n'``
@@ -68,6 +69,7 @@ from platoon.core.gainfile import (
     gain_file,
     is_current,
     load_vehicle_gains,
+    monitor_entry,
     read_design,
     scenario_network,
 )
@@ -81,6 +83,8 @@ from platoon.core.graph import (
 )
 from platoon.core.h2 import design_h2, warm_start
 from platoon.core.model import VehicleModel
+from platoon.core.monitor import MonitorModel
+from platoon.core.monitor_design import monitor_models
 from platoon.core.observer import LocalObserver
 from platoon.core.threads import single_threaded_children
 
@@ -248,6 +252,18 @@ def _design_scenario(
     return DesignedScenario(scenario, gains, weights, record)
 
 
+def _nominal_monitors(config: Config, nominal: DesignedScenario | None) -> dict[int, MonitorModel]:
+    """What each vehicle's monitor expects on the nominal network (none for a design CCL made:
+    its gains mix vehicles; nor for a book without the nominal network)."""
+    if nominal is None or not config.monitor.enabled:
+        return {}
+    error_model = ErrorModel(config.model, nominal.scenario.network, nominal.weights)
+    if error_model.target_gains(nominal.gains) is None:
+        return {}
+    q, r, settings = config.inputs.variance, config.noise_variance, config.monitor
+    return monitor_models(error_model, nominal.gains, q, r, settings.window, settings.false_alarm_rate)
+
+
 def renamed_design(done: DesignedScenario, scenario: Scenario, renaming: dict[int, int]) -> DesignedScenario:
     r"""``done``'s design carried over to ``scenario``, whose network is ``done``'s renamed.
 
@@ -357,6 +373,7 @@ def write_gain_book(
     ordered = [designed[scenario.id] for scenario in scenarios]
     directory.mkdir(parents=True, exist_ok=True)
     fingerprint = config.design_fingerprint()
+    monitors = _nominal_monitors(config, designed.get("nominal"))
     for vehicle in config.network.vehicles:
         entries = {}
         for done in ordered:
@@ -368,6 +385,8 @@ def write_gain_book(
                     "weights": done.local_weights(vehicle).tolist(),
                     "K": done.gains[network.slot(vehicle)].astype("<f8").tobytes(),
                 }
+        if vehicle in monitors:
+            entries["nominal"]["monitor"] = monitor_entry(monitors[vehicle])
         payload = {
             "format": GAINS_FORMAT,
             "vehicle": vehicle,

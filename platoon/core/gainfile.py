@@ -19,6 +19,7 @@ from platoon.core.config import Config
 from platoon.core.errors import PlatoonError
 from platoon.core.graph import Network
 from platoon.core.model import VehicleModel
+from platoon.core.monitor import MonitorModel
 from platoon.core.observer import LocalObserver
 
 __all__ = [
@@ -30,12 +31,14 @@ __all__ = [
     "designed_for",
     "gain_file",
     "is_current",
+    "load_monitor_model",
     "load_vehicle_gains",
+    "monitor_entry",
     "read_design",
     "scenario_network",
 ]
 
-GAINS_FORMAT = "platoon-gains/3"
+GAINS_FORMAT = "platoon-gains/4"  # 4: the nominal scenario's monitor
 DESIGN_FORMAT = "platoon-design/2"
 DESIGN_FILE = "design.json"
 
@@ -120,6 +123,54 @@ def _local_observer(
         raise GainBookError(f"{source}: scenario {scenario_id!r} is malformed ({error})") from None
 
 
+#: The arrays of a :class:`MonitorModel` in a gain file (each as its float64 bytes and its shape).
+_MONITOR_ARRAYS = (
+    "innovation_var",
+    "signature",
+    "onset_scale",
+    "difference_var",
+    "spread_threshold",
+    "chi2_threshold",
+)
+
+
+def monitor_entry(model: MonitorModel) -> dict[str, Any]:
+    """The gain file's form of one vehicle's :class:`MonitorModel`."""
+    entry: dict[str, Any] = {
+        "senders": list(model.senders),
+        "settle": model.settle,
+        "z_threshold": model.z_threshold,
+    }
+    for name in _MONITOR_ARRAYS:
+        array = np.asarray(getattr(model, name), dtype="<f8")
+        entry[name] = {"shape": list(array.shape), "data": array.tobytes()}
+    return entry
+
+
+def load_monitor_model(directory: str | Path, vehicle: int) -> MonitorModel | None:
+    """Vehicle ``vehicle``'s monitor on the nominal network, from its gain file (None: the book has none)."""
+    path = gain_file(directory, vehicle)
+    nominal = _read_gain_file(path, vehicle)["scenarios"]["nominal"]
+    entry = nominal.get("monitor")
+    if entry is None:
+        return None
+    try:
+        arrays = {
+            name: np.frombuffer(entry[name]["data"], dtype="<f8").reshape(entry[name]["shape"])
+            for name in _MONITOR_ARRAYS
+        }
+        return MonitorModel(
+            vehicle=vehicle,
+            vehicles=tuple(int(v) for v in nominal["vehicles"]),
+            senders=tuple(int(v) for v in entry["senders"]),
+            settle=int(entry["settle"]),
+            z_threshold=float(entry["z_threshold"]),
+            **arrays,
+        )
+    except (KeyError, TypeError, ValueError) as error:
+        raise GainBookError(f"{path}: the nominal scenario's monitor is malformed ({error})") from None
+
+
 def load_vehicle_gains(directory: str | Path, vehicle: int, model: VehicleModel) -> dict[str, LocalObserver]:
     """Read vehicle ``vehicle``'s gain file: scenario id -> its :class:`LocalObserver`.
 
@@ -127,6 +178,14 @@ def load_vehicle_gains(directory: str | Path, vehicle: int, model: VehicleModel)
     vehicle's gains.
     """
     path = gain_file(directory, vehicle)
+    scenarios = _read_gain_file(path, vehicle)["scenarios"]
+    return {
+        scenario_id: _local_observer(model, vehicle, scenario_id, entry, path)
+        for scenario_id, entry in scenarios.items()
+    }
+
+
+def _read_gain_file(path: Path, vehicle: int) -> dict[str, Any]:
     try:
         payload = msgpack.unpackb(path.read_bytes())
     except FileNotFoundError:
@@ -140,10 +199,7 @@ def load_vehicle_gains(directory: str | Path, vehicle: int, model: VehicleModel)
     scenarios = payload.get("scenarios")
     if not isinstance(scenarios, dict) or "nominal" not in scenarios:
         raise GainBookError(f"{path}: has no nominal scenario")
-    return {
-        scenario_id: _local_observer(model, vehicle, scenario_id, entry, path)
-        for scenario_id, entry in scenarios.items()
-    }
+    return payload
 
 
 def scenario_network(record: dict[str, Any]) -> Network:

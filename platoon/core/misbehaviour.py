@@ -121,8 +121,14 @@ class SensorFaults:
     def __init__(self, faults, vehicles, T: float, noise_variance: float, seed: int) -> None:
         self.faults = tuple(faults)
         self.vehicles, self.T, self.noise_std = tuple(vehicles), T, math.sqrt(noise_variance)
+        self._seed = seed
         self._rng = {f.vehicle: np.random.default_rng((seed, 1, f.vehicle)) for f in self.faults}
         self._held: dict[int, float] = {}  # the stuck sensors' last value before the fault
+
+    def add(self, fault: SensorFault) -> None:
+        """A fault more, from its start on (an operator's, live)."""
+        self.faults += (fault,)
+        self._rng.setdefault(fault.vehicle, np.random.default_rng((self._seed, 1, fault.vehicle)))
 
     def apply(self, k: int, y: np.ndarray) -> np.ndarray:
         """Step ``k``'s measurements ``y`` as the faulty sensors report them (a copy)."""

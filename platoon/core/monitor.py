@@ -43,16 +43,11 @@ from one that is where it says.
 
 from __future__ import annotations
 
-import math
 from collections import deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg
-import scipy.stats
-
-from platoon.core.estimation import ErrorModel, spectral_radius
 
 __all__ = [
     "EQUAL_VARIANCE",
@@ -62,7 +57,6 @@ __all__ = [
     "Isolation",
     "MonitorModel",
     "VehicleMonitor",
-    "monitor_models",
 ]
 
 #: The tests a vehicle runs on each in-neighbour; the first four are statistical.
@@ -94,7 +88,9 @@ class Alarm:
 
 @dataclass(frozen=True)
 class MonitorModel:
-    """What vehicle ``vehicle`` expects of what its in-neighbours send, on one network.
+    """What vehicle ``vehicle`` expects of what its in-neighbours send, on one network, and where
+    each test's threshold lies (:func:`platoon.core.monitor_design.monitor_models` works them out
+    from the design: a vehicle needs no statistics library).
 
     Attributes
     ----------
@@ -104,142 +100,49 @@ class MonitorModel:
         Its in-neighbours (itself left out), in summation order.
     innovation_var : (s,) array
         ``S`` of each sender's measurement against this vehicle's prediction.
-    autocorrelation : (s, W) array
-        ``rho_0 .. rho_{W-1}`` of each sender's normalised innovations.
     signature : (s, W) array
         ``h_0 .. h_{W-1}``: the normalised innovations' response to a unit bias of the sender's sensor.
+    onset_scale : (s,) array
+        ``sqrt(h^T R h)``, the matched filter's standard deviation.
     difference_var : (s, n) array
         ``D_m`` of each sender's position estimate of each vehicle ``m`` against its own.
     settle : int
         Steps until an estimate started off the design is on it (``rho^settle < 1e-3``): no test
         runs in the first ones of a run or after a switch.
+    z_threshold : float
+        Of ``|z|`` and of the onset's ``|G|``.
+    spread_threshold, chi2_threshold : (s,) arrays
+        Of the mean of ``z^2`` and of the estimate's ``T``, per sender.
     """
 
     vehicle: int
     vehicles: tuple[int, ...]
     senders: tuple[int, ...]
     innovation_var: np.ndarray
-    autocorrelation: np.ndarray
     signature: np.ndarray
+    onset_scale: np.ndarray
     difference_var: np.ndarray
     settle: int
+    z_threshold: float
+    spread_threshold: np.ndarray
+    chi2_threshold: np.ndarray
 
     @property
     def window(self) -> int:
-        return self.autocorrelation.shape[1]
-
-
-def monitor_models(
-    error_model: ErrorModel,
-    gains: Sequence[np.ndarray],
-    input_variance: float,
-    noise_variance: float,
-    window: int,
-) -> dict[int, MonitorModel]:
-    """Per vehicle, the :class:`MonitorModel` of the design (``gains``, the error model's weights)."""
-    network = error_model.network
-    n = network.n
-    g = error_model.target_gains(gains)
-    if g is None:
-        raise ValueError("the monitor needs separable gains (a design done target by target)")
-    common = np.kron(np.ones((n, 1)), error_model.model.B)
-    targets, rho = [], 0.0
-    for m in range(n):
-        Z, M, Q = error_model.target_system(m, g[m], input_variance, noise_variance)
-        rho = max(rho, spectral_radius(Z @ M))
-        P = scipy.linalg.solve_discrete_lyapunov(Z @ M, Q)
-        targets.append((P, M @ P @ M.T + input_variance * common @ common.T, M @ Z, -M @ g[m].reshape(-1)))
-    settle = math.ceil(math.log(1e-3) / math.log(rho))
-    models = {}
-    for vehicle in network.vehicles:
-        i = network.slot(vehicle)
-        senders = tuple(j for j in network.in_neighbors(vehicle) if j != vehicle)
-        rows = []
-        for sender in senders:
-            j = network.slot(sender)
-            P_prior, MZ, Mg = targets[j][1:]
-            c = np.zeros(3 * n)
-            c[3 * i] = 1.0  # vehicle i's position error about target j
-            S = float(c @ P_prior @ c + noise_variance)
-            rows.append(
-                (
-                    S,
-                    _autocorrelation(c, P_prior, MZ, Mg * noise_variance, S, window),
-                    _bias_signature(c, MZ, Mg, S, window),
-                    [_difference_variance(targets[m][0], i, j) for m in range(n)],
-                )
-            )
-        S, autocorrelation, signature, D = (
-            (np.array(column) for column in zip(*rows, strict=True))
-            if rows
-            else (np.zeros((0,)), np.zeros((0, window)), np.zeros((0, window)), np.zeros((0, n)))
-        )
-        models[vehicle] = MonitorModel(
-            vehicle, network.vehicles, senders, S, autocorrelation, signature, D, settle
-        )
-    return models
-
-
-def _autocorrelation(c, P_prior, MZ, Mgr, S, window: int) -> np.ndarray:
-    """``rho_0 .. rho_{W-1}`` of the normalised innovations ``(c^T e^- + r) / sqrt(S)``."""
-    rho = [1.0]
-    power = np.eye(len(MZ))  # (M Z)^(t - 1)
-    for _ in range(1, window):
-        lagged = c @ power @ Mgr  # c^T (M Z)^(t-1) (-M g r): the noise of the step t back
-        power_next = power @ MZ
-        rho.append(float((c @ power_next @ P_prior @ c + lagged) / S))
-        power = power_next
-    return np.array(rho)
-
-
-def _bias_signature(c, MZ, Mg, S, window: int) -> np.ndarray:
-    """``h_0 .. h_{W-1}``: the normalised innovations after a unit bias of the sensor starts.
-
-    The bias enters as the measurement noise does: the prior error moves by
-    ``d_{t+1} = M Z d_t - M g`` from ``d_0 = 0``, the innovation by ``1 + c^T d_t``.
-    """
-    d, h = np.zeros(len(MZ)), []
-    for _ in range(window):
-        h.append((1.0 + c @ d) / math.sqrt(S))
-        d = MZ @ d + Mg
-    return np.array(h)
-
-
-def _difference_variance(P: np.ndarray, i: int, j: int) -> float:
-    """Variance of vehicle ``j``'s position error less ``i``'s, about one target of covariance ``P``."""
-    return float(P[3 * j, 3 * j] + P[3 * i, 3 * i] - 2 * P[3 * i, 3 * j])
+        return self.signature.shape[1]
 
 
 @dataclass
 class VehicleMonitor:
-    """One vehicle's tests, step after step, on one network's :class:`MonitorModel`.
-
-    Parameters
-    ----------
-    model : MonitorModel
-    false_alarm_rate : float
-        ``alpha``: at most this share of honest vehicle-steps raises an alarm.
-    """
+    """One vehicle's tests, step after step, on one network's :class:`MonitorModel`."""
 
     model: MonitorModel
-    false_alarm_rate: float
     _recent: dict[int, deque] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
-        model, W = self.model, self.model.window
-        alpha = self.false_alarm_rate / max(4 * len(model.senders), 1)
-        self.z_threshold = float(scipy.stats.norm.isf(alpha / 2))  # two-sided: measurement, onset
-        lags = np.abs(np.subtract.outer(np.arange(W), np.arange(W)))
-        R = model.autocorrelation[:, lags]  # (s, W, W): the innovations' correlation in a window
-        self._onset_scale = np.sqrt(np.einsum("sa,sab,sb->s", model.signature, R, model.signature))
-        spread_var = 2 * (R**2).sum(axis=(1, 2)) / W**2  # of the mean of z^2 (mean 1)
-        dof = 2 / spread_var  # the scaled chi-square of the same mean and variance
-        self.spread_thresholds = scipy.stats.chi2.isf(alpha, dof) * spread_var / 2
-        self._equal = model.difference_var <= EQUAL_VARIANCE
-        free = (~self._equal).sum(axis=1)
-        self.chi2_thresholds = scipy.stats.chi2.isf(alpha, np.maximum(free, 1))
-        self._variance = np.where(self._equal, np.inf, model.difference_var)
-        self._recent = {j: deque(maxlen=W) for j in model.senders}
+        self._equal = self.model.difference_var <= EQUAL_VARIANCE
+        self._variance = np.where(self._equal, np.inf, self.model.difference_var)
+        self._recent = {j: deque(maxlen=self.model.window) for j in self.model.senders}
 
     def forget(self) -> None:
         """Start the windows again (after a step off the design: a miss, a switch)."""
@@ -263,29 +166,26 @@ class VehicleMonitor:
             This vehicle's own estimate of the step before.
         """
         model, alarms, me = self.model, [], self.model.vehicle
+        z_threshold = model.z_threshold
         z = (measured - predicted) / np.sqrt(model.innovation_var)
         offsets = estimates[:, 0::3] - own[0::3]
         for row, sender in enumerate(model.senders):
             recent = self._recent[sender]
             recent.append(float(z[row]))
-            if abs(z[row]) > self.z_threshold:
-                alarms.append(
-                    Alarm(k, me, sender, "measurement", sender, abs(float(z[row])), self.z_threshold)
-                )
+            if abs(z[row]) > z_threshold:
+                alarms.append(Alarm(k, me, sender, "measurement", sender, abs(float(z[row])), z_threshold))
             if len(recent) == model.window:
                 window = np.array(recent)
-                onset = abs(float(model.signature[row] @ window)) / self._onset_scale[row]
-                if onset > self.z_threshold:
-                    alarms.append(Alarm(k, me, sender, "onset", sender, onset, self.z_threshold))
+                onset = abs(float(model.signature[row] @ window)) / model.onset_scale[row]
+                if onset > z_threshold:
+                    alarms.append(Alarm(k, me, sender, "onset", sender, onset, z_threshold))
                     recent.clear()  # one alarm an onset, not one every step it is in the window
-                spread = float(np.mean(window**2))
-                if spread > self.spread_thresholds[row]:
-                    alarms.append(
-                        Alarm(k, me, sender, "spread", sender, spread, float(self.spread_thresholds[row]))
-                    )
+                spread, limit = float(np.mean(window**2)), float(model.spread_threshold[row])
+                if spread > limit:
+                    alarms.append(Alarm(k, me, sender, "spread", sender, spread, limit))
                     recent.clear()
             normalised = offsets[row] ** 2 / self._variance[row]
-            total, threshold = float(normalised.sum()), float(self.chi2_thresholds[row])
+            total, threshold = float(normalised.sum()), float(model.chi2_threshold[row])
             if total > threshold:
                 target = model.vehicles[int(np.argmax(normalised))]
                 alarms.append(Alarm(k, me, sender, "estimate", target, total, threshold))
@@ -313,10 +213,13 @@ class Isolation:
         Steps within which they must agree.
     delay : int
         Steps from the confirming alarm to the isolation in force.
+    readmit_after : int
+        Steps an isolated vehicle stays out before it is let back in (and tested again: one still
+        at fault is found again); 0: until the operator clears it.
     """
 
-    def __init__(self, confirm: int, window: int, delay: int) -> None:
-        self.confirm, self.window, self.delay = confirm, window, delay
+    def __init__(self, confirm: int, window: int, delay: int, readmit_after: int = 0) -> None:
+        self.confirm, self.window, self.delay, self.readmit_after = confirm, window, delay, readmit_after
         self.isolated: dict[int, int] = {}  # suspect -> the step its isolation is in force from
         self._pending: dict[int, list[Alarm]] = {}  # step -> its alarms, not yet weighed
         self._accusers: dict[int, dict[int, int]] = {}  # suspect -> accuser -> its last alarm's step
@@ -335,6 +238,9 @@ class Isolation:
         for step in sorted(s for s in self._pending if s <= k - self.delay):
             self._weigh(step, self._pending.pop(step))
         self._weighed = max(self._weighed, k - self.delay)
+        if self.readmit_after:
+            for vehicle in [v for v, start in self.isolated.items() if start + self.readmit_after <= k]:
+                self.clear(vehicle)
         return frozenset(v for v, start in self.isolated.items() if start <= k)
 
     def _weigh(self, step: int, alarms: list[Alarm]) -> None:

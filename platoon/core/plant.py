@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from platoon.core.config import Config, InputSettings
-from platoon.core.misbehaviour import SensorFaults
+from platoon.core.misbehaviour import SensorFault, SensorFaults
 
 __all__ = ["Plant", "cacc_inputs", "leader_speed", "planned_formation"]
 
@@ -100,6 +100,10 @@ class Plant:
         self._sensors = SensorFaults(
             config.faults.sensor, vehicles, config.platoon.T, config.noise_variance, seed
         )
+
+    def fail_sensor(self, fault: SensorFault) -> None:
+        """Vehicle ``fault.vehicle``'s sensor fails from ``fault.start`` on (a fault played live)."""
+        self._sensors.add(fault)
 
     def step(self) -> np.ndarray:
         """Advance to sample ``k + 1`` and return the (n,) measurements ``y_k``."""

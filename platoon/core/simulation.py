@@ -23,7 +23,8 @@ from platoon.core.config import Config
 from platoon.core.estimation import CentralizedKalman, ErrorModel, mse_by_state
 from platoon.core.graph import SWITCH_DELAY, Network, scenario_id
 from platoon.core.model import state_indices
-from platoon.core.monitor import Alarm, Isolation, VehicleMonitor, monitor_models
+from platoon.core.monitor import Alarm, Isolation, VehicleMonitor
+from platoon.core.monitor_design import monitor_models
 from platoon.core.observer import LocalObserver, observer_step
 from platoon.core.plant import Plant, planned_formation
 from platoon.core.relay import News, RelayFilter
@@ -290,22 +291,21 @@ def simulate_monitored(
     in-neighbours and the confirmed suspects isolated (:mod:`platoon.core.monitor`).
 
     ``designs`` holds the gain book's ``nominal`` design and its ``node-<j>`` ones: an isolated
-    vehicle is treated as failed, and the survivors switch to ``node-<j>`` (a second isolation,
-    which the book lacks, leaves them where they are). A liar runs the observer on what it hears
-    and tells its out-neighbours what ``[faults] lie`` says. The vehicles test on the nominal
-    network only, and not in its first steps (the design's transient,
-    :attr:`~platoon.core.monitor.MonitorModel.settle`), as the agents do. Every vehicle's
-    estimate covers the whole platoon, NaN where a vehicle is out of it.
+    vehicle is treated as failed and stays out (no ``readmit_after`` here), and the survivors
+    switch to ``node-<j>`` (a second isolation, which the book lacks, leaves them where they
+    are). A liar runs the observer on what it hears and tells its out-neighbours what
+    ``[faults] lie`` says. The vehicles test on the nominal network only, and not in its first
+    steps (the design's transient, :attr:`~platoon.core.monitor.MonitorModel.settle`), as the
+    agents do. Every vehicle's estimate covers the whole platoon, NaN where a vehicle is out of it.
     """
     fleet = config.network.vehicles
     n, q, r = len(fleet), config.inputs.variance, config.noise_variance
     settings, T = config.monitor, config.platoon.T
     lies = {lie.vehicle: lie for lie in config.faults.lies}
     design = designs["nominal"]
-    models = monitor_models(
-        ErrorModel(config.model, design.scenario.network, design.weights), design.gains, q, r, settings.window
-    )
-    monitors = {v: VehicleMonitor(model, settings.false_alarm_rate) for v, model in models.items()}
+    error_model = ErrorModel(config.model, design.scenario.network, design.weights)
+    models = monitor_models(error_model, design.gains, q, r, settings.window, settings.false_alarm_rate)
+    monitors = {v: VehicleMonitor(model) for v, model in models.items()}
     settle = max(model.settle for model in models.values())
     plant = Plant(config, seed)
     prior = planned_formation(config)
@@ -314,7 +314,7 @@ def simulate_monitored(
     central = np.empty((1, steps + 1, 3 * n))
     kalman = CentralizedKalman.design(config.model, n, q, r)
     truth[0, 0], estimates[0, 0], central[0, 0] = plant.x, prior, prior
-    isolation = Isolation(settings.confirm, settings.window, SWITCH_DELAY)
+    isolation = Isolation(settings.confirm, settings.window, SWITCH_DELAY)  # out for good, here
     scenario = "nominal"
     observers = {v: design.local_observer(config.model, v) for v in fleet}
     xhat = {v: prior.copy() for v in fleet}

@@ -30,11 +30,19 @@ A scenario is a list of events, each at a plant step::
     action = "host-down"   # cut a host off the others (its network device down); "host-up" heals
     host = "c"
 
+    [[event]]
+    step = 150
+    action = "sensor"      # vehicle 3's sensor fails: bias, drift, stuck, spikes or noise
+    vehicle = 3            # (size, and optionally steps and probability, as in [faults] sensor)
+    kind = "bias"
+    size = 1.0
+
 Actions on processes: ``kill`` (SIGKILL), ``stop`` (SIGSTOP: a hung vehicle),
 ``cont`` (SIGCONT), ``restart`` (start the vehicle's process again: a rejoin).
 Actions on links travel as fault messages to the sender. Actions on hosts need
 the emulated hosts of a ``[hosts]`` layout (``platoon up`` as root); the launcher
-plays them, like the process events, when the plant reaches their step.
+plays them, like the process events, when the plant reaches their step. A sensor fault is the
+plant's (and over several hosts each host's sensors'): its ``step`` is the fault's first.
 """
 
 from __future__ import annotations
@@ -45,6 +53,7 @@ from pathlib import Path
 from typing import Any
 
 from platoon.core.config import Config, ConfigError
+from platoon.core.misbehaviour import MisbehaviourError, SensorFault
 
 __all__ = ["HOST_ACTIONS", "LINK_ACTIONS", "PROCESS_ACTIONS", "Event", "load_scenario"]
 
@@ -58,6 +67,7 @@ _EVENT_KEYS = {
     "loss": {"step", "action", "link", "p", "p_bad"},
     "delay": {"step", "action", "link", "ms", "jitter_ms"},
     **{action: {"step", "action", "host"} for action in HOST_ACTIONS},
+    "sensor": {"step", "action", "vehicle", "kind", "size", "steps", "probability"},
 }
 
 
@@ -74,8 +84,12 @@ class Event:
     ms: float = 0.0
     jitter_ms: float = 0.0
     host: str | None = None
+    sensor: SensorFault | None = None  # a sensor fault from ``step`` on, which the plant plays
 
     def describe(self) -> str:
+        if self.sensor is not None:
+            s = self.sensor
+            return f"step {self.step}: vehicle {s.vehicle}'s sensor: {s.kind} {s.size:g}"
         if self.vehicle is not None:
             target = f"vehicle {self.vehicle}"
         elif self.host is not None:
@@ -106,6 +120,13 @@ def _event(source: str, index: int, raw: Any, config: Config) -> Event:
         if vehicle not in config.network.vehicles:
             raise ConfigError(f"{where}: 'vehicle' must be one of {list(config.network.vehicles)}")
         return Event(step, action, vehicle=vehicle)
+    if action == "sensor":
+        if raw.get("vehicle") not in config.network.vehicles:
+            raise ConfigError(f"{where}: 'vehicle' must be one of {list(config.network.vehicles)}")
+        try:
+            return Event(step, action, sensor=SensorFault.from_dict(raw, where))
+        except (MisbehaviourError, TypeError, ValueError) as error:
+            raise ConfigError(f"{source}: {error}") from None
     if action in HOST_ACTIONS:
         hosts = [host.name for host in config.hosts]
         if raw.get("host") not in hosts:

@@ -114,10 +114,11 @@ def grants(
 ) -> dict[str, Grant]:
     """Role -> :class:`Grant`: exactly the keys each process of run ``keys`` uses.
 
-    Vehicle ``i`` publishes its out-links, estimate, switches, announcements and
+    Vehicle ``i`` publishes its out-links, estimate, switches, announcements, alarms and
     counters and reads its own measurement, its in-links, the others'
-    announcements, the stop and the operator's faults; the plant publishes ``plant/**``, the stop and
-    the scenario's faults and reads the estimates; the logger reads
+    announcements and alarms, the stop and the operator's faults; the plant publishes
+    ``plant/**``, the stop and the scenario's faults and reads the estimates and the faults (an
+    operator's sensor fault is the plant's to play); the logger reads
     everything and publishes only its counters; the operator sends faults and
     follows the plant's step; the replay puts whatever was recorded, as data
     only (no liveliness token). A vehicle also declares its readiness token.
@@ -134,7 +135,7 @@ def grants(
     roles = {
         "plant": Grant(
             publish=(f"{keys.root}/plant/**", keys.stop, keys.fault, keys.stats("plant")),
-            receive=(keys.all_estimates,),
+            receive=(keys.all_estimates, keys.fault),  # the operator's sensor faults
             token=(keys.alive("plant"),),
             **common,
         ),
@@ -153,7 +154,14 @@ def grants(
         role = f"vehicle-{v}"
         roles[role] = Grant(
             publish=(keys.links_from(v), *keys.reports(v), keys.stats(role)),
-            receive=(keys.meas(v), keys.links_to(v), keys.stop, keys.all_announcements, keys.fault),
+            receive=(
+                keys.meas(v),
+                keys.links_to(v),
+                keys.stop,
+                keys.all_announcements,
+                keys.all_alarms,
+                keys.fault,
+            ),
             token=(keys.alive(role), keys.ready(role)),
             **common,
         )

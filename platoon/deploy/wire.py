@@ -30,6 +30,8 @@ import msgpack
 import numpy as np
 
 from platoon.core.errors import PlatoonError
+from platoon.core.misbehaviour import SENSOR_FAULTS
+from platoon.core.monitor import TESTS, Alarm
 
 __all__ = [
     "ENCODING",
@@ -39,6 +41,7 @@ __all__ = [
     "KEY_EXPRESSIONS",
     "KINDS",
     "SIGNATURE_BYTES",
+    "Alarm",
     "Estimate",
     "Fault",
     "Field",
@@ -127,10 +130,18 @@ class Keys:
         """Every link out of ``src``."""
         return f"{self.root}/link/{src}/*"
 
-    def reports(self, vehicle: int) -> tuple[str, str, str]:
+    def reports(self, vehicle: int) -> tuple[str, str, str, str]:
         """What ``vehicle`` publishes besides its links and its counters: its estimate, its
-        switches and its announcements (one list for its publishers and its grant)."""
-        return (self.est(vehicle), self.topology(vehicle), self.announcement(vehicle))
+        switches, its announcements and its alarms (one list for its publishers and its grant)."""
+        return (self.est(vehicle), self.topology(vehicle), self.announcement(vehicle), self.alarm(vehicle))
+
+    def alarm(self, vehicle: int) -> str:
+        """Vehicle ``vehicle``'s alarms about what its in-neighbours sent, which every vehicle follows."""
+        return f"{self.root}/alarm/{vehicle}"
+
+    @property
+    def all_alarms(self) -> str:
+        return f"{self.root}/alarm/*"
 
     def est(self, vehicle: int) -> str:
         return f"{self.root}/est/{vehicle}"
@@ -299,8 +310,10 @@ class Topology:
 
 
 #: Fault actions: cut or restore a link; set its loss (``p`` Bernoulli, or Gilbert-Elliott) or
-#: its one-way delay (``ms``, with Gaussian jitter ``jitter_ms``).
-FAULT_ACTIONS = ("link-down", "link-up", "loss", "delay")
+#: its one-way delay (``ms``, with Gaussian jitter ``jitter_ms``); fail vehicle ``src``'s sensor
+#: (``sensor``: ``kind``, ``size``, ``steps``, ``p`` its spikes' probability, the plant applies it);
+#: let an isolated vehicle ``src`` back in (``clear``).
+FAULT_ACTIONS = ("link-down", "link-up", "loss", "delay", "sensor", "clear")
 
 
 @dataclass(frozen=True)
@@ -323,10 +336,23 @@ class Fault:
     k: int = 0
     ms: float = 0.0
     jitter_ms: float = 0.0
+    kind: str = ""
+    size: float = 0.0
+    steps: int = 0
 
 
 Message = (
-    Measurement | Truth | LinkMessage | LinkGap | RoundMessage | Estimate | Stop | Stats | Topology | Fault
+    Measurement
+    | Truth
+    | LinkMessage
+    | LinkGap
+    | RoundMessage
+    | Estimate
+    | Stop
+    | Stats
+    | Topology
+    | Fault
+    | Alarm
 )
 
 
@@ -829,7 +855,26 @@ KINDS: tuple[MessageKind, ...] = (
             Field("k", _STEP, "first step in force (0: at once)"),
             Field("ms", _Number(0, MAX_DELAY_MS), "delay: one-way delay [ms] (absent: 0)", 0.0),
             Field("jitter_ms", _Number(0, MAX_DELAY_MS), "delay: its jitter's standard deviation [ms]", 0.0),
+            Field("kind", _Choice(("", *SENSOR_FAULTS)), "sensor: the kind of fault (absent: none)", ""),
+            Field("size", _Number(-1e6, 1e6), "sensor: its size, m, m/s or a factor (absent: 0)", 0.0),
+            Field("steps", _STEP, "sensor: how long, 0 to the end (absent: 0)", 0),
         ),
+    ),
+    MessageKind(
+        "alarm",
+        "alarm/<i>",
+        Alarm,
+        "vehicle i found a neighbour's message of step k off (platoon.core.monitor): who, by which test",
+        (
+            _K,
+            Field("vehicle", _ID, "the vehicle that raised it (must match the key)"),
+            Field("suspect", _ID, "the in-neighbour whose message was off"),
+            Field("test", _Choice(TESTS), "the test it failed"),
+            Field("target", _ID, "the vehicle the off part is about"),
+            Field("statistic", _Number(), "the test's statistic"),
+            Field("threshold", _Number(), "its threshold at the configured false-alarm rate"),
+        ),
+        check=_vehicle_check,
     ),
 )
 
