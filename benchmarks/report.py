@@ -22,14 +22,16 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from benchmarks import networks, rounds  # noqa: E402
+from benchmarks import monitor, networks, rounds  # noqa: E402
 from platoon.deploy.reference import fill_tables  # noqa: E402
 
 __all__ = ["FILES", "TABLES", "render"]
 
 RESULTS = REPO / "benchmarks" / "results"
 #: The files that hold generated tables.
-FILES = (REPO / "README.md", REPO / "docs" / "design.md")
+FILES = tuple(
+    REPO / name for name in ("README.md", "docs/design.md", "docs/gains.md", "docs/misbehaviour.md")
+)
 _EXPERIMENTS = {"nominal": "nominal", "link-1-3": "link 1 -> 3 fails", "node-3": "vehicle 3 fails"}
 
 
@@ -137,6 +139,10 @@ def rounds_table() -> str:
     return rounds.markdown(_results("rounds")["rows"]) + "\n\n" + _machine("rounds")
 
 
+def monitor_table() -> str:
+    return monitor.markdown(_results("monitor")) + "\n\n" + _machine("monitor")
+
+
 #: Name of each generated table -> what writes it.
 TABLES: dict[str, Callable[[], str]] = {
     "paper": paper_table,
@@ -145,6 +151,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "scale": scale_table,
     "networks": networks_table,
     "rounds": rounds_table,
+    "monitor": monitor_table,
 }
 
 

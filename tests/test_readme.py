@@ -20,7 +20,7 @@ def test_every_generated_table_is_what_the_committed_results_give(path):
 
 def test_the_readme_holds_tables_of_every_kind_it_promises():
     text = README.read_text()
-    for name in ("paper", "books", "accuracy", "scale"):
+    for name in ("paper", "accuracy", "scale", "monitor"):
         assert f"<!-- generated: {name} -->" in text
 
 

@@ -31,6 +31,11 @@ first of them arrives, the others may not have seen its token yet, so they do
 not send to it: it judges no link by their silence, and waits on no step whose
 successor's measurement is in (the platoon went on without it).
 
+When a step and its rounds run, and from what, is :class:`~vehicle_agent.step_clock.StepClock`'s
+to say; with rounds within the sample the vehicle relays news instead
+(:mod:`vehicle_agent.relaying`); on the nominal network it tests what its in-neighbours send
+and weighs everyone's alarms (:mod:`platoon.core.monitor`): a confirmed suspect is treated as dead.
+
 Messages it cannot use are counted and logged, never fatal: malformed ones, ones
 from a vehicle that is not a neighbour, steps already done or too far ahead,
 duplicates. A neighbour's message that comes after its step went ahead without
@@ -41,10 +46,8 @@ weather, not an attack. A stop ends the vehicle's run only once the plant has go
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
-from collections import defaultdict
 
 import numpy as np
 
@@ -71,15 +74,12 @@ from vehicle_agent.faults import DelayLine, LinkDropper
 from vehicle_agent.gain_selection import GainSelection
 from vehicle_agent.link_health import LinkHealth
 from vehicle_agent.relaying import Relaying
+from vehicle_agent.step_clock import STEP_WINDOW, StepClock
 from vehicle_agent.topology import project_estimate, restrict_observer
 
 __all__ = ["STEP_WINDOW", "VehicleAgent"]
 
 log = logging.getLogger("platoon")
-
-#: Messages more than this many steps ahead are refused, so no sender can fill our memory; a
-#: neighbour's message up to this many steps behind counts as late, older ones as stale.
-STEP_WINDOW = 64
 
 
 class VehicleAgent:
@@ -142,7 +142,9 @@ class VehicleAgent:
         _ = self.local.full_step_matrices
         self.scenario = "nominal"
         self.xhat = np.asarray(prior, dtype=float)
-        self.k = 0  # last completed step
+        self.clock = StepClock(
+            config.platoon.T, wait, self.round_wait, self.rounds, config.faults.silence_steps
+        )
         self._stop_heard = False
         self.nominal = config.network
         self._fleet = frozenset(self.nominal.vehicles)
@@ -151,23 +153,10 @@ class VehicleAgent:
             self.vehicle, self.nominal.in_neighbors(self.vehicle), config.faults.silence_steps
         )
         self.gains = GainSelection(config, self.vehicle, book)
-        self._measurements: dict[int, float] = {}
-        # (step, round) -> sender -> its message (round 1 only, without rounds within the sample)
-        self._links: dict[tuple[int, int], dict[int, Inbound]] = defaultdict(dict)
         self._dropper = LinkDropper(self.vehicle, config.faults.loss, config.seed, config.faults.delay)
         self._delay_line = DelayLine()
         self._faults: list[Fault] = []  # received, not yet in force
-        self._fresh = True  # nothing done yet: initialise from the neighbours if the platoon is running
-        self._far_ahead = (0, 0, 0.0)  # (last step, length, last y) of own measurements far ahead
-        self._neighbour_far_ahead = 0  # the step of the last in-neighbour's message that far ahead
         self._placed: set[int] = set()  # vehicles whose states in xhat are a formation guess (see _step)
-        self._running: tuple[int, float, int] | None = None  # (k, y, round) waiting for its inputs
-        self._deadline: float | None = None  # when that round goes ahead with what arrived
-        self._late_news: list[RoundMessage] = []  # round messages of the step that came after their round
-        # In real time the plant publishes step k at its start + k T, so a step k is not expected
-        # to begin before _step_zero + k T, _step_zero being the least (begun - k T) so far.
-        self._step_zero = math.inf
-        self._deadlines: dict[int, float] = {}  # of the recent steps: was a late message within it?
         self._wakeup = threading.Condition()  # guards all of the above against the Zenoh callbacks
         self._wake_at = 0.0  # when run() will look again by itself
         self._roles_seen: frozenset[str] | None = None
@@ -185,14 +174,11 @@ class VehicleAgent:
             case Stop():
                 self._stop_heard = True  # in force once the plant has gone (see stopped)
             case Measurement(k=k, y=y):
-                if self._fresh and self.k == 0 and not self._measurements:
-                    self.k = k - 1  # joining a running platoon: its first step is ours
-                elif self._left_behind(k, y):
-                    self._rejoin_at(k)
-                if k in self._measurements:
-                    self.node.reject(key, "duplicate", f"second measurement for step {k}")
-                elif self._in_window(key, k):
-                    self._measurements[k] = y
+                refusal, rejoined = self.clock.measurement(k, y)
+                if rejoined:
+                    self._rejoined()
+                if refusal is not None:
+                    self.node.reject(key, refusal.reason, refusal.detail)
             case LinkMessage(k=k, src=src) | LinkGap(k=k, src=src) | RoundMessage(k=k, src=src):
                 if src not in self.nominal.in_neighbors(self.vehicle) or src == self.vehicle:
                     self.node.reject(key, "foreign", f"vehicle {src} is not an in-neighbour")
@@ -205,14 +191,14 @@ class VehicleAgent:
                 elif isinstance(message, RoundMessage) and (why := self.relaying.check(message)):
                     self.node.reject(key, "forged", why)
                 else:
-                    if k > self.k + STEP_WINDOW:
-                        self._witness_far_ahead(k)  # it may rejoin there, and take the message
                     self._take_link(key, message)
             case Topology(vehicle=receiver, down=down, reason=SwitchReason.ANNOUNCE, k=start):
                 self.links.announced(receiver, start, down)  # a receiver speaks for its own in-links
             case Alarm(vehicle=accuser, k=k) if accuser != self.vehicle:
-                if self._in_window(key, k, done=self.k - STEP_WINDOW):
+                if abs(k - self.clock.k) <= STEP_WINDOW:  # (Isolation drops those weighed already)
                     self.isolation.hear([message])
+                else:
+                    self.node.reject(key, "stale" if k < self.clock.k else "ahead", f"an alarm of step {k}")
             case Fault(action="clear", src=vehicle):
                 log.warning("vehicle %d: vehicle %d cleared by the operator", self.vehicle, vehicle)
                 self.isolation.clear(vehicle)
@@ -224,91 +210,37 @@ class VehicleAgent:
                 self.node.reject(key, "unexpected", type(message).__name__)
 
     def _take_link(self, key: str, message: Inbound) -> None:
-        """Buffer an in-neighbour's message for its step and round, or count it late or refused."""
-        k, src, slot = message.k, message.src, (message.k, _round(message))
-        running = (self.k + 1, 1) if self._running is None else (self._running[0], self._running[2])
-        if self.k - STEP_WINDOW < k and slot < running and not isinstance(message, LinkGap):
+        """Give an in-neighbour's message to the clock, or count it late or refused."""
+        refusal, became = self.clock.link(message, _round(message), isinstance(message, LinkGap))
+        if became == "rejoined":
+            self._rejoined()
+        elif became == "late" and not isinstance(message, LinkGap):
             # Too late for its round, which went ahead without it: a deadline miss of the
             # link, counted per sender (the run's summary shows them per link).
+            src, k = message.src, message.k
             self.node.counts["late"] += 1
             self.node.counts[f"late:{src}"] += 1
-            if isinstance(message, RoundMessage) and k == running[0]:
-                self._late_news.append(message)  # news for the step that runs: its next round takes it
             # A down link is not waited for, so its messages come after their step even
             # when the link works again: one within the step's deadline counts for its
             # recovery; a link whose messages all miss it (a slow one) stays down.
-            if slot[1] == 1 and self.links.is_down(src) and time.monotonic() <= self._deadlines.get(k, 0.0):
+            on_time = self.clock.within_deadline(k, time.monotonic())
+            if _round(message) == 1 and self.links.is_down(src) and on_time:
                 self.links.heard_late(src, k)
-        elif self._in_window(key, k):
-            if src in self._links[slot]:
-                self.node.reject(key, "duplicate", f"second message from {src} for step {k} round {slot[1]}")
-            else:
-                self._links[slot][src] = message
+        elif refusal is not None:
+            self.node.reject(key, refusal.reason, refusal.detail)
 
     @property
     def stopped(self) -> bool:
         """The plant said stop and has finished: no single message, from anyone, ends a vehicle's run."""
         return self._stop_heard and "plant" not in self.watch.roles()
 
-    def _idle(self) -> bool:
-        """No step running and none waiting for it."""
-        return self._running is None and not self._measurements
-
-    def _left_behind(self, k: int, y: float) -> bool:
-        """Count its own measurement ``y`` of step ``k``; True once this vehicle has been left behind.
-
-        That is: with nothing left to do, it received ``silence_steps`` of its own
-        measurements in a row, of consecutive steps, all more than ``STEP_WINDOW``
-        ahead (a cut held its measurements back and they were lost, so the next
-        ones it can hear are far on), or one such measurement and an in-neighbour's
-        message of a step less than ``silence_steps`` from it, in either order (see
-        :meth:`_witness_far_ahead`): two senders agree where the platoon is, so it
-        rejoins at once, before its neighbours take its silence for links down. One
-        far-ahead message is refused as ever.
-        """
-        if k <= self.k + STEP_WINDOW:
-            self._far_ahead = (0, 0, 0.0)
-            return False
-        last, length, _ = self._far_ahead
-        self._far_ahead = (k, length + 1 if length and k == last + 1 else 1, y)
-        silence = self.config.faults.silence_steps
-        witnessed = abs(self._neighbour_far_ahead - k) < silence
-        return self._idle() and (self._far_ahead[1] >= silence or witnessed)
-
-    def _witness_far_ahead(self, k: int) -> None:
-        """Note an in-neighbour's message of step ``k``, far ahead; rejoin if its own is beside it.
-
-        The measurement and the links come on subscriptions of their own, each with
-        its own callback thread, so either may be first.
-        """
-        self._neighbour_far_ahead = k
-        last, _, y = self._far_ahead
-        if last and self._idle() and abs(k - last) < self.config.faults.silence_steps:
-            self._rejoin_at(last)
-            self._measurements[last] = y  # refused when it came, before its witness
-
-    def _rejoin_at(self, k: int) -> None:
-        """Start again at step ``k`` as a restarted vehicle would, from the neighbours' estimates."""
-        log.warning(
-            "vehicle %d: left behind at step %d, its measurements at %d: rejoining", self.vehicle, self.k, k
-        )
+    def _rejoined(self) -> None:
+        """The clock found this vehicle left behind: it starts again where its measurements are."""
+        k = self.clock.k + 1
+        log.warning("vehicle %d: left behind, its measurements at %d: rejoining", self.vehicle, k)
         self.node.counts["left behind"] += 1
-        self.k, self._fresh, self._far_ahead, self._neighbour_far_ahead = k - 1, True, (0, 0, 0.0), 0
-        self._links.clear()
-        self._deadlines.clear()
         if self.relaying is not None:
             self.relaying.rejoin(k)
-
-    def _in_window(self, key: str, k: int, done: int | None = None) -> bool:
-        """Whether step ``k`` is after ``done`` (default: the last step run) and not too far ahead."""
-        done = self.k if done is None else done
-        if k <= done:
-            self.node.reject(key, "stale", f"step {k} is done (now at {self.k})")
-            return False
-        if k > self.k + STEP_WINDOW:
-            self.node.reject(key, "ahead", f"step {k} is more than {STEP_WINDOW} ahead of {self.k}")
-            return False
-        return True
 
     # -- topology ----------------------------------------------------------------------------
 
@@ -378,7 +310,8 @@ class VehicleAgent:
         with self._wakeup:
             self.accept(key, payload)
             self._advance()
-            if self.stopped or (self._deadline is not None and self._deadline < self._wake_at):
+            deadline = self.clock.deadline
+            if self.stopped or (deadline is not None and deadline < self._wake_at):
                 self._wakeup.notify()  # the loop would sleep past the deadline, or must end
 
     def on_liveliness(self) -> None:
@@ -401,7 +334,7 @@ class VehicleAgent:
         deadline, and every :data:`SIGNAL_POLL` seconds to see a signal. (It
         woke every 50 ms to look at the liveliness itself: at 32 vehicles, 5%
         more CPU for the whole platoon.) Between steps it sleeps until the
-        next step's deadline can come at the earliest (:meth:`_earliest_deadline`),
+        next step's deadline can come at the earliest (:meth:`StepClock.earliest_deadline`),
         so a step that begins does not wake it to sleep again, and one that
         began sooner than that does (see :meth:`on_message`).
         """
@@ -411,7 +344,8 @@ class VehicleAgent:
                     self._declare_ready()
                     self._advance()
                     now = time.monotonic()
-                    deadline = self._earliest_deadline(now) if self._deadline is None else self._deadline
+                    deadline = self.clock.deadline
+                    deadline = self.clock.earliest_deadline(now) if deadline is None else deadline
                     self._wake_at = min(deadline, now + SIGNAL_POLL)
                     self._wakeup.wait(self._wake_at - now)
         finally:
@@ -421,17 +355,6 @@ class VehicleAgent:
         """Send what is still on a delayed link (before the counters go) and shut the designer down."""
         self._delay_line.close()
         self.gains.close()
-
-    def _earliest_deadline(self, now: float) -> float:
-        """When the next step's deadline can come at the earliest, no step running: ``max(now,
-        its earliest begin) + wait``, its earliest begin by the plant's clock as heard so far.
-
-        A step that begins sooner still (a source of measurements earlier than any before) is
-        no harm: it wakes the loop (:meth:`on_message`). Against a plant whose clock runs
-        slower than this vehicle's, on another host, this falls ever further behind, and the
-        loop wakes twice a step, as it did before.
-        """
-        return max(now, self._step_zero + (self.k + 1) * self.config.platoon.T) + self.wait
 
     def _declare_ready(self) -> None:
         """Declare the readiness token once every vehicle of the fleet is seen alive.
@@ -446,37 +369,29 @@ class VehicleAgent:
             self._ready = True
 
     def _advance(self) -> None:
-        """Start the next step once its measurement is in; end it once its inputs are, or at its deadline."""
+        """Start the next step once its measurement is in; end its rounds once their inputs are, or
+        at their deadlines (:class:`StepClock` says which)."""
         while True:
-            if self._running is None:
-                if self.stopped or not self._measurements:
+            if self.clock.running is None:
+                taken = None if self.stopped else self.clock.next_measurement()
+                if taken is None:
                     return
-                k = min(self._measurements)
-                y = self._measurements.pop(k)
-                self._running = (
-                    k,
-                    y if self._lie is None else self._lie.measured(k, self.config.platoon.T, y),
-                    1,
-                )
+                k, y = taken
+                if self._lie is not None:  # a lie about its own position is its own observer's too
+                    y = self._lie.measured(k, self.config.platoon.T, y)
                 self._settle_topology(k)
-                self._send(k, self._running[1])
-                begun = time.monotonic()
-                self._deadline = self._deadlines[k] = begun + self.wait
-                self._step_zero = min(self._step_zero, begun - k * self.config.platoon.T)
-            k, y, round_ = self._running
-            behind = bool(self._measurements)  # the next step's measurement is in already
-            # A rejoining vehicle that nobody has answered yet may be one the others do not know
-            # yet (its first measurements came before its token): once it is behind, the platoon
-            # went on without it. Any other vehicle waits: after a partition heals a burst of
-            # steps comes at once, and its neighbours' messages for each come too.
-            late = (self._fresh and behind) or time.monotonic() >= self._deadline
-            if not (self.stopped or self._inputs_in(k, round_) or late):
+                self._send(k, y)
+                self.clock.begin(k, y, time.monotonic())
+            k, _, round_ = self.clock.running
+            awaited = self._alive().intersection(self.local.in_neighbors) - {self.vehicle}
+            if not self.clock.round_over(awaited, time.monotonic(), self.stopped):
                 return
-            if round_ < self.rounds:  # the next round within the sample
-                self._next_round(k, round_)
+            if self.clock.more_rounds:  # the next round within the sample
+                received, late = self.clock.next_round()
+                self._take_round(received, late)
+                self._put_on_links(k, round_ + 1, self.relaying.message(k, round_ + 1))
                 continue
-            self._running = self._deadline = None
-            self._step(k, y, judge_links=not behind)
+            self._step(*self.clock.end())
 
     def _send(self, k: int, y: float) -> None:
         due = [fault for fault in self._faults if fault.k <= k]
@@ -491,37 +406,20 @@ class VehicleAgent:
                 k, self.vehicle, told, xhat, self.local.vehicles, tuple(sorted(self._placed))
             )
         else:
-            if self._fresh and k > 1 and not self.relaying.rejoined:
+            if self.clock.fresh and k > 1 and not self.relaying.rejoined:
                 self.relaying.rejoin(k)  # a platoon that runs already: it knows nothing of anyone yet
             self.relaying.own(k, y)
             message = self.relaying.message(k, 1)
         self._put_on_links(k, 1, message)
 
-    def _next_round(self, k: int, round_: int) -> None:
-        """End round ``round_`` of step ``k`` with what came, and send the next.
-
-        Round ``t``'s deadline is ``round_wait`` past round ``t - 1``'s, by the step's schedule,
-        not by when the round before ended: a round that ended early leaves the next the time
-        it saved, which its in-neighbours, whose rounds end each at its own time, may need.
-        """
-        self._take_round(k, round_)
-        self._running = (k, self._running[1], round_ + 1)
-        self._deadline = self._deadlines[k] + round_ * self.round_wait
-        self._put_on_links(k, round_ + 1, self.relaying.message(k, round_ + 1))
-
-    def _take_round(self, k: int, round_: int) -> None:
-        """The news of round ``round_``'s messages, and of those that came after their round."""
-        received = self._links.get((k, round_), {})
+    def _take_round(self, received: dict[int, Inbound], late: list[RoundMessage]) -> None:
+        """The news of one round's messages, and of those that came after their round."""
         messages = [m for m in received.values() if isinstance(m, RoundMessage)]
         heard = {message.src for message in messages} | {self.vehicle}
         for j in self._alive().intersection(self.local.in_neighbors) - heard:
             self.node.counts["missed"] += 1  # not heard (a gap: the emulated network dropped it)
             self.node.counts[f"missed:{j}"] += 1
-        messages += self._late_news
-        self._late_news = []
-        self.relaying.take(messages)
-        if round_ > 1:  # the first round's stay: the step's links are judged by them
-            self._links.pop((k, round_), None)
+        self.relaying.take(messages + late)
 
     def _put_on_links(self, k: int, round_: int, message: LinkMessage | RoundMessage) -> None:
         """Send ``message`` on every out-link to a live vehicle, as the emulated network lets it."""
@@ -544,55 +442,29 @@ class VehicleAgent:
             if self.gaps:
                 self.node.put_on_each(dropped, LinkGap(k, self.vehicle, round_))
 
-    def _inputs_in(self, k: int, round_: int = 1) -> bool:
-        """Whether every live in-neighbour's message for round ``round_`` of step ``k`` has
-        arrived, or never will.
-
-        A neighbour whose message for a later step (or round) is in has gone past
-        without sending it (a link delivers in order): it counted this vehicle dead
-        then, as across a partition whose held-back steps come in a burst at the heal.
-        """
-        expected = self._alive().intersection(self.local.in_neighbors) - {self.vehicle}
-        awaited = expected - self._links[(k, round_)].keys()
-        return not awaited or awaited <= self._gone_past(k, round_)  # (the usual case needs no search)
-
-    def _gone_past(self, k: int, round_: int = 1) -> set[int]:
-        """The in-neighbours whose message of a round after ``(k, round_)`` is in (:meth:`_inputs_in`)."""
-        return {j for later, messages in self._links.items() if later > (k, round_) for j in messages}
-
-    def _step(self, k: int, y: float, judge_links: bool) -> None:
-        """Run step ``k`` on what arrived; ``judge_links``: count its silent in-links.
-
-        A step run behind the vehicle's own clock (a burst after a partition, a
-        thaw) says little of its links: the neighbours went on without this
-        vehicle, and the silence is theirs about steps long gone.
-        """
-        received = self._links.pop((k, 1), {})  # the step's first round: what the links are judged by
+    def _step(self, k: int, y: float, first: dict, last: dict, late: list, judge_links: bool) -> None:
+        """Run step ``k`` on what arrived (its first and last rounds' messages, by sender, and
+        those that came after their round); ``judge_links``: count its silent in-links
+        (:meth:`StepClock.end`)."""
         if self.relaying is not None:
-            self._take_round(k, self.rounds)
-            self._estimate_from_news(k, received)
+            self._take_round(last, late)
+            self._estimate_from_news(k, first)
         else:
-            self._estimate(k, y, received)
+            self._estimate(k, y, first)
         # The bookkeeping waits until the estimate is out: the plant waits for it.
-        if judge_links and not self._fresh:  # nobody may know a vehicle nobody has answered yet
-            self._watch_links(k, received)
-        for old in [s for s in self._links if s[0] <= k]:
-            del self._links[old]
-        for old in [s for s in self._measurements if s <= k]:
-            del self._measurements[old]
-        for old in [s for s in self._deadlines if s <= k - STEP_WINDOW]:
-            del self._deadlines[old]
+        if judge_links and not self.clock.fresh:  # nobody may know a vehicle nobody has answered yet
+            self._watch_links(k, first)
+        self.clock.done(k)
         self.links.forget_superseded(k + 1)  # the next step is the first to ask which links are down
 
     def _estimate_from_news(self, k: int, received: dict[int, Inbound]) -> None:
         """The relay filters' estimate after the step's last round (rounds within the sample)."""
-        if self._fresh:  # (re)joining a running platoon: known to the others once one has answered
-            self._fresh = k > 1 and not any(isinstance(m, RoundMessage) for m in received.values())
+        if self.clock.fresh:  # (re)joining a running platoon: known to the others once one has answered
+            self.clock.fresh = k > 1 and not any(isinstance(m, RoundMessage) for m in received.values())
         self.xhat, placed = self.relaying.estimate(k, self.local.vehicles)
         self._publish(k, placed)
 
     def _publish(self, k: int, placed: tuple[int, ...]) -> None:
-        self.k = k
         self.node.counts["estimated"] += 1  # also the steps no logger hears (a host cut off)
         self.node.put(
             self.node.keys.est(self.vehicle),
@@ -601,8 +473,8 @@ class VehicleAgent:
 
     def _estimate(self, k: int, y: float, received: dict[int, Inbound]) -> None:
         """The paper's step: consensus on the in-neighbours' estimates, innovation by their measurements."""
-        if self._fresh:  # joining a running platoon: wait for a neighbour's estimate to start from
-            self._fresh = k > 1 and not self._initialise_from(received, y)
+        if self.clock.fresh:  # joining a running platoon: wait for a neighbour's estimate to start from
+            self.clock.fresh = k > 1 and not self._initialise_from(received, y)
         # One row per in-neighbour, in summation order; a neighbour not heard (or whose estimate
         # does not cover our vehicles) keeps a placeholder row that observer_step ignores.
         rows, ys, missed, guesses = [], [], [], []  # guesses: per row, the vehicles it only placed
@@ -622,7 +494,7 @@ class VehicleAgent:
                 ys.append(0.0)
                 missed.append(j)
                 guesses.append(frozenset())
-        self._test(k, rows, ys, off_design=bool(missed) or any(guesses) or self._fresh)
+        self._test(k, rows, ys, off_design=bool(missed) or any(guesses) or self.clock.fresh)
         arrived = None
         if missed:
             self.node.counts["missed"] += len(missed)
@@ -688,7 +560,10 @@ class VehicleAgent:
         self.xhat = np.mean(theirs, axis=0)
         self.xhat[3 * self.local.vehicles.index(self.vehicle)] = y  # its own position it knows best
         log.warning(
-            "vehicle %d joined at step %s from %d neighbours' estimates", self.vehicle, self.k, len(theirs)
+            "vehicle %d joined at step %s from %d neighbours' estimates",
+            self.vehicle,
+            self.clock.k,
+            len(theirs),
         )
         self.node.counts["rejoined"] += 1
         return True
@@ -701,7 +576,7 @@ class VehicleAgent:
         nothing of the link, so it is not judged by ``k``.
         """
         heard = {j for j, message in received.items() if not isinstance(message, LinkGap)}
-        gone_past = self._gone_past(k) - received.keys()  # the later steps are still buffered
+        gone_past = self.clock.gone_past(k) - received.keys()  # the later steps are still buffered
         change = self.links.after_step(k, self._alive() - gone_past, heard)
         if change is None:
             return
