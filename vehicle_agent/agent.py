@@ -146,6 +146,7 @@ class VehicleAgent:
             config.platoon.T, wait, self.round_wait, self.rounds, config.faults.silence_steps
         )
         self._stop_heard = False
+        self._off_the_road = False  # the SUMO plant took it off the road
         self.nominal = config.network
         self._fleet = frozenset(self.nominal.vehicles)
         self.dead: frozenset[int] = frozenset()
@@ -204,6 +205,10 @@ class VehicleAgent:
                 self.isolation.clear(vehicle)
             case Fault(action="sensor"):
                 pass  # the plant's to play
+            case Fault(action="leave", src=vehicle):
+                if vehicle == self.vehicle:  # (only the plant and the operator may put faults)
+                    log.warning("vehicle %d: off the road: its run ends", self.vehicle)
+                    self._off_the_road = True
             case Fault():
                 self._faults.append(message)  # applied when its step comes (see _send)
             case _:
@@ -231,8 +236,10 @@ class VehicleAgent:
 
     @property
     def stopped(self) -> bool:
-        """The plant said stop and has finished: no single message, from anyone, ends a vehicle's run."""
-        return self._stop_heard and "plant" not in self.watch.roles()
+        """The plant said stop and has finished, or the vehicle has left the road: no single
+        message from anyone but the plant ends a vehicle's run (the router lets only the plant and
+        the operator put faults)."""
+        return (self._stop_heard and "plant" not in self.watch.roles()) or self._off_the_road
 
     def _rejoined(self) -> None:
         """The clock found this vehicle left behind: it starts again where its measurements are."""
@@ -422,16 +429,22 @@ class VehicleAgent:
         self.relaying.take(messages + late)
 
     def _put_on_links(self, k: int, round_: int, message: LinkMessage | RoundMessage) -> None:
-        """Send ``message`` on every out-link to a live vehicle, as the emulated network lets it."""
+        """Send ``message`` on every out-link to a live vehicle, as the emulated network lets it.
+
+        A vehicle this one's estimate leaves out (one it isolated) gets nothing it could use,
+        so nothing: in lockstep a gap, so that it need not wait for the message.
+        """
         alive = self._alive()
         # Every out-link carries the same message: it is encoded once.
         payload = encode(message)
-        dropped = []
+        dropped, withheld = [], []
         for dst in self.nominal.out_neighbors(self.vehicle):
             if dst not in alive:
                 continue
             key = self.node.keys.link(self.vehicle, dst)
-            if self._dropper.drops(dst):
+            if isinstance(message, LinkMessage) and dst not in message.vehicles:
+                withheld.append(key)
+            elif self._dropper.drops(dst):
                 dropped.append(key)
             elif delay := self._dropper.delay(dst):
                 self._delay_line.send(delay, lambda key=key: self.node.put_payload(key, payload))
@@ -439,8 +452,8 @@ class VehicleAgent:
                 self.node.put_payload(key, payload)
         if dropped:
             self.node.counts["dropped"] += len(dropped)
-            if self.gaps:
-                self.node.put_on_each(dropped, LinkGap(k, self.vehicle, round_))
+        if self.gaps and dropped + withheld:
+            self.node.put_on_each(dropped + withheld, LinkGap(k, self.vehicle, round_))
 
     def _step(self, k: int, y: float, first: dict, last: dict, late: list, judge_links: bool) -> None:
         """Run step ``k`` on what arrived (its first and last rounds' messages, by sender, and
