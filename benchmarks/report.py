@@ -22,7 +22,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from benchmarks import monitor, networks, rounds  # noqa: E402
+from benchmarks import monitor, networks, rounds, traffic  # noqa: E402
 from platoon.deploy.reference import fill_tables  # noqa: E402
 
 __all__ = ["FILES", "TABLES", "render"]
@@ -143,6 +143,13 @@ def monitor_table() -> str:
     return monitor.markdown(_results("monitor")) + "\n\n" + _machine("monitor")
 
 
+def traffic_table() -> str:
+    runs = _results("traffic")["runs"]
+    return (
+        traffic.markdown(_results("traffic")["rows"]) + f"\n\n{runs} noise draws each. " + _machine("traffic")
+    )
+
+
 #: Name of each generated table -> what writes it.
 TABLES: dict[str, Callable[[], str]] = {
     "paper": paper_table,
@@ -152,6 +159,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "networks": networks_table,
     "rounds": rounds_table,
     "monitor": monitor_table,
+    "traffic": traffic_table,
 }
 
 

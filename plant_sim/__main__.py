@@ -24,7 +24,7 @@ from pathlib import Path
 
 from platoon.core.config import Config, ConfigError
 from platoon.core.misbehaviour import MisbehaviourError, SensorFault
-from platoon.core.plant import Plant
+from platoon.core.plant import make_plant
 from platoon.deploy.layout import measured_vehicles, sensor_roles
 from platoon.deploy.process_args import (
     exit_with,
@@ -204,12 +204,12 @@ def main(
                 break
         ready.undeclare()
         logged = "logger" in watch.roles()  # in lockstep, the run waits for a restarted logger
-        plant = Plant(config, seed)
+        plant = make_plant(config, seed)
         node.put(keys.truth, Truth(0, 0.0, vehicles, plant.x))
         for fault in faults.get(0, []):  # due within the lead: sent now, before any measurement
             node.put(keys.fault, fault)
         start = time.monotonic()
-        published = 0
+        published, gone = 0, frozenset()
         y = plant.step()
         for k in range(1, steps + 1):
             if stop.is_set():
@@ -223,8 +223,12 @@ def main(
             if pace == "lockstep":
                 logged = logged and _logger_back(watch, k, config.deployment.startup_timeout, stop)
                 estimates.expect(k)
+            for vehicle in plant.gone - gone:  # off the road (SUMO): a node failure for the others
+                log.warning("step %d: vehicle %d left the road", k, vehicle)
+                node.put(keys.fault, Fault("leave", vehicle, vehicle, k=k))
+            gone = plant.gone
             for slot, vehicle in enumerate(vehicles):
-                if vehicle in measured:
+                if vehicle in measured and vehicle not in gone:
                     node.put(keys.meas(vehicle), Measurement(k, t, float(y[slot])))
             node.put(keys.truth, Truth(k, t, vehicles, plant.x))  # last: no vehicle waits for it
             published = k

@@ -26,7 +26,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from platoon.core.config import Config, ConfigError
-from platoon.core.plant import Plant
+from platoon.core.plant import make_plant
 from platoon.deploy.layout import sensor_roles
 from platoon.deploy.process_args import (
     exit_with,
@@ -109,7 +109,7 @@ def main(
         node.subscribe(keys.stop, on_plant)
         freeze_startup_heap()
         node.announce(keys.meas(vehicle) for vehicle in vehicles)
-        plant, k = Plant(config, seed), 0
+        plant, k = make_plant(config, seed), 0
         while not stop.is_set() and k < steps:
             with clock.changed:
                 if clock.stopped and "plant" not in watch.roles():

@@ -231,6 +231,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from platoon.core.simulation import PAPER_RHO
 
     config = _load_with_design(args)
+    if config.plant.leave:
+        raise ConfigError(
+            f"{args.config}: [plant] leave is played over processes (platoon up), where the others "
+            "switch when the vehicle falls silent; platoon simulate tracks a fixed platoon "
+            "(--scenario node-N: without vehicle N from the start)"
+        )
     gains = ensure_gain_book(config, args.gains, args.workers, _progress("designing", args, "scenario"))
     steps = args.steps or config.simulation.steps
     seed = config.seed if args.seed is None else args.seed
@@ -314,6 +320,10 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if config.hosts and why_not_emulated is None and not in_private_network():
         enter_private_network(args.argv)  # from here on nothing of the run can reach another machine
     check_endpoints(config)
+    if config.plant.source == "sumo":
+        from platoon.core.sumo_plant import require_sumo
+
+        require_sumo()  # here, before a process is started: the plant's would be its last words
     gains = ensure_gain_book(config, args.gains, args.workers, _progress("designing", args, "scenario"))
     out = Path(args.out or Path("runs") / config.name / "up")
     out.mkdir(parents=True, exist_ok=True)
@@ -678,6 +688,50 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_tune(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from platoon.core.tuning import fit_variances
+    from platoon_logger.traffic import RunTraffic
+
+    mcap = args.run / TRAFFIC_LOG if args.run.is_dir() else args.run
+    recorded = open_recorded_run(mcap, args.config)
+    _say_if_recovered(mcap, recorded.log)
+    config = recorded.config
+    vehicles = config.network.vehicles
+    traffic = RunTraffic.from_log(Keys(recorded.run), vehicles, recorded.log)
+    steps = range(1, traffic.steps + 1)
+    y = np.array([[traffic.measurements[v].get(k, np.nan) for v in vehicles] for k in steps])
+    truth = None
+    if not args.without_truth and all(k in traffic.truth for k in steps):
+        truth = np.array([traffic.truth[k][0::3] for k in steps])
+    if len(y) < 100:
+        raise ConfigError(f"{mcap}: {len(y)} steps recorded, too few to fit a model to (100 at least)")
+    fit = fit_variances(config.model, y, truth)
+    print(f"fitted to {fit.samples} measurements of {len(y)} steps ({mcap})")
+    print(
+        f"input variance q = {fit.input_variance:.4g} (95%: {fit.input_interval[0]:.4g} .. "
+        f"{fit.input_interval[1]:.4g}); the config says {config.inputs.variance:g}"
+    )
+    how = "from the recorded truth" if fit.noise_from_truth else "from the measurements alone"
+    print(
+        f"noise variance r = {fit.noise_variance:.4g} (95%: {fit.noise_interval[0]:.4g} .. "
+        f"{fit.noise_interval[1]:.4g}, {how}); the config says {config.noise_variance:g}"
+    )
+    data = config.to_dict()
+    data["name"] = f"{config.name}-tuned"
+    data["inputs"]["variance"] = fit.input_variance
+    data["sensing"]["noise_variance"] = fit.noise_variance
+    if args.monitor:
+        data["monitor"]["enabled"] = True
+    out = args.out or mcap.parent / "tuned.toml"
+    header = f"# {config.name}'s config with the variances `platoon tune` fitted to {mcap}.\n"
+    parse_config(tomllib.loads(header + dump_toml(data)), str(out))  # what we write must load
+    out.write_text(header + dump_toml(data))
+    print(f"wrote {out}: design with it (platoon design {out}) to use the fit")
+    return 0
+
+
 def _cmd_compose(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     steps = args.steps or config.simulation.steps
@@ -983,6 +1037,20 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("--config", type=Path, help="config of the run (when the MCAP holds none)")
     report.add_argument("--out", type=Path, help="output directory (default: <run>/report)")
     report.set_defaults(run_command=_cmd_report)
+
+    tune = sub.add_parser("tune", help="fit the input and noise variances to a recorded run; write a config")
+    tune.add_argument("run", type=Path, help="the run's output directory, or its traffic.mcap")
+    tune.add_argument("--config", type=Path, help="config of the run (when the MCAP holds none)")
+    tune.add_argument("--out", type=Path, help="config to write (default: <run>/tuned.toml)")
+    tune.add_argument(
+        "--without-truth", action="store_true", help="fit the noise from the measurements, not the truth"
+    )
+    tune.add_argument(
+        "--monitor",
+        action="store_true",
+        help="turn the monitor on in the config written (its thresholds the fit's)",
+    )
+    tune.set_defaults(run_command=_cmd_tune)
 
     export = sub.add_parser(
         "export", help="export a run's MCAP for Foxglove (JSON with a JSON schema per channel)"

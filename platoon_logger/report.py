@@ -60,8 +60,9 @@ def traffic_result(config: Config, traffic: RunTraffic) -> SimulationResult:
     """
     vehicles = config.network.vehicles
     n = len(vehicles)
-    # The last step with the truth and every measurement (a stopped plant may leave a partial one).
-    steps = min([traffic.steps] + [max(traffic.measurements.get(v, {0: 0})) for v in vehicles])
+    # The last step with the truth and the measurements (a stopped plant may leave a partial one;
+    # a vehicle off the road is measured no more).
+    steps = min(traffic.steps, max((max(m, default=0) for m in traffic.measurements.values()), default=0))
     states = state_indices(vehicles)
     truth = np.full((1, steps + 1, 3 * n), np.nan)
     kalman = np.full((1, steps + 1, 3 * n), np.nan)

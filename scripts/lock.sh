@@ -8,7 +8,7 @@ scratch="$(mktemp -d)"
 trap 'rm -rf "$scratch"' EXIT
 "${PYTHON:-python3}" -m venv "$scratch/venv"
 "$scratch/venv/bin/python" -m pip install --quiet --upgrade pip
-"$scratch/venv/bin/python" -m pip install --quiet "$root[dev]"
+"$scratch/venv/bin/python" -m pip install --quiet "$root[dev,sumo]"
 {
   echo "# Exact versions of everything the project and its tests install (scripts/lock.sh writes it)."
   echo "# Used as pip constraints by scripts/setup.sh and the Dockerfile; pyproject.toml holds the ranges."

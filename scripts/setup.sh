@@ -52,8 +52,17 @@ install_system_packages
 stamp="$root/.venv/.installed"
 if [ ! -f "$stamp" ] || [ "$root/pyproject.toml" -nt "$stamp" ] || [ "$root/requirements.lock" -nt "$stamp" ]; then
   "$root/.venv/bin/python" -m pip install --quiet --upgrade pip
-  "$root/.venv/bin/python" -m pip install --quiet --constraint "$root/requirements.lock" -e "$root[dev]"
-  touch "$stamp"
+  # SUMO (the sumo extra: libsumo, about 170 MB to download) where it installs and is not declined
+  # (PLATOON_SUMO=0); elsewhere the SUMO plant's tests are skipped, naming libsumo.
+  extras=dev
+  if [ "${PLATOON_SUMO:-1}" != 0 ] && "$root/.venv/bin/python" -m pip install --quiet \
+       --constraint "$root/requirements.lock" -e "$root[dev,sumo]" 2>"$root/.venv/sumo.log"; then
+    extras=dev,sumo
+  else
+    [ "${PLATOON_SUMO:-1}" = 0 ] || echo "setup: libsumo did not install (see .venv/sumo.log): the SUMO tests are skipped" >&2
+    "$root/.venv/bin/python" -m pip install --quiet --constraint "$root/requirements.lock" -e "$root[dev]"
+  fi
+  echo "$extras" > "$stamp"
 fi
 # The bytecode of the project's own modules, as pip writes it for the packages it installs: where
 # writing it is off (PYTHONDONTWRITEBYTECODE, as on our CI machines), each of a platoon's processes

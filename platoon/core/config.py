@@ -37,8 +37,10 @@ __all__ = [
     "CONSENSUS",
     "HOST_KEYS",
     "MAX_ROUNDS",
+    "PLANT_SOURCES",
     "SCHEMA",
     "SECURITY_MODES",
+    "SUMO_FOLLOWER_MODELS",
     "TOP_LEVEL",
     "Config",
     "ConfigError",
@@ -52,6 +54,7 @@ __all__ = [
     "LinkDelay",
     "LinkLoss",
     "MonitorSettings",
+    "PlantSettings",
     "PlatoonSettings",
     "SecuritySettings",
     "SimulationSettings",
@@ -75,6 +78,10 @@ _ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/\S+")
 
 #: Most exchanges a sample a config may ask for (beyond a 64-vehicle platoon's diameter).
 MAX_ROUNDS = 64
+#: Where the truth comes from (``[plant] source``).
+PLANT_SOURCES = ("model", "sumo")
+#: SUMO's car-following models a SUMO plant's followers may drive by.
+SUMO_FOLLOWER_MODELS = ("CACC", "ACC", "IDM", "Krauss")
 
 
 @dataclass(frozen=True)
@@ -103,7 +110,14 @@ def _non_negative(value: float) -> bool:
 
 def _type_name(kind: type | tuple[type, ...]) -> str:
     kinds = kind if isinstance(kind, tuple) else (kind,)
-    names = {int: "an integer", float: "a number", str: "a string", bool: "true or false", list: "a list"}
+    names = {
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        bool: "true or false",
+        list: "a list",
+        dict: "a table",
+    }
     return " or ".join(names.get(k, k.__name__) for k in kinds)
 
 
@@ -168,6 +182,25 @@ class InputSettings:
     brake_to: float
     kp: float
     kd: float
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """Where the truth comes from: the model (seeded inputs) or SUMO (:mod:`platoon.core.sumo_plant`).
+
+    With ``sumo``: on ``net`` (a ``.net.xml``; empty: a straight road of ``road_length`` m),
+    the leader on ``leader_cycle`` (``(time, target speed)`` pairs, linear between; empty: its
+    start speed) and the followers on SUMO's ``follower_model`` with ``follower_parameters``
+    (its vType's attributes); ``leave`` removes vehicles from the road at steps.
+    """
+
+    source: str = "model"
+    net: str = ""
+    road_length: float = 20_000.0
+    follower_model: str = "CACC"
+    follower_parameters: tuple[tuple[str, float], ...] = ()
+    leader_cycle: tuple[tuple[float, float], ...] = ()
+    leave: tuple[tuple[int, int], ...] = ()  # (vehicle, step)
 
 
 @dataclass(frozen=True)
@@ -343,6 +376,7 @@ class Config:
     deployment: DeploymentSettings
     faults: FaultSettings
     monitor: MonitorSettings = MonitorSettings()
+    plant: PlantSettings = PlantSettings()
     hosts: tuple[HostSettings, ...] = ()  # empty: every process on one machine, one router
     rounds: int | str = 1  # [network] rounds: exchanges a sample, or "all"
 
@@ -377,6 +411,12 @@ class Config:
             "security": asdict(self.security),
             "deployment": asdict(self.deployment),
             "monitor": asdict(self.monitor),
+            "plant": {
+                **asdict(self.plant),
+                "follower_parameters": dict(self.plant.follower_parameters),
+                "leader_cycle": [list(point) for point in self.plant.leader_cycle],
+                "leave": [{"vehicle": v, "step": k} for v, k in self.plant.leave],
+            },
             "faults": {
                 "silence_steps": self.faults.silence_steps,
                 "loss": [{"link": [l.src, l.dst], "p": l.p, "p_bad": l.p_bad} for l in self.faults.loss],
@@ -697,6 +737,60 @@ SCHEMA: dict[str, dict[str, Key]] = {
             ),
         ),
     },
+    "plant": {
+        "source": Key(
+            str,
+            "model",
+            lambda v: v in PLANT_SOURCES,
+            "must be 'model' or 'sumo'",
+            doc="the truth: `model`, the seeded inputs of [inputs]; `sumo`, SUMO's traffic (extra `sumo`)",
+        ),
+        "net": Key(str, "", doc="sumo: a .net.xml to drive on (empty: a straight road of `road_length`)"),
+        "road_length": Key(
+            float, 20_000.0, _positive, "must be > 0", doc="sumo: the straight road's length [m]"
+        ),
+        "follower_model": Key(
+            str,
+            "CACC",
+            lambda v: v in SUMO_FOLLOWER_MODELS,
+            "must be one of " + ", ".join(SUMO_FOLLOWER_MODELS),
+            doc="sumo: the followers' car-following model",
+        ),
+        "follower_parameters": Key(
+            dict,
+            {},
+            lambda v: all(isinstance(x, int | float) and not isinstance(x, bool) for x in v.values()),
+            "must be a table of numbers, like {tau = 1.0, accel = 2.6}",
+            doc="sumo: attributes of the followers' vType (tau, accel, decel, minGap...)",
+        ),
+        "leader_cycle": Key(
+            list,
+            [],
+            lambda v: (
+                all(
+                    isinstance(p, list)
+                    and len(p) == 2
+                    and all(isinstance(x, int | float) and x >= 0 for x in p)
+                    for p in v
+                )
+                and [p[0] for p in v] == sorted(p[0] for p in v)
+            ),
+            "must be a list of [time s, speed m/s], times ascending",
+            doc="sumo: the leader's target speed over time, linear between (empty: its start speed)",
+        ),
+        "leave": Key(
+            list,
+            [],
+            lambda v: all(
+                isinstance(e, dict)
+                and set(e) == {"vehicle", "step"}
+                and all(isinstance(x, int) for x in e.values())
+                for e in v
+            ),
+            "must be a list of {vehicle = V, step = K}",
+            doc="sumo: vehicles removed from the road at a step (a node failure for the platoon)",
+        ),
+    },
     "monitor": {
         "enabled": Key(
             bool, True, doc="every vehicle tests what its in-neighbours send it (alarms, isolation)"
@@ -933,6 +1027,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
             lies=_misbehaviour(source, "lie", Lie, sections["faults"]["lie"], platoon.vehicles),
         ),
         monitor=MonitorSettings(**sections["monitor"]),
+        plant=_plant_settings(source, sections["plant"], platoon.vehicles),
         hosts=_read_hosts(source, data.get("hosts", {}), platoon.vehicles),
         rounds=sections["network"]["rounds"],
     )
@@ -970,6 +1065,26 @@ def _misbehaviour(source: str, key: str, kind, entries: list, vehicles: int) -> 
             raise ConfigError(f"{source}: [faults] {key} names a vehicle out of range 1..{vehicles}")
         found.append(item)
     return tuple(found)
+
+
+def _plant_settings(source: str, values: dict[str, Any], vehicles: int) -> PlantSettings:
+    leave = tuple((entry["vehicle"], entry["step"]) for entry in values["leave"])
+    for vehicle, step in leave:
+        if not 1 <= vehicle <= vehicles or step < 1:
+            raise ConfigError(
+                f"{source}: [plant] leave: vehicle {vehicle} at step {step}: "
+                f"the vehicle must be one of 1..{vehicles}, the step 1 or later"
+            )
+    return PlantSettings(
+        **{
+            **values,
+            "follower_parameters": tuple(
+                sorted((k, float(v)) for k, v in values["follower_parameters"].items())
+            ),
+            "leader_cycle": tuple((float(t), float(v)) for t, v in values["leader_cycle"]),
+            "leave": leave,
+        }
+    )
 
 
 def _design_settings(source: str, values: dict[str, Any]) -> DesignSettings:

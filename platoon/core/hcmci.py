@@ -33,7 +33,7 @@ from platoon.core.config import Config
 from platoon.core.estimation import CentralizedKalman
 from platoon.core.graph import Network
 from platoon.core.model import state_indices
-from platoon.core.plant import Plant, planned_formation
+from platoon.core.plant import make_plant, planned_formation
 from platoon.core.simulation import SimulationResult
 
 __all__ = ["hcmci_message_numbers", "simulate_hcmci"]
@@ -68,7 +68,7 @@ def simulate_hcmci(
     central = np.empty((runs, steps + 1, 3 * n))
     own = np.arange(n)
     for run in range(runs):
-        plant = Plant(config, seed + run)
+        plant = make_plant(config, seed + run)
         truth[run, 0], central[run, 0] = plant.x[states], prior.ravel()
         estimates[run, 0] = prior.ravel()
         # [node, vehicle] blocks: every node's information about every vehicle, predicted from the

@@ -36,7 +36,7 @@ from platoon.core.config import Config
 from platoon.core.estimation import CentralizedKalman
 from platoon.core.graph import Network
 from platoon.core.model import VehicleModel
-from platoon.core.plant import Plant, planned_formation
+from platoon.core.plant import make_plant, planned_formation
 
 __all__ = ["RATE_FRACTIONS", "ConsensusFilter", "icf_position_mse", "tune_consensus_rate"]
 
@@ -161,7 +161,7 @@ def icf_position_mse(
     prior = planned_formation(config)  # and the spread the plant draws the start from
     x, J = icf.start(prior, np.diag(np.tile(np.square(config.initial.std), n)))
     central = prior
-    plant = Plant(config, seed)
+    plant = make_plant(config, seed)
     icf_error = kalman_error = 0.0
     settled = False  # the information matrices do not depend on the data: once they settle,
     for k in range(1, steps + 1):  # the filter is linear and time invariant

@@ -25,7 +25,7 @@ import numpy as np
 from platoon.core.config import Config, InputSettings
 from platoon.core.misbehaviour import SensorFault, SensorFaults
 
-__all__ = ["Plant", "cacc_inputs", "leader_speed", "planned_formation"]
+__all__ = ["Plant", "cacc_inputs", "leader_speed", "make_plant", "planned_formation"]
 
 
 def planned_formation(config: Config) -> np.ndarray:
@@ -101,6 +101,9 @@ class Plant:
             config.faults.sensor, vehicles, config.platoon.T, config.noise_variance, seed
         )
 
+    #: The vehicles off the road: none of the model's ever leaves (a SUMO plant's may).
+    gone: frozenset[int] = frozenset()
+
     def fail_sensor(self, fault: SensorFault) -> None:
         """Vehicle ``fault.vehicle``'s sensor fails from ``fault.start`` on (a fault played live)."""
         self._sensors.add(fault)
@@ -115,3 +118,13 @@ class Plant:
         self.x = self._A_g @ self.x + self._B_g @ u  # x_k = A_g x_{k-1} + B_g u_{k-1}
         self.k += 1
         return self._sensors.apply(self.k, self._C_g @ self.x + r)  # y_k = C_g x_k + r_k, as the sensors say
+
+
+def make_plant(config: Config, seed: int):
+    """The plant ``[plant] source`` says: this model's :class:`Plant`, or SUMO's
+    (:class:`platoon.core.sumo_plant.SumoPlant`, which imports libsumo)."""
+    if config.plant.source == "sumo":
+        from platoon.core.sumo_plant import SumoPlant  # the optional extra
+
+        return SumoPlant(config, seed)
+    return Plant(config, seed)

@@ -26,7 +26,7 @@ from platoon.core.model import state_indices
 from platoon.core.monitor import Alarm, Isolation, VehicleMonitor
 from platoon.core.monitor_design import monitor_models
 from platoon.core.observer import LocalObserver, observer_step
-from platoon.core.plant import Plant, planned_formation
+from platoon.core.plant import make_plant, planned_formation
 from platoon.core.relay import News, RelayFilter
 
 if TYPE_CHECKING:
@@ -149,7 +149,7 @@ def simulate(
     central = np.empty((runs, steps + 1, N))
     order = [observers[v] for v in vehicles]
     for run in range(runs):
-        plant = Plant(config, seed + run)
+        plant = make_plant(config, seed + run)
         truth[run, 0], estimates[run, 0], central[run, 0] = plant.x[states], prior, prior
         for k in range(1, steps + 1):
             y = plant.step()[measured]
@@ -193,7 +193,7 @@ def simulate_rounds(
     senders = {v: [j for j in network.in_neighbors(v) if j != v] for v in vehicles}
     noise = (config.model, config.inputs.variance, config.noise_variance)
     for run in range(runs):
-        plant = Plant(config, seed + run)
+        plant = make_plant(config, seed + run)
         truth[run, 0], estimates[run, 0], central[run, 0] = plant.x[states], prior, prior
         filters = {v: RelayFilter(*noise, vehicles, prior, config.initial.std) for v in vehicles}
         learned: dict[int, list[News]] = {v: [] for v in vehicles}  # in the last round, to pass on
@@ -307,7 +307,7 @@ def simulate_monitored(
     models = monitor_models(error_model, design.gains, q, r, settings.window, settings.false_alarm_rate)
     monitors = {v: VehicleMonitor(model) for v, model in models.items()}
     settle = max(model.settle for model in models.values())
-    plant = Plant(config, seed)
+    plant = make_plant(config, seed)
     prior = planned_formation(config)
     truth = np.empty((1, steps + 1, 3 * n))
     estimates = np.full((1, steps + 1, n, 3 * n), np.nan)

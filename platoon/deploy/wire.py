@@ -312,8 +312,9 @@ class Topology:
 #: Fault actions: cut or restore a link; set its loss (``p`` Bernoulli, or Gilbert-Elliott) or
 #: its one-way delay (``ms``, with Gaussian jitter ``jitter_ms``); fail vehicle ``src``'s sensor
 #: (``sensor``: ``kind``, ``size``, ``steps``, ``p`` its spikes' probability, the plant applies it);
-#: let an isolated vehicle ``src`` back in (``clear``).
-FAULT_ACTIONS = ("link-down", "link-up", "loss", "delay", "sensor", "clear")
+#: let an isolated vehicle ``src`` back in (``clear``); vehicle ``src`` has left the road (``leave``,
+#: the SUMO plant's: it ends its run, a node failure for the others).
+FAULT_ACTIONS = ("link-down", "link-up", "loss", "delay", "sensor", "clear", "leave")
 
 
 @dataclass(frozen=True)
