@@ -734,6 +734,11 @@ def _cmd_tune(args: argparse.Namespace) -> int:
 
 def _cmd_compose(args: argparse.Namespace) -> int:
     config = load_config(args.config)
+    if config.plant.source == "sumo":
+        raise ConfigError(
+            f"{args.config}: [plant] source 'sumo' runs natively only (platoon up): "
+            "the image holds the project's dependencies, not the sumo extra"
+        )
     steps = args.steps or config.simulation.steps
     text = render_compose(config, str(args.config), steps, args.pace, args.host)
     if args.out is None:

@@ -108,3 +108,14 @@ def test_each_service_is_given_its_own_credentials_only():
         r"^  (\S+):\n    file: \./secrets/(\S+)$", text.split("\nsecrets:\n", 1)[1], flags=re.M
     )
     assert ("vehicle-3", "vehicle-3.json5") in declared and ("router-users", "users.txt") in declared
+
+
+def test_platoon_compose_refuses_a_sumo_plant_the_image_cannot_run():
+    done = subprocess.run(
+        [sys.executable, "-m", "platoon.cli", "compose", "configs/sumo-cacc.toml"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "[plant] source 'sumo' runs natively only (platoon up)" in done.stderr
