@@ -27,6 +27,15 @@ def _begin(clock: StepClock, now: float = 0.0) -> tuple[int, float]:
     return k, y
 
 
+def _after_step_one() -> StepClock:
+    clock = _clock()
+    clock.measurement(1, 0.0)
+    _begin(clock)
+    clock.end()
+    clock.done(1)
+    return clock
+
+
 def test_the_oldest_measured_step_runs_first_until_its_neighbours_are_in_or_its_deadline():
     clock = _clock()
     clock.measurement(1, 10.0)
@@ -114,11 +123,7 @@ def test_a_second_message_of_a_round_is_a_duplicate():
 
 
 def test_a_vehicle_left_behind_rejoins_where_its_measurements_are_and_one_far_ahead_is_refused():
-    clock = _clock()
-    clock.measurement(1, 0.0)
-    _begin(clock)
-    clock.end()
-    clock.done(1)
+    clock = _after_step_one()
     far = 2 + STEP_WINDOW + 50
     assert clock.measurement(far + 40, 0.0) == (clock.measurement(far + 40, 0.0)[0], False)
     outcomes = [clock.measurement(k, float(k)) for k in range(far, far + SILENCE)]
@@ -127,11 +132,7 @@ def test_a_vehicle_left_behind_rejoins_where_its_measurements_are_and_one_far_ah
 
 
 def test_a_neighbours_message_beside_its_own_far_ahead_measurement_rejoins_at_once():
-    clock = _clock()
-    clock.measurement(1, 0.0)
-    _begin(clock)
-    clock.end()
-    clock.done(1)
+    clock = _after_step_one()
     far = 2 + STEP_WINDOW + 50
     assert clock.measurement(far, 7.0)[0].reason == "ahead"
     assert clock.link(Message(far + 1, 2), 1, gap=False) == (None, "rejoined")

@@ -112,6 +112,20 @@ def _read_only(array: np.ndarray) -> np.ndarray:
     return array
 
 
+def _run_setup(config: Config, vehicles: tuple[int, ...], steps: int, runs: int):
+    """What a simulation of ``vehicles`` needs: their states' indices and measurements' slots, the
+    centralized filter, the prior, and the (empty) truth, estimate and filter trajectories."""
+    n, N = len(vehicles), 3 * len(vehicles)
+    states = state_indices(vehicles)
+    kalman = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
+    trajectories = (
+        np.empty((runs, steps + 1, N)),
+        np.empty((runs, steps + 1, n, N)),
+        np.empty((runs, steps + 1, N)),
+    )
+    return states, np.array(vehicles) - 1, kalman, planned_formation(config)[states], trajectories
+
+
 def simulate(
     config: Config,
     observers: Mapping[int, LocalObserver],
@@ -138,15 +152,8 @@ def simulate(
         Told ``progress(runs done, runs)`` after every run.
     """
     vehicles = next(iter(observers.values())).vehicles
-    n, N = len(vehicles), 3 * len(vehicles)
     slots = {v: vehicles.index(v) for v in vehicles}
-    states = state_indices(vehicles)
-    measured = np.array(vehicles) - 1
-    kalman = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
-    prior = planned_formation(config)[states]
-    truth = np.empty((runs, steps + 1, N))
-    estimates = np.empty((runs, steps + 1, n, N))
-    central = np.empty((runs, steps + 1, N))
+    states, measured, kalman, prior, (truth, estimates, central) = _run_setup(config, vehicles, steps, runs)
     order = [observers[v] for v in vehicles]
     for run in range(runs):
         plant = make_plant(config, seed + run)
@@ -182,14 +189,7 @@ def simulate_rounds(
     Parameters as :func:`simulate`'s.
     """
     vehicles = network.vehicles
-    n, N = len(vehicles), 3 * len(vehicles)
-    states = state_indices(vehicles)
-    measured = np.array(vehicles) - 1
-    kalman = CentralizedKalman.design(config.model, n, config.inputs.variance, config.noise_variance)
-    prior = planned_formation(config)[states]
-    truth = np.empty((runs, steps + 1, N))
-    estimates = np.empty((runs, steps + 1, n, N))
-    central = np.empty((runs, steps + 1, N))
+    states, measured, kalman, prior, (truth, estimates, central) = _run_setup(config, vehicles, steps, runs)
     senders = {v: [j for j in network.in_neighbors(v) if j != v] for v in vehicles}
     noise = (config.model, config.inputs.variance, config.noise_variance)
     for run in range(runs):
