@@ -513,8 +513,8 @@ def write_report(
     if not alarms:
         lines.append("No vehicle raised an alarm about what its neighbours sent.")
     else:
-        out = ", ".join(f"vehicle {v} from step {k}" for v, k in isolated.items()) or "nobody"
-        lines += [f"Isolated: {out}.", "", "| step | by | about | test | of | statistic | threshold |"]
+        who = ", ".join(f"vehicle {v} from step {k}" for v, k in isolated.items()) or "nobody"
+        lines += [f"Isolated: {who}.", "", "| step | by | about | test | of | statistic | threshold |"]
         lines.append("|--:|--:|--:|---|--:|--:|--:|")
         for alarm in alarms[:50]:
             cells = [alarm[name] for name in ("k", "vehicle", "suspect", "test", "target")]

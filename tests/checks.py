@@ -80,7 +80,7 @@ def publisher(topic: str, keys: Keys) -> str | None:
         return "plant"
     if kind == "link":
         return f"vehicle-{parts['src']}"
-    return f"vehicle-{parts['i']}" if kind in ("est", "topology", "announce") else None
+    return f"vehicle-{parts['i']}" if kind in ("est", "topology", "announce", "alarm") else None
 
 
 def unlogged(keys: Keys, stats: Mapping[str, Mapping[str, int]], topics: Mapping[str, int]) -> Counter:

@@ -12,12 +12,21 @@ import pytest
 
 from platoon.core.config import load_config
 from platoon.core.gainbook import read_design
+from platoon.deploy.security import credentials_path
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
 from tests.checks import recorded_traffic, unlogged
 from tests.conftest import paper_data, write_toml
-from tests.launch import platoon_up, run_platoon, wait_for_file, wait_for_line
+from tests.launch import (
+    PlantStep,
+    client_session,
+    platoon_up,
+    run_platoon,
+    wait_for_file,
+    wait_for_line,
+    wait_until,
+)
 
 pytestmark = [pytest.mark.processes, pytest.mark.slow]
 
@@ -66,7 +75,7 @@ def test_a_lying_vehicle_is_found_isolated_and_the_others_track_without_it(tmp_p
     assert list(deployment["isolated"]) == [str(FAULTY)]
     isolated_at = deployment["isolated"][str(FAULTY)]
     assert 150 < isolated_at <= 160  # found within a second
-    assert {a["suspect"] for a in deployment["alarms"] if a["k"] < isolated_at} == {FAULTY}
+    assert _first_suspected(deployment, target=1) == 150
     switches = [e for e in deployment["events"] if e["reason"] != "announce" and e["vehicle"] != FAULTY]
     assert {(e["vehicle"], e["scenario"], e["k"]) for e in switches} == {
         (v, f"node-{FAULTY}", isolated_at) for v in (1, 2, 4)
@@ -82,8 +91,15 @@ def test_a_sensor_the_operator_fails_is_found_and_the_operator_lets_its_vehicle_
     out = tmp_path / "up"
     arguments = ["--steps", "1000000", "--gains", str(tmp_path / "gains"), "--run", "stuck"]
     with platoon_up(config_path, out, *arguments) as up:
-        wait_for_file(out / "run.json", up, timeout=120)
-        _fault(out, "sensor", str(FAULTY), "stuck")  # once the plant and the logger run
+        started = wait_for_file(out / "run.json", up, timeout=120)
+        # Once the tests are in force (past the design's transient): a sensor stuck from the
+        # start is a vehicle that stands where it says, which nobody can tell from a stopped one.
+        operator = credentials_path(started["secrets"], "operator")
+        with client_session(started["endpoint"], operator) as session:
+            plant = PlantStep(session, Keys("stuck"))
+            wait_until(lambda: plant.k >= 300, up, timeout=300, what="step 300")
+            plant.undeclare()
+        _fault(out, "sensor", str(FAULTY), "stuck")
         for v in (1, 2, 4):
             wait_for_line(out / "logs" / f"vehicle-{v}.log", f"switching to node-{FAULTY}", up, timeout=300)
         _fault(out, "clear", str(FAULTY))
@@ -93,12 +109,22 @@ def test_a_sensor_the_operator_fails_is_found_and_the_operator_lets_its_vehicle_
     summary = json.loads((out / "summary.json").read_text())
     deployment = summary["scenarios"][0]["deployment"]
     assert set(deployment["isolated"]) == {str(FAULTY)}, stderr
-    assert all(a["suspect"] == FAULTY for a in deployment["alarms"])
+    _first_suspected(deployment, target=FAULTY)
     tests = {a["test"] for a in deployment["alarms"]}
     assert tests & {"measurement", "onset", "spread"}
     report = run_report(out)
     assert f"Isolated: vehicle {FAULTY}" in report
     assert any(f"| {test} |" in report for test in ("measurement", "onset", "spread"))
+
+
+def _first_suspected(deployment: dict, target: int) -> int:
+    """The step the faulty vehicle was first suspected at: before any other, and the others that
+    passed on what it got wrong (before it was out) only of ``target``, the vehicle that was about
+    (they are not confirmed: the fault is its)."""
+    first = min(a["k"] for a in deployment["alarms"] if a["suspect"] == FAULTY)
+    others = [a for a in deployment["alarms"] if a["suspect"] != FAULTY]
+    assert all(a["k"] > first and a["target"] == target for a in others), others
+    return first
 
 
 def run_report(out) -> str:

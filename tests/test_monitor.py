@@ -54,6 +54,10 @@ def test_a_stuck_sensor_repeats_its_last_value_and_spikes_come_as_often_as_asked
     stuck = SensorFaults([SensorFault(1, "stuck", 3, 0.0)], (1,), 0.1, 0.04, 0)
     said = [stuck.apply(k, np.array([float(k)]))[0] for k in range(1, 6)]
     assert said == [1.0, 2.0, 2.0, 2.0, 2.0]
+    live = SensorFaults([], (1,), 0.1, 0.04, 0)  # one the operator plays as the run goes
+    live.apply(1, np.array([1.0]))
+    live.add(SensorFault(1, "stuck", 2, 0.0))
+    assert [live.apply(k, np.array([float(k)]))[0] for k in range(2, 5)] == [2.0, 2.0, 2.0]
     spikes = SensorFaults([SensorFault(1, "spikes", 1, 5.0, probability=0.2)], (1,), 0.1, 0.04, 0)
     moved = np.array([spikes.apply(k, np.zeros(1))[0] for k in range(1, 5001)])
     assert set(np.unique(np.abs(moved))) == {0.0, 5.0}

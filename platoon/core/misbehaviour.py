@@ -148,8 +148,8 @@ class SensorFaults:
                     y[slot] += fault.size
                 case "drift":
                     y[slot] += fault.size * (k - fault.start + 1) * self.T
-                case "stuck":
-                    y[slot] = self._held.get(fault.vehicle, y[slot])
+                case "stuck":  # at its last reading before; one played live, at its first
+                    y[slot] = self._held.setdefault(fault.vehicle, float(y[slot]))
                 case "spikes":
                     rng = self._rng[fault.vehicle]
                     if rng.random() < fault.probability:
