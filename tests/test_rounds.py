@@ -155,3 +155,33 @@ def test_a_relay_of_another_vehicles_news_that_is_bent_is_refused(tmp_path):
     for receiver in (2, 4):
         assert traffic.stats[f"vehicle-{receiver}"].get("rejected:forged", 0) > 0
     _assert_equals_the_simulation(config_path, traffic, steps)
+
+
+@pytest.mark.slow
+def test_rounds_track_through_lost_and_delayed_packets(tmp_path):
+    """Two rounds on the paper's platoon, link 1 -> 2 losing 20% and 3 -> 4 delayed 30 ms (in
+    lockstep: every round waits for its messages or their gaps): the run ends, every dropped
+    message is counted and its gap logged, and each vehicle tracks near the two-round limit."""
+    faults = {
+        "loss": [{"link": [1, 2], "p": 0.2}],
+        "delay": [{"link": [3, 4], "ms": 30.0}],
+    }
+    config_path = _config(tmp_path, "lossy", 2, faults=faults)
+    out, steps = tmp_path / "up", 400
+    run_platoon(config_path, out, "--steps", str(steps), "--gains", str(tmp_path / "gains"))
+    traffic = _recorded(out, "lossy")
+    summary = json.loads((out / "summary.json").read_text())
+    deployment = summary["scenarios"][0]["deployment"]
+    dropped = deployment["links"]["1->2"]["dropped"]
+    assert 0.1 * 2 * steps < dropped < 0.3 * 2 * steps  # of its 2 messages a step
+    assert {o["returncode"] for o in summary["processes"].values()} == {0}
+    config = load_config(config_path)
+    result = traffic_result(config, traffic)
+    q, r = config.inputs.variance, config.noise_variance
+    limit = information_limit_mse(config.model, config.network, q, r, 2)[:, 0].max()
+    limit /= per_vehicle_filter(config.model, q, r).P[0, 0]
+    squared = (result.truth[0, 100:, None, :] - result.estimates[0, 100:]) ** 2
+    centralized = ((result.truth[0, 100:] - result.kalman[0, 100:]) ** 2)[:, 0::3].mean()
+    worst = squared[:, :, 0::3].mean(axis=(0, 2)).max() / centralized
+    assert worst < 1.5 * limit, (worst, limit)
+    assert not any(unlogged(Keys("lossy"), traffic.stats, traffic.topics).values())

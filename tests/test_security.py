@@ -109,6 +109,7 @@ def test_each_role_is_allowed_exactly_its_own_keys(fast_config):
         "platoon/r/est/3",
         "platoon/r/topology/3",
         "platoon/r/announce/3",
+        "platoon/r/alarm/3",
         "platoon/r/stats/vehicle-3",
     )
     assert role_grants["vehicle-3"].token == ("platoon/r/alive/vehicle-3", "platoon/r/ready/vehicle-3")

@@ -135,6 +135,7 @@ class VehicleAgent:
         # Every vehicle hears every alarm and decides alike who is out (its own word about itself aside).
         self.isolation = Isolation(settings.confirm, settings.window, SWITCH_DELAY, settings.readmit_after)
         self._tested_from = 0 if monitor is None else monitor.settle  # no test before: off the design
+        self._exact_from = 0  # from when the estimate is exactly the design's (_settle_exactness)
         self._lie = next((lie for lie in config.faults.lies if lie.vehicle == self.vehicle), None)
         self.local = book["nominal"]
         # The first step's products, now: made in the platoon's first step, by every vehicle at
@@ -410,7 +411,13 @@ class VehicleAgent:
             if self._lie is not None:  # what a lying vehicle says (the tests' and the benchmark's liar)
                 told, xhat = self._lie.told(k, self.config.platoon.T, y, self.xhat, self.local.vehicles)
             message = LinkMessage(
-                k, self.vehicle, told, xhat, self.local.vehicles, tuple(sorted(self._placed))
+                k,
+                self.vehicle,
+                told,
+                xhat,
+                self.local.vehicles,
+                tuple(sorted(self._placed)),
+                self._exact_from,
             )
         else:
             if self.clock.fresh and k > 1 and not self.relaying.rejoined:
@@ -507,7 +514,9 @@ class VehicleAgent:
                 ys.append(0.0)
                 missed.append(j)
                 guesses.append(frozenset())
-        self._test(k, rows, ys, off_design=bool(missed) or any(guesses) or self.clock.fresh)
+        off_design = bool(missed) or any(guesses) or self.clock.fresh
+        self._test(k, rows, ys, off_design, self._exact_senders(k, received))
+        self._settle_exactness(k, off_design, received)
         arrived = None
         if missed:
             self.node.counts["missed"] += len(missed)
@@ -528,11 +537,47 @@ class VehicleAgent:
         self.xhat = observer_step(self.local, np.array(rows), np.array(ys), arrived, trusted)
         self._publish(k, tuple(sorted(self._placed)))
 
-    def _test(self, k: int, rows: list[np.ndarray], ys: list[float], off_design: bool) -> None:
+    def _exact_senders(self, k: int, received: dict[int, Inbound]) -> np.ndarray | None:
+        """Per sender the monitor tests, whether its estimate and this vehicle's own are exactly
+        the design's (see :meth:`_settle_exactness`): only then may the two be held to the exact
+        agreement."""
+        if self.monitor is None:
+            return None
+        return np.array(
+            [
+                self._exact_from <= k
+                and isinstance(message := received.get(j), LinkMessage)
+                and message.exact_from <= k
+                for j in self.monitor.model.senders
+            ]
+        )
+
+    def _settle_exactness(self, k: int, off_design: bool, received: dict[int, Inbound]) -> None:
+        """The step from which this vehicle's estimate is again exactly what the design makes it.
+
+        News missed (here, or by a neighbour whose estimate was mixed in) moves an estimate off
+        the design's, and the consensus carries that on for a while: twice the design's settling
+        time here (an exact agreement holds to 1e-6 m, some 1e-5 of a missed innovation). A
+        neighbour's claim counts for no more than that from now, so that nobody can lift the
+        exact test for longer than one miss would.
+        """
+        if self.monitor is None:
+            return
+        settle = 2 * self.monitor.model.settle
+        if off_design or self.scenario != "nominal":
+            self._exact_from = max(self._exact_from, k + settle)
+        for message in received.values():
+            if isinstance(message, LinkMessage):
+                self._exact_from = max(self._exact_from, min(message.exact_from, k + settle))
+
+    def _test(
+        self, k: int, rows: list[np.ndarray], ys: list[float], off_design: bool, exact: np.ndarray | None
+    ) -> None:
         """Test step ``k``'s in-neighbours' messages, and publish the alarms (every vehicle weighs them).
 
         Only on the nominal network and on steps as designed: a step with a neighbour missing, a
         guess in the estimate or a switch starts the design's transient again, in which no test runs.
+        ``exact`` says of which senders the exact agreement is tested.
         """
         if self.monitor is None:
             return
@@ -545,7 +590,9 @@ class VehicleAgent:
         senders = [self.local.in_neighbors.index(j) for j in self.monitor.model.senders]
         stacked = np.array(rows)
         predicted = self.local.position_predictor @ stacked.ravel()
-        alarms = self.monitor.test(k, predicted[senders], np.array(ys)[senders], stacked[senders], self.xhat)
+        alarms = self.monitor.test(
+            k, predicted[senders], np.array(ys)[senders], stacked[senders], self.xhat, exact
+        )
         for alarm in alarms:
             self.node.counts[f"alarms:{alarm.suspect}"] += 1
             self.node.put(self.node.keys.alarm(self.vehicle), alarm)

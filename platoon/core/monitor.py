@@ -150,7 +150,13 @@ class VehicleMonitor:
             recent.clear()
 
     def test(
-        self, k: int, predicted: np.ndarray, measured: np.ndarray, estimates: np.ndarray, own: np.ndarray
+        self,
+        k: int,
+        predicted: np.ndarray,
+        measured: np.ndarray,
+        estimates: np.ndarray,
+        own: np.ndarray,
+        exact: np.ndarray | None = None,
     ) -> list[Alarm]:
         """Step ``k``'s alarms.
 
@@ -164,6 +170,9 @@ class VehicleMonitor:
             Each sender's estimate of the step before.
         own : (3 n,) array
             This vehicle's own estimate of the step before.
+        exact : (s,) bool array, optional
+            Which senders' estimates are exactly the design's (none missed news lately, nor mixed
+            in one that did): only those are held to the exact agreement. Default: all.
         """
         model, alarms, me = self.model, [], self.model.vehicle
         z_threshold = model.z_threshold
@@ -190,7 +199,7 @@ class VehicleMonitor:
                 target = model.vehicles[int(np.argmax(normalised))]
                 alarms.append(Alarm(k, me, sender, "estimate", target, total, threshold))
             apart = np.where(self._equal[row], np.abs(offsets[row]), 0.0)
-            if apart.max(initial=0.0) > AGREEMENT_TOLERANCE:
+            if (exact is None or exact[row]) and apart.max(initial=0.0) > AGREEMENT_TOLERANCE:
                 target = model.vehicles[int(np.argmax(apart))]
                 alarms.append(
                     Alarm(k, me, sender, "agreement", target, float(apart.max()), AGREEMENT_TOLERANCE)

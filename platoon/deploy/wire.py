@@ -217,6 +217,9 @@ class LinkMessage:
     xhat: np.ndarray
     vehicles: tuple[int, ...]
     placed: tuple[int, ...] = ()  # vehicles whose states in xhat are a guess (back after a partition)
+    # The step from which xhat is again exactly what the design makes it: news was missed, here or
+    # in an estimate mixed in since (0: it always was). Until then no exact agreement is tested.
+    exact_from: int = 0
 
 
 @dataclass(frozen=True)
@@ -786,6 +789,12 @@ KINDS: tuple[MessageKind, ...] = (
             _VEHICLES,
             _XHAT,
             _PLACED,
+            Field(
+                "exact_from",
+                _STEP,
+                "the step from which xhat is again as designed (news missed here or upstream; absent: 0)",
+                0,
+            ),
         ),
         check=_link_check,
     ),
