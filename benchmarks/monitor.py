@@ -1,6 +1,6 @@
 """Misbehaviour: how soon each kind of fault is found, whether the right vehicle goes, and after.
 
-    python benchmarks/monitor.py [--runs 10] [--steps 1500] [--honest-steps 25500] [--out FILE]
+    python benchmarks/monitor.py [--runs 10] [--steps 1500] [--honest-steps 1000040] [--out FILE]
 
 On the paper's platoon (``configs/paper.toml``, h2 per target; its monitor as configured, a
 false-alarm rate of 1e-4 a vehicle-step), vehicle 3 goes wrong at step 200 in ``--runs`` seeded
@@ -12,7 +12,10 @@ the alarm that confirmed it (its isolation is in force two steps later), the run
 vehicle was isolated, and the survivors' position MSE over the centralized filter's, from 50 steps
 after the isolation on, over what the book's ``node-3`` design predicts. Beside them, honest
 runs: the share of vehicle-steps with an alarm over ``--honest-steps`` (isolation off) against
-the configured rate, and the isolations in as many steps with it on.
+the configured rate, with a 95% interval from how many excursions the alarms are (a vehicle's
+statistics are correlated from step to step: one excursion past a threshold alarms on a few
+steps in a row, so the alarmed steps are far fewer independent events than they look), and the
+isolations in as many steps with it on.
 
 Prints a table and writes JSON (``benchmarks/results/monitor.json``).
 """
@@ -24,6 +27,8 @@ import json
 import statistics
 import sys
 from pathlib import Path
+
+from scipy.stats import chi2
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
@@ -91,16 +96,36 @@ def measure(name: str, designs: dict, runs: int, steps: int) -> dict:
     }
 
 
+def _excursions(alarmed: set[tuple[int, int]], window: int) -> int:
+    """How many excursions the alarmed ``(step, vehicle)`` pairs are: a vehicle's alarms less than
+    ``window`` steps apart are one (its statistics are correlated from step to step, so one
+    excursion of the noise past a threshold raises alarms on a few steps in a row)."""
+    count, last = 0, {}
+    for k, vehicle in sorted(alarmed):
+        count += k - last.get(vehicle, -window) >= window
+        last[vehicle] = k
+    return count
+
+
 def honest(designs: dict, steps: int) -> dict:
+    """The share of vehicle-steps with a false alarm, with a 95% interval from the excursions'
+    count (Poisson, each excursion its mean number of alarmed steps)."""
     tested = _config(confirm=9)  # no isolation: every step tested
     run = simulate_monitored(tested, designs, steps, seed=1000)
     settle = 40
-    alarmed = len({(a.k, a.vehicle) for a in run.alarms}) / (4 * (steps - settle))
+    vehicle_steps = 4 * (steps - settle)
+    alarmed = {(a.k, a.vehicle) for a in run.alarms}
+    excursions = _excursions(alarmed, tested.monitor.window)
+    per_excursion = len(alarmed) / max(excursions, 1)
+    low = chi2.ppf(0.025, 2 * excursions) / 2 if excursions else 0.0
+    high = chi2.ppf(0.975, 2 * excursions + 2) / 2
     isolating = simulate_monitored(_config(), designs, steps, seed=1001)
     return {
-        "vehicle_steps": 4 * (steps - settle),
+        "vehicle_steps": vehicle_steps,
         "configured_rate": tested.monitor.false_alarm_rate,
-        "alarm_rate": alarmed,
+        "alarm_rate": len(alarmed) / vehicle_steps,
+        "excursions": excursions,
+        "alarm_rate_95": [low * per_excursion / vehicle_steps, high * per_excursion / vehicle_steps],
         "isolations": len(isolating.isolated),
     }
 
@@ -122,7 +147,11 @@ def markdown(results: dict) -> str:
         after = "-" if row["survivors_over_prediction"] is None else f"{row['survivors_over_prediction']:.2f}"
         lines.append(f"| {row['fault']} | {found} | {delay} | {row['false_identifications']} | {after} |")
     h = results["honest"]
-    rate = f"alarms in {h['alarm_rate']:.1e} of vehicle-steps at a configured {h['configured_rate']:.0e}"
+    low, high = h["alarm_rate_95"]
+    rate = (
+        f"alarms in {h['alarm_rate']:.1e} of vehicle-steps ({h['excursions']} excursions; 95%: "
+        f"{low:.1e} to {high:.1e}) at a configured {h['configured_rate']:.0e}"
+    )
     lines.append(
         f"| none (honest, {h['vehicle_steps']:,} vehicle-steps) | {rate} | - | {h['isolations']} | - |"
     )
@@ -150,7 +179,12 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=10, help="seeded runs a fault")
     parser.add_argument("--steps", type=int, default=1500, help="samples a run")
-    parser.add_argument("--honest-steps", type=int, default=25_500, help="samples of the honest runs")
+    parser.add_argument(
+        "--honest-steps",
+        type=int,
+        default=1_000_040,
+        help="samples of the honest runs (4 x 10^6 vehicle-steps tested)",
+    )
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "monitor.json")
     arguments = parser.parse_args()
     main(arguments.runs, arguments.steps, arguments.honest_steps, arguments.out)
