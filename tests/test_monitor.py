@@ -8,12 +8,14 @@ import numpy as np
 import pytest
 
 from platoon.core.config import ConfigError, load_config, parse_config
+from platoon.core.estimation import ErrorModel
 from platoon.core.gainbook import design_scenario
 from platoon.core.graph import SWITCH_DELAY, failure_scenarios
 from platoon.core.misbehaviour import Lie, SensorFault, SensorFaults
-from platoon.core.monitor import Alarm, Isolation
+from platoon.core.monitor import EQUAL_VARIANCE, Alarm, Isolation, MonitorModel, VehicleMonitor
+from platoon.core.monitor_design import monitor_models
 from platoon.core.simulation import simulate_monitored
-from tests.conftest import PAPER
+from tests.conftest import PAPER, REPO
 
 FAULTY, START = 3, 200
 
@@ -119,6 +121,24 @@ def test_nothing_is_flagged_or_isolated_in_an_honest_run():
     assert run.alarms == [] and run.isolated == {}
 
 
+@pytest.mark.slow
+def test_honest_estimates_all_but_equal_by_design_on_sixteen_vehicles_raise_no_agreement_alarm():
+    """On the 16-vehicle config's designed network some pairs of estimates are equal only to a
+    variance of about 1e-13 m^2: their honest differences pass 1e-6 m, and must not be taken for lies."""
+    data = load_config(REPO / "configs" / "platoon-16.toml").to_dict()
+    data["monitor"].update(confirm=16)  # nobody isolated: every step tested
+    config = parse_config(data, "sixteen")
+    nominal = next(s for s in failure_scenarios(config.network) if s.id == "nominal")
+    design = design_scenario(config, nominal)
+    error_model = ErrorModel(config.model, design.scenario.network, design.weights)
+    q, r, settings = config.inputs.variance, config.noise_variance, config.monitor
+    models = monitor_models(error_model, design.gains, q, r, settings.window, settings.false_alarm_rate)
+    D = np.concatenate([model.difference_var.ravel() for model in models.values()])
+    assert np.any((D > 1e-14) & (D <= EQUAL_VARIANCE))  # the case this test is about
+    run = simulate_monitored(config, {"nominal": design}, 1500, seed=3)
+    assert [a for a in run.alarms if a.test == "agreement"] == []
+
+
 # -- faults found, the right vehicle out ----------------------------------------------------------
 
 
@@ -205,3 +225,52 @@ def test_an_estimate_alarm_alone_isolates_nobody():
     isolation.hear([_alarm(10, 2, 3, "estimate", 1), _alarm(10, 4, 3, "estimate", 1)])
     isolation.out_at(20)
     assert isolation.isolated == {}
+
+
+def _one_sender_monitor(difference_var: list[float]) -> VehicleMonitor:
+    """Vehicle 1 testing vehicle 2 about vehicles 1..n, with these variances of their position
+    estimates' differences (the statistical tests' thresholds out of reach)."""
+    n, window = len(difference_var), 3
+    model = MonitorModel(
+        vehicle=1,
+        vehicles=tuple(range(1, n + 1)),
+        senders=(2,),
+        innovation_var=np.ones(1),
+        signature=np.ones((1, window)),
+        onset_scale=np.ones(1),
+        difference_var=np.array([difference_var]),
+        settle=0,
+        z_threshold=np.inf,
+        spread_threshold=np.full(1, np.inf),
+        chi2_threshold=np.full(1, np.inf),
+    )
+    return VehicleMonitor(model)
+
+
+@pytest.mark.parametrize(
+    ("variance", "apart", "alarmed"),
+    [
+        (0.0, 0.5e-6, False),  # rounding
+        (0.0, 2e-6, True),  # equal by design, and not: a lie
+        (1e-13, 2e-6, False),  # all but equal: 6 of the design's standard deviations, within 10
+        (1e-13, 1e-5, True),  # 30 of them
+        (1e-13, 1.0, True),
+    ],
+)
+def test_estimates_equal_by_design_must_agree_to_rounding_and_ten_of_their_standard_deviations(
+    variance, apart, alarmed
+):
+    monitor = _one_sender_monitor([variance, 0.01])
+    own = np.zeros(6)
+    told = own.copy()
+    told[0] = apart  # vehicle 2's position estimate of vehicle 1
+    alarms = monitor.test(50, np.zeros(1), np.zeros(1), told[None, :], own)
+    assert [(a.test, a.target) for a in alarms] == ([("agreement", 1)] if alarmed else [])
+
+
+def test_no_agreement_is_asked_of_a_sender_off_the_design():
+    monitor = _one_sender_monitor([0.0, 0.01])
+    told = np.zeros((1, 6))
+    told[0, 0] = 1.0
+    assert monitor.test(50, np.zeros(1), np.zeros(1), told, np.zeros(6), exact=np.array([False])) == []
+    assert [a.test for a in monitor.test(51, np.zeros(1), np.zeros(1), told, np.zeros(6))] == ["agreement"]

@@ -19,8 +19,9 @@ covariance ``P_m`` (:mod:`platoon.core.estimation`) and prior ``P^-_m = M_m P_m 
 - **estimate**: ``T = sum_m d_m^2 / D_m`` over the targets the design does not make equal, with
   ``d_m`` the position ``j`` estimates for ``m`` less ``i``'s own (both of the step before) and
   ``D_m = P_{m,jj} + P_{m,ii} - 2 P_{m,ij}``: ``T ~ chi^2``, the targets being independent;
-- **agreement**: where the design makes the two estimates of ``m`` equal (both vehicles have the
-  same news of it, ``D_m ~ 0``), any difference is a lie.
+- **agreement**: where the design makes the two estimates of ``m`` equal, or all but (both
+  vehicles have the same news of it, ``D_m ~ 0``), a difference past ``1e-6 + 10 sqrt(D_m)``
+  metres is a lie: ten of the design's standard deviations beyond rounding, never honest.
 
 Each of the four statistical tests of a sender gets ``alpha / (4 |senders|)`` of the configured
 false-alarm rate ``alpha`` (a union bound: a vehicle-step raises a false alarm with probability at
@@ -50,6 +51,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = [
+    "AGREEMENT_SIGMAS",
+    "AGREEMENT_TOLERANCE",
     "EQUAL_VARIANCE",
     "ISOLATING",
     "TESTS",
@@ -68,6 +71,10 @@ EQUAL_VARIANCE = 1e-12
 #: How far [m] estimates equal by design may differ (the same sums in another order round apart
 #: by far less).
 AGREEMENT_TOLERANCE = 1e-6
+#: The design's standard deviations a difference of estimates all but equal by design may also
+#: reach: on larger networks some pairs are equal only to a variance of 1e-13 m^2, whose honest
+#: differences pass 1e-6 m. Ten of them happen by chance once in 10^23 steps.
+AGREEMENT_SIGMAS = 10.0
 
 
 @dataclass(frozen=True)
@@ -142,6 +149,8 @@ class VehicleMonitor:
     def __post_init__(self) -> None:
         self._equal = self.model.difference_var <= EQUAL_VARIANCE
         self._variance = np.where(self._equal, np.inf, self.model.difference_var)
+        equal_var = np.where(self._equal, np.maximum(self.model.difference_var, 0.0), 0.0)
+        self._agreement_limit = AGREEMENT_TOLERANCE + AGREEMENT_SIGMAS * np.sqrt(equal_var)
         self._recent = {j: deque(maxlen=self.model.window) for j in self.model.senders}
 
     def forget(self) -> None:
@@ -199,10 +208,12 @@ class VehicleMonitor:
                 target = model.vehicles[int(np.argmax(normalised))]
                 alarms.append(Alarm(k, me, sender, "estimate", target, total, threshold))
             apart = np.where(self._equal[row], np.abs(offsets[row]), 0.0)
-            if (exact is None or exact[row]) and apart.max(initial=0.0) > AGREEMENT_TOLERANCE:
-                target = model.vehicles[int(np.argmax(apart))]
+            beyond = apart - self._agreement_limit[row]  # negative where nothing is equal by design
+            if (exact is None or exact[row]) and beyond.max(initial=-1.0) > 0:
+                worst = int(np.argmax(beyond))
+                limit = float(self._agreement_limit[row, worst])
                 alarms.append(
-                    Alarm(k, me, sender, "agreement", target, float(apart.max()), AGREEMENT_TOLERANCE)
+                    Alarm(k, me, sender, "agreement", model.vehicles[worst], float(apart[worst]), limit)
                 )
         return alarms
 
