@@ -422,6 +422,8 @@ class VehicleAgent:
         else:
             if self.clock.fresh and k > 1 and not self.relaying.rejoined:
                 self.relaying.rejoin(k)  # a platoon that runs already: it knows nothing of anyone yet
+                log.warning("vehicle %d joined at step %d: the relayed news will tell it", self.vehicle, k)
+                self.node.counts["rejoined"] += 1
             self.relaying.own(k, y)
             message = self.relaying.message(k, 1)
         self._put_on_links(k, 1, message)
