@@ -34,7 +34,7 @@ authenticated bus on loopback. A row reports:
   every step (:func:`vehicle_work`), peak resident memory per vehicle
   process, the logger's resident memory at the last step (it keeps none of
   the messages it writes), start-up (from ``platoon up`` to the first measurement in the log),
-  messages the logger lost (every key's count against what the run sent) and the gaps
+  messages the logger lost (what every process says it sent, against the log) and the gaps
   it marked itself (``gaps``: its router closed its session, or it was restarted); and the
   run's **end**: the seconds from its last estimate until ``platoon up`` returns, and the peak
   resident memory of the logger and of ``platoon up``, which reads the whole log back once for
@@ -87,7 +87,7 @@ from platoon.core.netdesign import design_network  # noqa: E402
 from platoon.core.plant import planned_formation  # noqa: E402
 from platoon.deploy.transport import LivelinessWatch, Node, zenoh_config  # noqa: E402
 from platoon.deploy.wire import Keys, LinkMessage, Measurement, encode  # noqa: E402
-from tests.checks import expected_counts, unlogged  # noqa: E402
+from tests.checks import unlogged  # noqa: E402
 from tests.conftest import write_toml  # noqa: E402
 from vehicle_agent.agent import VehicleAgent  # noqa: E402
 
@@ -438,8 +438,6 @@ def run_platoon(
     per_step["all"] = sum(cpu.values())
     summary = json.loads((out / "summary.json").read_text())
     deployment = summary["scenarios"][0]["deployment"]
-    expected = expected_counts(config, steps, Keys(config.name))
-    lost = sum(max(count - deployment["messages"].get(key, 0), 0) for key, count in expected.items())
     row = {
         "steps": len(done),
         "steps_per_s": (len(done) - 1) / ((first_measurement[done[-1]] - start_ns) / 1e9),
@@ -452,7 +450,7 @@ def run_platoon(
         "vehicle_peak_mb": max(sampler.peak_kb[role] for role in vehicles) / 1024,
         "logger_mb_at_end": sampler.resident_mb_at("logger", end_ns),  # before it reads its log back
         "startup_s": (first_measurement[done[0]] - launched) / 1e9,
-        "logger_lost": lost,
+        "logger_lost": _logger_lost(config, deployment),
         "logger_gaps": summary["logger_gaps"],  # where the logger knows it lost them
         "end_s": (returned - end_ns) / 1e9,
         "logger_peak_mb": sampler.peak_kb["logger"] / 1024,
@@ -483,14 +481,17 @@ def run_platoon(
         "late_steps_after": sum(ms > 1000 * config.deployment.deadline for ms in after),
         "switches": sum(event["reason"] != "announce" for event in deployment["events"]),
         "links_down": len({tuple(link) for event in deployment["events"] for link in event["down"]}),
-        # What every process that lived to the end says it sent, against the log (the killed
-        # vehicle sent no counters: a count against the config would charge its silence).
-        "logger_lost": sum(
-            max(n, 0)
-            for n in unlogged(Keys(config.name), deployment["stats"], deployment["messages"]).values()
-        ),
+        "logger_lost": _logger_lost(config, deployment),
     }
     return row
+
+
+def _logger_lost(config, deployment: dict) -> int:
+    """What every process that lived to the end says it sent that the log lacks. (A count
+    against the config would charge a killed vehicle's silence, and the messages a vehicle
+    withholds from one it isolated.)"""
+    missing = unlogged(Keys(config.name), deployment["stats"], deployment["messages"])
+    return sum(max(n, 0) for n in missing.values())
 
 
 def _percentile(ordered: list[float], q: float) -> float:
