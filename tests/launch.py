@@ -20,10 +20,14 @@ import zenoh
 
 from platoon.deploy.launcher import free_loopback_port
 from platoon.deploy.router import ROUTER_LISTENING
+from platoon.deploy.security import credentials_path
 from platoon.deploy.transport import SessionFiles, open_session, zenoh_config
+from platoon.deploy.wire import Keys
 
 #: Seconds a lone router has to exit after SIGTERM.
 ROUTER_EXIT_TIMEOUT = 10
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def _ours(pid: int, marker: str) -> bool:
@@ -238,3 +242,42 @@ class PlantStep:
 
     def undeclare(self) -> None:
         self._subscriber.undeclare()
+
+
+def _reach_plant_step(run: dict, step: int, alive: Callable[[], None], timeout: float) -> None:
+    """Return once the plant of ``run`` (its run.json) published ``step``'s truth, heard as the
+    operator; ``alive()`` fails the wait first if what is waited on is gone."""
+    with client_session(run["endpoint"], credentials_path(run["secrets"], "operator")) as session:
+        plant = PlantStep(session, Keys(run["run"]))
+        deadline = time.monotonic() + timeout
+        while plant.k < step:
+            alive()
+            assert time.monotonic() < deadline, f"the plant was not at step {step} within {timeout} s"
+            time.sleep(0.01)
+        plant.undeclare()
+
+
+def wait_for_plant_step(run_dir: Path, step: int, launcher: subprocess.Popen, timeout: float) -> None:
+    """Return once the plant of the run in ``run_dir`` is at ``step``: a live action's cue.
+
+    A run on emulated hosts has its routers in the launcher's network namespace: the wait is then
+    made there, by this module run under ``nsenter`` (as ``platoon fault`` is).
+    """
+
+    def alive() -> None:
+        assert launcher.poll() is None, f"launcher exited early: {launcher.communicate()}"
+
+    run = wait_for_file(run_dir / "run.json", launcher, timeout)
+    namespace = run.get("network_namespace")
+    if namespace is None:
+        _reach_plant_step(run, step, alive, timeout)
+        return
+    here = [sys.executable, "-m", "tests.launch", str(run_dir), str(step), str(timeout)]
+    with started(["nsenter", f"--net=/proc/{namespace}/ns/net", "--", *here], cwd=REPO) as waiter:
+        wait_until(lambda: waiter.poll() is not None, launcher, timeout + 30, f"step {step}")
+        assert waiter.returncode == 0, waiter.communicate()[1]
+
+
+if __name__ == "__main__":  # wait_for_plant_step's wait inside a run's network namespace
+    directory, at, within = Path(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+    _reach_plant_step(json.loads((directory / "run.json").read_text()), at, lambda: None, within)

@@ -49,6 +49,7 @@ from tests.launch import (
     started,
     wait_for_file,
     wait_for_line,
+    wait_for_plant_step,
     wait_until,
 )
 from vehicle_agent.agent import STEP_WINDOW
@@ -62,6 +63,11 @@ ALL = (1, 2, 3, 4)  # the vehicles of the fast config
 
 def _run(config_path, gains, out, steps, *arguments):
     run_platoon(config_path, out, "--steps", str(steps), "--gains", str(gains), "--run", "f", *arguments)
+    return _recorded(out)
+
+
+def _recorded(out):
+    """Run ``f``'s traffic, read back from its MCAP file, and its summary."""
     records, recovered = read_records(out / "traffic.mcap")
     assert not recovered
     summary = json.loads((out / "summary.json").read_text())
@@ -302,15 +308,24 @@ def test_a_hung_vehicle_is_dropped_after_the_lease(fast_config_path, fast_gain_b
 
 @pytest.mark.slow
 def test_a_restarted_vehicle_rejoins(fast_config_path, fast_gain_book, tmp_path):
-    steps = 2500  # lockstep outruns a process start: leave the new vehicle time to join
     scenario = _scenario(
         tmp_path,
         {"step": 50, "action": "kill", "vehicle": 3},
         {"step": 100, "action": "restart", "vehicle": 3},
     )
-    traffic, summary = _run(
-        fast_config_path, fast_gain_book, tmp_path / "run", steps, "--scenario", str(scenario)
-    )
+    out = tmp_path / "run"
+    arguments = ("--steps", "1000000", "--run", "f", "--scenario", str(scenario))
+    with platoon_up(fast_config_path, out, *arguments, "--gains", str(fast_gain_book)) as up:
+        # However long the new process takes to start: the test follows its rejoin, then 500 steps.
+        log = out / "logs" / "vehicle-3.log"
+        wait_for_line(log, "joined at step", up, timeout=300)
+        rejoined_at = int(re.search(r"joined at step (\d+)", log.read_text()).group(1))
+        last = rejoined_at + 500
+        wait_for_plant_step(out, last + 1, up, timeout=300)  # in lockstep: every estimate of `last` made
+        up.send_signal(signal.SIGINT)
+        _, stderr = up.communicate(timeout=120)
+    assert up.returncode == 0, stderr
+    traffic, summary = _recorded(out)
     assert summary["processes"]["vehicle-3#1"]["returncode"] == -9
     assert summary["processes"]["vehicle-3"]["returncode"] == 0
     assert traffic.stats["vehicle-3"].get("rejoined") == 1
@@ -320,9 +335,9 @@ def test_a_restarted_vehicle_rejoins(fast_config_path, fast_gain_book, tmp_path)
         by_vehicle.setdefault(e["vehicle"], []).append(e["scenario"])
     assert by_vehicle[1] == ["node-3", "nominal"]
     config = load_config(fast_config_path)
-    vehicles, offline = _offline(config, fast_gain_book, "nominal", steps)
+    vehicles, offline = _offline(config, fast_gain_book, "nominal", last)
     for v in vehicles:
-        assert _final_gap(traffic, v, vehicles, offline, steps) < 0.05
+        assert _final_gap(traffic, v, vehicles, offline, last) < 0.05
 
 
 def _open_config(tmp_path: Path) -> Path:

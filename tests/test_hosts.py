@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from platoon.core.config import ConfigError, parse_config
+from platoon.core.config import ConfigError, load_config, parse_config
+from platoon.core.simulation import simulate_rounds
 from platoon.deploy.compose import render_compose
 from platoon.deploy.launcher import free_loopback_port
 from platoon.deploy.layout import host_plans, measured_vehicles, sensor_roles
@@ -34,7 +35,7 @@ from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.checks import expected_counts, misses_that_explain, recorded_traffic
 from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
-from tests.launch import PlantStep, platoon_up, run_platoon, wait_for_file, wait_for_line
+from tests.launch import PlantStep, platoon_up, run_platoon, wait_for_file, wait_for_line, wait_for_plant_step
 from tests.system import needs_docker_compose, needs_network_namespaces
 
 THREE_HOSTS = {
@@ -312,6 +313,46 @@ def test_a_partitioned_host_keeps_tracking_and_everyone_rejoins_when_it_heals(fa
 
 
 @pytest.mark.processes
+@pytest.mark.slow
+@needs_network_namespaces
+def test_with_two_rounds_a_partitioned_host_keeps_tracking_and_everyone_rejoins(tmp_path):
+    """Rounds = 2 (relayed news) across three hosts: host c (vehicle 4) is cut off and healed.
+    The rest switch to node-4 and back; after the heal every vehicle tracks within 2x of the
+    two-round simulation over the same steps."""
+    steps, cut, heal = 450, 120, 260
+    data = _hosts_data()
+    data.setdefault("network", {})["rounds"] = 2
+    config_path = write_toml(tmp_path / "hosts2.toml", data)
+    scenario = _scenario(
+        tmp_path / "partition.toml",
+        {"step": cut, "action": "host-down", "host": "c"},
+        {"step": heal, "action": "host-up", "host": "c"},
+    )
+    out = tmp_path / "out"
+    arguments = ("--steps", str(steps), "--pace", "realtime", "--scenario", str(scenario))
+    run_platoon(
+        config_path, out, *arguments, "--gains", str(tmp_path / "gains"), "--run", "fast", timeout=300
+    )
+    summary = json.loads((out / "summary.json").read_text())
+    entry = summary["scenarios"][0]
+    assert {o["returncode"] for o in summary["processes"].values()} == {0}, summary["processes"]
+    (outage,) = entry["deployment"]["partitions"]
+    assert outage["host"] == "c" and cut <= outage["after_step"] <= cut + 15
+    phases = entry["phases"]
+    assert [p["scenario"] for p in phases] == ["nominal", "node-4", "nominal"], phases
+    _, traffic = _record(out)
+    for v in (1, 2, 3):  # they kept tracking throughout: an estimate of every step
+        assert set(traffic.estimates[v]) == set(range(1, steps + 1)), v
+    config = load_config(config_path)
+    reference = simulate_rounds(config, config.network, steps, config.seed, config.exchanges)
+    window = slice(phases[2]["steady_from"], steps + 1)
+    simulated = reference.mse()[window, :, 0].mean(axis=0)
+    for slot, v in enumerate(config.network.vehicles):
+        assert phases[2]["mse"][str(v)]["p"] < 2 * simulated[slot], (v, phases[2]["mse"], simulated)
+    assert not entry["deployment"]["counters_missing"]
+
+
+@pytest.mark.processes
 @needs_network_namespaces
 def test_platoon_fault_cuts_a_host_off_and_sets_a_links_delay_from_outside_the_namespace(
     fast_gain_book, tmp_path
@@ -327,10 +368,10 @@ def test_platoon_fault_cuts_a_host_off_and_sets_a_links_delay_from_outside_the_n
         return done.stdout
 
     with platoon_up(config_path, out, *arguments) as up:
-        wait_for_file(out / "run.json", up, timeout=60)
-        time.sleep(8)
+        wait_for_plant_step(out, 60, up, timeout=120)
         assert fault("host-down", "b") == "host-down b: done in run 'fast'\n"
-        time.sleep(4)
+        # Host b's routers are cut off: the plant is heard on host a, where the wait is made.
+        wait_for_plant_step(out, 100, up, timeout=120)
         fault("host-up", "b")
         # The delay comes once the platoon is whole again, however long the routers took to
         # find each other: else 1 -> 4 would fail while b is still cut off.
@@ -527,8 +568,7 @@ def test_a_host_whose_processes_are_all_killed_is_marked_gone(fast_gain_book, tm
     out = tmp_path / "out"
     arguments = ("--steps", "150", "--pace", "realtime", "--gains", str(fast_gain_book), "--run", "fast")
     with platoon_up(config_path, out, *arguments, "--loopback") as up:
-        wait_for_file(out / "run.json", up, timeout=60)
-        time.sleep(6)
+        wait_for_plant_step(out, 40, up, timeout=120)
         pids = json.loads((out / "processes.json").read_text())
         for role in ("vehicle-4", "sensors-c"):  # host c dies: all its processes at once
             os.kill(pids[role], signal.SIGKILL)

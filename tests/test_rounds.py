@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+import signal
 import threading
 import time
 
@@ -20,7 +22,14 @@ from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
 from tests.checks import recorded_traffic, unlogged
 from tests.conftest import FAST_DESIGN, paper_data, write_toml
-from tests.launch import client_session, platoon_up, run_platoon, wait_for_file
+from tests.launch import (
+    client_session,
+    platoon_up,
+    run_platoon,
+    wait_for_file,
+    wait_for_line,
+    wait_for_plant_step,
+)
 
 pytestmark = pytest.mark.processes
 
@@ -43,6 +52,24 @@ def _assert_equals_the_simulation(config_path, traffic, steps: int) -> None:
     reference = simulate_rounds(config, config.network, steps, config.seed, config.exchanges)
     assert not np.isnan(deployed.estimates).any()
     np.testing.assert_allclose(deployed.estimates, reference.estimates, rtol=0, atol=1e-9)
+
+
+def _worst_over_centralized(result, vehicles, start: int) -> float:
+    """The worst of ``vehicles``' position MSE about them from step ``start`` on, over the
+    centralized filter's."""
+    slots = [v - 1 for v in vehicles]
+    positions = [3 * s for s in slots]
+    squared = (result.truth[0, start:, None, :] - result.estimates[0, start:]) ** 2
+    centralized = ((result.truth[0, start:] - result.kalman[0, start:]) ** 2)[:, positions].mean()
+    return float(squared[:, slots][:, :, positions].mean(axis=(0, 2)).max() / centralized)
+
+
+def _round_limit(config, network, rounds: int) -> float:
+    """The worst vehicle's ``rounds``-round information limit on ``network``, over the centralized
+    filter's."""
+    q, r = config.inputs.variance, config.noise_variance
+    limit = information_limit_mse(config.model, network, q, r, rounds)[:, 0].max()
+    return float(limit / per_vehicle_filter(config.model, q, r).P[0, 0])
 
 
 @pytest.mark.parametrize(("vehicles", "rounds"), [(4, 2), pytest.param(8, "all", marks=pytest.mark.slow)])
@@ -100,17 +127,8 @@ def test_three_rounds_survive_a_killed_vehicle_and_a_cut_link(tmp_path):
     config = load_config(config_path)
     traffic = _recorded(out, "fail3")
     result = traffic_result(config, traffic)
-    q, r = config.inputs.variance, config.noise_variance
     left = surviving_network(network, {killed}, {cut})
-    limit = (
-        information_limit_mse(config.model, left, q, r, 3)[:, 0]
-        / per_vehicle_filter(config.model, q, r).P[0, 0]
-    )
-    slots = [v - 1 for v in survivors]
-    squared = (result.truth[0, 200:, None, :] - result.estimates[0, 200:]) ** 2  # (steps, vehicle, state)
-    positions = squared[:, slots][:, :, [3 * s for s in slots]].mean(axis=(0, 2))
-    centralized = ((result.truth[0, 200:] - result.kalman[0, 200:]) ** 2)[:, [3 * s for s in slots]].mean()
-    assert np.all(positions / centralized < 1.5 * limit.max()), (positions / centralized, limit)
+    assert _worst_over_centralized(result, survivors, 200) < 1.5 * _round_limit(config, left, 3)
     assert not any(unlogged(Keys("fail3"), traffic.stats, traffic.topics).values())
 
 
@@ -177,11 +195,45 @@ def test_rounds_track_through_lost_and_delayed_packets(tmp_path):
     assert {o["returncode"] for o in summary["processes"].values()} == {0}
     config = load_config(config_path)
     result = traffic_result(config, traffic)
-    q, r = config.inputs.variance, config.noise_variance
-    limit = information_limit_mse(config.model, config.network, q, r, 2)[:, 0].max()
-    limit /= per_vehicle_filter(config.model, q, r).P[0, 0]
-    squared = (result.truth[0, 100:, None, :] - result.estimates[0, 100:]) ** 2
-    centralized = ((result.truth[0, 100:] - result.kalman[0, 100:]) ** 2)[:, 0::3].mean()
-    worst = squared[:, :, 0::3].mean(axis=(0, 2)).max() / centralized
-    assert worst < 1.5 * limit, (worst, limit)
+    assert _worst_over_centralized(result, config.network.vehicles, 100) < 1.5 * _round_limit(
+        config, config.network, 2
+    )
     assert not any(unlogged(Keys("lossy"), traffic.stats, traffic.topics).values())
+
+
+@pytest.mark.slow
+def test_with_two_rounds_a_restarted_vehicle_rejoins_and_tracks(tmp_path):
+    """Rounds = 2 on the paper's platoon: vehicle 3 is killed and started again; the new process
+    rejoins from what it hears, everyone goes back to the whole platoon, and 600 steps after the
+    rejoin every vehicle is near the two-round limit (the centralized filter, on this network)."""
+    config_path = _config(tmp_path, "rejoin2", 2)
+    scenario = tmp_path / "events.toml"
+    scenario.write_text(
+        '[[event]]\nstep = 50\naction = "kill"\nvehicle = 3\n'
+        '[[event]]\nstep = 100\naction = "restart"\nvehicle = 3\n'
+    )
+    out = tmp_path / "up"
+    arguments = ("--steps", "1000000", "--gains", str(tmp_path / "gains"), "--scenario", str(scenario))
+    with platoon_up(config_path, out, *arguments) as up:
+        log = out / "logs" / "vehicle-3.log"
+        wait_for_line(log, "joined at step", up, timeout=300)
+        rejoined_at = int(re.search(r"joined at step (\d+)", log.read_text()).group(1))
+        wait_for_plant_step(out, rejoined_at + 600, up, timeout=300)
+        up.send_signal(signal.SIGINT)
+        _, stderr = up.communicate(timeout=120)
+    assert up.returncode == 0, stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["processes"]["vehicle-3#1"]["returncode"] == -9
+    traffic = _recorded(out, "rejoin2")
+    assert traffic.stats["vehicle-3"].get("rejoined") == 1
+    events = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
+    for v in (1, 2, 4):
+        assert [e["scenario"] for e in events if e["vehicle"] == v][-1] == "nominal", (v, events)
+    config = load_config(config_path)
+    result = traffic_result(config, traffic)
+    worst = _worst_over_centralized(result, config.network.vehicles, rejoined_at + 100)
+    assert worst < 1.5 * _round_limit(config, config.network, 2)
+    # Everything sent is in the log; vehicle 3's first process sent more than its counters say
+    # (they are the second's).
+    unrecorded = unlogged(Keys("rejoin2"), traffic.stats, traffic.topics)
+    assert unrecorded.pop("vehicle-3") < 0 and not any(unrecorded.values()), unrecorded
