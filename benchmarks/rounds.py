@@ -49,7 +49,7 @@ from platoon.core.hcmci import hcmci_message_numbers, simulate_hcmci  # noqa: E4
 from platoon.core.netdesign import design_network, information_limits  # noqa: E402
 from platoon.core.simulation import SimulationResult, simulate, simulate_rounds  # noqa: E402
 from platoon.deploy.wire import Keys, parse_key  # noqa: E402
-from platoon_logger.mcap_log import RunLog  # noqa: E402
+from platoon_logger.mcap_log import LOGGER_MARKS, RunLog  # noqa: E402
 from platoon_logger.report import traffic_result  # noqa: E402
 from tests.checks import recorded_traffic  # noqa: E402
 from tests.conftest import write_toml  # noqa: E402
@@ -81,6 +81,8 @@ def link_traffic(mcap: Path, keys: Keys, vehicles: tuple[int, ...], samples: int
     """Bytes and messages a vehicle put on its out-links a sample, averaged over the vehicles."""
     sent, count = Counter(), Counter()
     for record in RunLog(mcap):
+        if record.topic.startswith(LOGGER_MARKS):  # the logger's own mark of a gap in its log
+            continue
         kind, parts = parse_key(keys, record.topic)
         if kind == "link":
             sent[parts["src"]] += len(record.data)
