@@ -267,18 +267,24 @@ def _record(out, run="fast"):
 @pytest.mark.processes
 @pytest.mark.slow
 @needs_network_namespaces
-def test_a_partitioned_host_keeps_tracking_and_everyone_rejoins_when_it_heals(fast_gain_book, tmp_path):
+def _partitioned(tmp_path, data: dict, gains) -> tuple:
+    """A real-time run of ``data`` on three hosts in which host c (vehicle 4) is cut off at
+    step ``cut`` and healed at ``heal``: ``(config_path, out, summary, steps, cut, heal)``."""
     steps, cut, heal = 450, 120, 260
-    config_path = write_toml(tmp_path / "hosts.toml", _hosts_data())
+    config_path = write_toml(tmp_path / "hosts.toml", data)
     scenario = _scenario(
         tmp_path / "partition.toml",
         {"step": cut, "action": "host-down", "host": "c"},
         {"step": heal, "action": "host-up", "host": "c"},
     )
     out = tmp_path / "out"
-    arguments = ("--steps", str(steps), "--pace", "realtime", "--scenario", str(scenario))
-    run_platoon(config_path, out, *arguments, "--gains", str(fast_gain_book), "--run", "fast", timeout=240)
-    summary = json.loads((out / "summary.json").read_text())
+    arguments = ("--steps", str(steps), "--pace", "realtime", "--scenario", str(scenario), "--run", "fast")
+    run_platoon(config_path, out, *arguments, "--gains", str(gains), timeout=300)
+    return config_path, out, json.loads((out / "summary.json").read_text()), steps, cut, heal
+
+
+def test_a_partitioned_host_keeps_tracking_and_everyone_rejoins_when_it_heals(fast_gain_book, tmp_path):
+    config_path, out, summary, steps, cut, heal = _partitioned(tmp_path, _hosts_data(), fast_gain_book)
     entry = summary["scenarios"][0]
     _, traffic = _record(out)
     # The logger's side marked the partition, from about the cut to about the heal (a lease on).
@@ -319,25 +325,14 @@ def test_with_two_rounds_a_partitioned_host_keeps_tracking_and_everyone_rejoins(
     """Rounds = 2 (relayed news) across three hosts: host c (vehicle 4) is cut off and healed.
     The rest switch to node-4 and back; after the heal every vehicle tracks within 2x of the
     two-round simulation over the same steps."""
-    steps, cut, heal = 450, 120, 260
     data = _hosts_data()
     data.setdefault("network", {})["rounds"] = 2
-    config_path = write_toml(tmp_path / "hosts2.toml", data)
-    scenario = _scenario(
-        tmp_path / "partition.toml",
-        {"step": cut, "action": "host-down", "host": "c"},
-        {"step": heal, "action": "host-up", "host": "c"},
-    )
-    out = tmp_path / "out"
-    arguments = ("--steps", str(steps), "--pace", "realtime", "--scenario", str(scenario))
-    run_platoon(
-        config_path, out, *arguments, "--gains", str(tmp_path / "gains"), "--run", "fast", timeout=300
-    )
-    summary = json.loads((out / "summary.json").read_text())
+    config_path, out, summary, steps, cut, heal = _partitioned(tmp_path, data, tmp_path / "gains")
     entry = summary["scenarios"][0]
     assert {o["returncode"] for o in summary["processes"].values()} == {0}, summary["processes"]
     (outage,) = entry["deployment"]["partitions"]
     assert outage["host"] == "c" and cut <= outage["after_step"] <= cut + 15
+    assert heal <= outage["until_step"] <= heal + 20
     phases = entry["phases"]
     assert [p["scenario"] for p in phases] == ["nominal", "node-4", "nominal"], phases
     _, traffic = _record(out)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -12,21 +13,12 @@ import pytest
 
 from platoon.core.config import load_config
 from platoon.core.gainbook import read_design
-from platoon.deploy.security import credentials_path
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
 from tests.checks import recorded_traffic, unlogged
 from tests.conftest import paper_data, write_toml
-from tests.launch import (
-    PlantStep,
-    client_session,
-    platoon_up,
-    run_platoon,
-    wait_for_file,
-    wait_for_line,
-    wait_until,
-)
+from tests.launch import platoon_up, run_platoon, wait_for_line, wait_for_plant_step
 
 pytestmark = [pytest.mark.processes, pytest.mark.slow]
 
@@ -47,8 +39,8 @@ def _fault(out, *arguments: str) -> None:
     assert done.returncode == 0, done.stderr
 
 
-def _survivors_track_as_node_3(config_path, out, run: str, from_step: int) -> None:
-    """The survivors' position MSE after ``from_step`` is near what the book's node-3 design predicts."""
+def _survivors_track_as_node_3(config_path, out, gains, run: str, steps: slice) -> None:
+    """The survivors' position MSE over ``steps`` is near what the book's node-3 design predicts."""
     config = load_config(config_path)
     records, recovered = read_records(out / "traffic.mcap")
     assert not recovered
@@ -56,13 +48,15 @@ def _survivors_track_as_node_3(config_path, out, run: str, from_step: int) -> No
     result = traffic_result(config, traffic)
     survivors = [v - 1 for v in config.network.vehicles if v != FAULTY]
     positions = [3 * s for s in survivors]
-    truth = result.truth[0, from_step:][:, positions]
-    estimated = result.estimates[0, from_step:][:, survivors][:, :, positions]
-    central = ((result.kalman[0, from_step:][:, positions] - truth) ** 2).mean()
+    truth = result.truth[0, steps][:, positions]
+    estimated = result.estimates[0, steps][:, survivors][:, :, positions]
+    central = ((result.kalman[0, steps][:, positions] - truth) ** 2).mean()
     ratio = np.nanmean((estimated - truth[:, None, :]) ** 2) / central
-    predicted = next(s for s in read_design(out / "gains")["scenarios"] if s["id"] == f"node-{FAULTY}")
+    predicted = next(s for s in read_design(gains)["scenarios"] if s["id"] == f"node-{FAULTY}")
     assert ratio < 1.5 * predicted["mse_ratio"]["p"], (ratio, predicted["mse_ratio"]["p"])
-    assert not any(unlogged(Keys(run), traffic.stats, traffic.topics).values())
+    # Every message a process says it sent is in the log (with the operator's faults, on keys
+    # that count as the plant's, beside them).
+    assert max(unlogged(Keys(run), traffic.stats, traffic.topics).values()) <= 0
 
 
 def test_a_lying_vehicle_is_found_isolated_and_the_others_track_without_it(tmp_path):
@@ -81,27 +75,28 @@ def test_a_lying_vehicle_is_found_isolated_and_the_others_track_without_it(tmp_p
         (v, f"node-{FAULTY}", isolated_at) for v in (1, 2, 4)
     }
     assert f"Isolated: vehicle {FAULTY} from step {isolated_at}" in run_report(out)
-    _survivors_track_as_node_3(config_path, out, "liar", isolated_at + 50)
+    _survivors_track_as_node_3(config_path, out, out / "gains", "liar", slice(isolated_at + 50, None))
 
 
 def test_a_sensor_the_operator_fails_is_found_and_the_operator_lets_its_vehicle_back(tmp_path):
-    """Live: ``platoon fault sensor 3 stuck``; vehicle 3 is isolated; ``platoon fault clear 3``
-    lets it back in; then the run is stopped with Ctrl-C and reported."""
+    """Live: ``platoon fault sensor 3 stuck``; vehicle 3 is isolated and the others track as the
+    book's node-3 design predicts; ``platoon fault clear 3`` lets it back in; then the run is
+    stopped with Ctrl-C and reported."""
     config_path = _config(tmp_path, "stuck")
-    out = tmp_path / "up"
-    arguments = ["--steps", "1000000", "--gains", str(tmp_path / "gains"), "--run", "stuck"]
+    out, gains = tmp_path / "up", tmp_path / "gains"
+    arguments = ["--steps", "1000000", "--gains", str(gains), "--run", "stuck"]
     with platoon_up(config_path, out, *arguments) as up:
-        started = wait_for_file(out / "run.json", up, timeout=120)
         # Once the tests are in force (past the design's transient): a sensor stuck from the
         # start is a vehicle that stands where it says, which nobody can tell from a stopped one.
-        operator = credentials_path(started["secrets"], "operator")
-        with client_session(started["endpoint"], operator) as session:
-            plant = PlantStep(session, Keys("stuck"))
-            wait_until(lambda: plant.k >= 300, up, timeout=300, what="step 300")
-            plant.undeclare()
+        wait_for_plant_step(out, 300, up, timeout=300)
         _fault(out, "sensor", str(FAULTY), "stuck")
         for v in (1, 2, 4):
             wait_for_line(out / "logs" / f"vehicle-{v}.log", f"switching to node-{FAULTY}", up, timeout=300)
+        switched = re.search(
+            rf"step (\d+): switching to node-{FAULTY}", (out / "logs" / "vehicle-1.log").read_text()
+        )
+        out_from = int(switched.group(1))
+        wait_for_plant_step(out, out_from + 300, up, timeout=300)  # long enough to weigh the survivors
         _fault(out, "clear", str(FAULTY))
         wait_for_line(out / "logs" / "vehicle-1.log", "cleared by the operator", up, timeout=120)
         up.send_signal(signal.SIGINT)
@@ -115,6 +110,10 @@ def test_a_sensor_the_operator_fails_is_found_and_the_operator_lets_its_vehicle_
     report = run_report(out)
     assert f"Isolated: vehicle {FAULTY}" in report
     assert any(f"| {test} |" in report for test in ("measurement", "onset", "spread"))
+    # Until the clear lets the still stuck sensor back in: vehicle 1's next switch.
+    cleared = min(e["k"] for e in deployment["events"] if e["vehicle"] == 1 and e["k"] > out_from)
+    assert cleared > out_from + 300
+    _survivors_track_as_node_3(config_path, out, gains, "stuck", slice(out_from + 50, cleared))
 
 
 def _first_suspected(deployment: dict, target: int) -> int:
