@@ -49,14 +49,15 @@ def test_services_run_the_launchers_commands():
         assert compose_text.replace("tcp/router:7447", "ENDPOINT") == native_text, role
 
 
+def _platoon_compose(config: str) -> subprocess.CompletedProcess:
+    """``platoon compose CONFIG`` from the repository's root."""
+    command = [sys.executable, "-m", "platoon.cli", "compose", config]
+    return subprocess.run(command, capture_output=True, text=True, check=False, cwd=REPO)
+
+
 def test_platoon_compose_prints_the_file():
-    done = subprocess.run(
-        [sys.executable, "-m", "platoon.cli", "compose", "configs/paper.toml"],
-        capture_output=True,
-        text=True,
-        check=True,
-        cwd=REPO,
-    )
+    done = _platoon_compose("configs/paper.toml")
+    assert done.returncode == 0, done.stderr
     assert done.stdout == (REPO / "docker-compose.yml").read_text()
 
 
@@ -111,11 +112,6 @@ def test_each_service_is_given_its_own_credentials_only():
 
 
 def test_platoon_compose_refuses_a_sumo_plant_the_image_cannot_run():
-    done = subprocess.run(
-        [sys.executable, "-m", "platoon.cli", "compose", "configs/sumo-cacc.toml"],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-    )
+    done = _platoon_compose("configs/sumo-cacc.toml")
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert "[plant] source 'sumo' runs natively only (platoon up)" in done.stderr
