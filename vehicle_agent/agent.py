@@ -517,7 +517,7 @@ class VehicleAgent:
                 missed.append(j)
                 guesses.append(frozenset())
         off_design = bool(missed) or any(guesses) or self.clock.fresh
-        self._test(k, rows, ys, off_design, self._exact_senders(k, received))
+        self._test(k, rows, ys, off_design, received)
         self._settle_exactness(k, off_design, received)
         arrived = None
         if missed:
@@ -539,12 +539,10 @@ class VehicleAgent:
         self.xhat = observer_step(self.local, np.array(rows), np.array(ys), arrived, trusted)
         self._publish(k, tuple(sorted(self._placed)))
 
-    def _exact_senders(self, k: int, received: dict[int, Inbound]) -> np.ndarray | None:
+    def _exact_senders(self, k: int, received: dict[int, Inbound]) -> np.ndarray:
         """Per sender the monitor tests, whether its estimate and this vehicle's own are exactly
         the design's (see :meth:`_settle_exactness`): only then may the two be held to the exact
         agreement."""
-        if self.monitor is None:
-            return None
         return np.array(
             [
                 self._exact_from <= k
@@ -573,13 +571,13 @@ class VehicleAgent:
                 self._exact_from = max(self._exact_from, min(message.exact_from, k + settle))
 
     def _test(
-        self, k: int, rows: list[np.ndarray], ys: list[float], off_design: bool, exact: np.ndarray | None
+        self, k: int, rows: list[np.ndarray], ys: list[float], off_design: bool, received: dict[int, Inbound]
     ) -> None:
         """Test step ``k``'s in-neighbours' messages, and publish the alarms (every vehicle weighs them).
 
         Only on the nominal network and on steps as designed: a step with a neighbour missing, a
         guess in the estimate or a switch starts the design's transient again, in which no test runs.
-        ``exact`` says of which senders the exact agreement is tested.
+        Of the senders ``received`` says are exactly on the design, the exact agreement is tested too.
         """
         if self.monitor is None:
             return
@@ -593,7 +591,12 @@ class VehicleAgent:
         stacked = np.array(rows)
         predicted = self.local.position_predictor @ stacked.ravel()
         alarms = self.monitor.test(
-            k, predicted[senders], np.array(ys)[senders], stacked[senders], self.xhat, exact
+            k,
+            predicted[senders],
+            np.array(ys)[senders],
+            stacked[senders],
+            self.xhat,
+            self._exact_senders(k, received),
         )
         for alarm in alarms:
             self.node.counts[f"alarms:{alarm.suspect}"] += 1
