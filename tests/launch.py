@@ -257,6 +257,19 @@ def _reach_plant_step(run: dict, step: int, alive: Callable[[], None], timeout: 
         plant.undeclare()
 
 
+def wait_for_more_steps(run_dir: Path, more: int, launcher: subprocess.Popen, timeout: float) -> int:
+    """Return ``k + more`` once the plant of the run in ``run_dir`` (on loopback) has published
+    that step's truth, ``k`` being the step it was at when asked."""
+    run = wait_for_file(run_dir / "run.json", launcher, timeout)
+    with client_session(run["endpoint"], credentials_path(run["secrets"], "operator")) as session:
+        plant = PlantStep(session, Keys(run["run"]))
+        wait_until(lambda: plant.k > 0, launcher, timeout, "the plant's next step")
+        target = plant.k + more
+        wait_until(lambda: plant.k >= target, launcher, timeout, f"the plant's step {target}")
+        plant.undeclare()
+    return target
+
+
 def wait_for_plant_step(run_dir: Path, step: int, launcher: subprocess.Popen, timeout: float) -> None:
     """Return once the plant of the run in ``run_dir`` is at ``step``: a live action's cue.
 

@@ -31,7 +31,6 @@ from platoon.core.plant import planned_formation
 from platoon.core.simulation import simulate
 from platoon.deploy.launcher import free_loopback_port
 from platoon.deploy.scenario import load_scenario
-from platoon.deploy.security import credentials_path
 from platoon.deploy.transport import LivelinessWatch
 from platoon.deploy.wire import Fault, Keys, LinkMessage, Measurement, Stop, decode, encode
 from platoon_logger.mcap_log import read_records
@@ -39,7 +38,6 @@ from platoon_logger.report import traffic_result
 from tests.checks import recorded_traffic, unlogged
 from tests.conftest import REPO, paper_data, simulated_reference, write_toml
 from tests.launch import (
-    PlantStep,
     client_session,
     ctrl_c_once_opening,
     loopback_router,
@@ -49,8 +47,8 @@ from tests.launch import (
     started,
     wait_for_file,
     wait_for_line,
+    wait_for_more_steps,
     wait_for_plant_step,
-    wait_until,
 )
 from vehicle_agent.agent import STEP_WINDOW
 from vehicle_agent.gain_selection import design_local_observer
@@ -655,15 +653,9 @@ def test_a_double_failure_is_designed_on_demand(fast_config_path, fast_gain_book
         str(scenario),
     ]
     with platoon_up(fast_config_path, out, *arguments) as up:
-        started = wait_for_file(out / "run.json", up, timeout=60)
         for v in (3, 4):
             wait_for_line(out / "logs" / f"vehicle-{v}.log", "(designed on demand)", up, timeout=600)
-        with client_session(started["endpoint"], credentials_path(started["secrets"], "operator")) as session:
-            plant = PlantStep(session, keys)
-            wait_until(lambda: plant.k > 0, up, timeout=60, what="the plant's next step")
-            designed_by = plant.k
-            wait_until(lambda: plant.k >= designed_by + 200, up, timeout=300, what="200 steps more")
-            plant.undeclare()
+        wait_for_more_steps(out, 200, up, timeout=300)
         up.send_signal(signal.SIGINT)
         _, stderr = up.communicate(timeout=120)
     records, recovered = read_records(out / "traffic.mcap")

@@ -35,7 +35,16 @@ from platoon_logger.report import traffic_result
 from platoon_logger.traffic import RunTraffic
 from tests.checks import expected_counts, misses_that_explain, recorded_traffic
 from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
-from tests.launch import PlantStep, platoon_up, run_platoon, wait_for_file, wait_for_line, wait_for_plant_step
+from tests.launch import (
+    PlantStep,
+    platoon_up,
+    run_platoon,
+    wait_for_file,
+    wait_for_line,
+    wait_for_more_steps,
+    wait_for_plant_step,
+    wait_until,
+)
 from tests.system import needs_docker_compose, needs_network_namespaces
 
 THREE_HOSTS = {
@@ -468,22 +477,45 @@ def test_delayed_links_in_real_time_are_counted_late_per_link_and_the_error_stay
     assert deployed < 1.5 * reference.mse()[10:, :, 0].mean()
 
 
+#: What the impostor's Zenoh logs (``RUST_LOG`` below) each time the mesh turns down its
+#: certificate (its TLS handshake ends in the mesh router's fatal alert).
+REFUSED_DIAL = "Unable to connect to configured peer {endpoint}! "
+#: Refusals the impostor's flood outlasts: each one a TLS handshake with the mesh's router.
+REFUSALS = 3
+#: Forged measurements a router let into the mesh sends (enough to be recorded, few enough
+#: that the steps they stall end soon).
+FORGED = 40
+
+
 def _impostor(
-    router_file, secrets, endpoint: str, flood_at: str, keys: Keys, stop, most: int, reachable_within: float
+    router_file, secrets, endpoint: str, flood_at: str, keys: Keys, launcher, let_in: bool
 ) -> Counter:
-    """A router at ``endpoint`` with ``router_file``'s certificate and the run's router password,
-    dialing ``flood_at``; a client of it floods plant/meas/1 with next-step measurements until
-    ``stop()`` or ``most`` were sent, once the run's subscribers are reachable through it or
-    ``reachable_within`` seconds have passed. Returns what it sent, per key."""
+    """A router at ``endpoint`` with ``router_file``'s certificate, the run's router password and
+    the run's CA (so it trusts the mesh: whoever refuses, the mesh does), dialing ``flood_at``;
+    a client of it floods plant/meas/1 with next-step measurements. Let in, it sends
+    :data:`FORGED` of them once the run's subscribers are reachable through it; else until the
+    impostor's log shows the mesh refused its certificate :data:`REFUSALS` times, its publisher
+    having met no subscriber. Returns what it sent, per key."""
     credentials = json.loads(router_file.read_text())
-    credentials["transport"]["auth"] = json.loads((secrets / "router.json5").read_text())["transport"]["auth"]
+    runs = json.loads((secrets / "router.json5").read_text())
+    credentials["transport"]["auth"] = runs["transport"]["auth"]
+    ca = "root_ca_certificate_base64"
+    credentials["transport"]["link"]["tls"][ca] = runs["transport"]["link"]["tls"][ca]
     credentials["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(secrets / "users.txt")
     del credentials["access_control"]
     impostor_file = router_file.with_name("impostor.json5")
     impostor_file.write_text(json.dumps(credentials))
     command = [sys.executable, "-m", "platoon.deploy.router", "--listen", endpoint, "--connect", flood_at]
-    with open(router_file.with_name("impostor.log"), "w") as log:  # its own side of the story
-        router = subprocess.Popen([*command, "--credentials", str(impostor_file)], stderr=log)
+    command += ["--credentials", str(impostor_file)]
+    log_path = router_file.with_name("impostor.log")  # its own side of the story
+    environment = {**os.environ, "RUST_LOG": "zenoh::net::runtime::orchestrator=debug"}
+    with open(log_path, "w") as log:
+        router = subprocess.Popen(command, stderr=log, env=environment)
+
+    def refusals() -> int:
+        refused = REFUSED_DIAL.format(endpoint=flood_at)
+        return sum(refused in line and "fatal alert" in line for line in log_path.read_text().splitlines())
+
     sent: Counter = Counter()
     try:
         # Its client gets in with the run's operator password (the impostor checks the run's users).
@@ -492,16 +524,17 @@ def _impostor(
         with zenoh.open(config) as session:
             plant = PlantStep(session, keys)
             publisher = session.declare_publisher(keys.meas(1))
-            # A publisher drops what it sends before it knows of a subscriber: a fresh root's slower
-            # run had not linked the impostor into the mesh during a 40-message flood.
-            reachable_by = time.monotonic() + reachable_within
-            while not (stop() or publisher.matching_status.matching) and time.monotonic() < reachable_by:
-                time.sleep(0.01)
-            while not stop() and sent[keys.meas(1)] < most:
+            if let_in:  # a publisher drops what it sends before it knows of a subscriber
+                wait_until(lambda: publisher.matching_status.matching, launcher, 120, "the impostor let in")
+            deadline = time.monotonic() + 120
+            while (sent[keys.meas(1)] < FORGED) if let_in else (refusals() < REFUSALS):
+                assert launcher.poll() is None, f"the run ended under the flood: {launcher.communicate()}"
+                assert time.monotonic() < deadline, f"{refusals()} refusals of the impostor in 120 s"
                 for k in (plant.k + 1, plant.k + 2):
                     publisher.put(encode(Measurement(k, 0.1 * k, 99.0)))
                     sent[keys.meas(1)] += 1
                 time.sleep(0.002)
+            assert let_in or not publisher.matching_status.matching, "the impostor reached a subscriber"
             publisher.undeclare()
             plant.undeclare()
     finally:
@@ -517,43 +550,36 @@ def test_a_router_without_the_runs_certificate_is_refused_by_the_mesh(certificat
     the run's certificate too, the same flood does (so the test can tell)."""
     config_path = write_toml(tmp_path / "hosts.toml", _hosts_data())
     config = parse_config(_hosts_data(), "hosts.toml")
-    # Long enough that the mesh links the impostor before the run ends: 300 lockstep steps ended
-    # first on a quiet machine (and nothing was sent).
-    secrets, out, steps = tmp_path / "secrets", tmp_path / "out", 3000
+    secrets, out = tmp_path / "secrets", tmp_path / "out"
     write_secrets(secrets, config, "fast", tls=False)
     other = write_secrets(tmp_path / "other", config, "fast", tls=False)
-    router_file = (other if certificate == "another CA's" else secrets) / "router.json5"
-    arguments = ("--steps", str(steps), "--gains", str(fast_gain_book), "--run", "fast", "--loopback")
+    let_in = certificate == "the run's"
+    router_file = (secrets if let_in else other) / "router.json5"
+    arguments = ("--steps", "1000000", "--gains", str(fast_gain_book), "--run", "fast", "--loopback")
     with platoon_up(config_path, out, *arguments, "--secrets", str(secrets)) as up:
         run = wait_for_file(out / "run.json", up, timeout=60)
-        mesh_a = run["hosts"]["a"]["routers"]
-        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-        # Let in, forged measurements of the coming steps stall the run's steps (each waits out its
-        # timeout): a short flood, once the mesh has linked the impostor, shows they get in;
-        # refused, the flood lasts from the start to the run's end.
-        most, reachable_within = (40, 20.0) if certificate == "the run's" else (10**9, 0.0)
-
-        def ended() -> bool:
-            return up.poll() is not None
-
-        sent = _impostor(router_file, secrets, endpoint, mesh_a, Keys("fast"), ended, most, reachable_within)
-        _, stderr = up.communicate(timeout=300)
+        endpoint, mesh_a = f"tcp/127.0.0.1:{free_loopback_port()}", run["hosts"]["a"]["routers"]
+        sent = _impostor(router_file, secrets, endpoint, mesh_a, Keys("fast"), up, let_in)
+        # 100 steps more (in lockstep every estimate of the last made), then a user's Ctrl-C.
+        last = wait_for_more_steps(out, 101, up, timeout=300) - 1
+        up.send_signal(signal.SIGINT)
+        _, stderr = up.communicate(timeout=120)
     assert up.returncode == 0, stderr
-    assert sum(sent.values()) >= 40, sent
+    assert sum(sent.values()) >= FORGED, sent
     records, _ = read_records(out / "traffic.mcap")
     forged = [
         r
         for r in records
         if r.topic == Keys("fast").meas(1) and decode(Keys("fast"), r.topic, r.data).y == 99.0
     ]
-    if certificate == "the run's":
+    if let_in:
         assert forged  # a real router's certificate and password: the mesh carries its messages
         return
     assert not forged
-    config, reference = simulated_reference(config_path, fast_gain_book, steps)
+    config, reference = simulated_reference(config_path, fast_gain_book, last)
     traffic = RunTraffic.from_records(Keys("fast"), config.network.vehicles, records)
     np.testing.assert_allclose(
-        traffic_result(config, traffic).estimates, reference.estimates, rtol=0, atol=1e-9
+        traffic_result(config, traffic).estimates[:, : last + 1], reference.estimates, rtol=0, atol=1e-9
     )
 
 

@@ -10,6 +10,11 @@ filter, every message on a platoon key larger than any the platoon sends
 (:data:`platoon.deploy.wire.MAX_PAYLOAD`), so no flood of huge payloads
 reaches a process. It runs Zenoh's receive tasks on two threads more than it has
 links to other routers (:func:`receive_runtime`). It exits on SIGINT or SIGTERM.
+
+Zenoh's own log is off unless ``RUST_LOG`` asks for it: with ``RUST_LOG=warn`` a router
+that dials this one with a certificate of another CA shows as "invalid peer certificate"; the
+dialer, with ``RUST_LOG=zenoh::net::runtime::orchestrator=debug``, logs "Unable to connect to
+configured peer ...! received fatal alert" at each try.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+
+import zenoh
 
 from platoon.deploy.process_args import exit_with, int_at_least, session_arguments
 from platoon.deploy.transport import (
@@ -105,6 +112,8 @@ if __name__ == "__main__":
     )
     session_arguments(parser)
     arguments = parser.parse_args()
+    if "RUST_LOG" in os.environ:
+        zenoh.init_log_from_env_or("error")
     base = arguments.zenoh_config or os.environ.get("ZENOH_CONFIG")
     files = SessionFiles(Path(base) if base else None, arguments.credentials)
     exit_with(
