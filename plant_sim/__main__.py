@@ -223,9 +223,14 @@ def main(
             if pace == "lockstep":
                 logged = logged and _logger_back(watch, k, config.deployment.startup_timeout, stop)
                 estimates.expect(k)
-            for vehicle in plant.gone - gone:  # off the road (SUMO): a node failure for the others
+            # Off the road (SUMO): a node failure for the others; back on it, a rejoin (the
+            # vehicle's own process rejoins on its first measurement since, the others follow).
+            for vehicle in plant.gone - gone:
                 log.warning("step %d: vehicle %d left the road", k, vehicle)
                 node.put(keys.fault, Fault("leave", vehicle, vehicle, k=k))
+            for vehicle in gone - plant.gone:
+                log.warning("step %d: vehicle %d entered the road", k, vehicle)
+                node.put(keys.fault, Fault("enter", vehicle, vehicle, k=k))
             gone = plant.gone
             for slot, vehicle in enumerate(vehicles):
                 if vehicle in measured and vehicle not in gone:

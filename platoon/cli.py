@@ -84,7 +84,7 @@ from platoon.deploy.transport import (
     open_session,
     zenoh_config,
 )
-from platoon.deploy.wire import FAULT_ACTIONS, MAX_DELAY_MS, Fault, Keys, encode
+from platoon.deploy.wire import FAULT_ACTIONS, MAX_DELAY_MS, ROAD_ACTIONS, Fault, Keys, encode
 from platoon_logger.foxglove import export_foxglove
 from platoon_logger.mcap_log import GAP_CAUSES, RunLog
 from platoon_logger.replay import RecordedRun, open_recorded_run, republish
@@ -231,7 +231,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from platoon.core.simulation import PAPER_RHO
 
     config = _load_with_design(args)
-    if config.plant.leave:
+    if config.plant.leave:  # (and so enter, which comes after a leave)
         raise ConfigError(
             f"{args.config}: [plant] leave is played over processes (platoon up), where the others "
             "switch when the vehicle falls silent; platoon simulate tracks a fixed platoon "
@@ -951,7 +951,8 @@ def _parser() -> argparse.ArgumentParser:
         "fault",
         help="cut or restore a link of a running platoon, set its loss or delay, or cut a host off",
     )
-    fault.add_argument("action", choices=FAULT_ACTIONS + HOST_ACTIONS)
+    operators = tuple(action for action in FAULT_ACTIONS if action not in ROAD_ACTIONS)  # (the plant's)
+    fault.add_argument("action", choices=operators + HOST_ACTIONS)
     fault.add_argument(
         "target",
         nargs="+",

@@ -1,8 +1,11 @@
-"""The SUMO plant, over real SUMO (libsumo): reproducible, equal over processes, a vehicle leaving."""
+"""The SUMO plant, over real SUMO (libsumo): reproducible, equal over processes, a vehicle leaving
+and entering the road again."""
 
 from __future__ import annotations
 
 import json
+import re
+import signal
 import subprocess
 import sys
 
@@ -17,7 +20,7 @@ from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
 from tests.checks import recorded_traffic
 from tests.conftest import FAST_DESIGN, paper_data, simulated_reference, write_toml
-from tests.launch import run_platoon
+from tests.launch import platoon_up, run_platoon, wait_for_line, wait_for_plant_step
 
 pytestmark = pytest.mark.skipif(
     not sumo_available(), reason="libsumo is not installed (the sumo extra: pip install '.[sumo]')"
@@ -81,11 +84,36 @@ def test_the_measurements_are_the_truth_plus_the_seeded_noise():
         ({"leader_cycle": [[5, 20], [1, 8]]}, r"leader_cycle.*times ascending"),
         ({"follower_parameters": {"tau": "fast"}}, r"follower_parameters.*a table of numbers"),
         ({"leave": [{"vehicle": 9, "step": 10}]}, r"leave.*vehicle 9"),
+        ({"enter": [{"vehicle": 3, "step": 10}]}, r"vehicle 3 cannot enter at step 10"),
+        (
+            {"leave": [{"vehicle": 3, "step": 10}, {"vehicle": 3, "step": 20}]},
+            r"vehicle 3 cannot leave at step 20",
+        ),
+        ({"source": "model", "leave": [{"vehicle": 3, "step": 10}]}, r"leave needs source = 'sumo'"),
     ],
 )
 def test_a_bad_plant_section_is_refused(plant, match):
     with pytest.raises(ConfigError, match=match):
         parse_config(_sumo_data("bad", **plant), "bad.toml")
+
+
+def test_a_vehicle_that_left_enters_the_road_again_behind_the_last():
+    leave, enter = 20, 60
+    config = parse_config(
+        _sumo_data("enter", leave=[{"vehicle": 3, "step": leave}], enter=[{"vehicle": 3, "step": enter}]),
+        "enter.toml",
+    )
+    plant = make_plant(config, 5)
+    gone, measured = [], []
+    for _ in range(enter + 20):
+        y = plant.step()
+        gone.append(3 in plant.gone)
+        measured.append(np.isfinite(y[2]))
+    k = np.arange(1, enter + 21)
+    np.testing.assert_array_equal(gone, (k >= leave) & (k < enter))
+    np.testing.assert_array_equal(measured, ~np.array(gone))
+    positions = plant.x[0::3]
+    assert positions[2] < positions[3]  # at the tail, behind vehicle 4, which closed up meanwhile
 
 
 def test_simulate_refuses_a_vehicle_leaving_and_says_where_it_plays(tmp_path):
@@ -122,19 +150,56 @@ def test_a_vehicle_leaving_the_road_is_a_node_failure_for_the_others(tmp_path):
     out, steps = tmp_path / "up", 200
     run_platoon(config_path, out, "--steps", str(steps), "--gains", str(tmp_path / "gains"), "--run", "leave")
     summary = json.loads((out / "summary.json").read_text())
-    assert {o["returncode"] for o in summary["processes"].values()} == {0}  # vehicle 3 ended its run
+    assert {o["returncode"] for o in summary["processes"].values()} == {0}
     assert "vehicle 3 left the road" in (out / "logs" / "plant.log").read_text()
-    events = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
-    for vehicle in (1, 2, 4):
-        assert [e["scenario"] for e in events if e["vehicle"] == vehicle] == ["node-3"], events
+    assert "off the road at step 60" in (out / "logs" / "vehicle-3.log").read_text()
+    _switches_are(summary, {vehicle: ["node-3"] for vehicle in (1, 2, 4)})
     # The survivors track on: their estimates of one another after the switch are finite and close.
     records, _ = read_records(out / "traffic.mcap")
-    config = load_config(config_path)
-    result = traffic_result(config, recorded_traffic(out, Keys("leave"), records))
-    survivors = [0, 1, 3]
-    positions = [3 * slot for slot in survivors]
-    after = result.estimates[0, 120:][:, survivors][:, :, positions]  # (steps, survivor, position)
-    assert np.isfinite(after).all()
-    errors = after - result.truth[0, 120:][:, None, positions]
-    assert np.sqrt((errors**2).mean()) < 1.0
-    assert "off the road: its run ends" in (out / "logs" / "vehicle-3.log").read_text()
+    result = traffic_result(load_config(config_path), recorded_traffic(out, Keys("leave"), records))
+    assert _position_rms(result, (1, 2, 4), slice(120, None)) < 1.0
+
+
+@pytest.mark.processes
+def test_a_vehicle_entering_the_road_again_rejoins(tmp_path):
+    """Vehicle 3 leaves, and enters again within a step window (its process's clock would take the
+    measurement as the next step's): the others take it back, and it rejoins from their estimates."""
+    plant = {"leave": [{"vehicle": 3, "step": 60}], "enter": [{"vehicle": 3, "step": 110}]}
+    config_path = write_toml(tmp_path / "enter.toml", _sumo_data("enter", **plant))
+    out, log = tmp_path / "up", tmp_path / "up" / "logs" / "vehicle-3.log"
+    arguments = ("--steps", "1000000", "--gains", str(tmp_path / "gains"), "--run", "enter")
+    with platoon_up(config_path, out, *arguments) as up:
+        wait_for_line(log, "joined at step", up, timeout=600)  # (the gain book is designed first)
+        joined = int(re.search(r"joined at step (\d+)", log.read_text()).group(1))
+        wait_for_plant_step(out, joined + 201, up, timeout=300)
+        up.send_signal(signal.SIGINT)
+        _, stderr = up.communicate(timeout=120)
+    assert up.returncode == 0, stderr
+    assert "step 110: vehicle 3 entered the road" in (out / "logs" / "plant.log").read_text()
+    assert "back on the road at step 110" in log.read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    assert {o["returncode"] for o in summary["processes"].values()} == {0}
+    _switches_are(summary, {vehicle: ["node-3", "nominal"] for vehicle in (1, 2, 4)})
+    records, _ = read_records(out / "traffic.mcap")
+    traffic = recorded_traffic(out, Keys("enter"), records)
+    assert traffic.stats["vehicle-3"]["entered"] == traffic.stats["vehicle-3"]["rejoined"] == 1
+    # Everyone, vehicle 3 too, tracks the whole platoon again, vehicle 3 at the tail now.
+    result = traffic_result(load_config(config_path), traffic)
+    assert _position_rms(result, (1, 2, 3, 4), slice(joined + 100, joined + 201)) < 1.0
+
+
+def _switches_are(summary: dict, expected: dict[int, list[str]]) -> None:
+    """Each vehicle of ``expected`` switched to those scenarios, in that order (announcements aside)."""
+    events = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
+    for vehicle, scenarios in expected.items():
+        assert [e["scenario"] for e in events if e["vehicle"] == vehicle] == scenarios, events
+
+
+def _position_rms(result, vehicles: tuple[int, ...], steps: slice) -> float:
+    """RMS over ``steps`` of every one of ``vehicles``' estimates of their positions (finite)."""
+    slots = [vehicle - 1 for vehicle in vehicles]
+    positions = [3 * slot for slot in slots]
+    estimated = result.estimates[0, steps][:, slots][:, :, positions]  # (steps, estimator, position)
+    assert np.isfinite(estimated).all()
+    errors = estimated - result.truth[0, steps][:, None, positions]
+    return float(np.sqrt((errors**2).mean()))

@@ -147,7 +147,7 @@ class VehicleAgent:
             config.platoon.T, wait, self.round_wait, self.rounds, config.faults.silence_steps
         )
         self._stop_heard = False
-        self._off_the_road = False  # the SUMO plant took it off the road
+        self._off_the_road: int | None = None  # the step the SUMO plant took it off the road at
         self.nominal = config.network
         self._fleet = frozenset(self.nominal.vehicles)
         self.dead: frozenset[int] = frozenset()
@@ -176,6 +176,8 @@ class VehicleAgent:
             case Stop():
                 self._stop_heard = True  # in force once the plant has gone (see stopped)
             case Measurement(k=k, y=y):
+                if self._off_the_road is not None and k > self._off_the_road:
+                    self._back_on_the_road(k)
                 refusal, rejoined = self.clock.measurement(k, y)
                 if rejoined:
                     self._rejoined()
@@ -204,12 +206,17 @@ class VehicleAgent:
             case Fault(action="clear", src=vehicle):
                 log.warning("vehicle %d: vehicle %d cleared by the operator", self.vehicle, vehicle)
                 self.isolation.clear(vehicle)
-            case Fault(action="sensor"):
-                pass  # the plant's to play
-            case Fault(action="leave", src=vehicle):
+            case Fault(action="sensor" | "enter"):
+                pass  # the plant's to play; measured again, a vehicle is on the road again
+            case Fault(action="leave", src=vehicle, k=k):
                 if vehicle == self.vehicle:  # (only the plant and the operator may put faults)
-                    log.warning("vehicle %d: off the road: its run ends", self.vehicle)
-                    self._off_the_road = True
+                    log.warning(
+                        "vehicle %d: off the road at step %d: out of the platoon until measured again",
+                        self.vehicle,
+                        k,
+                    )
+                    self._off_the_road = k
+                    self.node.withdraw()  # to the others a node failure
             case Fault():
                 self._faults.append(message)  # applied when its step comes (see _send)
             case _:
@@ -237,10 +244,18 @@ class VehicleAgent:
 
     @property
     def stopped(self) -> bool:
-        """The plant said stop and has finished, or the vehicle has left the road: no single
-        message from anyone but the plant ends a vehicle's run (the router lets only the plant and
-        the operator put faults)."""
-        return (self._stop_heard and "plant" not in self.watch.roles()) or self._off_the_road
+        """The plant said stop and has finished: no single message from anyone ends a vehicle's run."""
+        return self._stop_heard and "plant" not in self.watch.roles()
+
+    def _back_on_the_road(self, k: int) -> None:
+        """Measured again at step ``k`` since it left the road: alive to the others, it rejoins there."""
+        log.warning("vehicle %d: back on the road at step %d: rejoining", self.vehicle, k)
+        self.node.counts["entered"] += 1
+        self._off_the_road = None
+        self.clock.rejoin_at(k)
+        if self.relaying is not None:
+            self.relaying.rejoin(k)
+        self.node.reappear()
 
     def _rejoined(self) -> None:
         """The clock found this vehicle left behind: it starts again where its measurements are."""

@@ -13,6 +13,7 @@ platoon.deploy.reference``), and a test keeps the two the same.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import re
 import tomllib
@@ -108,6 +109,22 @@ def _non_negative(value: float) -> bool:
     return value >= 0
 
 
+def _road_events_key(doc: str) -> Key:
+    """``[plant] leave`` or ``enter``: a list of ``{vehicle, step}``."""
+    return Key(
+        list,
+        [],
+        lambda v: all(
+            isinstance(e, dict)
+            and set(e) == {"vehicle", "step"}
+            and all(isinstance(x, int) for x in e.values())
+            for e in v
+        ),
+        "must be a list of {vehicle = V, step = K}",
+        doc=doc,
+    )
+
+
 def _type_name(kind: type | tuple[type, ...]) -> str:
     kinds = kind if isinstance(kind, tuple) else (kind,)
     names = {
@@ -191,7 +208,8 @@ class PlantSettings:
     With ``sumo``: on ``net`` (a ``.net.xml``; empty: a straight road of ``road_length`` m),
     the leader on ``leader_cycle`` (``(time, target speed)`` pairs, linear between; empty: its
     start speed) and the followers on SUMO's ``follower_model`` with ``follower_parameters``
-    (its vType's attributes); ``leave`` removes vehicles from the road at steps.
+    (its vType's attributes); ``leave`` removes vehicles from the road at steps, ``enter`` puts
+    ones that left back on it (behind the last vehicle, once SUMO finds room).
     """
 
     source: str = "model"
@@ -201,6 +219,7 @@ class PlantSettings:
     follower_parameters: tuple[tuple[str, float], ...] = ()
     leader_cycle: tuple[tuple[float, float], ...] = ()
     leave: tuple[tuple[int, int], ...] = ()  # (vehicle, step)
+    enter: tuple[tuple[int, int], ...] = ()  # (vehicle, step)
 
 
 @dataclass(frozen=True)
@@ -415,7 +434,10 @@ class Config:
                 **asdict(self.plant),
                 "follower_parameters": dict(self.plant.follower_parameters),
                 "leader_cycle": [list(point) for point in self.plant.leader_cycle],
-                "leave": [{"vehicle": v, "step": k} for v, k in self.plant.leave],
+                **{
+                    what: [{"vehicle": v, "step": k} for v, k in getattr(self.plant, what)]
+                    for what in ("leave", "enter")
+                },
             },
             "faults": {
                 "silence_steps": self.faults.silence_steps,
@@ -778,17 +800,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
             "must be a list of [time s, speed m/s], times ascending",
             doc="sumo: the leader's target speed over time, linear between (empty: its start speed)",
         ),
-        "leave": Key(
-            list,
-            [],
-            lambda v: all(
-                isinstance(e, dict)
-                and set(e) == {"vehicle", "step"}
-                and all(isinstance(x, int) for x in e.values())
-                for e in v
-            ),
-            "must be a list of {vehicle = V, step = K}",
-            doc="sumo: vehicles removed from the road at a step (a node failure for the platoon)",
+        "leave": _road_events_key(
+            "sumo: vehicles removed from the road at a step (a node failure for the platoon)"
+        ),
+        "enter": _road_events_key(
+            "sumo: vehicles that left put back on the road at a step, behind the last (a rejoin)"
         ),
     },
     "monitor": {
@@ -1068,13 +1084,28 @@ def _misbehaviour(source: str, key: str, kind, entries: list, vehicles: int) -> 
 
 
 def _plant_settings(source: str, values: dict[str, Any], vehicles: int) -> PlantSettings:
-    leave = tuple((entry["vehicle"], entry["step"]) for entry in values["leave"])
-    for vehicle, step in leave:
-        if not 1 <= vehicle <= vehicles or step < 1:
-            raise ConfigError(
-                f"{source}: [plant] leave: vehicle {vehicle} at step {step}: "
-                f"the vehicle must be one of 1..{vehicles}, the step 1 or later"
-            )
+    events = {
+        what: tuple((entry["vehicle"], entry["step"]) for entry in values[what])
+        for what in ("leave", "enter")
+    }
+    for what, entries in events.items():
+        if entries and values["source"] != "sumo":
+            raise ConfigError(f"{source}: [plant] {what} needs source = 'sumo' (the model's vehicles stay)")
+        for vehicle, step in entries:
+            if not 1 <= vehicle <= vehicles or step < 1:
+                raise ConfigError(
+                    f"{source}: [plant] {what}: vehicle {vehicle} at step {step}: "
+                    f"the vehicle must be one of 1..{vehicles}, the step 1 or later"
+                )
+    # Per vehicle, by step: it leaves, enters, leaves again...: each event changes where it is.
+    for vehicle in sorted({v for entries in events.values() for v, _ in entries}):
+        timeline = sorted((k, what) for what, entries in events.items() for v, k in entries if v == vehicle)
+        for (k, what), expected in zip(timeline, itertools.cycle(("leave", "enter")), strict=False):
+            if what != expected:
+                raise ConfigError(
+                    f"{source}: [plant] vehicle {vehicle} cannot {what} at step {k}: by step, a vehicle"
+                    " leaves the road, then enters it again, then may leave again"
+                )
     return PlantSettings(
         **{
             **values,
@@ -1082,7 +1113,7 @@ def _plant_settings(source: str, values: dict[str, Any], vehicles: int) -> Plant
                 sorted((k, float(v)) for k, v in values["follower_parameters"].items())
             ),
             "leader_cycle": tuple((float(t), float(v)) for t, v in values["leader_cycle"]),
-            "leave": leave,
+            **events,
         }
     )
 

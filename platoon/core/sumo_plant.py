@@ -10,7 +10,9 @@ one by one before the first sample, at which the leader is at its configured pos
 sample the plant reports SUMO's ``(p, v, a)`` as the truth and each position plus
 ``N(0, noise_variance)`` from its own seeded generator (and ``[faults] sensor``) as the
 measurements: SUMO is deterministic, so a run is the same to the bit every time. A vehicle
-removed from the road (``[plant] leave``) is no longer measured; its truth coasts on (``x = A x``).
+removed from the road (``[plant] leave``) is no longer measured; its truth coasts on (``x = A x``)
+until it enters again (``[plant] enter``): SUMO puts it behind the last vehicle, at that one's
+speed, once there is room (a car joining at the tail, not cutting in where it was).
 
 libsumo runs one simulation a process: a new plant ends the one before.
 """
@@ -21,6 +23,7 @@ import contextlib
 import io
 import math
 import tempfile
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -179,8 +182,11 @@ class SumoPlant:
         except self._sumo.TraCIException as error:
             self.close()
             raise SumoError(f"SUMO refused the platoon: {error}") from None
-        self._gone: set[int] = set()
-        self._leave = {step: vehicle for vehicle, step in config.plant.leave}
+        self._gone: frozenset[int] = frozenset()
+        self._leave, self._enter = defaultdict(list), defaultdict(list)
+        for events, entries in ((self._leave, config.plant.leave), (self._enter, config.plant.enter)):
+            for vehicle, step in entries:
+                events[step].append(vehicle)
         self._time0 = self._sumo.simulation.getTime()
         self.k = 0
         self.x = self._states(np.zeros(3 * self._n))
@@ -188,7 +194,7 @@ class SumoPlant:
     @property
     def gone(self) -> frozenset[int]:
         """The vehicles no longer on the road (not measured)."""
-        return frozenset(self._gone)
+        return self._gone
 
     def fail_sensor(self, fault: SensorFault) -> None:
         """Vehicle ``fault.vehicle``'s sensor fails from ``fault.start`` on (a fault played live)."""
@@ -198,9 +204,19 @@ class SumoPlant:
         """Advance to sample ``k + 1`` and return the (n,) measurements ``y_k`` (NaN for a vehicle gone)."""
         sumo, config = self._sumo, self._config
         self.k += 1
-        leaving = self._leave.get(self.k)
-        if leaving is not None and self._ids[leaving - 1] in sumo.vehicle.getIDList():
-            sumo.vehicle.remove(self._ids[leaving - 1])
+        present = set(sumo.vehicle.getIDList())
+        for vehicle in self._leave.get(self.k, ()):
+            if self._ids[vehicle - 1] in present:
+                sumo.vehicle.remove(self._ids[vehicle - 1])
+        for vehicle in self._enter.get(self.k, ()):
+            sumo.vehicle.add(
+                self._ids[vehicle - 1],
+                "platoon",
+                typeID="leader" if vehicle == 1 else "follower",
+                depart="now",
+                departPos="last",
+                departSpeed="last",
+            )
         if self._ids[0] in sumo.vehicle.getIDList():
             t = self.k * config.platoon.T
             sumo.vehicle.setSpeed(
@@ -226,8 +242,8 @@ class SumoPlant:
                     sumo.vehicle.getAcceleration(vehicle),
                 )
             else:
-                self._gone.add(index + 1)
                 x[3 * index : 3 * index + 3] = A @ before[3 * index : 3 * index + 3]
+        self._gone = frozenset(index + 1 for index, vehicle in enumerate(self._ids) if vehicle not in present)
         return x
 
     def close(self) -> None:

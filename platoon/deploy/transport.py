@@ -554,6 +554,7 @@ class Node:
         self.session, self.keys, self.role = session, keys, role
         self.counts: Counter[str] = Counter()
         self._declared: list = []
+        self._alive_token: zenoh.LivelinessToken | None = None  # (see announce and withdraw)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._publishing = threading.Lock()  # publishers and the sent counter, for several threads
         self._keys_counted: frozenset[str] = frozenset()
@@ -640,12 +641,24 @@ class Node:
             and time.monotonic() < deadline
         ):
             time.sleep(0.005)
-        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.role)))
+        self.reappear()
         log.debug(
             "alive, after %.2f s for its publishers to meet a subscriber%s",
             time.monotonic() - start,
             "" if matched else " (not all did)",
         )
+
+    def withdraw(self) -> None:
+        """Undeclare this role's liveliness token: to the others it is gone, as if killed (a
+        vehicle off the road), while its session stays open."""
+        if self._alive_token is not None:
+            self._alive_token.undeclare()
+            self._alive_token = None
+
+    def reappear(self) -> None:
+        """Declare this role's liveliness token (again, after :meth:`withdraw`)."""
+        if self._alive_token is None:
+            self._alive_token = self.session.liveliness().declare_token(self.keys.alive(self.role))
 
     def declare_ready(self) -> None:
         """Declare this role's readiness token (:meth:`Keys.ready`); it lives as long as the node."""
@@ -701,6 +714,7 @@ class Node:
         self.put(key, stats)
         if self.role != "logger":  # the logger's own counters are its last word: nobody records them
             self._resend_until_recorded(key, stats)
+        self.withdraw()
         for entity in reversed(self._declared):
             entity.undeclare()
         self._declared.clear()

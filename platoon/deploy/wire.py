@@ -40,6 +40,7 @@ __all__ = [
     "JSON_SCHEMAS",
     "KEY_EXPRESSIONS",
     "KINDS",
+    "ROAD_ACTIONS",
     "SIGNATURE_BYTES",
     "Alarm",
     "Estimate",
@@ -316,8 +317,11 @@ class Topology:
 #: its one-way delay (``ms``, with Gaussian jitter ``jitter_ms``); fail vehicle ``src``'s sensor
 #: (``sensor``: ``kind``, ``size``, ``steps``, ``p`` its spikes' probability, the plant applies it);
 #: let an isolated vehicle ``src`` back in (``clear``); vehicle ``src`` has left the road (``leave``,
-#: the SUMO plant's: it ends its run, a node failure for the others).
-FAULT_ACTIONS = ("link-down", "link-up", "loss", "delay", "sensor", "clear", "leave")
+#: the SUMO plant's: it is out of the platoon, a node failure for the others) or entered it again
+#: (``enter``: measured again, it rejoins).
+FAULT_ACTIONS = ("link-down", "link-up", "loss", "delay", "sensor", "clear", "leave", "enter")
+#: The faults only the plant puts (its vehicles' comings and goings), not an operator's.
+ROAD_ACTIONS = ("leave", "enter")
 
 
 @dataclass(frozen=True)
