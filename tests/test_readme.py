@@ -26,7 +26,7 @@ def test_the_readme_holds_tables_of_every_kind_it_promises():
 
 def test_the_readme_is_a_users_page_not_a_diary():
     text = README.read_text()
-    assert len(text.splitlines()) <= 200
+    assert len(text.splitlines()) <= 190  # the issue asked for about 180; the tables take 60
     months = "January|February|March|April|May|June|July|August|September|October|November|December"
     assert not re.search(rf"\b\d{{1,2}} ({months})\b|\b({months}) \d{{1,2}}\b|\b20\d\d-\d\d-\d\d\b", text)
     assert not re.search(r"\b(?=[0-9a-f]*\d)(?=[0-9a-f]*[a-f])[0-9a-f]{7,40}\b", text)  # no commit hashes
