@@ -276,15 +276,19 @@ def _record(out, run="fast"):
 @pytest.mark.processes
 @pytest.mark.slow
 @needs_network_namespaces
-def _partitioned(tmp_path, data: dict, gains) -> tuple:
-    """A real-time run of ``data`` on three hosts in which host c (vehicle 4) is cut off at
-    step ``cut`` and healed at ``heal``: ``(config_path, out, summary, steps, cut, heal)``."""
+def _partitioned(tmp_path, data: dict, gains, hosts=("c",)) -> tuple:
+    """A real-time run of ``data`` on three hosts in which ``hosts`` (by default c, vehicle 4)
+    are each cut off at step ``cut`` and healed at ``heal``: ``(config_path, out, summary,
+    steps, cut, heal)``."""
     steps, cut, heal = 450, 120, 260
     config_path = write_toml(tmp_path / "hosts.toml", data)
     scenario = _scenario(
         tmp_path / "partition.toml",
-        {"step": cut, "action": "host-down", "host": "c"},
-        {"step": heal, "action": "host-up", "host": "c"},
+        *(
+            {"step": step, "action": action, "host": host}
+            for step, action in ((cut, "host-down"), (heal, "host-up"))
+            for host in hosts
+        ),
     )
     out = tmp_path / "out"
     arguments = ("--steps", str(steps), "--pace", "realtime", "--scenario", str(scenario), "--run", "fast")
@@ -353,6 +357,45 @@ def test_with_two_rounds_a_partitioned_host_keeps_tracking_and_everyone_rejoins(
     simulated = reference.mse()[window, :, 0].mean(axis=0)
     for slot, v in enumerate(config.network.vehicles):
         assert phases[2]["mse"][str(v)]["p"] < 2 * simulated[slot], (v, phases[2]["mse"], simulated)
+    assert not entry["deployment"]["counters_missing"]
+
+
+@pytest.mark.processes
+@pytest.mark.slow
+@needs_network_namespaces
+def test_with_two_rounds_two_hosts_cut_off_at_once_track_alone_and_everyone_rejoins(tmp_path):
+    """Rounds = 2, hosts b (vehicles 2 and 3) and c (vehicle 4) both cut off: three islands, each
+    relaying what it has. Every vehicle keeps estimating from its own host's sensors; after the
+    heal every vehicle is back on the whole platoon, within 2x of the two-round simulation."""
+    data = _hosts_data()
+    data.setdefault("network", {})["rounds"] = 2
+    config_path, out, summary, steps, cut, heal = _partitioned(
+        tmp_path, data, tmp_path / "gains", hosts=("b", "c")
+    )
+    entry = summary["scenarios"][0]
+    assert {o["returncode"] for o in summary["processes"].values()} == {0}, summary["processes"]
+    outages = {outage["host"]: outage for outage in entry["deployment"]["partitions"]}
+    assert set(outages) == {"b", "c"}, outages
+    for outage in outages.values():
+        assert cut <= outage["after_step"] <= cut + 15 and heal <= outage["until_step"] <= heal + 20
+    healed = max(outage["until_step"] for outage in outages.values())
+    phases = entry["phases"]
+    assert phases[0]["scenario"] == phases[-1]["scenario"] == "nominal", phases
+    assert len(phases) >= 3 and phases[-1]["first_step"] >= healed, phases
+    _, traffic = _record(out)
+    assert set(traffic.estimates[1]) == set(range(1, steps + 1))  # the logger's own host, throughout
+    for v in (2, 3, 4):  # alone, from their hosts' sensors: their counters came back with the heal
+        assert traffic.stats[f"vehicle-{v}"]["estimated"] >= steps - 5, v
+    for v in (1, 2, 3, 4):  # each switched away at the cut and back at the heal (its own log:
+        # what a cut-off vehicle published meanwhile never reached the logger)
+        switches = re.findall(r"switching to (\S+)", (out / "logs" / f"vehicle-{v}.log").read_text())
+        assert len(switches) >= 2 and switches[-1] == "nominal", (v, switches)
+    config = load_config(config_path)
+    reference = simulate_rounds(config, config.network, steps, config.seed, config.exchanges)
+    window = slice(phases[-1]["steady_from"], steps + 1)
+    simulated = reference.mse()[window, :, 0].mean(axis=0)
+    for slot, v in enumerate(config.network.vehicles):
+        assert phases[-1]["mse"][str(v)]["p"] < 2 * simulated[slot], (v, phases[-1]["mse"], simulated)
     assert not entry["deployment"]["counters_missing"]
 
 

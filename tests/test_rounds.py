@@ -30,6 +30,7 @@ from tests.launch import (
     wait_for_line,
     wait_for_plant_step,
 )
+from vehicle_agent.step_clock import STEP_WINDOW
 
 pytestmark = pytest.mark.processes
 
@@ -54,13 +55,14 @@ def _assert_equals_the_simulation(config_path, traffic, steps: int) -> None:
     np.testing.assert_allclose(deployed.estimates, reference.estimates, rtol=0, atol=1e-9)
 
 
-def _worst_over_centralized(result, vehicles, start: int) -> float:
-    """The worst of ``vehicles``' position MSE about them from step ``start`` on, over the
-    centralized filter's."""
+def _worst_over_centralized(result, vehicles, start: int, end: int | None = None) -> float:
+    """The worst of ``vehicles``' position MSE about them over steps ``start`` to ``end`` (by
+    default the last), over the centralized filter's."""
     slots = [v - 1 for v in vehicles]
     positions = [3 * s for s in slots]
-    squared = (result.truth[0, start:, None, :] - result.estimates[0, start:]) ** 2
-    centralized = ((result.truth[0, start:] - result.kalman[0, start:]) ** 2)[:, positions].mean()
+    steps = slice(start, end)
+    squared = (result.truth[0, steps, None, :] - result.estimates[0, steps]) ** 2
+    centralized = ((result.truth[0, steps] - result.kalman[0, steps]) ** 2)[:, positions].mean()
     return float(squared[:, slots][:, :, positions].mean(axis=(0, 2)).max() / centralized)
 
 
@@ -237,3 +239,37 @@ def test_with_two_rounds_a_restarted_vehicle_rejoins_and_tracks(tmp_path):
     # (they are the second's).
     unrecorded = unlogged(Keys("rejoin2"), traffic.stats, traffic.topics)
     assert unrecorded.pop("vehicle-3") < 0 and not any(unrecorded.values()), unrecorded
+
+
+@pytest.mark.slow
+def test_with_two_rounds_a_vehicle_left_behind_rejoins_where_its_measurements_are(tmp_path):
+    """Rounds = 2 in real time: vehicle 3 hangs (SIGSTOP) for 10 s, longer than the step window,
+    and the router closes its session meanwhile. Thawed, it hears measurements far ahead of its
+    last step: it rejoins there knowing nothing (its relay filters start again), the others take
+    it back, and 300 steps on every vehicle is near the two-round limit."""
+    config_path = _config(tmp_path, "behind2", 2)
+    scenario = tmp_path / "events.toml"
+    scenario.write_text(
+        '[[event]]\nstep = 100\naction = "stop"\nvehicle = 3\n'
+        '[[event]]\nstep = 200\naction = "cont"\nvehicle = 3\n'
+    )
+    out, log = tmp_path / "up", tmp_path / "up" / "logs" / "vehicle-3.log"
+    arguments = ("--steps", "1000000", "--pace", "realtime", "--scenario", str(scenario))
+    with platoon_up(config_path, out, *arguments, "--gains", str(tmp_path / "gains")) as up:
+        wait_for_line(log, "left behind", up, timeout=300)
+        rejoined_at = int(re.search(r"left behind, its measurements at (\d+)", log.read_text()).group(1))
+        wait_for_plant_step(out, rejoined_at + 300, up, timeout=300)
+        up.send_signal(signal.SIGINT)
+        _, stderr = up.communicate(timeout=120)
+    assert up.returncode == 0, stderr
+    assert rejoined_at > 100 + STEP_WINDOW
+    traffic = _recorded(out, "behind2")
+    assert traffic.stats["vehicle-3"]["left behind"] == 1
+    summary = json.loads((out / "summary.json").read_text())
+    events = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
+    for v in (1, 2, 4):
+        assert [e["scenario"] for e in events if e["vehicle"] == v][-1] == "nominal", (v, events)
+    config = load_config(config_path)
+    result = traffic_result(config, traffic)
+    worst = _worst_over_centralized(result, config.network.vehicles, rejoined_at + 100, rejoined_at + 300)
+    assert worst < 1.5 * _round_limit(config, config.network, 2)

@@ -14,7 +14,7 @@ import pytest
 
 from platoon.core.config import ConfigError, load_config, parse_config
 from platoon.core.plant import make_plant
-from platoon.core.sumo_plant import leader_target, sumo_available
+from platoon.core.sumo_plant import SumoError, leader_target, sumo_available
 from platoon.deploy.wire import Keys
 from platoon_logger.mcap_log import read_records
 from platoon_logger.report import traffic_result
@@ -74,6 +74,53 @@ def test_the_measurements_are_the_truth_plus_the_seeded_noise():
     assert abs(residuals.var() - config.noise_variance) < 0.1 * config.noise_variance
     other = make_plant(config, 6)
     assert not np.array_equal(other.step(), make_plant(config, 5).step())  # another seed, other noise
+
+
+#: A user's network: a 1 km edge, a junction, a 2 km edge (as netconvert writes one, without
+#: internal lanes).
+TWO_EDGES = """<?xml version="1.0" encoding="UTF-8"?>
+<net version="1.20" junctionCornerDetail="5" limitTurnSpeed="5.50">
+    <location netOffset="0.00,0.00" convBoundary="0.00,0.00,3000.00,0.00"
+              origBoundary="0.00,0.00,3000.00,0.00" projParameter="!"/>
+    <edge id="first" from="start" to="mid" priority="-1">
+        <lane id="first_0" index="0" speed="30.00" length="1000.00" shape="0.00,-1.60 1000.00,-1.60"/>
+    </edge>
+    <edge id="second" from="mid" to="end" priority="-1">
+        <lane id="second_0" index="0" speed="30.00" length="2000.00" shape="1000.00,-1.60 3000.00,-1.60"/>
+    </edge>
+    <junction id="start" type="dead_end" x="0.00" y="0.00" incLanes="" intLanes=""
+              shape="0.00,0.00 0.00,-3.20"/>
+    <junction id="mid" type="priority" x="1000.00" y="0.00" incLanes="first_0" intLanes=""
+              shape="1000.00,0.00 1000.00,-3.20">
+        <request index="0" response="0" foes="0" cont="0"/>
+    </junction>
+    <junction id="end" type="dead_end" x="3000.00" y="0.00" incLanes="second_0" intLanes=""
+              shape="3000.00,-3.20 3000.00,0.00"/>
+    <connection from="first" to="second" fromLane="0" toLane="0" dir="s" state="M"/>
+</net>
+"""
+
+
+def test_on_a_users_network_sumo_drives_the_leader_along_the_route_across_edges(tmp_path):
+    net = tmp_path / "two.net.xml"
+    net.write_text(TWO_EDGES)
+    data = _sumo_data("net", net=str(net), route=["first", "second"], leader_cycle=[])
+    config = parse_config(data, "net.toml")
+    steps = 500  # 50 s: the leader passes the junction at 1 km
+    states = _states(config, steps, seed=3)
+    p, v = states[:, 0::3], states[:, 1::3]
+    assert p[-1, 0] - p[0, 0] > 1000  # on the second edge by now
+    # A position is how far along the route: no jump at the junction.
+    assert np.abs(np.diff(p, axis=0) - config.platoon.T * v[:-1]).max() < 0.1
+    assert abs(v[-1, 0] - 30.0) < 0.5  # SUMO drove the leader, up to the network's speed limit
+
+
+def test_a_route_the_network_cannot_drive_is_refused(tmp_path):
+    net = tmp_path / "two.net.xml"
+    net.write_text(TWO_EDGES)
+    config = parse_config(_sumo_data("net", net=str(net), route=["second", "first"]), "net.toml")
+    with pytest.raises(SumoError, match="no way from edge 'second' to 'first'"):
+        make_plant(config, 3)
 
 
 @pytest.mark.parametrize(

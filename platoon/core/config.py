@@ -205,9 +205,10 @@ class InputSettings:
 class PlantSettings:
     """Where the truth comes from: the model (seeded inputs) or SUMO (:mod:`platoon.core.sumo_plant`).
 
-    With ``sumo``: on ``net`` (a ``.net.xml``; empty: a straight road of ``road_length`` m),
-    the leader on ``leader_cycle`` (``(time, target speed)`` pairs, linear between; empty: its
-    start speed) and the followers on SUMO's ``follower_model`` with ``follower_parameters``
+    With ``sumo``: on ``net`` (a ``.net.xml``; empty: a straight road of ``road_length`` m at
+    ``speed_limit``) along ``route`` (edges; empty: the network's first), the leader on
+    ``leader_cycle`` (``(time, target speed)`` pairs, linear between; empty: as SUMO drives it)
+    and the followers on SUMO's ``follower_model`` with ``follower_parameters``
     (its vType's attributes); ``leave`` removes vehicles from the road at steps, ``enter`` puts
     ones that left back on it (behind the last vehicle, once SUMO finds room).
     """
@@ -215,6 +216,8 @@ class PlantSettings:
     source: str = "model"
     net: str = ""
     road_length: float = 20_000.0
+    speed_limit: float = 50.0
+    route: tuple[str, ...] = ()
     follower_model: str = "CACC"
     follower_parameters: tuple[tuple[str, float], ...] = ()
     leader_cycle: tuple[tuple[float, float], ...] = ()
@@ -434,6 +437,7 @@ class Config:
                 **asdict(self.plant),
                 "follower_parameters": dict(self.plant.follower_parameters),
                 "leader_cycle": [list(point) for point in self.plant.leader_cycle],
+                "route": list(self.plant.route),
                 **{
                     what: [{"vehicle": v, "step": k} for v, k in getattr(self.plant, what)]
                     for what in ("leave", "enter")
@@ -771,6 +775,17 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "road_length": Key(
             float, 20_000.0, _positive, "must be > 0", doc="sumo: the straight road's length [m]"
         ),
+        "speed_limit": Key(
+            float, 50.0, _positive, "must be > 0", doc="sumo: the straight road's speed limit [m/s]"
+        ),
+        "route": Key(
+            list,
+            [],
+            lambda v: all(isinstance(edge, str) and edge for edge in v),
+            "must be a list of edge ids",
+            doc="sumo: edges the platoon drives through, in order, SUMO's shortest way between each"
+            " two (empty: the network's first edge)",
+        ),
         "follower_model": Key(
             str,
             "CACC",
@@ -798,7 +813,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
                 and [p[0] for p in v] == sorted(p[0] for p in v)
             ),
             "must be a list of [time s, speed m/s], times ascending",
-            doc="sumo: the leader's target speed over time, linear between (empty: its start speed)",
+            doc="sumo: the leader's target speed over time, linear between (empty: SUMO drives it)",
         ),
         "leave": _road_events_key(
             "sumo: vehicles removed from the road at a step (a node failure for the platoon)"
@@ -1113,6 +1128,7 @@ def _plant_settings(source: str, values: dict[str, Any], vehicles: int) -> Plant
                 sorted((k, float(v)) for k, v in values["follower_parameters"].items())
             ),
             "leader_cycle": tuple((float(t), float(v)) for t, v in values["leader_cycle"]),
+            "route": tuple(values["route"]),
             **events,
         }
     )

@@ -2,12 +2,15 @@ r"""A plant driven by SUMO: real car-following traffic instead of the observer's
 
 With ``[plant] source = "sumo"`` (``platoon.core.plant.make_plant``) the truth is SUMO's, run in
 process through libsumo (the ``sumo`` extra: ``pip install 'platoon-observer[sumo]'``), stepping
-with the platoon's ``T``: vehicle 1 leads, on ``leader_cycle`` (its target speed over time, set
-each step; SUMO keeps it within its accelerations), and the followers drive by SUMO's
-``follower_model`` (CACC, ACC, IDM or Krauss, with ``follower_parameters`` on their vType). They
-start in the planned formation (``d = h v + D`` apart, at the configured speed; SUMO inserts them
-one by one before the first sample, at which the leader is at its configured position). Each
-sample the plant reports SUMO's ``(p, v, a)`` as the truth and each position plus
+with the platoon's ``T``, along ``route`` (edges of ``net``, or of a straight road it writes):
+vehicle 1 leads, on ``leader_cycle`` (its target speed over time, set each step; SUMO keeps it
+within its accelerations) or, without one, as SUMO drives it (speed limits, junctions), and the
+followers drive by SUMO's ``follower_model`` (CACC, ACC, IDM or Krauss, with
+``follower_parameters`` on their vType). They start in the planned formation (``d = h v + D``
+apart, at the configured speed; SUMO inserts them one by one before the first sample, at which
+the leader is at its configured position). A position is how far along the route a vehicle is
+(where it started on the first edge, plus its odometer: continuous across edges). Each sample
+the plant reports SUMO's ``(p, v, a)`` as the truth and each position plus
 ``N(0, noise_variance)`` from its own seeded generator (and ``[faults] sensor``) as the
 measurements: SUMO is deterministic, so a run is the same to the bit every time. A vehicle
 removed from the road (``[plant] leave``) is no longer measured; its truth coasts on (``x = A x``)
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import itertools
 import math
 import tempfile
 from collections import defaultdict
@@ -77,8 +81,8 @@ def leader_target(cycle: tuple[tuple[float, float], ...], speed: float, t: float
     return float(np.interp(t, times, speeds))
 
 
-def _straight_road(length: float, directory: Path) -> Path:
-    """A one-lane straight road of ``length`` metres, as netconvert would write it."""
+def _straight_road(length: float, speed: float, directory: Path) -> Path:
+    """A one-lane straight road, ``length`` m long at ``speed`` m/s, as netconvert would write it."""
     path = directory / "road.net.xml"
     path.write_text(
         f"""<?xml version="1.0" encoding="UTF-8"?>
@@ -86,7 +90,7 @@ def _straight_road(length: float, directory: Path) -> Path:
     <location netOffset="0.00,0.00" convBoundary="0.00,0.00,{length:.2f},0.00"
               origBoundary="0.00,0.00,{length:.2f},0.00" projParameter="!"/>
     <edge id="road" from="start" to="end" priority="-1">
-        <lane id="road_0" index="0" speed="50.00" length="{length:.2f}"
+        <lane id="road_0" index="0" speed="{speed:.2f}" length="{length:.2f}"
               shape="0.00,-1.60 {length:.2f},-1.60"/>
     </edge>
     <junction id="end" type="dead_end" x="{length:.2f}" y="0.00" incLanes="road_0" intLanes=""
@@ -144,7 +148,7 @@ class SumoPlant:
         net = (
             Path(config.plant.net)
             if config.plant.net
-            else _straight_road(config.plant.road_length, directory)
+            else _straight_road(config.plant.road_length, config.plant.speed_limit, directory)
         )
         formation = planned_formation(config).reshape(self._n, 3)
         start = START_MARGIN - formation[-1, 0]  # the leader's road position: room for the others behind
@@ -156,8 +160,7 @@ class SumoPlant:
                  "--collision.action", "none"],
             )  # fmt: skip
             SumoPlant._running = self
-            edge = self._sumo.lane.getEdgeID(self._sumo.lane.getIDList()[0])
-            self._sumo.route.add("platoon", [edge])
+            self._sumo.route.add("platoon", self._route(config.plant.route))
             for index, vehicle in enumerate(self._ids):
                 self._sumo.vehicle.add(
                     vehicle,
@@ -177,8 +180,11 @@ class SumoPlant:
                 self._sumo.simulationStep()
             else:
                 raise SumoError(f"SUMO did not put all {self._n} vehicles on the road")
+            if not config.plant.leader_cycle:
+                self._sumo.vehicle.setSpeed(self._ids[0], -1)  # SUMO's to drive from here on
             # Our frame: the leader where the config plans it at the first sample.
-            self._offset = self._sumo.vehicle.getLanePosition(self._ids[0]) - config.initial.leader_position
+            self._starts: dict[str, float] = {}  # where on the route each vehicle's odometer began
+            self._offset = self._route_position(self._ids[0]) - config.initial.leader_position
         except self._sumo.TraCIException as error:
             self.close()
             raise SumoError(f"SUMO refused the platoon: {error}") from None
@@ -217,7 +223,7 @@ class SumoPlant:
                 departPos="last",
                 departSpeed="last",
             )
-        if self._ids[0] in sumo.vehicle.getIDList():
+        if config.plant.leader_cycle and self._ids[0] in sumo.vehicle.getIDList():
             t = self.k * config.platoon.T
             sumo.vehicle.setSpeed(
                 self._ids[0], leader_target(config.plant.leader_cycle, config.initial.speed, t)
@@ -229,6 +235,28 @@ class SumoPlant:
         y[[vehicle - 1 for vehicle in self._gone]] = np.nan
         return y
 
+    def _route(self, named: tuple[str, ...]) -> list[str]:
+        """The platoon's route: ``named`` edges, SUMO's shortest way between each two (none: the
+        network's first edge)."""
+        sumo = self._sumo
+        if not named:
+            return [sumo.lane.getEdgeID(sumo.lane.getIDList()[0])]
+        edges = [named[0]]
+        for start, end in itertools.pairwise(named):
+            way = sumo.simulation.findRoute(start, end).edges
+            if not way:
+                raise SumoError(f"[plant] route: no way from edge {start!r} to {end!r} on the network")
+            edges += way[1:]
+        return edges
+
+    def _route_position(self, vehicle: str) -> float:
+        """How far along the route ``vehicle`` is: where it began on the first edge (noted when
+        first seen on the road, again after it entered it anew) plus its odometer."""
+        sumo = self._sumo
+        if vehicle not in self._starts:
+            self._starts[vehicle] = sumo.vehicle.getLanePosition(vehicle) - sumo.vehicle.getDistance(vehicle)
+        return self._starts[vehicle] + sumo.vehicle.getDistance(vehicle)
+
     def _states(self, before: np.ndarray) -> np.ndarray:
         """(3n,) every vehicle's ``(p, v, a)`` in our frame; one gone coasts on from ``before``."""
         sumo, present = self._sumo, set(self._sumo.vehicle.getIDList())
@@ -237,11 +265,12 @@ class SumoPlant:
         for index, vehicle in enumerate(self._ids):
             if vehicle in present:
                 x[3 * index : 3 * index + 3] = (
-                    sumo.vehicle.getLanePosition(vehicle) - self._offset,
+                    self._route_position(vehicle) - self._offset,
                     sumo.vehicle.getSpeed(vehicle),
                     sumo.vehicle.getAcceleration(vehicle),
                 )
             else:
+                self._starts.pop(vehicle, None)  # it begins anew when it enters again
                 x[3 * index : 3 * index + 3] = A @ before[3 * index : 3 * index + 3]
         self._gone = frozenset(index + 1 for index, vehicle in enumerate(self._ids) if vehicle not in present)
         return x
