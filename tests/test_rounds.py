@@ -27,8 +27,8 @@ from tests.launch import (
     platoon_up,
     run_platoon,
     wait_for_file,
-    wait_for_line,
     wait_for_plant_step,
+    wait_until,
 )
 from vehicle_agent.step_clock import STEP_WINDOW
 
@@ -203,38 +203,62 @@ def test_rounds_track_through_lost_and_delayed_packets(tmp_path):
     assert not any(unlogged(Keys("lossy"), traffic.stats, traffic.topics).values())
 
 
+def _run_to_a_rejoin(tmp_path, name: str, events, rejoined: str, after: int, *arguments: str):
+    """Run ``name`` (two rounds) with ``events`` (step, action) on vehicle 3 until its log matches
+    ``rejoined`` (its group: the step), then ``after`` steps more, and stop it with Ctrl-C.
+    Returns ``(config_path, step, summary, traffic)``."""
+    config_path = _config(tmp_path, name, 2)
+    scenario = tmp_path / "events.toml"
+    scenario.write_text(
+        "".join(f'[[event]]\nstep = {step}\naction = "{action}"\nvehicle = 3\n' for step, action in events)
+    )
+    out, log = tmp_path / "up", tmp_path / "up" / "logs" / "vehicle-3.log"
+    arguments = (
+        "--steps",
+        "1000000",
+        "--gains",
+        str(tmp_path / "gains"),
+        "--scenario",
+        str(scenario),
+        *arguments,
+    )
+    with platoon_up(config_path, out, *arguments) as up:
+
+        def found() -> re.Match | None:
+            return re.search(rejoined, log.read_text()) if log.is_file() else None
+
+        wait_until(found, up, 300, f"vehicle 3 logging {rejoined!r}")
+        step = int(found().group(1))
+        wait_for_plant_step(out, step + after, up, timeout=300)
+        up.send_signal(signal.SIGINT)
+        _, stderr = up.communicate(timeout=120)
+    assert up.returncode == 0, stderr
+    return config_path, step, json.loads((out / "summary.json").read_text()), _recorded(out, name)
+
+
+def _all_back_near_the_limit(config_path, summary, traffic, start: int, end: int) -> None:
+    """Vehicles 1, 2 and 4 ended on the whole platoon, and over ``start..end`` every vehicle is
+    near the two-round limit."""
+    events = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
+    for v in (1, 2, 4):
+        assert [e["scenario"] for e in events if e["vehicle"] == v][-1] == "nominal", (v, events)
+    config = load_config(config_path)
+    worst = _worst_over_centralized(traffic_result(config, traffic), config.network.vehicles, start, end)
+    assert worst < 1.5 * _round_limit(config, config.network, 2)
+
+
 @pytest.mark.slow
 def test_with_two_rounds_a_restarted_vehicle_rejoins_and_tracks(tmp_path):
     """Rounds = 2 on the paper's platoon: vehicle 3 is killed and started again; the new process
     rejoins from what it hears, everyone goes back to the whole platoon, and 600 steps after the
     rejoin every vehicle is near the two-round limit (the centralized filter, on this network)."""
-    config_path = _config(tmp_path, "rejoin2", 2)
-    scenario = tmp_path / "events.toml"
-    scenario.write_text(
-        '[[event]]\nstep = 50\naction = "kill"\nvehicle = 3\n'
-        '[[event]]\nstep = 100\naction = "restart"\nvehicle = 3\n'
+    events = ((50, "kill"), (100, "restart"))
+    config_path, rejoined_at, summary, traffic = _run_to_a_rejoin(
+        tmp_path, "rejoin2", events, r"joined at step (\d+)", 600
     )
-    out = tmp_path / "up"
-    arguments = ("--steps", "1000000", "--gains", str(tmp_path / "gains"), "--scenario", str(scenario))
-    with platoon_up(config_path, out, *arguments) as up:
-        log = out / "logs" / "vehicle-3.log"
-        wait_for_line(log, "joined at step", up, timeout=300)
-        rejoined_at = int(re.search(r"joined at step (\d+)", log.read_text()).group(1))
-        wait_for_plant_step(out, rejoined_at + 600, up, timeout=300)
-        up.send_signal(signal.SIGINT)
-        _, stderr = up.communicate(timeout=120)
-    assert up.returncode == 0, stderr
-    summary = json.loads((out / "summary.json").read_text())
     assert summary["processes"]["vehicle-3#1"]["returncode"] == -9
-    traffic = _recorded(out, "rejoin2")
     assert traffic.stats["vehicle-3"].get("rejoined") == 1
-    events = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
-    for v in (1, 2, 4):
-        assert [e["scenario"] for e in events if e["vehicle"] == v][-1] == "nominal", (v, events)
-    config = load_config(config_path)
-    result = traffic_result(config, traffic)
-    worst = _worst_over_centralized(result, config.network.vehicles, rejoined_at + 100)
-    assert worst < 1.5 * _round_limit(config, config.network, 2)
+    _all_back_near_the_limit(config_path, summary, traffic, rejoined_at + 100, rejoined_at + 600)
     # Everything sent is in the log; vehicle 3's first process sent more than its counters say
     # (they are the second's).
     unrecorded = unlogged(Keys("rejoin2"), traffic.stats, traffic.topics)
@@ -247,29 +271,10 @@ def test_with_two_rounds_a_vehicle_left_behind_rejoins_where_its_measurements_ar
     and the router closes its session meanwhile. Thawed, it hears measurements far ahead of its
     last step: it rejoins there knowing nothing (its relay filters start again), the others take
     it back, and 300 steps on every vehicle is near the two-round limit."""
-    config_path = _config(tmp_path, "behind2", 2)
-    scenario = tmp_path / "events.toml"
-    scenario.write_text(
-        '[[event]]\nstep = 100\naction = "stop"\nvehicle = 3\n'
-        '[[event]]\nstep = 200\naction = "cont"\nvehicle = 3\n'
+    events = ((100, "stop"), (200, "cont"))
+    config_path, rejoined_at, summary, traffic = _run_to_a_rejoin(
+        tmp_path, "behind2", events, r"left behind, its measurements at (\d+)", 300, "--pace", "realtime"
     )
-    out, log = tmp_path / "up", tmp_path / "up" / "logs" / "vehicle-3.log"
-    arguments = ("--steps", "1000000", "--pace", "realtime", "--scenario", str(scenario))
-    with platoon_up(config_path, out, *arguments, "--gains", str(tmp_path / "gains")) as up:
-        wait_for_line(log, "left behind", up, timeout=300)
-        rejoined_at = int(re.search(r"left behind, its measurements at (\d+)", log.read_text()).group(1))
-        wait_for_plant_step(out, rejoined_at + 300, up, timeout=300)
-        up.send_signal(signal.SIGINT)
-        _, stderr = up.communicate(timeout=120)
-    assert up.returncode == 0, stderr
     assert rejoined_at > 100 + STEP_WINDOW
-    traffic = _recorded(out, "behind2")
     assert traffic.stats["vehicle-3"]["left behind"] == 1
-    summary = json.loads((out / "summary.json").read_text())
-    events = [e for e in summary["scenarios"][0]["deployment"]["events"] if e["reason"] != "announce"]
-    for v in (1, 2, 4):
-        assert [e["scenario"] for e in events if e["vehicle"] == v][-1] == "nominal", (v, events)
-    config = load_config(config_path)
-    result = traffic_result(config, traffic)
-    worst = _worst_over_centralized(result, config.network.vehicles, rejoined_at + 100, rejoined_at + 300)
-    assert worst < 1.5 * _round_limit(config, config.network, 2)
+    _all_back_near_the_limit(config_path, summary, traffic, rejoined_at + 100, rejoined_at + 300)
