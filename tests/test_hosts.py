@@ -553,7 +553,7 @@ def _impostor(
     log_path = router_file.with_name("impostor.log")  # its own side of the story
     environment = {**os.environ, "RUST_LOG": "zenoh::net::runtime::orchestrator=debug"}
     with open(log_path, "w") as log:
-        router = subprocess.Popen(command, stderr=log, env=environment)
+        router = subprocess.Popen(command, stdout=log, stderr=log, env=environment)  # (Zenoh logs on stdout)
 
     def refusals() -> int:
         refused = REFUSED_DIAL.format(endpoint=flood_at)

@@ -11,10 +11,10 @@ filter, every message on a platoon key larger than any the platoon sends
 reaches a process. It runs Zenoh's receive tasks on two threads more than it has
 links to other routers (:func:`receive_runtime`). It exits on SIGINT or SIGTERM.
 
-Zenoh's own log is off unless ``RUST_LOG`` asks for it: with ``RUST_LOG=warn`` a router
-that dials this one with a certificate of another CA shows as "invalid peer certificate"; the
-dialer, with ``RUST_LOG=zenoh::net::runtime::orchestrator=debug``, logs "Unable to connect to
-configured peer ...! received fatal alert" at each try.
+Zenoh's own log (on standard output) is off unless ``RUST_LOG`` asks for it: with
+``RUST_LOG=warn`` a router that dials this one with a certificate of another CA shows as
+"invalid peer certificate"; the dialer, with ``RUST_LOG=zenoh::net::runtime::orchestrator=debug``,
+logs "Unable to connect to configured peer ...! received fatal alert" at each try.
 """
 
 from __future__ import annotations
