@@ -136,7 +136,9 @@ def networks_table() -> str:
 
 
 def rounds_table() -> str:
-    return rounds.markdown(_results("rounds")["rows"]) + "\n\n" + _machine("rounds")
+    results = _results("rounds")
+    long = "\n\n" + rounds.long_markdown(results["long"]) if "long" in results else ""
+    return rounds.markdown(results["rows"]) + long + "\n\n" + _machine("rounds")
 
 
 def monitor_table() -> str:

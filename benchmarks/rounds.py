@@ -153,10 +153,24 @@ def long_run(n: int, minutes: float) -> dict:
         "latency_p50_ms": realtime["latency_p50_ms"],
         "latency_p99_ms": realtime["latency_p99_ms"],
         "cpu_ms_per_step": realtime["cpu_ms_per_step"],
+        "budget_ms": 1000 * budget,
         "deployed": ratios(deployed),
         "simulated": ratios(reference),
         "largest_difference_m": float(np.nanmax(np.abs(deployed.estimates - reference.estimates))),
     }
+
+
+def long_markdown(long: dict) -> str:
+    """The long run (``--long``) in a sentence, under the table."""
+    return (
+        f'The long run: {long["n"]} vehicles, `rounds = "all"`, {long["minutes"]:g} minutes at 10 Hz '
+        f"({long['steps']} steps): p50 {long['latency_p50_ms']:.1f} ms, p99 {long['latency_p99_ms']:.1f} ms, "
+        f"{long['over_budget']} steps past the {long['budget_ms']:.0f} ms the rounds may take, "
+        f"{long['missed']} neighbour messages a round went ahead without, "
+        f"CPU {long['cpu_ms_per_step']['all']:.0f} ms a step over all processes; the worst vehicle's "
+        f"position MSE {long['deployed']['worst']:.4f}x the centralized filter's "
+        f"({long['simulated']['worst']:.4f}x simulated)."
+    )
 
 
 def markdown(rows: list[dict]) -> str:
