@@ -537,8 +537,8 @@ def _impostor(
     the run's CA (so it trusts the mesh: whoever refuses, the mesh does), dialing ``flood_at``;
     a client of it floods plant/meas/1 with next-step measurements. Let in, it sends
     :data:`FORGED` of them once the run's subscribers are reachable through it; else until the
-    impostor's log shows the mesh refused its certificate :data:`REFUSALS` times, its publisher
-    having met no subscriber. Returns what it sent, per key."""
+    impostor's log shows the mesh refused its certificate :data:`REFUSALS` times during the flood,
+    its publisher having met no subscriber. Returns what it sent, per key."""
     credentials = json.loads(router_file.read_text())
     runs = json.loads((secrets / "router.json5").read_text())
     credentials["transport"]["auth"] = runs["transport"]["auth"]
@@ -569,10 +569,13 @@ def _impostor(
             publisher = session.declare_publisher(keys.meas(1))
             if let_in:  # a publisher drops what it sends before it knows of a subscriber
                 wait_until(lambda: publisher.matching_status.matching, launcher, 120, "the impostor let in")
-            deadline = time.monotonic() + 120
-            while (sent[keys.meas(1)] < FORGED) if let_in else (refusals() < REFUSALS):
+            # Refusals while it floods: those before its client was in may all be over already.
+            deadline, refused_before = time.monotonic() + 120, refusals()
+            while (sent[keys.meas(1)] < FORGED) if let_in else (refusals() < refused_before + REFUSALS):
                 assert launcher.poll() is None, f"the run ended under the flood: {launcher.communicate()}"
-                assert time.monotonic() < deadline, f"{refusals()} refusals of the impostor in 120 s"
+                assert time.monotonic() < deadline, (
+                    f"{refusals() - refused_before} refusals in 120 s of flood"
+                )
                 for k in (plant.k + 1, plant.k + 2):
                     publisher.put(encode(Measurement(k, 0.1 * k, 99.0)))
                     sent[keys.meas(1)] += 1
